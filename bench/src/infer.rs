@@ -1,0 +1,238 @@
+//! `kigan-bench infer`: latency of one generator forward call (upload, encode, pool,
+//! decode K samples, read back), on a synthetic intersection scene.
+//!
+//! Weights are random (initialisation), which costs exactly what trained weights cost.
+
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use burn::tensor::backend::Backend;
+use clap::{Args, ValueEnum};
+use kigan_common::model::{
+    HostBatch, KiGan, KiGanConfig, PairwiseMode, Pooling, SceneBatch, sample_noise,
+};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+/// Arguments of `kigan-bench infer`.
+#[derive(Debug, Args)]
+pub struct InferArgs {
+    /// Agents per scene.
+    #[arg(long, default_value_t = 32)]
+    agents: usize,
+    /// Samples per agent.
+    #[arg(long, default_value_t = 20)]
+    k: usize,
+    /// Scenes per forward call (latency is reported per call).
+    #[arg(long, default_value_t = 1)]
+    scenes: usize,
+    /// Pool once after encoding, or at every decoder step.
+    #[arg(long, value_enum, default_value_t = PoolWhen::Once)]
+    pool: PoolWhen,
+    /// Interaction module.
+    #[arg(long, value_enum, default_value_t = PoolKind::Vap)]
+    pooling: PoolKind,
+    /// Backend.
+    #[arg(long, value_enum, default_value_t = DeviceKind::Cpu)]
+    device: DeviceKind,
+    /// Timed iterations.
+    #[arg(long, default_value_t = 50)]
+    iters: usize,
+    /// Untimed warm-up iterations.
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    /// Use `KiGanConfig::small()` instead of the full default configuration.
+    #[arg(long)]
+    small: bool,
+    /// Compute pairwise pooling terms directly instead of factored.
+    #[arg(long)]
+    direct: bool,
+    /// Do not fold the decoder's linear chain into the recurrence.
+    #[arg(long)]
+    no_fold: bool,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum PoolWhen {
+    Once,
+    Every,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum PoolKind {
+    Vap,
+    SocialGan,
+    SocialLstm,
+    None,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum DeviceKind {
+    Cpu,
+    Cuda,
+}
+
+/// A synthetic intersection: agents spread over 60 m × 60 m, straight-line motion with
+/// mild acceleration, 0.1 s frames, mixed classes, a phase change mid-window.
+fn scene(scenes: usize, agents: usize, obs_len: usize, seed: u64) -> HostBatch {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut h = HostBatch::zeroed(scenes, agents, obs_len);
+    for b in 0..scenes {
+        for t in 0..obs_len {
+            h.phase[b * obs_len + t] = if t < obs_len / 2 { 1 } else { 2 };
+        }
+        for a in 0..agents {
+            let slot = b * agents + a;
+            let (x0, y0): (f32, f32) =
+                (rng.random_range(-30.0..30.0), rng.random_range(-30.0..30.0));
+            let (vx, vy): (f32, f32) =
+                (rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0));
+            let (ax, ay): (f32, f32) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            for t in 0..obs_len {
+                let s = t as f32 * 0.1;
+                let i = slot * obs_len + t;
+                h.obs_xy[i * 2] = x0 + vx * s + 0.5 * ax * s * s;
+                h.obs_xy[i * 2 + 1] = y0 + vy * s + 0.5 * ay * s * s;
+                h.obs_motion[i * 4..i * 4 + 4].copy_from_slice(&[vx + ax * s, vy + ay * s, ax, ay]);
+            }
+            h.class[slot] = (a % 7) as i64;
+            h.size[slot * 2..slot * 2 + 2].copy_from_slice(&[4.5, 1.8]);
+            h.mask[slot] = 1.0;
+        }
+    }
+    h
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = (q * (sorted.len() - 1) as f64).round() as usize;
+    sorted[rank.min(sorted.len() - 1)]
+}
+
+fn bench<B: Backend>(
+    args: &InferArgs,
+    config: &KiGanConfig,
+    device: &B::Device,
+    device_name: &str,
+) -> anyhow::Result<()> {
+    let model: KiGan<B> = config.init(device).context("building the model")?;
+    let host = scene(args.scenes, args.agents, config.obs_len, 42);
+    let mut rng = StdRng::seed_from_u64(7);
+    let mut once = || -> anyhow::Result<f64> {
+        let start = Instant::now();
+        let batch = SceneBatch::<B>::from_host(&host, device)?;
+        let noise = sample_noise(
+            [args.k, args.scenes, args.agents, config.noise_dim],
+            &mut rng,
+            device,
+        );
+        let out = model.forward(&batch, noise)?;
+        let positions: Vec<f32> = out
+            .positions
+            .into_data()
+            .to_vec()
+            .map_err(|e| anyhow::anyhow!("readback: {e:?}"))?;
+        let elapsed = start.elapsed().as_secs_f64() * 1e3;
+        if positions.iter().any(|v| !v.is_finite()) {
+            bail!("non-finite forecast");
+        }
+        Ok(elapsed)
+    };
+    for _ in 0..args.warmup {
+        once()?;
+    }
+    let mut times = Vec::with_capacity(args.iters);
+    for _ in 0..args.iters {
+        times.push(once()?);
+    }
+    times.sort_by(f64::total_cmp);
+    let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    let params = burn::module::Module::num_params(&model);
+    let pool = match args.pool {
+        PoolWhen::Once => "once",
+        PoolWhen::Every => "every",
+    };
+    if args.json {
+        let report = serde_json::json!({
+            "p50_ms": p50,
+            "p99_ms": p99,
+            "mean_ms": mean,
+            "min_ms": times.first(),
+            "max_ms": times.last(),
+            "agents": args.agents,
+            "k": args.k,
+            "scenes": args.scenes,
+            "pool": pool,
+            "pooling": format!("{:?}", config.pooling),
+            "pairwise": format!("{:?}", config.pairwise),
+            "fold_decoder": config.fold_decoder,
+            "device": device_name,
+            "iters": args.iters,
+            "config": if args.small { "small" } else { "default" },
+            "params": params,
+        });
+        println!("{report}");
+    } else {
+        println!(
+            "infer device={device_name} config={} pooling={:?} pool={pool} pairwise={:?} fold={} scenes={} agents={} k={} iters={} params={params}",
+            if args.small { "small" } else { "default" },
+            config.pooling,
+            config.pairwise,
+            config.fold_decoder,
+            args.scenes,
+            args.agents,
+            args.k,
+            args.iters,
+        );
+        println!("p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3}");
+    }
+    Ok(())
+}
+
+/// Runs the benchmark.
+pub fn run(args: &InferArgs) -> anyhow::Result<()> {
+    if args.agents == 0 || args.k == 0 || args.scenes == 0 || args.iters == 0 {
+        bail!("--agents, --k, --scenes and --iters must be positive");
+    }
+    let base = if args.small {
+        KiGanConfig::small()
+    } else {
+        KiGanConfig::new()
+    };
+    let config = base
+        .with_pool_every_step(args.pool == PoolWhen::Every)
+        .with_pooling(match args.pooling {
+            PoolKind::Vap => Pooling::Vap,
+            PoolKind::SocialGan => Pooling::SocialGan,
+            PoolKind::SocialLstm => Pooling::SocialLstm,
+            PoolKind::None => Pooling::None,
+        })
+        .with_pairwise(if args.direct {
+            PairwiseMode::Direct
+        } else {
+            PairwiseMode::Factored
+        })
+        .with_fold_decoder(!args.no_fold);
+    match args.device {
+        DeviceKind::Cpu => {
+            bench::<burn::backend::NdArray>(args, &config, &Default::default(), "cpu-ndarray")
+        }
+        DeviceKind::Cuda => run_cuda(args, &config),
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn run_cuda(args: &InferArgs, config: &KiGanConfig) -> anyhow::Result<()> {
+    bench::<burn::backend::Cuda>(args, config, &Default::default(), "cuda")
+}
+
+#[cfg(not(feature = "cuda"))]
+fn run_cuda(_: &InferArgs, _: &KiGanConfig) -> anyhow::Result<()> {
+    bail!("this kigan-bench was built without CUDA; rebuild with `--features cuda`")
+}

@@ -1,0 +1,239 @@
+//! The one configuration object of the KI-GAN model.
+//!
+//! Everything that fixes the shape of a parameter lives here, so that a checkpoint's
+//! `config.json` is enough to rebuild the exact module tree the weights were saved from.
+//! Defaults follow the paper's public code (embedding 64, encoder hidden 64, decoder
+//! hidden 128, MLP 1024, bottleneck 1024, noise 8, 12 observed / 12 predicted frames).
+
+use burn::config::Config;
+
+use super::ModelError;
+
+/// Which social pooling the generator uses (the paper's Table 4).
+#[derive(Config, Debug, Copy, PartialEq, Eq)]
+pub enum Pooling {
+    /// KI-GAN's velocity-aware attention pooling (VAP-Net).
+    Vap,
+    /// Social-GAN's PoolHiddenNet: relative position ⊕ neighbour state → MLP → max.
+    SocialGan,
+    /// Social-LSTM's occupancy-grid pooling of neighbour states.
+    SocialLstm,
+    /// No interaction module at all.
+    None,
+}
+
+/// Whose velocity feeds VAP-Net's attention score `f_att([E_ij; V])`.
+///
+/// The paper writes `V_i` (the ego agent's velocity). With `Ego`, the velocity term is
+/// the same for every neighbour `j` of `i`, so it can only modulate *how* geometry is
+/// scored, not single out fast neighbours. `Neighbour` uses `V_j`, which is what the
+/// paper's motivation ("faster vehicles are monitored more closely") needs.
+#[derive(Config, Debug, Copy, PartialEq, Eq)]
+pub enum VelocitySource {
+    /// `V_i`: the velocity of the agent doing the pooling (the paper's formula).
+    Ego,
+    /// `V_j`: the velocity of the neighbour being attended to (default).
+    Neighbour,
+}
+
+/// How the pairwise `[A, A, ·]` terms of the spatial poolings are computed.
+///
+/// Both give the same numbers up to float rounding (a test checks it); they differ in cost.
+#[derive(Config, Debug, Copy, PartialEq, Eq)]
+pub enum PairwiseMode {
+    /// Build `p_j − p_i` as an `[A, A, 2]` tensor, embed it, concatenate and run the
+    /// first layers on all `A²` pairs, as the equations read.
+    Direct,
+    /// Exploit that `f_spatial` and the first layer after it are affine: the first
+    /// layer of every pairwise MLP becomes `U_j − U_i + c` with per-agent `U = p·W`,
+    /// so only `[A, ·]` matmuls plus a broadcast are needed before the first ReLU.
+    Factored,
+}
+
+/// Configuration of the KI-GAN generator (and, through
+/// [`KiGanConfig::discriminator`], of its discriminator).
+#[derive(Config, Debug)]
+pub struct KiGanConfig {
+    /// Observed frames per agent (`T_obs`).
+    #[config(default = 12)]
+    pub obs_len: usize,
+    /// Predicted frames per agent (`P`).
+    #[config(default = 12)]
+    pub pred_len: usize,
+    /// Seconds between frames (0.1 s for SinD). Used to turn predicted displacements
+    /// into velocities when pooling at every decoder step.
+    #[config(default = 0.1)]
+    pub dt: f64,
+    /// Width of every input embedding (displacement, motion, phase, relative position,
+    /// velocity).
+    #[config(default = 64)]
+    pub embedding_dim: usize,
+    /// Hidden width of the encoder LSTMs (trajectory, motion, traffic) and of the
+    /// physical-attribute encoder's output.
+    #[config(default = 64)]
+    pub encoder_hidden: usize,
+    /// Hidden width of the decoder LSTM.
+    #[config(default = 128)]
+    pub decoder_hidden: usize,
+    /// Hidden width of the decoder-context MLP and of the discriminator's classifier.
+    #[config(default = 1024)]
+    pub mlp_dim: usize,
+    /// Output width of the pooling modules.
+    #[config(default = 1024)]
+    pub bottleneck_dim: usize,
+    /// Hidden width of the pairwise MLP inside VAP-Net / PoolHiddenNet.
+    #[config(default = 512)]
+    pub pool_hidden: usize,
+    /// Size of the noise vector `z ~ N(0, 1)` appended to the decoder's initial state.
+    #[config(default = 8)]
+    pub noise_dim: usize,
+    /// Interaction module.
+    #[config(default = "Pooling::Vap")]
+    pub pooling: Pooling,
+    /// Whose velocity VAP-Net attends with.
+    #[config(default = "VelocitySource::Neighbour")]
+    pub velocity_source: VelocitySource,
+    /// Re-pool at every decoder step with the predicted positions and decoder state
+    /// (Social-GAN's `pool_every_timestep`). Off: pool once after encoding.
+    #[config(default = false)]
+    pub pool_every_step: bool,
+    /// Whether agent `i` is one of its own "neighbours" `j` in VAP-Net and
+    /// PoolHiddenNet (as in Social-GAN). With it, every real agent has at least one
+    /// valid `j`, so the softmax and the max are always over a non-empty set; an
+    /// isolated agent then pools its own state. Without it, an agent with no real
+    /// neighbour pools to zeros. The occupancy grid never includes the agent itself.
+    #[config(default = true)]
+    pub pool_include_self: bool,
+    /// How the pairwise terms are computed (see [`PairwiseMode`]).
+    #[config(default = "PairwiseMode::Factored")]
+    pub pairwise: PairwiseMode,
+    /// Upper bound on the number of f32 elements of one pairwise intermediate tensor;
+    /// larger scenes are pooled in chunks of query agents to bound memory.
+    #[config(default = 16777216)]
+    pub pool_chunk_elems: usize,
+    /// Social-LSTM grid: cells per side.
+    #[config(default = 4)]
+    pub grid_size: usize,
+    /// Social-LSTM grid: cell side in metres.
+    #[config(default = 2.0)]
+    pub grid_cell: f64,
+    /// Fold the decoder's "hidden → displacement → embedding → input gates" chain into
+    /// the recurrent matrix (exact algebra; only when not pooling at every step).
+    #[config(default = true)]
+    pub fold_decoder: bool,
+    /// Table 3 ablation: traffic-signal encoder on/off.
+    #[config(default = true)]
+    pub use_traffic: bool,
+    /// Table 3 ablation: motion (velocity, acceleration) encoder on/off.
+    #[config(default = true)]
+    pub use_motion: bool,
+    /// Table 3 ablation: physical-attribute (class, size) encoder on/off.
+    #[config(default = true)]
+    pub use_physical: bool,
+}
+
+impl Default for KiGanConfig {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Number of signal-phase codes (0 unknown, 1 NS green, 2 NS yellow, 3 all red,
+/// 4 EW green, 5 EW yellow).
+pub const PHASE_COUNT: usize = 6;
+
+impl KiGanConfig {
+    /// A small configuration for tests and quick experiments (16/16/32/64, bottleneck 32).
+    pub fn small() -> Self {
+        Self::new()
+            .with_embedding_dim(16)
+            .with_encoder_hidden(16)
+            .with_decoder_hidden(32)
+            .with_mlp_dim(64)
+            .with_bottleneck_dim(32)
+            .with_pool_hidden(32)
+    }
+
+    /// Width of the per-agent combined feature `trajectory ⊕ motion ⊕ physical`.
+    pub fn combined_dim(&self) -> usize {
+        self.encoder_hidden * (1 + usize::from(self.use_motion) + usize::from(self.use_physical))
+    }
+
+    /// Width of the traffic feature (0 when the traffic encoder is off).
+    pub fn traffic_dim(&self) -> usize {
+        if self.use_traffic {
+            self.encoder_hidden
+        } else {
+            0
+        }
+    }
+
+    /// Width of the pooled feature (0 without pooling).
+    pub fn pool_dim(&self) -> usize {
+        if self.pooling == Pooling::None {
+            0
+        } else {
+            self.bottleneck_dim
+        }
+    }
+
+    /// Input width of the decoder-context MLP: `pool ⊕ combined ⊕ traffic`.
+    pub fn context_dim(&self) -> usize {
+        self.pool_dim() + self.combined_dim() + self.traffic_dim()
+    }
+
+    /// Configuration of the matching discriminator.
+    pub fn discriminator(&self) -> super::discriminator::DiscriminatorConfig {
+        super::discriminator::DiscriminatorConfig::new()
+            .with_embedding_dim(self.embedding_dim)
+            .with_encoder_hidden(self.encoder_hidden)
+            .with_mlp_dim(self.mlp_dim)
+    }
+
+    /// Rejects configurations that cannot build a working model.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let bad = |msg: String| Err(ModelError::InvalidConfig(msg));
+        if self.obs_len < 2 {
+            return bad(format!("obs_len must be at least 2 (got {})", self.obs_len));
+        }
+        if self.pred_len < 1 {
+            return bad("pred_len must be at least 1".into());
+        }
+        if !(self.dt.is_finite() && self.dt > 0.0) {
+            return bad(format!(
+                "dt must be a positive number of seconds (got {})",
+                self.dt
+            ));
+        }
+        for (name, v) in [
+            ("embedding_dim", self.embedding_dim),
+            ("mlp_dim", self.mlp_dim),
+            ("bottleneck_dim", self.bottleneck_dim),
+            ("pool_hidden", self.pool_hidden),
+            ("grid_size", self.grid_size),
+            ("pool_chunk_elems", self.pool_chunk_elems),
+        ] {
+            if v == 0 {
+                return bad(format!("{name} must be positive"));
+            }
+        }
+        if self.encoder_hidden < 2 {
+            return bad(
+                "encoder_hidden must be at least 2 (the physical encoder splits it)".into(),
+            );
+        }
+        if self.decoder_hidden <= self.noise_dim {
+            return bad(format!(
+                "decoder_hidden ({}) must exceed noise_dim ({})",
+                self.decoder_hidden, self.noise_dim
+            ));
+        }
+        if !(self.grid_cell.is_finite() && self.grid_cell > 0.0) {
+            return bad(format!(
+                "grid_cell must be positive metres (got {})",
+                self.grid_cell
+            ));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,110 @@
+//! The adversary: scores whether an agent's observed-plus-future trajectory looks real.
+//!
+//! Local (per-agent) discriminator as in Social-GAN's `d_type = local`: an LSTM over
+//! the embedded displacements of the whole `T + P` trajectory, then an MLP to one
+//! logit. It looks at each agent alone; the interaction realism is left to the
+//! generator's pooling and the variety loss.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::{Tensor, backend::Backend};
+
+use super::nn::{FusedLstm, FusedLstmConfig, Mlp, MlpConfig};
+
+/// Configuration of a [`Discriminator`] (see [`super::KiGanConfig::discriminator`]).
+#[derive(Config, Debug)]
+pub struct DiscriminatorConfig {
+    /// Displacement embedding width.
+    #[config(default = 64)]
+    pub embedding_dim: usize,
+    /// LSTM hidden width.
+    #[config(default = 64)]
+    pub encoder_hidden: usize,
+    /// Classifier hidden width.
+    #[config(default = 1024)]
+    pub mlp_dim: usize,
+}
+
+/// Per-agent LSTM discriminator producing one real/fake logit per agent.
+#[derive(Module, Debug)]
+pub struct Discriminator<B: Backend> {
+    /// `(Δx, Δy) → E`.
+    pub embed: Linear<B>,
+    /// LSTM over the `T + P − 1` displacements.
+    pub lstm: FusedLstm<B>,
+    /// `H → mlp_dim → 1` (ReLU hidden, linear logit).
+    pub classifier: Mlp<B>,
+}
+
+impl DiscriminatorConfig {
+    /// Builds the module.
+    pub fn init<B: Backend>(&self, device: &B::Device) -> Discriminator<B> {
+        Discriminator {
+            embed: LinearConfig::new(2, self.embedding_dim).init(device),
+            lstm: FusedLstmConfig::new(self.embedding_dim, self.encoder_hidden).init(device),
+            classifier: MlpConfig::new(vec![self.encoder_hidden, self.mlp_dim, 1])
+                .with_final_relu(false)
+                .init(device),
+        }
+    }
+}
+
+impl<B: Backend> Discriminator<B> {
+    /// Scores full trajectories.
+    ///
+    /// # Shapes
+    /// - `trajectory`: `[M, A, L, 2]` absolute positions, `L = T + P ≥ 2` (any number
+    ///   `M` of scene instances, e.g. `B` real ones or `K·B` generated ones)
+    /// - output: `[M, A]` logits (higher = more real)
+    pub fn forward(&self, trajectory: Tensor<B, 4>) -> Tensor<B, 2> {
+        let [m, a, l, _] = trajectory.dims();
+        let disp = trajectory.clone().narrow(2, 1, l - 1) - trajectory.narrow(2, 0, l - 1); // [M,A,L-1,2]
+        let emb = self.embed.forward(disp.reshape([m * a, l - 1, 2])); // [M·A,L-1,E]
+        let h = self.lstm.forward(emb).hidden; // [M·A,H]
+        self.classifier.forward(h).reshape([m, a])
+    }
+
+    /// Joins observed and predicted positions into the trajectory [`forward`](Self::forward) takes.
+    ///
+    /// # Shapes
+    /// - `obs_xy`: `[B, A, T, 2]`, `future`: `[K, B, A, P, 2]`
+    /// - output: `[K·B, A, T + P, 2]`
+    pub fn join(obs_xy: Tensor<B, 4>, future: Tensor<B, 5>) -> Tensor<B, 4> {
+        let [k, b, a, p, _] = future.dims();
+        let [_, _, t, _] = obs_xy.dims();
+        let obs = obs_xy.unsqueeze_dim::<5>(0).expand([k, b, a, t, 2]);
+        Tensor::cat(vec![obs, future], 3).reshape([k * b, a, t + p, 2])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::generator::tests::params_without_grad;
+    use burn::backend::{Autodiff, NdArray};
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn scores_have_agent_shape_and_every_parameter_learns() {
+        type AB = Autodiff<NdArray>;
+        let dev = Default::default();
+        let d = DiscriminatorConfig::new()
+            .with_embedding_dim(8)
+            .with_encoder_hidden(8)
+            .with_mlp_dim(16)
+            .init::<AB>(&dev);
+        let obs = Tensor::<AB, 4>::random([2, 3, 4, 2], Distribution::Normal(0.0, 5.0), &dev);
+        let fut = Tensor::<AB, 5>::random([2, 2, 3, 5, 2], Distribution::Normal(0.0, 5.0), &dev);
+        let traj = Discriminator::join(obs, fut);
+        assert_eq!(traj.dims(), [4, 3, 9, 2]);
+        let scores = d.forward(traj);
+        assert_eq!(scores.dims(), [4, 3]);
+        let mask = Tensor::<AB, 2>::ones([4, 3], &dev);
+        let loss = crate::model::loss::discriminator_loss(scores.clone(), -scores, mask);
+        let grads = loss.backward();
+        let (count, missing) = params_without_grad(&d, &grads);
+        assert_eq!(count, 9);
+        assert!(missing.is_empty(), "{missing:?}");
+    }
+}

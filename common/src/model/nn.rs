@@ -1,0 +1,264 @@
+//! Small building blocks shared by the encoders, the decoder and the discriminator.
+//!
+//! [`FusedLstm`] exists because the decoder is driven one step at a time with inputs
+//! that depend on the previous step's output, and because speed matters on CPU: it
+//! keeps the four gates in one `[d_in, 4H]` and one `[H, 4H]` matrix (two matmuls per
+//! step instead of `burn_nn::Lstm`'s eight), precomputes input gates for a whole known
+//! sequence in one matmul, and exposes the single step and the raw weights so that the
+//! decoder can fold its linear read-out/embedding chain into the recurrence.
+
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::{relu, sigmoid, tanh};
+use burn::tensor::{Tensor, backend::Backend};
+
+/// Configuration of a [`FusedLstm`].
+#[derive(Config, Debug)]
+pub struct FusedLstmConfig {
+    /// Input feature width.
+    pub d_input: usize,
+    /// Hidden / cell width `H`.
+    pub d_hidden: usize,
+}
+
+/// A single-layer LSTM with fused gate matrices. Gate order along the `4H` axis:
+/// input, forget, output, cell candidate (`[i | f | o | g]`).
+#[derive(Module, Debug)]
+pub struct FusedLstm<B: Backend> {
+    /// `x → 4H`, with the gate biases.
+    pub input: Linear<B>,
+    /// `h → 4H`, no bias.
+    pub hidden: Linear<B>,
+    /// `H`.
+    pub d_hidden: usize,
+}
+
+/// Hidden and cell state of a [`FusedLstm`], each `[N, H]`.
+#[derive(Debug, Clone)]
+pub struct LstmCellState<B: Backend> {
+    /// `h`, `[N, H]`.
+    pub hidden: Tensor<B, 2>,
+    /// `c`, `[N, H]`.
+    pub cell: Tensor<B, 2>,
+}
+
+impl FusedLstmConfig {
+    /// Builds the module. Weights use Burn's default (PyTorch-like uniform ±1/√fan_in);
+    /// the forget-gate bias starts at 1 so that early training keeps memory.
+    pub fn init<B: Backend>(&self, device: &B::Device) -> FusedLstm<B> {
+        let h = self.d_hidden;
+        let mut input = LinearConfig::new(self.d_input, 4 * h).init(device);
+        if let Some(bias) = input.bias.take() {
+            let forget = Tensor::<B, 1>::zeros([4 * h], device).slice_fill(h..2 * h, 1.0);
+            input.bias = Some(bias.map(|b| b.mul_scalar(0.0) + forget));
+        }
+        FusedLstm {
+            input,
+            hidden: LinearConfig::new(h, 4 * h).with_bias(false).init(device),
+            d_hidden: h,
+        }
+    }
+}
+
+impl<B: Backend> FusedLstm<B> {
+    /// Input-gate pre-activations `x·W_x + b` for any number of leading axes.
+    ///
+    /// # Shapes
+    /// - `x`: `[..., d_input]`
+    /// - output: `[..., 4H]`
+    pub fn input_gates<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
+        self.input.forward(x)
+    }
+
+    /// One step from precomputed input gates.
+    ///
+    /// # Shapes
+    /// - `gates_x`: `[N, 4H]` (from [`FusedLstm::input_gates`])
+    /// - `state`: `[N, H]` each; `None` means zeros
+    /// - output: `[N, H]` each
+    pub fn step(&self, gates_x: Tensor<B, 2>, state: Option<LstmCellState<B>>) -> LstmCellState<B> {
+        let [n, _] = gates_x.dims();
+        let h = self.d_hidden;
+        let (gates, cell) = match state {
+            // [N,4H] + [N,H]·[H,4H]
+            Some(s) => (gates_x + self.hidden.forward(s.hidden), s.cell),
+            None => (gates_x, Tensor::zeros([n, h], &self.input.weight.device())),
+        };
+        self.gate_update(gates, cell)
+    }
+
+    /// The LSTM cell update from full gate pre-activations.
+    ///
+    /// # Shapes
+    /// - `gates`: `[N, 4H]`, `cell`: `[N, H]`
+    /// - output: `[N, H]` each
+    pub fn gate_update(&self, gates: Tensor<B, 2>, cell: Tensor<B, 2>) -> LstmCellState<B> {
+        let h = self.d_hidden;
+        let sig = sigmoid(gates.clone().narrow(1, 0, 3 * h)); // [N,3H]
+        let i = sig.clone().narrow(1, 0, h);
+        let f = sig.clone().narrow(1, h, h);
+        let o = sig.narrow(1, 2 * h, h);
+        let g = tanh(gates.narrow(1, 3 * h, h)); // [N,H]
+        let cell = f * cell + i * g;
+        let hidden = o * tanh(cell.clone());
+        LstmCellState { hidden, cell }
+    }
+
+    /// Runs the whole sequence and returns the final state.
+    ///
+    /// # Shapes
+    /// - `x`: `[N, L, d_input]` (batch first)
+    /// - output: `[N, H]` each
+    pub fn forward(&self, x: Tensor<B, 3>) -> LstmCellState<B> {
+        let [n, l, d] = x.dims();
+        // Time-major so that each step's slice is contiguous: [L,N,d] → [L,N,4H].
+        let gates = self
+            .input_gates(x.swap_dims(0, 1).reshape([l * n, d]))
+            .reshape([l, n, 4 * self.d_hidden]);
+        let mut state = None;
+        for t in 0..l {
+            let g_t = gates
+                .clone()
+                .narrow(0, t, 1)
+                .reshape([n, 4 * self.d_hidden]); // [N,4H]
+            state = Some(self.step(g_t, state));
+        }
+        state.unwrap_or_else(|| {
+            let device = self.input.weight.device();
+            LstmCellState {
+                hidden: Tensor::zeros([n, self.d_hidden], &device),
+                cell: Tensor::zeros([n, self.d_hidden], &device),
+            }
+        })
+    }
+}
+
+/// Configuration of an [`Mlp`].
+#[derive(Config, Debug)]
+pub struct MlpConfig {
+    /// Layer widths, input first: `[d_in, h_1, …, d_out]` (at least two entries).
+    pub dims: Vec<usize>,
+    /// Apply ReLU after the last layer too (Social-GAN's `make_mlp` does).
+    #[config(default = true)]
+    pub final_relu: bool,
+}
+
+/// A stack of linear layers with ReLU between them.
+#[derive(Module, Debug)]
+pub struct Mlp<B: Backend> {
+    /// The layers, input first.
+    pub layers: Vec<Linear<B>>,
+    /// ReLU after the last layer.
+    pub final_relu: bool,
+}
+
+impl MlpConfig {
+    /// Builds the module (an identity-free stack; `dims.len() < 2` gives no layers).
+    pub fn init<B: Backend>(&self, device: &B::Device) -> Mlp<B> {
+        let layers = self
+            .dims
+            .windows(2)
+            .map(|w| LinearConfig::new(w[0], w[1]).init(device))
+            .collect();
+        Mlp {
+            layers,
+            final_relu: self.final_relu,
+        }
+    }
+}
+
+impl<B: Backend> Mlp<B> {
+    /// # Shapes
+    /// - `x`: `[..., d_in]`
+    /// - output: `[..., d_out]`
+    pub fn forward<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
+        let last = self.layers.len().saturating_sub(1);
+        let mut x = x;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(x);
+            if i < last || self.final_relu {
+                x = relu(x);
+            }
+        }
+        x
+    }
+}
+
+/// Applies a 2-D linear map to the last axis of a rank-`D` tensor via one
+/// `[rows, d_in]·[d_in, d_out]` matmul (flattening the leading axes first).
+///
+/// # Shapes
+/// - `x`: `[..., d_in]`, `weight`: `[d_in, d_out]`, `bias`: `[d_out]`
+/// - output: `[..., d_out]`
+pub fn affine<B: Backend, const D: usize>(
+    x: Tensor<B, D>,
+    weight: Tensor<B, 2>,
+    bias: Option<Tensor<B, 1>>,
+) -> Tensor<B, D> {
+    let dims = x.dims();
+    let d_in = dims[D - 1];
+    let rows = dims.iter().take(D - 1).product::<usize>();
+    let [_, d_out] = weight.dims();
+    let mut y = x.reshape([rows, d_in]).matmul(weight); // [rows, d_out]
+    if let Some(b) = bias {
+        y = y + b.unsqueeze_dim(0);
+    }
+    let mut out = dims;
+    out[D - 1] = d_out;
+    y.reshape(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::NdArray;
+    use burn::nn::LstmConfig;
+
+    type B = NdArray;
+
+    /// The fused LSTM computes the same function as `burn::nn::Lstm` with the same weights.
+    #[test]
+    fn fused_lstm_matches_burn_lstm() {
+        let dev = Default::default();
+        let (d, h, n, l) = (3, 5, 4, 6);
+        let fused = FusedLstmConfig::new(d, h).init::<B>(&dev);
+        let mut reference = LstmConfig::new(d, h, true).init::<B>(&dev);
+        let wx = fused.input.weight.val(); // [d,4H]
+        let bx = fused.input.bias.as_ref().map(|b| b.val()).expect("bias");
+        let wh = fused.hidden.weight.val(); // [H,4H]
+        let gate = |k: usize| {
+            (
+                wx.clone().narrow(1, k * h, h),
+                bx.clone().narrow(0, k * h, h),
+                wh.clone().narrow(1, k * h, h),
+            )
+        };
+        let set = |g: &mut burn::nn::GateController<B>, k: usize| {
+            let (w, b, u) = gate(k);
+            g.input_transform.weight = burn::module::Param::from_tensor(w);
+            g.input_transform.bias = Some(burn::module::Param::from_tensor(b));
+            g.hidden_transform.weight = burn::module::Param::from_tensor(u);
+            g.hidden_transform.bias = g
+                .hidden_transform
+                .bias
+                .take()
+                .map(|p| p.map(|t| t.mul_scalar(0.0)));
+        };
+        set(&mut reference.input_gate, 0);
+        set(&mut reference.forget_gate, 1);
+        set(&mut reference.output_gate, 2);
+        set(&mut reference.cell_gate, 3);
+        let x = Tensor::<B, 3>::random(
+            [n, l, d],
+            burn::tensor::Distribution::Normal(0.0, 1.0),
+            &dev,
+        );
+        let ours = fused.forward(x.clone());
+        let (_, theirs) = reference.forward(x, None);
+        let diff = (ours.hidden - theirs.hidden).abs().max().into_scalar();
+        assert!(diff < 1e-5, "max |Δh| = {diff}");
+        let diff = (ours.cell - theirs.cell).abs().max().into_scalar();
+        assert!(diff < 1e-5, "max |Δc| = {diff}");
+    }
+}

@@ -1,0 +1,1 @@
+//! SinD-format signalized-intersection generator (see issue 3).

@@ -1,0 +1,88 @@
+//! The `kigan` command line: one binary, one subcommand per job or pipeline stage.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+
+use kigan_common::signal::SiteLights;
+
+#[derive(Parser)]
+#[command(
+    name = "kigan",
+    version,
+    about = "KI-GAN trajectory forecasting at signalized intersections"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Tracks per class, frames, duration, phase share and window counts of a recording.
+    Inspect {
+        /// A SinD recording folder, or an ETH/UCY file or folder.
+        path: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+        /// Site preset for the phase code (tianjin, chongqing, changchun, xian); guessed
+        /// from the folder name by default.
+        #[arg(long, conflicts_with = "site_file")]
+        site: Option<String>,
+        /// A TOML file mapping light numbers to the NS and EW groups.
+        #[arg(long)]
+        site_file: Option<PathBuf>,
+    },
+}
+
+fn site_arg(
+    site: Option<String>,
+    site_file: Option<PathBuf>,
+) -> anyhow::Result<Option<SiteLights>> {
+    Ok(match (site, site_file) {
+        (Some(n), _) => Some(SiteLights::preset(&n)?),
+        (None, Some(p)) => Some(SiteLights::from_toml_file(&p)?),
+        (None, None) => None,
+    })
+}
+
+fn run() -> anyhow::Result<ExitCode> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Inspect {
+            path,
+            json,
+            site,
+            site_file,
+        } => {
+            let site = site_arg(site, site_file)?;
+            let report = kigan_pipeline::inspect::inspect(&path, site.as_ref())
+                .with_context(|| format!("kigan inspect {}", path.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", report.to_text());
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
