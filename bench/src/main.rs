@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod infer;
+mod ipc;
 
 /// Benchmarks of the KI-GAN stack.
 #[derive(Debug, Parser)]
@@ -16,10 +17,13 @@ struct Cli {
 enum Command {
     /// Generator forward latency per scene.
     Infer(infer::InferArgs),
+    /// One-hop IPC latency/throughput: iceoryx2 zero-copy vs copy vs Unix socket.
+    Ipc(ipc::IpcArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Infer(args) => infer::run(&args),
+        Command::Ipc(args) => ipc::run(&args),
     }
 }

@@ -6,7 +6,9 @@
 pub mod agent;
 pub mod dataset;
 pub mod ethucy;
+pub mod eval;
 pub mod model;
+pub mod msg;
 pub mod signal;
 pub mod sind;
 pub mod synth;

@@ -31,6 +31,9 @@ pub struct HostPrediction {
 
 impl HostPrediction {
     /// Position of sample `k`, slot `(b, a)`, step `t`.
+    ///
+    /// # Panics
+    /// If an index is out of range.
     pub fn at(&self, k: usize, b: usize, a: usize, t: usize) -> [f32; 2] {
         let i = (((k * self.scenes + b) * self.agents + a) * self.pred_len + t) * 2;
         [self.positions[i], self.positions[i + 1]]

@@ -298,12 +298,19 @@ impl HostBatch {
     }
 
     /// Last observed position of slot `(b, a)`.
+    ///
+    /// # Panics
+    /// If `b ≥ scenes`, `a ≥ agents` or the buffers are shorter than the dimensions
+    /// (call [`HostBatch::validate`] first).
     pub fn last_xy(&self, b: usize, a: usize) -> [f32; 2] {
         let i = ((b * self.agents + a) * self.obs_len + self.obs_len - 1) * 2;
         [self.obs_xy[i], self.obs_xy[i + 1]]
     }
 
     /// Last observed (vx, vy, ax, ay) of slot `(b, a)`.
+    ///
+    /// # Panics
+    /// As [`HostBatch::last_xy`].
     pub fn last_motion(&self, b: usize, a: usize) -> [f32; 4] {
         let i = ((b * self.agents + a) * self.obs_len + self.obs_len - 1) * 4;
         [

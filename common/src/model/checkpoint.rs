@@ -185,6 +185,9 @@ fn save_module<B: Backend, M: Module<B>, C: Config>(
         .map_err(io_err(&config_path))?;
     let weights_name = format!("{stem}.mpk");
     let weights_path = dir.join(&weights_name);
+    // Initialise lazily-initialised parameters in place first, so that the clone
+    // recorded is the module the caller holds (see `nn::materialize`).
+    super::nn::materialize_in_place(module);
     let bytes = WeightsRecorder::default()
         .record(module.clone().into_record(), ())
         .map_err(|e| CheckpointError::Record {

@@ -10,7 +10,7 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Tensor, backend::Backend};
 
-use super::nn::{FusedLstm, FusedLstmConfig, Mlp, MlpConfig};
+use super::nn::{FusedLstm, FusedLstmConfig, Mlp, MlpConfig, materialize};
 
 /// Configuration of a [`Discriminator`] (see [`super::KiGanConfig::discriminator`]).
 #[derive(Config, Debug)]
@@ -40,13 +40,13 @@ pub struct Discriminator<B: Backend> {
 impl DiscriminatorConfig {
     /// Builds the module.
     pub fn init<B: Backend>(&self, device: &B::Device) -> Discriminator<B> {
-        Discriminator {
+        materialize(Discriminator {
             embed: LinearConfig::new(2, self.embedding_dim).init(device),
             lstm: FusedLstmConfig::new(self.embedding_dim, self.encoder_hidden).init(device),
             classifier: MlpConfig::new(vec![self.encoder_hidden, self.mlp_dim, 1])
                 .with_final_relu(false)
                 .init(device),
-        }
+        })
     }
 }
 

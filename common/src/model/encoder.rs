@@ -14,7 +14,7 @@ use burn::tensor::{Int, Tensor, backend::Backend};
 use crate::AgentClass;
 
 use super::config::PHASE_COUNT;
-use super::nn::{FusedLstm, FusedLstmConfig};
+use super::nn::{FusedLstm, FusedLstmConfig, materialize};
 
 /// Configuration of an [`AgentEncoder`].
 #[derive(Config, Debug)]
@@ -54,7 +54,7 @@ impl AgentEncoderConfig {
     pub fn init<B: Backend>(&self, device: &B::Device) -> AgentEncoder<B> {
         let (e, h) = (self.embedding_dim, self.hidden);
         let class_w = h / 2;
-        AgentEncoder {
+        materialize(AgentEncoder {
             traj_embed: LinearConfig::new(2, e).init(device),
             traj_lstm: FusedLstmConfig::new(e, h).init(device),
             motion_embed: self
@@ -69,7 +69,7 @@ impl AgentEncoderConfig {
             size_embed: self
                 .use_physical
                 .then(|| LinearConfig::new(2, h - class_w).init(device)),
-        }
+        })
     }
 }
 
@@ -140,10 +140,10 @@ pub struct TrafficEncoder<B: Backend> {
 impl TrafficEncoderConfig {
     /// Builds the module.
     pub fn init<B: Backend>(&self, device: &B::Device) -> TrafficEncoder<B> {
-        TrafficEncoder {
+        materialize(TrafficEncoder {
             phase_embed: EmbeddingConfig::new(PHASE_COUNT, self.embedding_dim).init(device),
             lstm: FusedLstmConfig::new(self.embedding_dim, self.hidden).init(device),
-        }
+        })
     }
 }
 

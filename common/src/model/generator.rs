@@ -26,7 +26,7 @@ use super::ModelError;
 use super::batch::SceneBatch;
 use super::config::KiGanConfig;
 use super::encoder::{AgentEncoder, AgentEncoderConfig, TrafficEncoder, TrafficEncoderConfig};
-use super::nn::{FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine};
+use super::nn::{FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine, materialize};
 use super::pooling::{PoolInput, PoolingConfig, PoolingNet};
 
 /// The KI-GAN generator. Build it with [`KiGanConfig::init`].
@@ -112,7 +112,7 @@ impl KiGanConfig {
         } else {
             (None, None)
         };
-        Ok(KiGan {
+        Ok(materialize(KiGan {
             encoder,
             traffic,
             pool,
@@ -126,7 +126,7 @@ impl KiGanConfig {
             noise_dim: self.noise_dim,
             dt: self.dt,
             fold_decoder: self.fold_decoder,
-        })
+        }))
     }
 }
 
@@ -271,13 +271,16 @@ impl<B: Backend> KiGan<B> {
             if let Some(bx) = bx {
                 b_rec = b_rec + bx;
             }
+            // The activation's column scale goes into the matrices too (one pass less per step).
+            let scale = self.dec_lstm.gate_scale(&device).unsqueeze_dim::<2>(0); // [1,4H]
+            let (w_rec, b_rec) = (w_rec * scale.clone(), b_rec * scale);
             // Step 0 from the last observed displacement.
             let gx0 = self.dec_lstm.input_gates(self.dec_embed.forward(disp)); // [N,4H]
             state = self.dec_lstm.step(gx0, Some(state));
             let mut hiddens = vec![state.hidden.clone()];
             for _ in 1..p {
-                let gates = state.hidden.clone().matmul(w_rec.clone()) + b_rec.clone(); // [N,4H]
-                state = self.dec_lstm.gate_update(gates, state.cell);
+                let scaled = state.hidden.clone().matmul(w_rec.clone()) + b_rec.clone(); // [N,4H]
+                state = self.dec_lstm.gate_update_scaled(scaled, state.cell);
                 hiddens.push(state.hidden.clone());
             }
             // One read-out for all steps: [N,P,H]·[H,2] → [N,P,2], then cumulative sum.

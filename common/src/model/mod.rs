@@ -13,11 +13,13 @@
 //! * [`baseline`]: constant-velocity / constant-acceleration baselines behind the
 //!   [`Predictor`] interface the model also implements;
 //! * [`loss`]: variety (best-of-K) loss, GAN losses, ADE/FDE;
-//! * [`checkpoint`]: save / load of weights + `config.json`.
+//! * [`checkpoint`]: save / load of weights + `config.json`;
+//! * [`agreement`]: same weights, same noise, two backends, same forecasts?
 //!
 //! Shapes use `K` samples, `B` scenes, `A` agents (padded), `T` observed frames,
 //! `P` predicted frames.
 
+pub mod agreement;
 pub mod baseline;
 pub mod batch;
 pub mod checkpoint;
@@ -29,6 +31,7 @@ pub mod loss;
 pub mod nn;
 pub mod pooling;
 
+pub use agreement::{Agreement, AgreementError, backend_agreement};
 pub use baseline::{
     ConstantAcceleration, ConstantVelocity, HostPrediction, KiGanPredictor, PredictError, Predictor,
 };

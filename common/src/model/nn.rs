@@ -8,10 +8,10 @@
 //! decoder can fold its linear read-out/embedding chain into the recurrence.
 
 use burn::config::Config;
-use burn::module::Module;
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{relu, sigmoid, tanh};
-use burn::tensor::{Tensor, backend::Backend};
+use burn::tensor::activation::relu;
+use burn::tensor::{Bool, Int, Tensor, backend::Backend};
 
 /// Configuration of a [`FusedLstm`].
 #[derive(Config, Debug)]
@@ -49,15 +49,13 @@ impl FusedLstmConfig {
     pub fn init<B: Backend>(&self, device: &B::Device) -> FusedLstm<B> {
         let h = self.d_hidden;
         let mut input = LinearConfig::new(self.d_input, 4 * h).init(device);
-        if let Some(bias) = input.bias.take() {
-            let forget = Tensor::<B, 1>::zeros([4 * h], device).slice_fill(h..2 * h, 1.0);
-            input.bias = Some(bias.map(|b| b.mul_scalar(0.0) + forget));
-        }
-        FusedLstm {
+        let forget = Tensor::<B, 1>::zeros([4 * h], device).slice_fill(h..2 * h, 1.0);
+        input.bias = Some(Param::from_tensor(forget));
+        materialize(FusedLstm {
             input,
             hidden: LinearConfig::new(h, 4 * h).with_bias(false).init(device),
             d_hidden: h,
-        }
+        })
     }
 }
 
@@ -94,14 +92,40 @@ impl<B: Backend> FusedLstm<B> {
     /// - `gates`: `[N, 4H]`, `cell`: `[N, H]`
     /// - output: `[N, H]` each
     pub fn gate_update(&self, gates: Tensor<B, 2>, cell: Tensor<B, 2>) -> LstmCellState<B> {
+        let scale = self.gate_scale(&gates.device()).unsqueeze_dim(0); // [1,4H]
+        self.gate_update_scaled(gates * scale, cell)
+    }
+
+    /// Column scale `s = [−1 (i, f, o) | −2 (g)]` of [`FusedLstm::gate_update_scaled`].
+    ///
+    /// # Shapes
+    /// - output: `[4H]`
+    pub fn gate_scale(&self, device: &B::Device) -> Tensor<B, 1> {
         let h = self.d_hidden;
-        let sig = sigmoid(gates.clone().narrow(1, 0, 3 * h)); // [N,3H]
-        let i = sig.clone().narrow(1, 0, h);
-        let f = sig.clone().narrow(1, h, h);
-        let o = sig.narrow(1, 2 * h, h);
-        let g = tanh(gates.narrow(1, 3 * h, h)); // [N,H]
+        Tensor::full([4 * h], -1.0, device).slice_fill(3 * h..4 * h, -2.0)
+    }
+
+    /// The cell update from gate pre-activations already multiplied column-wise by
+    /// [`FusedLstm::gate_scale`], so that one `exp` pass gives all four activations:
+    /// `σ(x) = 1/(1 + e^{−x})` for i, f, o and `tanh(g) = 2σ(2g) − 1`. (Callers that
+    /// build gates from their own matrices fold `s` into them and skip a pass.)
+    ///
+    /// # Shapes
+    /// - `scaled`: `[N, 4H]`, `cell`: `[N, H]`
+    /// - output: `[N, H]` each
+    pub fn gate_update_scaled(&self, scaled: Tensor<B, 2>, cell: Tensor<B, 2>) -> LstmCellState<B> {
+        let h = self.d_hidden;
+        let act = scaled
+            .clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
+            .exp()
+            .add_scalar(1.0)
+            .recip(); // [N,4H]
+        let i = act.clone().narrow(1, 0, h);
+        let f = act.clone().narrow(1, h, h);
+        let o = act.clone().narrow(1, 2 * h, h);
+        let g = act.narrow(1, 3 * h, h).mul_scalar(2.0).sub_scalar(1.0); // [N,H]
         let cell = f * cell + i * g;
-        let hidden = o * tanh(cell.clone());
+        let hidden = o * exp_tanh(cell.clone());
         LstmCellState { hidden, cell }
     }
 
@@ -132,6 +156,71 @@ impl<B: Backend> FusedLstm<B> {
             }
         })
     }
+}
+
+/// Visitor that forces every lazily initialised parameter to take its value.
+struct Materialize;
+
+impl<B: Backend> ModuleVisitor<B> for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let _ = param.val();
+    }
+    fn visit_int<const D: usize>(&mut self, param: &Param<Tensor<B, D, Int>>) {
+        let _ = param.val();
+    }
+    fn visit_bool<const D: usize>(&mut self, param: &Param<Tensor<B, D, Bool>>) {
+        let _ = param.val();
+    }
+}
+
+/// Initialises every parameter of `module` now.
+///
+/// Burn initialises parameters lazily, and a *clone* of a not-yet-initialised module
+/// draws its own random values: a model that was cloned (to save it, to fork it onto
+/// another device, to compare two code paths) before its first forward call would
+/// silently not be the model that was saved. Every `init` of this crate calls this.
+pub fn materialize<B: Backend, M: Module<B>>(module: M) -> M {
+    materialize_in_place(&module);
+    module
+}
+
+/// [`materialize`] through a shared reference (parameters initialise in place).
+pub fn materialize_in_place<B: Backend, M: Module<B>>(module: &M) {
+    module.visit(&mut Materialize);
+}
+
+/// Largest |x| fed to `exp` in [`exp_sigmoid`]: σ(±30) is 1 or 0 to f32 precision,
+/// and the clamp keeps `exp` finite so that its backward pass never forms `0 · ∞`.
+const SIGMOID_CLAMP: f64 = 30.0;
+
+/// Logistic function `1 / (1 + e^{−x})` with a single `exp` per element.
+///
+/// Burn's generic `sigmoid` evaluates `exp(−log(1 + exp(−x)))` (three transcendental
+/// calls) and ndarray's `tanh` goes through f64; on CPU these dominated the decoder, so
+/// the LSTM uses this and [`exp_tanh`] instead (same values to f32 rounding).
+///
+/// # Shapes
+/// - `x`: any; output: same
+pub fn exp_sigmoid<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    x.clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
+        .neg()
+        .exp()
+        .add_scalar(1.0)
+        .recip()
+}
+
+/// `tanh(x) = 2σ(2x) − 1` through [`exp_sigmoid`].
+///
+/// # Shapes
+/// - `x`: any; output: same
+pub fn exp_tanh<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    x.mul_scalar(-2.0)
+        .clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
+        .exp()
+        .add_scalar(1.0)
+        .recip()
+        .mul_scalar(2.0)
+        .sub_scalar(1.0)
 }
 
 /// Configuration of an [`Mlp`].
@@ -217,6 +306,21 @@ mod tests {
 
     type B = NdArray;
 
+    #[test]
+    fn exp_activations_match_reference() {
+        let dev = Default::default();
+        let xs: Vec<f32> = (-400..=400).map(|i| i as f32 * 0.25).collect();
+        let x =
+            Tensor::<B, 1>::from_data(burn::tensor::TensorData::new(xs.clone(), [xs.len()]), &dev);
+        let s: Vec<f32> = exp_sigmoid(x.clone()).into_data().to_vec().expect("f32");
+        let t: Vec<f32> = exp_tanh(x).into_data().to_vec().expect("f32");
+        for ((x, s), t) in xs.iter().zip(&s).zip(&t) {
+            let (x, s, t) = (f64::from(*x), f64::from(*s), f64::from(*t));
+            assert!((s - 1.0 / (1.0 + (-x).exp())).abs() < 1e-6, "σ({x}) = {s}");
+            assert!((t - x.tanh()).abs() < 1e-6, "tanh({x}) = {t}");
+        }
+    }
+
     /// The fused LSTM computes the same function as `burn::nn::Lstm` with the same weights.
     #[test]
     fn fused_lstm_matches_burn_lstm() {
@@ -236,9 +340,9 @@ mod tests {
         };
         let set = |g: &mut burn::nn::GateController<B>, k: usize| {
             let (w, b, u) = gate(k);
-            g.input_transform.weight = burn::module::Param::from_tensor(w);
-            g.input_transform.bias = Some(burn::module::Param::from_tensor(b));
-            g.hidden_transform.weight = burn::module::Param::from_tensor(u);
+            g.input_transform.weight = Param::from_tensor(w);
+            g.input_transform.bias = Some(Param::from_tensor(b));
+            g.hidden_transform.weight = Param::from_tensor(u);
             g.hidden_transform.bias = g
                 .hidden_transform
                 .bias

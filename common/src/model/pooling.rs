@@ -31,7 +31,7 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Tensor, backend::Backend};
 
 use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource};
-use super::nn::affine;
+use super::nn::{affine, materialize};
 
 /// Logit given to invalid pairs before the softmax (finite, so that a row without any
 /// valid neighbour gives uniform weights instead of NaN; those are then zeroed).
@@ -128,7 +128,7 @@ impl PoolingConfig {
             pairwise: self.pairwise,
             chunk_elems: self.chunk_elems,
         };
-        match self.kind {
+        let net = match self.kind {
             Pooling::None => None,
             Pooling::Vap => Some(PoolingNet::Vap(VapNet {
                 spatial: LinearConfig::new(2, e).init(device),
@@ -149,7 +149,8 @@ impl PoolingConfig {
                 grid_size: self.grid_size,
                 grid_cell: self.grid_cell,
             })),
-        }
+        };
+        net.map(materialize)
     }
 }
 
@@ -275,9 +276,12 @@ fn masked_softmax<B: Backend>(logits: Tensor<B, 3>, valid: Tensor<B, 3>) -> Tens
 }
 
 impl<B: Backend> PairMlp<B> {
-    /// Second layer, ReLU and masked max over `j`. Both layers end in ReLU, so masking
-    /// to 0 equals excluding the pair whenever any valid pair exists, and gives 0 when
-    /// none does.
+    /// Second layer, ReLU and masked max over `j`.
+    ///
+    /// `x ↦ relu(x + b)` is monotone, so `max_j relu(x_ij + b) = relu(b + max_j x_ij)`:
+    /// the bias and ReLU are applied after the max, on `[N, c, D_b]` instead of
+    /// `[N, c, A, D_b]`. Invalid pairs are filled with a very negative value first, so
+    /// the max runs over valid `j` only and a row with none gives `relu(b − 10⁹) = 0`.
     ///
     /// # Shapes
     /// - `pre1`: `[N, c, A, M]` first-layer pre-activations
@@ -285,15 +289,20 @@ impl<B: Backend> PairMlp<B> {
     /// - output: `[N, c, D_b]`
     fn finish(&self, pre1: Tensor<B, 4>, valid: Tensor<B, 3>) -> Tensor<B, 3> {
         let [n, c, _, _] = pre1.dims();
-        let h1 = relu(pre1);
-        let h2 = relu(affine(
-            h1,
-            self.layer2.weight.val(),
-            self.layer2.bias.as_ref().map(|b| b.val()),
-        )); // [N,c,A,D_b]
-        let h2 = h2 * valid.unsqueeze_dim(3);
-        let [_, _, _, db] = h2.dims();
-        h2.max_dim(2).reshape([n, c, db])
+        let x = affine(relu(pre1), self.layer2.weight.val(), None); // [N,c,A,D_b]
+        let [_, _, a, db] = x.dims();
+        let x = x.mask_fill(
+            valid
+                .lower_elem(0.5)
+                .unsqueeze_dim::<4>(3)
+                .expand([n, c, a, db]),
+            MASKED_LOGIT,
+        );
+        let mut best = x.max_dim(2).reshape([n, c, db]); // [N,c,D_b]
+        if let Some(b) = self.layer2.bias.as_ref() {
+            best = best + b.val().unsqueeze_dim::<2>(0).unsqueeze_dim(0);
+        }
+        relu(best)
     }
 
     /// Splits `layer1`'s weight into the `E_ij` rows and the `H'_ij` rows.

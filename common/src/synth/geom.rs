@@ -8,7 +8,13 @@
 use glam::DVec2;
 
 /// Gauss–Legendre nodes and weights (5 points on [-1, 1]).
-const GL_X: [f64; 5] = [0.0, -0.538_469_310_105_683_1, 0.538_469_310_105_683_1, -0.906_179_845_938_664, 0.906_179_845_938_664];
+const GL_X: [f64; 5] = [
+    0.0,
+    -0.538_469_310_105_683_1,
+    0.538_469_310_105_683_1,
+    -0.906_179_845_938_664,
+    0.906_179_845_938_664,
+];
 const GL_W: [f64; 5] = [
     0.568_888_888_888_888_9,
     0.478_628_670_499_366_5,
@@ -36,7 +42,10 @@ struct Quintic {
 
 impl Quintic {
     fn new(p: [DVec2; 6]) -> Quintic {
-        let mut q = Quintic { p, cum: Vec::with_capacity(QUINTIC_SAMPLES + 1) };
+        let mut q = Quintic {
+            p,
+            cum: Vec::with_capacity(QUINTIC_SAMPLES + 1),
+        };
         q.cum.push(0.0);
         let mut acc = 0.0;
         for i in 0..QUINTIC_SAMPLES {
@@ -54,7 +63,14 @@ impl Quintic {
 
     fn point(&self, t: f64) -> DVec2 {
         let u = 1.0 - t;
-        let b = [u * u * u * u * u, 5.0 * t * u * u * u * u, 10.0 * t * t * u * u * u, 10.0 * t * t * t * u * u, 5.0 * t * t * t * t * u, t * t * t * t * t];
+        let b = [
+            u * u * u * u * u,
+            5.0 * t * u * u * u * u,
+            10.0 * t * t * u * u * u,
+            10.0 * t * t * t * u * u,
+            5.0 * t * t * t * t * u,
+            t * t * t * t * t,
+        ];
         let mut out = DVec2::ZERO;
         for (bi, pi) in b.iter().zip(self.p.iter()) {
             out += *pi * *bi;
@@ -64,7 +80,13 @@ impl Quintic {
 
     fn d1(&self, t: f64) -> DVec2 {
         let u = 1.0 - t;
-        let b = [u * u * u * u, 4.0 * t * u * u * u, 6.0 * t * t * u * u, 4.0 * t * t * t * u, t * t * t * t];
+        let b = [
+            u * u * u * u,
+            4.0 * t * u * u * u,
+            6.0 * t * t * u * u,
+            4.0 * t * t * t * u,
+            t * t * t * t,
+        ];
         let mut out = DVec2::ZERO;
         for (i, bi) in b.iter().enumerate() {
             out += (self.p[i + 1] - self.p[i]) * (5.0 * bi);
@@ -86,7 +108,11 @@ impl Quintic {
     fn arc(&self, a: f64, b: f64) -> f64 {
         let h = 0.5 * (b - a);
         let m = 0.5 * (a + b);
-        GL_X.iter().zip(GL_W.iter()).map(|(x, w)| w * self.d1(m + h * x).length()).sum::<f64>() * h
+        GL_X.iter()
+            .zip(GL_W.iter())
+            .map(|(x, w)| w * self.d1(m + h * x).length())
+            .sum::<f64>()
+            * h
     }
 
     /// Parameter at arc length `s` (clamped to the curve): table lookup, then Newton.
@@ -98,11 +124,19 @@ impl Quintic {
         if s >= len {
             return 1.0;
         }
-        let i = self.cum.partition_point(|&c| c <= s).saturating_sub(1).min(QUINTIC_SAMPLES - 1);
+        let i = self
+            .cum
+            .partition_point(|&c| c <= s)
+            .saturating_sub(1)
+            .min(QUINTIC_SAMPLES - 1);
         let t0 = i as f64 / QUINTIC_SAMPLES as f64;
         let t1 = (i + 1) as f64 / QUINTIC_SAMPLES as f64;
         let (c0, c1) = (self.cum[i], self.cum[i + 1]);
-        let mut t = if c1 > c0 { t0 + (t1 - t0) * (s - c0) / (c1 - c0) } else { t0 };
+        let mut t = if c1 > c0 {
+            t0 + (t1 - t0) * (s - c0) / (c1 - c0)
+        } else {
+            t0
+        };
         for _ in 0..3 {
             let f = c0 + self.arc(t0, t) - s;
             let d = self.d1(t).length();
@@ -119,9 +153,21 @@ impl Quintic {
         let d1 = self.d1(t);
         let d2 = self.d2(t);
         let n = d1.length();
-        let dir = if n > 1e-12 { d1 / n } else { (self.p[5] - self.p[0]).normalize_or(DVec2::X) };
-        let curvature = if n > 1e-9 { d1.perp_dot(d2) / (n * n * n) } else { 0.0 };
-        PathPoint { pos: self.point(t), dir, curvature }
+        let dir = if n > 1e-12 {
+            d1 / n
+        } else {
+            (self.p[5] - self.p[0]).normalize_or(DVec2::X)
+        };
+        let curvature = if n > 1e-9 {
+            d1.perp_dot(d2) / (n * n * n)
+        } else {
+            0.0
+        };
+        PathPoint {
+            pos: self.point(t),
+            dir,
+            curvature,
+        }
     }
 }
 
@@ -141,7 +187,11 @@ impl Segment {
 
     fn eval(&self, s: f64) -> PathPoint {
         match self {
-            Segment::Line { a, dir, .. } => PathPoint { pos: *a + *dir * s, dir: *dir, curvature: 0.0 },
+            Segment::Line { a, dir, .. } => PathPoint {
+                pos: *a + *dir * s,
+                dir: *dir,
+                curvature: 0.0,
+            },
             Segment::Curve(q) => q.eval(s),
         }
     }
@@ -173,7 +223,11 @@ impl Path {
             starts.push(acc);
             acc += s.len();
         }
-        Path { segs, starts, len: acc }
+        Path {
+            segs,
+            starts,
+            len: acc,
+        }
     }
 
     /// Total arc length in metres.
@@ -189,16 +243,28 @@ impl Path {
     /// Position, direction and curvature at arc length `s`.
     pub fn at(&self, s: f64) -> PathPoint {
         let Some(first) = self.segs.first() else {
-            return PathPoint { pos: DVec2::ZERO, dir: DVec2::X, curvature: 0.0 };
+            return PathPoint {
+                pos: DVec2::ZERO,
+                dir: DVec2::X,
+                curvature: 0.0,
+            };
         };
         if s <= 0.0 {
             let p = first.eval(0.0);
-            return PathPoint { pos: p.pos + p.dir * s, dir: p.dir, curvature: 0.0 };
+            return PathPoint {
+                pos: p.pos + p.dir * s,
+                dir: p.dir,
+                curvature: 0.0,
+            };
         }
         if s >= self.len {
             let last = &self.segs[self.segs.len() - 1];
             let p = last.eval(last.len());
-            return PathPoint { pos: p.pos + p.dir * (s - self.len), dir: p.dir, curvature: 0.0 };
+            return PathPoint {
+                pos: p.pos + p.dir * (s - self.len),
+                dir: p.dir,
+                curvature: 0.0,
+            };
         }
         let i = self.starts.partition_point(|&a| a <= s).saturating_sub(1);
         self.segs[i].eval(s - self.starts[i])
@@ -218,11 +284,12 @@ impl Path {
     /// Points every `step` metres from 0 to the end (the end included).
     pub fn sample(&self, step: f64) -> Vec<(f64, DVec2)> {
         let n = (self.len / step).ceil().max(1.0) as usize;
-        (0..=n).map(|i| {
-            let s = (i as f64 * step).min(self.len);
-            (s, self.point(s))
-        })
-        .collect()
+        (0..=n)
+            .map(|i| {
+                let s = (i as f64 * step).min(self.len);
+                (s, self.point(s))
+            })
+            .collect()
     }
 
     /// Arc length of the path point nearest to `p` and its distance (brute force on a
@@ -259,7 +326,10 @@ pub(crate) struct PathBuilder {
 
 impl PathBuilder {
     pub(crate) fn new(start: DVec2) -> PathBuilder {
-        PathBuilder { segs: Vec::new(), cursor: start }
+        PathBuilder {
+            segs: Vec::new(),
+            cursor: start,
+        }
     }
 
     /// A straight line from the cursor to `p` (skipped when shorter than 1 mm).
@@ -267,7 +337,11 @@ impl PathBuilder {
         let d = p - self.cursor;
         let len = d.length();
         if len > 1e-3 {
-            self.segs.push(Segment::Line { a: self.cursor, dir: d / len, len });
+            self.segs.push(Segment::Line {
+                a: self.cursor,
+                dir: d / len,
+                len,
+            });
         }
         self.cursor = p;
         self
@@ -285,12 +359,25 @@ impl PathBuilder {
             let t = r.perp_dot(d_out) / det;
             let u = d_in.perp_dot(r) / det;
             if t > 0.1 && u > 0.1 {
-                [p0, p0 + d_in * (HANDLE_NEAR * t), p0 + d_in * (HANDLE_FAR * t), p - d_out * (HANDLE_FAR * u), p - d_out * (HANDLE_NEAR * u), p]
+                [
+                    p0,
+                    p0 + d_in * (HANDLE_NEAR * t),
+                    p0 + d_in * (HANDLE_FAR * t),
+                    p - d_out * (HANDLE_FAR * u),
+                    p - d_out * (HANDLE_NEAR * u),
+                    p,
+                ]
             } else {
                 fifths(p0, d_in, p, d_out, r.length())
             }
         } else {
-            fifths(p0, d_in, p, d_out, r.dot(d_in).abs().max(r.length() * 0.5).max(0.5))
+            fifths(
+                p0,
+                d_in,
+                p,
+                d_out,
+                r.dot(d_in).abs().max(r.length() * 0.5).max(0.5),
+            )
         };
         let q = Quintic::new(ctrl);
         if q.len() > 1e-3 {
@@ -306,7 +393,14 @@ impl PathBuilder {
 }
 
 fn fifths(p0: DVec2, d_in: DVec2, p: DVec2, d_out: DVec2, l: f64) -> [DVec2; 6] {
-    [p0, p0 + d_in * (0.2 * l), p0 + d_in * (0.4 * l), p - d_out * (0.4 * l), p - d_out * (0.2 * l), p]
+    [
+        p0,
+        p0 + d_in * (0.2 * l),
+        p0 + d_in * (0.4 * l),
+        p - d_out * (0.4 * l),
+        p - d_out * (0.2 * l),
+        p,
+    ]
 }
 
 /// A polyline through `points` whose interior corners are rounded by G2 blends of at
@@ -365,7 +459,11 @@ mod tests {
             let b = p.len() * (i + 1) as f64 / n as f64;
             chord += p.point(a).distance(p.point(b));
         }
-        assert!((chord - p.len()).abs() < 1e-3, "chord {chord} len {}", p.len());
+        assert!(
+            (chord - p.len()).abs() < 1e-3,
+            "chord {chord} len {}",
+            p.len()
+        );
         // Equal steps in s give equal chords (speed along the path is the simulated speed).
         for k in 0..200 {
             let s = 40.0 + k as f64 * 0.2;
@@ -379,10 +477,15 @@ mod tests {
         let p = turn();
         let a = p.at(49.99);
         let b = p.at(50.01);
-        assert!(a.curvature.abs() < 1e-3 && b.curvature.abs() < 2e-3, "{a:?} {b:?}");
+        assert!(
+            a.curvature.abs() < 1e-3 && b.curvature.abs() < 2e-3,
+            "{a:?} {b:?}"
+        );
         let end = p.at(p.len() - 42.0 - 0.01);
         assert!(end.curvature.abs() < 2e-3 && (end.dir - DVec2::Y).length() < 1e-3);
-        let kmax = (0..1000).map(|i| p.at(50.0 + i as f64 * 0.03).curvature).fold(0.0, f64::max);
+        let kmax = (0..1000)
+            .map(|i| p.at(50.0 + i as f64 * 0.03).curvature)
+            .fold(0.0, f64::max);
         assert!(kmax > 0.0 && 1.0 / kmax > 10.0, "min radius {}", 1.0 / kmax);
     }
 
@@ -397,7 +500,10 @@ mod tests {
 
     #[test]
     fn smoothed_polyline_rounds_corners() {
-        let p = smoothed_polyline(&[DVec2::ZERO, DVec2::new(10.0, 0.0), DVec2::new(10.0, 10.0)], 2.0);
+        let p = smoothed_polyline(
+            &[DVec2::ZERO, DVec2::new(10.0, 0.0), DVec2::new(10.0, 10.0)],
+            2.0,
+        );
         assert!(p.len() < 20.0 && p.len() > 19.0);
         assert!(p.point(p.len()).distance(DVec2::new(10.0, 10.0)) < 1e-9);
     }

@@ -46,7 +46,12 @@ pub enum Approach {
 
 impl Approach {
     /// All arms, in index order.
-    pub const ALL: [Approach; 4] = [Approach::North, Approach::East, Approach::South, Approach::West];
+    pub const ALL: [Approach; 4] = [
+        Approach::North,
+        Approach::East,
+        Approach::South,
+        Approach::West,
+    ];
 
     /// 0..4 in [`Approach::ALL`] order.
     pub fn index(self) -> usize {
@@ -120,12 +125,20 @@ impl Approach {
 
     /// The point at (along, lateral) in this arm's axes.
     fn point(self, along: f64, lateral: f64) -> DVec2 {
-        if self.is_north_south() { DVec2::new(lateral, along) } else { DVec2::new(along, lateral) }
+        if self.is_north_south() {
+            DVec2::new(lateral, along)
+        } else {
+            DVec2::new(along, lateral)
+        }
     }
 
     /// (along, lateral) of a point in this arm's axes.
     fn coords(self, p: DVec2) -> (f64, f64) {
-        if self.is_north_south() { (p.y, p.x) } else { (p.x, p.y) }
+        if self.is_north_south() {
+            (p.y, p.x)
+        } else {
+            (p.x, p.y)
+        }
     }
 }
 
@@ -260,7 +273,11 @@ impl Crosswalk {
     /// An approach whose green is this crosswalk's walk phase: pedestrians cross an arm
     /// while the traffic parallel to them has green.
     pub fn walk_with(&self) -> Approach {
-        if self.arm.is_north_south() { Approach::West } else { Approach::North }
+        if self.arm.is_north_south() {
+            Approach::West
+        } else {
+            Approach::North
+        }
     }
 }
 
@@ -362,10 +379,38 @@ struct ArmSpec {
 }
 
 const ARMS: [ArmSpec; 4] = [
-    ArmSpec { arm: Approach::North, inbound: &[12.7, 9.3, 5.2], bar: 34.7, outbound: &[12.8, 16.9, 20.7], edge: 32.6, view: 44.0 },
-    ArmSpec { arm: Approach::East, inbound: &[16.5, 19.4, 22.5, 26.0], bar: 33.5, outbound: &[16.5, 13.4, 10.2, 6.7], edge: 31.1, view: 58.0 },
-    ArmSpec { arm: Approach::South, inbound: &[14.6, 18.2, 22.1], bar: -2.4, outbound: &[14.6, 10.9, 6.9], edge: -0.3, view: -10.1 },
-    ArmSpec { arm: Approach::West, inbound: &[16.1, 13.1, 10.1, 6.6], bar: -4.4, outbound: &[16.2, 19.1, 22.1, 25.8], edge: -1.7, view: -26.4 },
+    ArmSpec {
+        arm: Approach::North,
+        inbound: &[12.7, 9.3, 5.2],
+        bar: 34.7,
+        outbound: &[12.8, 16.9, 20.7],
+        edge: 32.6,
+        view: 44.0,
+    },
+    ArmSpec {
+        arm: Approach::East,
+        inbound: &[16.5, 19.4, 22.5, 26.0],
+        bar: 33.5,
+        outbound: &[16.5, 13.4, 10.2, 6.7],
+        edge: 31.1,
+        view: 58.0,
+    },
+    ArmSpec {
+        arm: Approach::South,
+        inbound: &[14.6, 18.2, 22.1],
+        bar: -2.4,
+        outbound: &[14.6, 10.9, 6.9],
+        edge: -0.3,
+        view: -10.1,
+    },
+    ArmSpec {
+        arm: Approach::West,
+        inbound: &[16.1, 13.1, 10.1, 6.6],
+        bar: -4.4,
+        outbound: &[16.2, 19.1, 22.1, 25.8],
+        edge: -1.7,
+        view: -26.4,
+    },
 ];
 
 /// Lane bands (centre → curb order) of one side of an arm: motor lanes, the outermost
@@ -377,7 +422,14 @@ fn bands(bounds: &[f64]) -> (Vec<(f64, f64)>, (f64, f64)) {
     let strip_inner = curb - towards_curb * BIKE_STRIP_WIDTH;
     let mut motor = Vec::new();
     for i in 0..n - 1 {
-        let (a, b) = (bounds[i], if i == n - 2 { strip_inner } else { bounds[i + 1] });
+        let (a, b) = (
+            bounds[i],
+            if i == n - 2 {
+                strip_inner
+            } else {
+                bounds[i + 1]
+            },
+        );
         motor.push((a.min(b), a.max(b)));
     }
     (motor, (strip_inner.min(curb), strip_inner.max(curb)))
@@ -420,51 +472,118 @@ impl Intersection {
                     (true, _) => vec![Movement::Straight, Movement::Right],
                 };
                 lanes.push(Lane {
-                    id: LaneId { arm, inbound: true, kind: LaneKind::Motor, index: i as u8 },
+                    id: LaneId {
+                        arm,
+                        inbound: true,
+                        kind: LaneKind::Motor,
+                        index: i as u8,
+                    },
                     band: *b,
                     centreline: (arm.point(start, mid(*b)), arm.point(spec.bar, mid(*b))),
                     movements,
                 });
             }
             lanes.push(Lane {
-                id: LaneId { arm, inbound: true, kind: LaneKind::Bike, index: 0 },
+                id: LaneId {
+                    arm,
+                    inbound: true,
+                    kind: LaneKind::Bike,
+                    index: 0,
+                },
                 band: strip_in,
-                centreline: (arm.point(start, mid(strip_in)), arm.point(spec.bar, mid(strip_in))),
+                centreline: (
+                    arm.point(start, mid(strip_in)),
+                    arm.point(spec.bar, mid(strip_in)),
+                ),
                 movements: vec![Movement::Straight, Movement::Left, Movement::Right],
             });
             let end = spec.view - sign * EXIT_OVERRUN;
             let (motor_out, strip_out) = bands(spec.outbound);
             for (i, b) in motor_out.iter().enumerate() {
                 lanes.push(Lane {
-                    id: LaneId { arm, inbound: false, kind: LaneKind::Motor, index: i as u8 },
+                    id: LaneId {
+                        arm,
+                        inbound: false,
+                        kind: LaneKind::Motor,
+                        index: i as u8,
+                    },
                     band: *b,
                     centreline: (arm.point(spec.edge, mid(*b)), arm.point(end, mid(*b))),
                     movements: Vec::new(),
                 });
             }
             lanes.push(Lane {
-                id: LaneId { arm, inbound: false, kind: LaneKind::Bike, index: 0 },
+                id: LaneId {
+                    arm,
+                    inbound: false,
+                    kind: LaneKind::Bike,
+                    index: 0,
+                },
                 band: strip_out,
-                centreline: (arm.point(spec.edge, mid(strip_out)), arm.point(end, mid(strip_out))),
+                centreline: (
+                    arm.point(spec.edge, mid(strip_out)),
+                    arm.point(end, mid(strip_out)),
+                ),
                 movements: Vec::new(),
             });
             let (lo, hi) = (spec.inbound[0], spec.inbound[spec.inbound.len() - 1]);
-            stop_bars.push(StopBar { approach: arm, a: arm.point(spec.bar, lo), b: arm.point(spec.bar, hi), dir: arm.inbound_dir() });
+            stop_bars.push(StopBar {
+                approach: arm,
+                a: arm.point(spec.bar, lo),
+                b: arm.point(spec.bar, hi),
+                dir: arm.inbound_dir(),
+            });
         }
         let stop_bars = [stop_bars[0], stop_bars[1], stop_bars[2], stop_bars[3]];
 
         let corners = vec![
             // NW, NE, SE, SW: hubs just outside the curb arcs, sidewalks 2 m behind the curbs.
-            Corner { hub: DVec2::new(1.0, 30.0), legs: [DVec2::new(-26.4, 27.8), DVec2::new(3.0, 44.0)] },
-            Corner { hub: DVec2::new(24.8, 30.2), legs: [DVec2::new(22.2, 44.0), DVec2::new(58.0, 28.2)] },
-            Corner { hub: DVec2::new(26.6, 2.6), legs: [DVec2::new(58.0, 4.7), DVec2::new(24.3, -10.1)] },
-            Corner { hub: DVec2::new(2.6, 3.4), legs: [DVec2::new(5.2, -10.1), DVec2::new(-26.4, 4.6)] },
+            Corner {
+                hub: DVec2::new(1.0, 30.0),
+                legs: [DVec2::new(-26.4, 27.8), DVec2::new(3.0, 44.0)],
+            },
+            Corner {
+                hub: DVec2::new(24.8, 30.2),
+                legs: [DVec2::new(22.2, 44.0), DVec2::new(58.0, 28.2)],
+            },
+            Corner {
+                hub: DVec2::new(26.6, 2.6),
+                legs: [DVec2::new(58.0, 4.7), DVec2::new(24.3, -10.1)],
+            },
+            Corner {
+                hub: DVec2::new(2.6, 3.4),
+                legs: [DVec2::new(5.2, -10.1), DVec2::new(-26.4, 4.6)],
+            },
         ];
         let crosswalks = vec![
-            Crosswalk { arm: Approach::North, a: DVec2::new(2.9, 29.45), b: DVec2::new(23.5, 29.45), half_width: 3.1, corners: (0, 1) },
-            Crosswalk { arm: Approach::East, a: DVec2::new(28.05, 27.2), b: DVec2::new(28.05, 5.15), half_width: 3.1, corners: (1, 2) },
-            Crosswalk { arm: Approach::South, a: DVec2::new(5.05, 2.75), b: DVec2::new(24.95, 2.75), half_width: 3.0, corners: (3, 2) },
-            Crosswalk { arm: Approach::West, a: DVec2::new(1.35, 27.8), b: DVec2::new(1.35, 5.45), half_width: 3.0, corners: (0, 3) },
+            Crosswalk {
+                arm: Approach::North,
+                a: DVec2::new(2.9, 29.45),
+                b: DVec2::new(23.5, 29.45),
+                half_width: 3.1,
+                corners: (0, 1),
+            },
+            Crosswalk {
+                arm: Approach::East,
+                a: DVec2::new(28.05, 27.2),
+                b: DVec2::new(28.05, 5.15),
+                half_width: 3.1,
+                corners: (1, 2),
+            },
+            Crosswalk {
+                arm: Approach::South,
+                a: DVec2::new(5.05, 2.75),
+                b: DVec2::new(24.95, 2.75),
+                half_width: 3.0,
+                corners: (3, 2),
+            },
+            Crosswalk {
+                arm: Approach::West,
+                a: DVec2::new(1.35, 27.8),
+                b: DVec2::new(1.35, 5.45),
+                half_width: 3.0,
+                corners: (0, 3),
+            },
         ];
 
         let mut me = Intersection {
@@ -473,8 +592,14 @@ impl Intersection {
             crosswalks,
             routes: Vec::new(),
             corners,
-            view: Rect { min: DVec2::new(-26.4, -10.1), max: DVec2::new(58.0, 44.0) },
-            conflict_zone: Rect { min: DVec2::new(-1.7, -0.3), max: DVec2::new(31.1, 32.6) },
+            view: Rect {
+                min: DVec2::new(-26.4, -10.1),
+                max: DVec2::new(58.0, 44.0),
+            },
+            conflict_zone: Rect {
+                min: DVec2::new(-1.7, -0.3),
+                max: DVec2::new(31.1, 32.6),
+            },
         };
         me.build_routes();
         me.build_interactions();
@@ -487,19 +612,46 @@ impl Intersection {
             let arm = lane.id.arm;
             for &m in &lane.movements {
                 let exit_arm = arm.exit_for(m);
-                let n_out = self.lanes.iter().filter(|l| l.id.arm == exit_arm && !l.id.inbound && l.id.kind == LaneKind::Motor).count();
+                let n_out = self
+                    .lanes
+                    .iter()
+                    .filter(|l| {
+                        l.id.arm == exit_arm && !l.id.inbound && l.id.kind == LaneKind::Motor
+                    })
+                    .count();
                 let out_index = match (lane.id.kind, m) {
                     (LaneKind::Bike, _) => 0,
                     (LaneKind::Motor, Movement::Straight) => lane.id.index.min(n_out as u8 - 1),
                     (LaneKind::Motor, Movement::Left) => 0,
                     (LaneKind::Motor, Movement::Right) => n_out as u8 - 1,
                 };
-                let out_id = LaneId { arm: exit_arm, inbound: false, kind: lane.id.kind, index: out_index };
-                let Some(out) = self.lanes.iter().find(|l| l.id == out_id) else { continue };
+                let out_id = LaneId {
+                    arm: exit_arm,
+                    inbound: false,
+                    kind: lane.id.kind,
+                    index: out_index,
+                };
+                let Some(out) = self.lanes.iter().find(|l| l.id == out_id) else {
+                    continue;
+                };
                 let d_in = arm.inbound_dir();
                 let d_out = -exit_arm.inbound_dir();
+                // A turn whose corner is much farther from the stop line than from the
+                // exit starts turning later, which keeps the blend round.
+                let bar = lane.centreline.1;
+                let r = out.centreline.0 - bar;
+                let det = d_in.perp_dot(d_out);
+                let mut turn_start = bar;
+                if det.abs() > 0.5 {
+                    let d1 = r.perp_dot(d_out) / det;
+                    let d2 = d_in.perp_dot(r) / det;
+                    if d1 > 1.3 * d2 && d2 > 0.0 {
+                        turn_start = bar + d_in * (d1 - 1.3 * d2);
+                    }
+                }
                 let path = PathBuilder::new(lane.centreline.0)
-                    .line_to(lane.centreline.1)
+                    .line_to(bar)
+                    .line_to(turn_start)
                     .blend_to(out.centreline.0, d_in, d_out)
                     .line_to(out.centreline.1)
                     .build();
@@ -568,8 +720,17 @@ impl Intersection {
                         sb = sb_near;
                         s -= 0.25;
                     }
-                    suffix[a].push(Suffix { other: b, offset: rb.s_exit - ra.s_exit, other_merge: sb });
-                    conflicts[a].push(Conflict { other: b, my_s: s, other_s: sb, kind: ConflictKind::Merge });
+                    suffix[a].push(Suffix {
+                        other: b,
+                        offset: rb.s_exit - ra.s_exit,
+                        other_merge: sb,
+                    });
+                    conflicts[a].push(Conflict {
+                        other: b,
+                        my_s: s,
+                        other_s: sb,
+                        kind: ConflictKind::Merge,
+                    });
                     hi_a = s - 0.5;
                     hi_b = sb - 0.5;
                 }
@@ -582,11 +743,17 @@ impl Intersection {
                         if wb[1].0 < lo_b || wb[0].0 > hi_b {
                             continue;
                         }
-                        if let Some((ta, tb)) = seg_intersection(wa[0].1, wa[1].1, wb[0].1, wb[1].1) {
+                        if let Some((ta, tb)) = seg_intersection(wa[0].1, wa[1].1, wb[0].1, wb[1].1)
+                        {
                             let sa = wa[0].0 + ta * (wa[1].0 - wa[0].0);
                             let sb = wb[0].0 + tb * (wb[1].0 - wb[0].0);
                             if last.is_none_or(|l| (sa - l).abs() > 2.0) {
-                                conflicts[a].push(Conflict { other: b, my_s: sa, other_s: sb, kind: ConflictKind::Cross });
+                                conflicts[a].push(Conflict {
+                                    other: b,
+                                    my_s: sa,
+                                    other_s: sb,
+                                    kind: ConflictKind::Cross,
+                                });
                                 last = Some(sa);
                             }
                         }
@@ -613,7 +780,12 @@ impl Intersection {
                 }
                 if let Some((s_in, s_out)) = inside {
                     let u = cw.coords(r.path.point(0.5 * (s_in + s_out))).0;
-                    hits.push(CrosswalkHit { crosswalk: ci, s_in, s_out, u });
+                    hits.push(CrosswalkHit {
+                        crosswalk: ci,
+                        s_in,
+                        s_out,
+                        u,
+                    });
                 }
             }
             r.crosswalks = hits;
@@ -666,7 +838,9 @@ impl Intersection {
 
     /// The route from `lane` making `movement`, if that lane allows it.
     pub fn route_for(&self, lane: LaneId, movement: Movement) -> Option<&Route> {
-        self.routes.iter().find(|r| r.in_lane == lane && r.movement == movement)
+        self.routes
+            .iter()
+            .find(|r| r.in_lane == lane && r.movement == movement)
     }
 
     /// The crosswalks (north, east, south, west arm).
@@ -694,11 +868,12 @@ fn sample_between(path: &Path, from: f64, to: f64, step: f64) -> Vec<(f64, DVec2
     let from = from.max(0.0);
     let to = to.min(path.len());
     let n = ((to - from) / step).ceil().max(1.0) as usize;
-    (0..=n).map(|i| {
-        let s = (from + i as f64 * step).min(to);
-        (s, path.point(s))
-    })
-    .collect()
+    (0..=n)
+        .map(|i| {
+            let s = (from + i as f64 * step).min(to);
+            (s, path.point(s))
+        })
+        .collect()
 }
 
 /// Nearest point of a sampled polyline: (arc length, distance).
@@ -708,7 +883,11 @@ fn nearest_on(samples: &[(f64, DVec2)], p: DVec2) -> (f64, f64) {
         let (a, b) = (w[0].1, w[1].1);
         let ab = b - a;
         let l2 = ab.length_squared();
-        let t = if l2 > 0.0 { ((p - a).dot(ab) / l2).clamp(0.0, 1.0) } else { 0.0 };
+        let t = if l2 > 0.0 {
+            ((p - a).dot(ab) / l2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let d = (a + ab * t).distance(p);
         if d < best.1 {
             best = (w[0].0 + t * (w[1].0 - w[0].0), d);
@@ -746,14 +925,30 @@ mod tests {
             let a = r.path.at(r.s_bar);
             assert!((a.dir - r.approach.inbound_dir()).length() < 1e-9);
             let e = r.path.at(r.s_exit);
-            assert!((e.dir + r.approach.exit_for(r.movement).inbound_dir()).length() < 1e-6, "{r:?}");
+            assert!(
+                (e.dir + r.approach.exit_for(r.movement).inbound_dir()).length() < 1e-6,
+                "{r:?}"
+            );
             // Every route starts before and ends after the view.
-            assert!(!x.view().contains(r.path.point(0.0)) && !x.view().contains(r.path.point(r.path.len())));
+            assert!(
+                !x.view().contains(r.path.point(0.0))
+                    && !x.view().contains(r.path.point(r.path.len()))
+            );
             // The stop line is where the route says it is.
             let bar = x.stop_bar(r.approach);
-            assert!(bar.signed_distance(r.path.point(r.s_bar)).abs() < 1e-9 && bar.covers(r.path.point(r.s_bar), 0.0));
+            assert!(
+                bar.signed_distance(r.path.point(r.s_bar)).abs() < 1e-9
+                    && bar.covers(r.path.point(r.s_bar), 0.0)
+            );
             // Minimum radius is sane for the movement.
-            let kmax = (0..400).map(|i| r.path.at(r.s_bar + (r.s_exit - r.s_bar) * i as f64 / 400.0).curvature.abs()).fold(0.0, f64::max);
+            let kmax = (0..400)
+                .map(|i| {
+                    r.path
+                        .at(r.s_bar + (r.s_exit - r.s_bar) * i as f64 / 400.0)
+                        .curvature
+                        .abs()
+                })
+                .fold(0.0, f64::max);
             let rmin = 1.0 / kmax.max(1e-9);
             match r.movement {
                 Movement::Left => assert!(rmin > 10.0, "{:?} {rmin}", r.in_lane),
@@ -778,7 +973,15 @@ mod tests {
     #[test]
     fn left_turns_cross_oncoming_straight_and_bikes_meet_right_turners() {
         let x = Intersection::tianjin();
-        let left = x.routes().iter().find(|r| r.approach == Approach::West && r.movement == Movement::Left && r.kind == LaneKind::Motor).unwrap();
+        let left = x
+            .routes()
+            .iter()
+            .find(|r| {
+                r.approach == Approach::West
+                    && r.movement == Movement::Left
+                    && r.kind == LaneKind::Motor
+            })
+            .unwrap();
         let oncoming: Vec<usize> = x
             .routes()
             .iter()
@@ -786,19 +989,53 @@ mod tests {
             .map(|r| r.id)
             .collect();
         for o in oncoming {
-            assert!(left.conflicts.iter().any(|c| c.other == o && c.kind == ConflictKind::Cross), "left misses {o}");
+            assert!(
+                left.conflicts
+                    .iter()
+                    .any(|c| c.other == o && c.kind == ConflictKind::Cross),
+                "left misses {o}"
+            );
         }
-        let right = x.routes().iter().find(|r| r.approach == Approach::West && r.movement == Movement::Right && r.kind == LaneKind::Motor).unwrap();
-        let bike = x.routes().iter().find(|r| r.approach == Approach::West && r.movement == Movement::Straight && r.kind == LaneKind::Bike).unwrap();
+        let right = x
+            .routes()
+            .iter()
+            .find(|r| {
+                r.approach == Approach::West
+                    && r.movement == Movement::Right
+                    && r.kind == LaneKind::Motor
+            })
+            .unwrap();
+        let bike = x
+            .routes()
+            .iter()
+            .find(|r| {
+                r.approach == Approach::West
+                    && r.movement == Movement::Straight
+                    && r.kind == LaneKind::Bike
+            })
+            .unwrap();
         assert!(right.conflicts.iter().any(|c| c.other == bike.id));
         // Straight and right share the outer lane up to the stop line and a little beyond.
         let straight = x.route_for(right.in_lane, Movement::Straight).unwrap();
-        let until = right.prefix.iter().find(|(o, _)| *o == straight.id).unwrap().1;
+        let until = right
+            .prefix
+            .iter()
+            .find(|(o, _)| *o == straight.id)
+            .unwrap()
+            .1;
         assert!(until > right.s_bar && until < right.s_bar + 10.0);
         // Every route crosses its own approach's crosswalk.
         for r in x.routes() {
-            let own = x.crosswalks().iter().position(|c| c.arm == r.approach).unwrap();
-            assert!(r.crosswalks.iter().any(|h| h.crosswalk == own), "{:?}", r.in_lane);
+            let own = x
+                .crosswalks()
+                .iter()
+                .position(|c| c.arm == r.approach)
+                .unwrap();
+            assert!(
+                r.crosswalks.iter().any(|h| h.crosswalk == own),
+                "{:?}",
+                r.in_lane
+            );
         }
     }
 }

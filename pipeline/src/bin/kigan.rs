@@ -8,6 +8,11 @@ use clap::{Parser, Subcommand};
 
 use kigan_common::signal::SiteLights;
 
+#[path = "kigan/jobs.rs"]
+mod jobs;
+#[path = "kigan/stages.rs"]
+mod stages;
+
 #[derive(Parser)]
 #[command(
     name = "kigan",
@@ -36,6 +41,20 @@ enum Cmd {
         #[arg(long)]
         site_file: Option<PathBuf>,
     },
+    /// minADE/minFDE of checkpoints and baselines (paper Tables 2–4 style).
+    Eval(jobs::EvalArgs),
+    /// Pipeline stage: publish a recording's frames on <prefix>/frames.
+    Replay(stages::ReplayArgs),
+    /// Pipeline stage: frames → observation windows on <prefix>/windows.
+    Assemble(stages::AssembleArgs),
+    /// Pipeline stage: windows → predictions on <prefix>/predictions.
+    Infer(stages::InferArgs),
+    /// Pipeline stage: score predictions against the frames; latency, throughput, drops.
+    Metrics(stages::MetricsArgs),
+    /// Run the whole pipeline (replay, assemble, infer, metrics as separate processes).
+    Run(stages::RunArgs),
+    /// Remove stale iceoryx2 resources of dead processes; list what is left under a prefix.
+    Clean(stages::CleanArgs),
 }
 
 fn site_arg(
@@ -67,6 +86,13 @@ fn run() -> anyhow::Result<ExitCode> {
                 print!("{}", report.to_text());
             }
         }
+        Cmd::Eval(a) => return jobs::eval(a),
+        Cmd::Replay(a) => return stages::replay(a),
+        Cmd::Assemble(a) => return stages::assemble(a),
+        Cmd::Infer(a) => return stages::infer(a),
+        Cmd::Metrics(a) => return stages::metrics(a),
+        Cmd::Run(a) => return stages::run(a),
+        Cmd::Clean(a) => return stages::clean(a),
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,356 @@
+//! The Unix-domain-socket baseline: what a user would write without iceoryx2. The
+//! publisher fills a local struct, encodes it field by field (little endian, header and
+//! valid entries only, [`Payload::encode`]) behind a `u32` length prefix and writes it; the
+//! subscriber reads the prefix and the message and decodes it into a freshly allocated
+//! struct ([`Payload::decode`]). Raw byte payloads are sent as they are (there are no fields
+//! to encode) behind the prefix, with one vectored write, and read into a fresh `Vec`.
+//! Acks travel back on the same stream.
+//!
+//! The socket lives in the temporary directory under a name unique to the parent's pid and
+//! the row, and is removed when the row ends.
+
+use std::io::{ErrorKind, IoSlice, Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail, ensure};
+use kigan_common::msg::now_ns;
+
+use super::payload::{self, Payload};
+use super::{
+    Ack, Alive, Case, Measured, ParentLink, ParentWatch, Patience, Peer, PeerLink, PeerSpec,
+    SendTimes,
+};
+
+/// Blocking reads and writes return after this long so that the waiting side can check
+/// its counterpart.
+const IO_SLICE: Duration = Duration::from_millis(100);
+/// Largest message a reader accepts (the largest payload encodes to < 1 MiB).
+const MAX_MESSAGE: usize = 64 << 20;
+
+fn is_timeout(e: &std::io::Error) -> bool {
+    matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut)
+}
+
+fn write_all_vectored(
+    stream: &mut UnixStream,
+    mut bufs: &mut [IoSlice<'_>],
+    alive: &mut dyn Alive,
+    what: &str,
+) -> Result<()> {
+    let mut patience = Patience::new();
+    while !bufs.is_empty() {
+        match stream.write_vectored(bufs) {
+            Ok(0) => bail!("{what}: connection closed by the other side"),
+            Ok(n) => IoSlice::advance_slices(&mut bufs, n),
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) if is_timeout(&e) => {
+                patience.idle(alive, &|| format!("writing to {what}"), true)?
+            }
+            Err(e) => return Err(e).with_context(|| format!("cannot write to {what}")),
+        }
+    }
+    Ok(())
+}
+
+fn write_all(stream: &mut UnixStream, buf: &[u8], alive: &mut dyn Alive, what: &str) -> Result<()> {
+    write_all_vectored(stream, &mut [IoSlice::new(buf)], alive, what)
+}
+
+fn read_exact(
+    stream: &mut UnixStream,
+    mut buf: &mut [u8],
+    alive: &mut dyn Alive,
+    what: &str,
+) -> Result<()> {
+    let mut patience = Patience::new();
+    while !buf.is_empty() {
+        match stream.read(buf) {
+            Ok(0) => bail!("{what}: connection closed by the other side"),
+            Ok(n) => buf = &mut buf[n..],
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) if is_timeout(&e) => {
+                patience.idle(alive, &|| format!("reading from {what}"), true)?
+            }
+            Err(e) => return Err(e).with_context(|| format!("cannot read from {what}")),
+        }
+    }
+    Ok(())
+}
+
+fn read_len(stream: &mut UnixStream, alive: &mut dyn Alive, what: &str) -> Result<usize> {
+    let mut prefix = [0u8; 4];
+    read_exact(stream, &mut prefix, alive, what)?;
+    let len = u32::from_le_bytes(prefix) as usize;
+    ensure!(
+        len <= MAX_MESSAGE,
+        "{what}: message of {len} bytes announced, limit is {MAX_MESSAGE}"
+    );
+    Ok(len)
+}
+
+fn configure(stream: &UnixStream, what: &str) -> Result<()> {
+    stream
+        .set_nonblocking(false)
+        .with_context(|| format!("configuring {what}"))?;
+    stream
+        .set_read_timeout(Some(IO_SLICE))
+        .with_context(|| format!("configuring {what}"))?;
+    stream
+        .set_write_timeout(Some(IO_SLICE))
+        .with_context(|| format!("configuring {what}"))?;
+    Ok(())
+}
+
+/// Removes the socket file when the row ends, however it ends.
+struct SocketFile(String);
+
+impl Drop for SocketFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Binds, starts the peer and accepts its connection.
+fn connect_peer(case: &Case, path: &str) -> Result<(SocketFile, Peer, UnixStream, String)> {
+    let what = format!("unix socket {path}");
+    let _ = std::fs::remove_file(path);
+    let listener = UnixListener::bind(path).with_context(|| format!("cannot create {what}"))?;
+    let file = SocketFile(path.to_owned());
+    listener
+        .set_nonblocking(true)
+        .with_context(|| format!("configuring {what}"))?;
+    let spec = PeerSpec {
+        case: case.clone(),
+        endpoint: path.to_owned(),
+    };
+    let mut peer = Peer::spawn(&spec, what.clone())?;
+    let mut patience = Patience::new();
+    let stream = loop {
+        match listener.accept() {
+            Ok((s, _)) => break s,
+            Err(e) if is_timeout(&e) || e.kind() == ErrorKind::Interrupted => {
+                std::thread::sleep(Duration::from_millis(1));
+                patience.idle(
+                    &mut peer,
+                    &|| format!("the peer to connect to {what}"),
+                    true,
+                )?;
+            }
+            Err(e) => return Err(e).with_context(|| format!("cannot accept on {what}")),
+        }
+    };
+    configure(&stream, &what)?;
+    Ok((file, peer, stream, what))
+}
+
+fn read_ack(stream: &mut UnixStream, peer: &mut Peer, what: &str) -> Result<Ack> {
+    let mut b = [0u8; Ack::WIRE];
+    read_exact(stream, &mut b, peer, what)?;
+    Ok(Ack::from_bytes(&b))
+}
+
+fn conclude(result: Result<Measured>, peer: Peer) -> Result<Measured> {
+    // On error, dropping `peer` kills it.
+    let m = result?;
+    peer.finish()?;
+    Ok(m)
+}
+
+struct TypedParent<P: Payload> {
+    stream: UnixStream,
+    local: Box<P>,
+    buf: Vec<u8>,
+    what: String,
+}
+
+impl<P: Payload> ParentLink for TypedParent<P> {
+    fn send(&mut self, seq: u64, peer: &mut Peer, timed: bool) -> Result<SendTimes> {
+        let t_fill = if timed { now_ns() } else { 0 };
+        payload::fill_local(&mut *self.local, seq);
+        let t0 = now_ns();
+        self.local.set_stamp(t0);
+        self.buf.clear();
+        self.buf.extend_from_slice(&[0; 4]);
+        self.local.encode(&mut self.buf);
+        let len = (self.buf.len() - 4) as u32;
+        self.buf[..4].copy_from_slice(&len.to_le_bytes());
+        write_all(&mut self.stream, &self.buf, peer, &self.what)?;
+        Ok(SendTimes {
+            fill_ns: t0.saturating_sub(t_fill),
+            loan_ns: None,
+        })
+    }
+
+    fn ack(&mut self, peer: &mut Peer) -> Result<Ack> {
+        read_ack(&mut self.stream, peer, &self.what)
+    }
+
+    fn wire_bytes(&self) -> Option<usize> {
+        Some(self.buf.len())
+    }
+}
+
+pub fn parent_typed<P: Payload>(case: &Case, path: &str) -> Result<Measured> {
+    let (_file, mut peer, stream, what) = connect_peer(case, path)?;
+    let mut link = TypedParent {
+        stream,
+        local: payload::local_box::<P>(),
+        buf: Vec::new(),
+        what,
+    };
+    let result = super::drive(&mut link, &mut peer, case);
+    conclude(result, peer)
+}
+
+struct BytesParent {
+    stream: UnixStream,
+    local: Vec<u8>,
+    what: String,
+}
+
+impl ParentLink for BytesParent {
+    fn send(&mut self, seq: u64, peer: &mut Peer, timed: bool) -> Result<SendTimes> {
+        let len = self.local.len();
+        let t_fill = if timed { now_ns() } else { 0 };
+        // SAFETY: `local` has `len` initialised, writable bytes.
+        unsafe { payload::fill_bytes(self.local.as_mut_ptr(), len, seq) };
+        let t0 = now_ns();
+        payload::set_stamp_bytes(&mut self.local, t0);
+        let prefix = (len as u32).to_le_bytes();
+        write_all_vectored(
+            &mut self.stream,
+            &mut [IoSlice::new(&prefix), IoSlice::new(&self.local)],
+            peer,
+            &self.what,
+        )?;
+        Ok(SendTimes {
+            fill_ns: t0.saturating_sub(t_fill),
+            loan_ns: None,
+        })
+    }
+
+    fn ack(&mut self, peer: &mut Peer) -> Result<Ack> {
+        read_ack(&mut self.stream, peer, &self.what)
+    }
+
+    fn wire_bytes(&self) -> Option<usize> {
+        Some(4 + self.local.len())
+    }
+}
+
+pub fn parent_bytes(case: &Case, path: &str) -> Result<Measured> {
+    ensure!(
+        case.payload_bytes <= MAX_MESSAGE,
+        "raw payload over the socket message limit of {MAX_MESSAGE} B"
+    );
+    let (_file, mut peer, stream, what) = connect_peer(case, path)?;
+    let mut link = BytesParent {
+        stream,
+        local: vec![0; case.payload_bytes],
+        what,
+    };
+    let result = super::drive(&mut link, &mut peer, case);
+    conclude(result, peer)
+}
+
+// ---------------------------------------------------------------------------------------
+// Peer side
+
+fn connect(path: &str) -> Result<(UnixStream, String)> {
+    let what = format!("unix socket {path}");
+    let stream = UnixStream::connect(path).with_context(|| format!("cannot connect to {what}"))?;
+    configure(&stream, &what)?;
+    Ok((stream, what))
+}
+
+struct TypedPeer<P: Payload> {
+    stream: UnixStream,
+    buf: Vec<u8>,
+    parent: ParentWatch,
+    what: String,
+    _p: std::marker::PhantomData<P>,
+}
+
+impl<P: Payload> PeerLink for TypedPeer<P> {
+    fn recv(&mut self, seq: u64) -> Result<(u64, u64)> {
+        let len = read_len(&mut self.stream, &mut self.parent, &self.what)?;
+        self.buf.resize(len, 0);
+        read_exact(
+            &mut self.stream,
+            &mut self.buf,
+            &mut self.parent,
+            &self.what,
+        )?;
+        let p = P::decode(&self.buf)
+            .with_context(|| format!("decoding a message from {}", self.what))?;
+        p.check(seq).with_context(|| format!("on {}", self.what))?;
+        let t1 = now_ns();
+        Ok((p.stamp(), t1))
+    }
+
+    fn ack(&mut self, ack: Ack) -> Result<()> {
+        write_all(
+            &mut self.stream,
+            &ack.to_bytes(),
+            &mut self.parent,
+            &self.what,
+        )
+    }
+}
+
+pub fn peer_typed<P: Payload>(case: &Case, path: &str) -> Result<()> {
+    let (stream, what) = connect(path)?;
+    let mut link = TypedPeer::<P> {
+        stream,
+        buf: Vec::new(),
+        parent: ParentWatch::new(),
+        what,
+        _p: std::marker::PhantomData,
+    };
+    super::peer_drive(&mut link, case)
+}
+
+struct BytesPeer {
+    stream: UnixStream,
+    parent: ParentWatch,
+    len: usize,
+    what: String,
+}
+
+impl PeerLink for BytesPeer {
+    fn recv(&mut self, seq: u64) -> Result<(u64, u64)> {
+        let len = read_len(&mut self.stream, &mut self.parent, &self.what)?;
+        ensure!(
+            len == self.len,
+            "{}: raw message of {len} bytes, expected {}",
+            self.what,
+            self.len
+        );
+        let mut b = vec![0u8; len];
+        read_exact(&mut self.stream, &mut b, &mut self.parent, &self.what)?;
+        payload::check_bytes(&b, self.len, seq).with_context(|| format!("on {}", self.what))?;
+        let t1 = now_ns();
+        Ok((payload::stamp_bytes(&b), t1))
+    }
+
+    fn ack(&mut self, ack: Ack) -> Result<()> {
+        write_all(
+            &mut self.stream,
+            &ack.to_bytes(),
+            &mut self.parent,
+            &self.what,
+        )
+    }
+}
+
+pub fn peer_bytes(case: &Case, path: &str) -> Result<()> {
+    let (stream, what) = connect(path)?;
+    let mut link = BytesPeer {
+        stream,
+        parent: ParentWatch::new(),
+        len: case.payload_bytes,
+        what,
+    };
+    super::peer_drive(&mut link, case)
+}

@@ -1,0 +1,292 @@
+//! `kigan assemble`: turns the live frame stream into observation windows. It runs the
+//! very [`Assembler`] that training and evaluation use (live mode: no future, a window
+//! is emitted at its anchor), so that the windows the model sees live are exactly the
+//! windows it was trained and scored on.
+//!
+//! Each [`Frame`] is checked (layout version, agent capacity, class codes) before it is
+//! read, converted to a [`FrameData`] and pushed; every window part the assembler emits
+//! is written straight into a loaned [`Window`] and published. A change of the
+//! `recording` id (a new `--loop` pass) restarts the assembler, since frame numbers
+//! start over. The end of stream is forwarded after the stage report.
+
+use kigan_common::AgentClass;
+use kigan_common::msg::{Frame, LAYOUT_VERSION, MAX_OBS, Window, WindowAgentRecord, now_ns};
+use kigan_common::window::{
+    AgentState, Assembler, FrameData, MAX_AGENTS, SceneWindow, WindowConfig, WindowError,
+};
+
+use iceoryx2::prelude::CallbackProgression;
+
+use crate::ipc::{
+    self, Delivery, Ending, FRAMES, Inlet, IpcError, LINGER, Names, Outlet, STATS, Stage,
+    StageReport, WINDOWS, Wake,
+};
+
+/// Settings of the assemble stage.
+#[derive(Debug, Clone)]
+pub struct AssembleConfig {
+    /// Observed frames per window (at most [`MAX_OBS`]).
+    pub obs_len: usize,
+    /// Emit windows at anchors `t % stride == 0`.
+    pub stride: u32,
+    pub prefix: String,
+    pub delivery: Delivery,
+}
+
+/// Why assemble failed.
+#[derive(Debug, thiserror::Error)]
+pub enum AssembleError {
+    #[error("assemble: --obs {0} is out of range (2..={MAX_OBS})")]
+    ObsLen(usize),
+    #[error("assemble: {0}")]
+    Config(#[from] WindowError),
+    #[error("assemble: {0}")]
+    Ipc(#[from] IpcError),
+}
+
+/// What assemble did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct AssembleSummary {
+    pub frames_received: u64,
+    pub frames_dropped: u64,
+    pub frames_rejected: u64,
+    pub windows_published: u64,
+    pub scene_windows: u64,
+    pub agent_windows: u64,
+    #[serde(skip)]
+    pub ending: Option<Ending>,
+}
+
+/// The assemble stage with its ports open.
+#[derive(Debug)]
+pub struct Assemble {
+    cfg: AssembleConfig,
+    wcfg: WindowConfig,
+    node: iceoryx2::prelude::Node<ipc::Ipc>,
+    frames: Inlet<Frame>,
+    windows: Outlet<Window>,
+    stats: Outlet<StageReport>,
+}
+
+/// Converts a checked frame payload to the assembler's input (reusing `out`'s buffer).
+/// Fails on an unknown class code.
+pub fn frame_data(frame: &Frame, out: &mut FrameData) -> Result<(), String> {
+    let agents = frame.agents().map_err(|e| e.to_string())?;
+    out.frame = frame.header.frame;
+    out.timestamp_ms = frame.header.timestamp_ms;
+    out.phase = frame.phase;
+    out.agents.clear();
+    for a in agents {
+        let class = AgentClass::from_code(a.class)
+            .ok_or_else(|| format!("agent {} has unknown class code {}", a.id, a.class))?;
+        out.agents.push(AgentState {
+            id: a.id,
+            class,
+            x: a.x,
+            y: a.y,
+            vx: a.vx,
+            vy: a.vy,
+            ax: a.ax,
+            ay: a.ay,
+            length: a.length,
+            width: a.width,
+        });
+    }
+    Ok(())
+}
+
+/// Writes a scene window into a (zeroed) window payload.
+pub fn fill_window(w: &mut Window, sw: &SceneWindow, recording: u32, replay_ns: u64) {
+    let seq = w.header.seq;
+    w.header = kigan_common::msg::Header::new(
+        recording,
+        seq,
+        sw.frame,
+        sw.agents.len().min(MAX_AGENTS) as u32,
+        sw.timestamp_ms,
+    );
+    w.stamps.replay_ns = replay_ns;
+    let obs = sw.phases.len().min(MAX_OBS);
+    w.obs_len = obs as u16;
+    w.part = sw.part;
+    w.parts = sw.parts;
+    w.end_of_stream = 0;
+    w.phases[..obs].copy_from_slice(&sw.phases[..obs]);
+    for (slot, a) in w.agents.iter_mut().zip(&sw.agents) {
+        *slot = WindowAgentRecord {
+            id: a.id,
+            class: a.class.code(),
+            _pad: [0; 3],
+            length: a.length,
+            width: a.width,
+            obs: [[0.0; 6]; MAX_OBS],
+        };
+        for (dst, src) in slot.obs.iter_mut().zip(a.obs.iter().take(obs)) {
+            *dst = *src;
+        }
+    }
+}
+
+impl Assemble {
+    /// Opens the frames subscriber and the windows and stats publishers, then announces
+    /// readiness.
+    pub fn new(cfg: AssembleConfig) -> Result<Assemble, AssembleError> {
+        if cfg.obs_len < 2 || cfg.obs_len > MAX_OBS {
+            return Err(AssembleError::ObsLen(cfg.obs_len));
+        }
+        let wcfg = WindowConfig {
+            obs_len: cfg.obs_len,
+            pred_len: 0,
+            stride: cfg.stride,
+            max_agents: MAX_AGENTS,
+            with_future: false,
+        };
+        Assembler::new(wcfg)?;
+        ipc::stop::install().map_err(IpcError::from)?;
+        let names = Names::new(&cfg.prefix);
+        let node = ipc::node("kigan-assemble")?;
+        let frames = Inlet::<Frame>::open(&node, &names, &FRAMES)?;
+        let windows = Outlet::<Window>::open(&node, &names, &WINDOWS, cfg.delivery)?;
+        let stats = Outlet::<StageReport>::open(&node, &names, &STATS, Delivery::Lossless)?;
+        windows.connect(ipc::CONNECT_TIMEOUT)?;
+        stats.connect(ipc::CONNECT_TIMEOUT)?;
+        ipc::announce_ready(&node, &names, Stage::Assemble)?;
+        Ok(Assemble {
+            cfg,
+            wcfg,
+            node,
+            frames,
+            windows,
+            stats,
+        })
+    }
+
+    /// Runs until the end of stream (or a stop request).
+    pub fn run(mut self) -> Result<AssembleSummary, AssembleError> {
+        let mut report = StageReport::new(Stage::Assemble);
+        let ws = ipc::waitset()?;
+        let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
+        let _g1 = ws
+            .attach_notification(self.frames.listener())
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let _g2 = ws
+            .attach_notification(&stop_waker)
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let mut assembler = Assembler::new(self.wcfg)?;
+        let mut recording: Option<u32> = None;
+        let mut fd = FrameData::default();
+        let mut out: Vec<SceneWindow> = Vec::new();
+        let mut eos = false;
+        let mut stopped = None;
+        tracing::info!(
+            input = self.frames.name(),
+            output = self.windows.name(),
+            obs = self.cfg.obs_len,
+            stride = self.cfg.stride,
+            "assemble starting"
+        );
+        'outer: while !eos {
+            if let Wake::Stop(s) = ipc::wait_once(&ws, None, |_| CallbackProgression::Continue)? {
+                stopped = Some(s);
+                break;
+            }
+            self.frames.clear_wakeups()?;
+            while let Some(sample) = self.frames.receive()? {
+                let frame = sample.payload();
+                if frame.end_of_stream != 0 {
+                    eos = true;
+                    break;
+                }
+                report.received += 1;
+                if let Err(e) = frame_data(frame, &mut fd) {
+                    report.rejected += 1;
+                    tracing::warn!(
+                        service = self.frames.name(),
+                        seq = frame.header.seq,
+                        error = %e,
+                        "assemble: rejected a frame payload"
+                    );
+                    continue;
+                }
+                if recording != Some(frame.header.recording) {
+                    if recording.is_some() {
+                        tracing::info!(
+                            recording = frame.header.recording,
+                            "new recording id: restarting the assembler"
+                        );
+                    }
+                    recording = Some(frame.header.recording);
+                    assembler = Assembler::new(self.wcfg)?;
+                }
+                let replay_ns = frame.stamps.replay_ns;
+                let rec = frame.header.recording;
+                drop(sample);
+                out.clear();
+                if let Err(e) = assembler.push(&fd, &mut out) {
+                    report.rejected += 1;
+                    tracing::warn!(error = %e, "assemble: frame rejected by the assembler");
+                    continue;
+                }
+                for sw in &out {
+                    let mut w = self.windows.loan()?;
+                    fill_window(w.payload_mut(), sw, rec, replay_ns);
+                    w.payload_mut().stamps.assemble_ns = now_ns();
+                    match self.windows.send(w) {
+                        Ok(_) => report.published += 1,
+                        Err(IpcError::Stopped(s, _)) => {
+                            stopped = Some(s);
+                            break 'outer;
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
+                }
+            }
+        }
+        let st = assembler.stats();
+        report.dropped = self.frames.dropped();
+        report.discarded = self.windows.discarded();
+        report.groups = st.windows;
+        report.agents = st.agent_windows;
+        report.extra = st.overflow_windows;
+        report.complete = u32::from(eos);
+        report.ended_ns = now_ns();
+        self.frames.finish()?;
+        if let Err(e) = self.stats.send_value(&report) {
+            tracing::warn!(error = %e, "assemble: cannot publish the stage report");
+        }
+        let mut w = self.windows.loan()?;
+        {
+            let p = w.payload_mut();
+            p.header.layout_version = LAYOUT_VERSION;
+            p.header.recording = recording.unwrap_or(0);
+            p.end_of_stream = 1;
+            p.stamps.assemble_ns = now_ns();
+        }
+        match self.windows.send(w) {
+            Ok(_) => {}
+            Err(e) if stopped.is_some() => {
+                tracing::debug!(error = %e, "assemble: end of stream not delivered after stop")
+            }
+            Err(e) => return Err(e.into()),
+        }
+        if stopped.is_none() {
+            self.windows.finish(&self.node, LINGER)?;
+            self.stats.finish(&self.node, LINGER)?;
+        }
+        let summary = AssembleSummary {
+            frames_received: report.received,
+            frames_dropped: report.dropped,
+            frames_rejected: report.rejected,
+            windows_published: report.published,
+            scene_windows: st.windows,
+            agent_windows: st.agent_windows,
+            ending: Some(match stopped {
+                None if eos => Ending::Complete,
+                None => Ending::Stopped(0),
+                Some(s) => Ending::Stopped(s),
+            }),
+        };
+        tracing::info!(?summary, "assemble done");
+        Ok(summary)
+    }
+}

@@ -1,0 +1,258 @@
+//! The pipeline subcommands (`replay`, `assemble`, `infer`, `metrics`, `run`, `clean`):
+//! argument parsing and exit codes only; the work is done by the library stage types.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Args;
+
+use kigan_pipeline::assemble::{Assemble, AssembleConfig};
+use kigan_pipeline::infer::{ConstantVelocity, Infer, InferConfig};
+use kigan_pipeline::ipc::{self, Delivery};
+use kigan_pipeline::launcher::{Launcher, RunConfig, RunStatus};
+use kigan_pipeline::metrics::{Metrics, MetricsConfig};
+use kigan_pipeline::replay::{Replay, ReplayConfig, Speed};
+
+/// Options every stage shares.
+#[derive(Args, Debug, Clone)]
+pub struct Common {
+    /// Service prefix of the run (default: $KIGAN_PREFIX, else kigan/<pid>).
+    #[arg(long)]
+    prefix: Option<String>,
+}
+
+impl Common {
+    fn prefix(&self) -> String {
+        self.prefix.clone().unwrap_or_else(ipc::default_prefix)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    /// A SinD recording folder or an ETH/UCY file/folder.
+    #[arg(long)]
+    data: PathBuf,
+    /// N× real time (1 = real time) or "max".
+    #[arg(long, default_value = "1")]
+    speed: Speed,
+    /// Replay again and again (each pass gets the next recording id).
+    #[arg(long = "loop")]
+    looped: bool,
+    /// Block on full subscriber buffers instead of dropping frames.
+    #[arg(long)]
+    lossless: bool,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args, Debug)]
+pub struct AssembleArgs {
+    /// Observed frames per window.
+    #[arg(long, default_value_t = 12)]
+    obs: usize,
+    /// Emit windows at anchors divisible by this.
+    #[arg(long, default_value_t = 1)]
+    stride: u32,
+    /// Block on full subscriber buffers instead of dropping windows.
+    #[arg(long)]
+    lossless: bool,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args, Debug)]
+pub struct InferArgs {
+    /// Samples per agent.
+    #[arg(long, default_value_t = 20)]
+    k: usize,
+    /// Predicted frames.
+    #[arg(long, default_value_t = 12)]
+    pred: usize,
+    /// Most windows per batch.
+    #[arg(long, default_value_t = 16)]
+    max_batch: usize,
+    /// Compute device (the constant-velocity baseline runs on cpu).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Seconds per data frame (default: SinD's 0.1001 s).
+    #[arg(long, default_value_t = kigan_common::dataset::SIND_DT_S)]
+    dt_s: f64,
+    /// Block on full subscriber buffers instead of dropping predictions.
+    #[arg(long)]
+    lossless: bool,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args, Debug)]
+pub struct MetricsArgs {
+    /// Write the final report here (JSON) instead of printing it.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Ground-truth frames kept for the join.
+    #[arg(long, default_value_t = 4096)]
+    frame_buffer: usize,
+    /// Seconds between rolling accuracy lines on stderr (0 = none).
+    #[arg(long, default_value_t = 5.0)]
+    rolling_s: f64,
+    #[command(flatten)]
+    common: Common,
+}
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// A SinD recording folder or an ETH/UCY file/folder (required until the
+    /// generator provides a default).
+    #[arg(long)]
+    data: PathBuf,
+    /// Lossless delivery: backpressure reaches replay, nothing is dropped.
+    #[arg(long)]
+    lossless: bool,
+    /// N× real time (1 = real time) or "max".
+    #[arg(long, default_value = "1")]
+    speed: Speed,
+    /// Replay the recording again and again (stop with Ctrl-C).
+    #[arg(long = "loop")]
+    looped: bool,
+    /// Also write the final report here (JSON).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Samples per agent.
+    #[arg(long, default_value_t = 20)]
+    k: usize,
+    /// Predicted frames.
+    #[arg(long, default_value_t = 12)]
+    pred: usize,
+    /// Most windows per inference batch.
+    #[arg(long, default_value_t = 16)]
+    max_batch: usize,
+    /// Observed frames (default: 12 for SinD, 8 for ETH/UCY).
+    #[arg(long)]
+    obs: Option<usize>,
+    /// Window stride.
+    #[arg(long, default_value_t = 1)]
+    stride: u32,
+    /// Seconds between metrics' rolling lines (0 = none).
+    #[arg(long, default_value_t = 5.0)]
+    rolling_s: f64,
+    /// Seconds between SIGTERM and SIGKILL when stopping the stages.
+    #[arg(long, default_value_t = 5.0)]
+    grace_s: f64,
+    /// Service prefix (default: $KIGAN_PREFIX, else kigan/<launcher pid>).
+    #[arg(long)]
+    prefix: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct CleanArgs {
+    /// Service prefix whose leftovers to list (default: $KIGAN_PREFIX, else kigan/<pid>).
+    #[arg(long)]
+    prefix: Option<String>,
+}
+
+fn code(e: ipc::Ending) -> ExitCode {
+    ExitCode::from(e.exit_code())
+}
+
+pub fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
+    let cfg = ReplayConfig {
+        data: a.data,
+        speed: a.speed,
+        looped: a.looped,
+        prefix: a.common.prefix(),
+        delivery: Delivery::from_flag(a.lossless),
+    };
+    let s = Replay::new(cfg)?.run()?;
+    Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
+}
+
+pub fn assemble(a: AssembleArgs) -> anyhow::Result<ExitCode> {
+    let cfg = AssembleConfig {
+        obs_len: a.obs,
+        stride: a.stride,
+        prefix: a.common.prefix(),
+        delivery: Delivery::from_flag(a.lossless),
+    };
+    let s = Assemble::new(cfg)?.run()?;
+    Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
+}
+
+pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
+    let cfg = InferConfig {
+        k: a.k,
+        pred_len: a.pred,
+        max_batch: a.max_batch,
+        device: a.device,
+        dt_s: a.dt_s,
+        prefix: a.common.prefix(),
+        delivery: Delivery::from_flag(a.lossless),
+    };
+    let cv = ConstantVelocity { dt_s: cfg.dt_s };
+    let s = Infer::new(cfg, Box::new(cv))?.run()?;
+    Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
+}
+
+pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
+    let cfg = MetricsConfig {
+        prefix: a.common.prefix(),
+        report: a.report,
+        frame_buffer: a.frame_buffer,
+        rolling_s: a.rolling_s,
+    };
+    let (_, ending) = Metrics::new(cfg)?.run()?;
+    Ok(code(ending))
+}
+
+pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
+    let cfg = RunConfig {
+        data: a.data,
+        lossless: a.lossless,
+        speed: a.speed,
+        looped: a.looped,
+        report: a.report,
+        k: a.k,
+        pred_len: a.pred,
+        max_batch: a.max_batch,
+        obs_len: a.obs,
+        stride: a.stride,
+        prefix: a.prefix,
+        rolling_s: a.rolling_s,
+        grace: std::time::Duration::from_secs_f64(a.grace_s.max(0.0)),
+        ..RunConfig::default()
+    };
+    let out = Launcher::new(cfg).run()?;
+    if let Some(r) = &out.report {
+        print!("{r}");
+    }
+    match out.status {
+        RunStatus::Ok => Ok(ExitCode::SUCCESS),
+        RunStatus::Interrupted(s) => {
+            eprintln!(
+                "kigan run: interrupted ({})",
+                kigan_pipeline::launcher::signal_name(s)
+            );
+            Ok(ExitCode::from((128 + s).clamp(1, 255) as u8))
+        }
+        RunStatus::Failed(f) => {
+            let list: Vec<String> = f.iter().map(|f| f.to_string()).collect();
+            Err(anyhow::anyhow!(
+                "kigan run (prefix {}): {}",
+                out.prefix,
+                list.join("; ")
+            ))
+        }
+        RunStatus::NotReady(s) => Err(anyhow::anyhow!(
+            "kigan run (prefix {}): {} never subscribed",
+            out.prefix,
+            s.iter().map(|s| s.name()).collect::<Vec<_>>().join(", ")
+        )),
+    }
+}
+
+pub fn clean(a: CleanArgs) -> anyhow::Result<ExitCode> {
+    let prefix = a.prefix.unwrap_or_else(ipc::default_prefix);
+    let r = ipc::cleanup(&prefix).with_context(|| format!("kigan clean --prefix {prefix}"))?;
+    println!("{}", serde_json::to_string_pretty(&r)?);
+    Ok(ExitCode::SUCCESS)
+}

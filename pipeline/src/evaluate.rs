@@ -1,0 +1,202 @@
+//! `kigan eval`: minADE/minFDE of checkpoints and baselines on recordings, as markdown
+//! tables in the style of KI-GAN's Tables 2–4 and as JSON. A thin layer over
+//! `kigan_common::eval` (the same code the trainer validates with), plus checkpoint
+//! resolution: a checkpoint folder, or a checkpoint directory whose `latest` / `best`
+//! pointer is followed.
+
+use std::path::{Path, PathBuf};
+
+use burn::backend::NdArray;
+use kigan_common::dataset::Dataset;
+use kigan_common::ethucy;
+use kigan_common::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows};
+use kigan_common::model::{
+    CheckpointError, ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling,
+    Predictor, load_model,
+};
+use kigan_common::window::SceneWindow;
+
+/// Why an evaluation command failed.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalCmdError {
+    #[error("kigan eval: {0}")]
+    Data(#[from] kigan_common::dataset::DatasetError),
+    #[error("kigan eval: {0}")]
+    EthUcy(#[from] ethucy::EthUcyError),
+    #[error("kigan eval: {0}")]
+    Window(#[from] kigan_common::window::WindowError),
+    #[error("kigan eval: {0}")]
+    Eval(#[from] kigan_common::eval::EvalError),
+    #[error("kigan eval: checkpoint {path}: {source}")]
+    Checkpoint {
+        path: PathBuf,
+        #[source]
+        source: CheckpointError,
+    },
+    #[error("kigan eval: {path}: not a checkpoint (no config.json) and no `latest` pointer inside")]
+    NotCheckpoint { path: PathBuf },
+    #[error("kigan eval: {0}")]
+    Dir(#[from] kigan_trainer::ckpt::CkptDirError),
+}
+
+/// Resolves a checkpoint argument: a folder holding `config.json`, or a checkpoint
+/// directory (its `best` pointer when `prefer_best`, else `latest`).
+pub fn resolve_checkpoint(path: &Path, prefer_best: bool) -> Result<PathBuf, EvalCmdError> {
+    if path
+        .join(kigan_common::model::checkpoint::CONFIG_FILE)
+        .is_file()
+    {
+        return Ok(path.to_path_buf());
+    }
+    let dir = kigan_trainer::ckpt::CheckpointDir::open(path)?;
+    let order = if prefer_best {
+        [kigan_trainer::ckpt::BEST, kigan_trainer::ckpt::LATEST]
+    } else {
+        [kigan_trainer::ckpt::LATEST, kigan_trainer::ckpt::BEST]
+    };
+    for p in order {
+        if let Some((_, d)) = dir.pointer(p)? {
+            return Ok(d);
+        }
+    }
+    Err(EvalCmdError::NotCheckpoint {
+        path: path.to_path_buf(),
+    })
+}
+
+/// A row label describing a model configuration (pooling and ablations).
+pub fn describe(cfg: &KiGanConfig) -> String {
+    let pooling = match cfg.pooling {
+        Pooling::Vap => "VAP-Net",
+        Pooling::SocialGan => "SGAN pool",
+        Pooling::SocialLstm => "S-LSTM grid",
+        Pooling::None => "no pooling",
+    };
+    let mut off = Vec::new();
+    if !cfg.use_traffic {
+        off.push("traffic");
+    }
+    if !cfg.use_motion {
+        off.push("motion");
+    }
+    if !cfg.use_physical {
+        off.push("physical");
+    }
+    let mut s = format!("KI-GAN ({pooling}");
+    if !off.is_empty() {
+        s.push_str(&format!(", w/o {}", off.join("+")));
+    }
+    if cfg.pool_every_step {
+        s.push_str(", pool every step");
+    }
+    s.push(')');
+    s
+}
+
+/// What to evaluate on.
+#[derive(Debug, Clone)]
+pub enum EvalData {
+    /// Recordings (SinD folders, ETH/UCY files), windows concatenated.
+    Paths(Vec<PathBuf>),
+    /// ETH/UCY leave-one-out: the held-out scene's files under `root`.
+    EthScene { root: PathBuf, scene: String },
+}
+
+/// Windows and the frame period of the data.
+pub fn load_windows(
+    data: &EvalData,
+    obs: usize,
+    pred: usize,
+    stride: u32,
+) -> Result<(Vec<SceneWindow>, f64, String), EvalCmdError> {
+    let paths = match data {
+        EvalData::Paths(p) => p.clone(),
+        EvalData::EthScene { root, scene } => ethucy::loo_split(root, scene)?.test,
+    };
+    let mut windows = Vec::new();
+    let mut dt = None;
+    let mut names = Vec::new();
+    for p in &paths {
+        let ds = Dataset::load(p)?;
+        dt.get_or_insert(ds.dt_s);
+        names.push(ds.name.clone());
+        windows.extend(dataset_windows(&ds, obs, pred, stride)?);
+    }
+    let name = match data {
+        EvalData::EthScene { scene, .. } => format!("eth_ucy/{scene}"),
+        EvalData::Paths(_) => names.join("+"),
+    };
+    Ok((windows, dt.unwrap_or(0.1), name))
+}
+
+/// One thing to score.
+#[derive(Debug, Clone)]
+pub enum Subject {
+    Baseline(String),
+    Checkpoint(PathBuf),
+}
+
+/// Scores every subject on the same windows.
+pub fn run_eval(
+    subjects: &[Subject],
+    data: &EvalData,
+    obs: usize,
+    pred: usize,
+    stride: u32,
+    k: usize,
+    batch: usize,
+    seed: u64,
+) -> Result<Vec<EvalReport>, EvalCmdError> {
+    let (windows, dt, name) = load_windows(data, obs, pred, stride)?;
+    let cfg = EvalConfig {
+        obs_len: obs,
+        pred_len: pred,
+        stride,
+        k,
+        batch,
+    };
+    let mut out = Vec::new();
+    for s in subjects {
+        let report = match s {
+            Subject::Baseline(b) if b.eq_ignore_ascii_case("ca") => evaluate_windows(
+                &ConstantAcceleration {
+                    pred_len: pred,
+                    dt: dt as f32,
+                },
+                &windows,
+                &cfg,
+                &name,
+            )?,
+            Subject::Baseline(_) => evaluate_windows(
+                &ConstantVelocity {
+                    pred_len: pred,
+                    dt: dt as f32,
+                },
+                &windows,
+                &cfg,
+                &name,
+            )?,
+            Subject::Checkpoint(p) => {
+                let dir = resolve_checkpoint(p, true)?;
+                let device = Default::default();
+                let (model, mcfg) = load_model::<NdArray>(&dir, &device).map_err(|source| {
+                    EvalCmdError::Checkpoint {
+                        path: dir.clone(),
+                        source,
+                    }
+                })?;
+                let predictor = KiGanPredictor::<NdArray> {
+                    model,
+                    device,
+                    seed,
+                    obs_len: mcfg.obs_len,
+                };
+                let mut r = evaluate_windows(&predictor as &dyn Predictor, &windows, &cfg, &name)?;
+                r.predictor = format!("{} [{}]", describe(&mcfg), dir.display());
+                r
+            }
+        };
+        out.push(report);
+    }
+    Ok(out)
+}

@@ -1,0 +1,445 @@
+//! `kigan infer`: serves forecasts. It takes every window waiting (up to the batch
+//! limit), checks each before reading it, hands the batch to a [`Forecaster`] that
+//! writes straight into loaned [`Prediction`] payloads, and publishes one prediction
+//! per window (ids, classes, K × pred_len absolute positions, stamps).
+//!
+//! The forecaster is a trait object so that the KI-GAN model can replace the
+//! constant-velocity baseline ([`ConstantVelocity`], model version 0) without touching
+//! the stage. Seam for checkpoint hot reload: [`Infer::swap_forecaster`] may be called
+//! between batches; a reload trigger (an iceoryx2 event such as `<prefix>/model`
+//! attached to the stage's waitset) is not wired yet.
+//!
+//! A window whose header fails [`Window::agents`] (wrong layout version, an agent count
+//! or `obs_len` beyond capacity) is counted as rejected, logged, and never read.
+
+use kigan_common::dataset::SIND_DT_S;
+use kigan_common::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, Prediction, Window, now_ns};
+
+use iceoryx2::prelude::CallbackProgression;
+
+use crate::ipc::{
+    self, Delivery, Ending, Inlet, IpcError, LINGER, MAX_BATCH, Names, Outlet, PREDICTIONS, STATS,
+    Stage, StageReport, WINDOWS, Wake,
+};
+
+/// Why a forecaster failed on a batch.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ForecastError {
+    #[error("forecaster {name}: {msg}")]
+    Failed { name: &'static str, msg: String },
+}
+
+/// Something that forecasts K futures for every agent of a batch of windows.
+///
+/// `windows[i]` has passed [`Window::agents`]; `out[i]` is the zeroed prediction for
+/// it, with header, ids, classes, `k` and `pred_len` already set by the stage. The
+/// forecaster writes `out[i].positions[s][a][t]` for `s < k`, `a <` the window's agent
+/// count, `t < pred_len`: absolute (x, y) metres.
+pub trait Forecaster {
+    /// Model version (0 = constant-velocity baseline; checkpoints count up).
+    fn version(&self) -> u64;
+    /// Name for logs.
+    fn name(&self) -> &'static str;
+    /// Forecasts a batch in place.
+    fn predict(
+        &mut self,
+        windows: &[&Window],
+        k: usize,
+        pred_len: usize,
+        out: &mut [&mut Prediction],
+    ) -> Result<(), ForecastError>;
+}
+
+/// The constant-velocity baseline: last observed position + last observed (vx, vy) ×
+/// elapsed time, the same for all K samples.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ConstantVelocity {
+    /// Seconds per data frame.
+    pub dt_s: f64,
+}
+
+impl ConstantVelocity {
+    /// The forecast of one agent at step `t` (0-based) from its last observed state
+    /// `[x, y, vx, vy, ..]`, computed in f64 and stored as f32.
+    pub fn at(last: &[f32; 6], t: usize, dt_s: f64) -> [f32; 2] {
+        let h = (t + 1) as f64 * dt_s;
+        [
+            (last[0] as f64 + last[2] as f64 * h) as f32,
+            (last[1] as f64 + last[3] as f64 * h) as f32,
+        ]
+    }
+}
+
+impl Forecaster for ConstantVelocity {
+    fn version(&self) -> u64 {
+        0
+    }
+
+    fn name(&self) -> &'static str {
+        "constant-velocity"
+    }
+
+    fn predict(
+        &mut self,
+        windows: &[&Window],
+        k: usize,
+        pred_len: usize,
+        out: &mut [&mut Prediction],
+    ) -> Result<(), ForecastError> {
+        let fail = |msg: String| ForecastError::Failed {
+            name: "constant-velocity",
+            msg,
+        };
+        if windows.len() != out.len() {
+            return Err(fail(format!(
+                "{} windows but {} outputs",
+                windows.len(),
+                out.len()
+            )));
+        }
+        if k == 0 || k > MAX_K || pred_len == 0 || pred_len > MAX_PRED {
+            return Err(fail(format!("k {k} / pred_len {pred_len} out of range")));
+        }
+        for (w, p) in windows.iter().zip(out.iter_mut()) {
+            let agents = w.agents().map_err(|e| fail(e.to_string()))?;
+            let obs = w.obs_len as usize;
+            if obs == 0 {
+                return Err(fail("window with obs_len 0".into()));
+            }
+            for (a, agent) in agents.iter().enumerate() {
+                let last = &agent.obs[obs - 1];
+                for t in 0..pred_len {
+                    let xy = ConstantVelocity::at(last, t, self.dt_s);
+                    for s in 0..k {
+                        p.positions[s][a][t] = xy;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Settings of the infer stage.
+#[derive(Debug, Clone)]
+pub struct InferConfig {
+    pub k: usize,
+    pub pred_len: usize,
+    pub max_batch: usize,
+    /// `cpu` (the baseline runs on the host; a device choice matters once the model
+    /// is plugged in).
+    pub device: String,
+    /// Seconds per data frame, for the baseline.
+    pub dt_s: f64,
+    pub prefix: String,
+    pub delivery: Delivery,
+}
+
+impl Default for InferConfig {
+    fn default() -> Self {
+        InferConfig {
+            k: 20,
+            pred_len: 12,
+            max_batch: 16,
+            device: "cpu".into(),
+            dt_s: SIND_DT_S,
+            prefix: ipc::default_prefix(),
+            delivery: Delivery::Lossy,
+        }
+    }
+}
+
+/// Why infer failed.
+#[derive(Debug, thiserror::Error)]
+pub enum InferError {
+    #[error("infer: --k {0} is out of range (1..={MAX_K})")]
+    K(usize),
+    #[error("infer: --pred {0} is out of range (1..={MAX_PRED})")]
+    PredLen(usize),
+    #[error("infer: --max-batch {0} is out of range (1..={MAX_BATCH})")]
+    MaxBatch(usize),
+    #[error("infer: --dt-s {0} must be positive")]
+    Dt(f64),
+    #[error(
+        "infer: device {0:?} is not available: the constant-velocity baseline (model version 0) runs on cpu"
+    )]
+    Device(String),
+    #[error("infer: {0}")]
+    Forecast(#[from] ForecastError),
+    #[error("infer: {0}")]
+    Ipc(#[from] IpcError),
+}
+
+/// What infer did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InferSummary {
+    pub windows_received: u64,
+    pub windows_dropped: u64,
+    pub windows_rejected: u64,
+    pub predictions_published: u64,
+    pub batches: u64,
+    pub largest_batch: u64,
+    pub model_version: u64,
+    #[serde(skip)]
+    pub ending: Option<Ending>,
+}
+
+/// The infer stage with its ports open.
+pub struct Infer {
+    cfg: InferConfig,
+    forecaster: Box<dyn Forecaster>,
+    node: iceoryx2::prelude::Node<ipc::Ipc>,
+    windows: Inlet<Window>,
+    predictions: Outlet<Prediction>,
+    stats: Outlet<StageReport>,
+}
+
+impl std::fmt::Debug for Infer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Infer")
+            .field("cfg", &self.cfg)
+            .field("forecaster", &self.forecaster.name())
+            .finish()
+    }
+}
+
+impl Infer {
+    /// Validates the settings, opens the ports and announces readiness.
+    pub fn new(cfg: InferConfig, forecaster: Box<dyn Forecaster>) -> Result<Infer, InferError> {
+        if cfg.k == 0 || cfg.k > MAX_K {
+            return Err(InferError::K(cfg.k));
+        }
+        if cfg.pred_len == 0 || cfg.pred_len > MAX_PRED {
+            return Err(InferError::PredLen(cfg.pred_len));
+        }
+        if cfg.max_batch == 0 || cfg.max_batch > MAX_BATCH {
+            return Err(InferError::MaxBatch(cfg.max_batch));
+        }
+        if !(cfg.dt_s.is_finite() && cfg.dt_s > 0.0) {
+            return Err(InferError::Dt(cfg.dt_s));
+        }
+        if !cfg.device.eq_ignore_ascii_case("cpu") {
+            return Err(InferError::Device(cfg.device.clone()));
+        }
+        ipc::stop::install().map_err(IpcError::from)?;
+        let names = Names::new(&cfg.prefix);
+        let node = ipc::node("kigan-infer")?;
+        let windows = Inlet::<Window>::open(&node, &names, &WINDOWS)?;
+        let predictions = Outlet::<Prediction>::open(&node, &names, &PREDICTIONS, cfg.delivery)?;
+        let stats = Outlet::<StageReport>::open(&node, &names, &STATS, Delivery::Lossless)?;
+        predictions.connect(ipc::CONNECT_TIMEOUT)?;
+        stats.connect(ipc::CONNECT_TIMEOUT)?;
+        ipc::announce_ready(&node, &names, Stage::Infer)?;
+        Ok(Infer {
+            cfg,
+            forecaster,
+            node,
+            windows,
+            predictions,
+            stats,
+        })
+    }
+
+    /// Replaces the forecaster (between batches); returns the old one. The seam for
+    /// checkpoint hot reload.
+    pub fn swap_forecaster(&mut self, f: Box<dyn Forecaster>) -> Box<dyn Forecaster> {
+        tracing::info!(
+            from = self.forecaster.name(),
+            from_version = self.forecaster.version(),
+            to = f.name(),
+            to_version = f.version(),
+            "infer: forecaster replaced"
+        );
+        std::mem::replace(&mut self.forecaster, f)
+    }
+
+    /// Runs until the end of stream (or a stop request).
+    pub fn run(mut self) -> Result<InferSummary, InferError> {
+        let mut report = StageReport::new(Stage::Infer);
+        let ws = ipc::waitset()?;
+        let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
+        let _g1 = ws
+            .attach_notification(self.windows.listener())
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let _g2 = ws
+            .attach_notification(&stop_waker)
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        tracing::info!(
+            input = self.windows.name(),
+            output = self.predictions.name(),
+            forecaster = self.forecaster.name(),
+            version = self.forecaster.version(),
+            k = self.cfg.k,
+            pred_len = self.cfg.pred_len,
+            max_batch = self.cfg.max_batch,
+            "infer starting"
+        );
+        let mut eos: Option<u32> = None;
+        let mut stopped = None;
+        let mut batch = Vec::with_capacity(self.cfg.max_batch);
+        'outer: while eos.is_none() {
+            if let Wake::Stop(s) = ipc::wait_once(&ws, None, |_| CallbackProgression::Continue)? {
+                stopped = Some(s);
+                break;
+            }
+            self.windows.clear_wakeups()?;
+            loop {
+                batch.clear();
+                while batch.len() < self.cfg.max_batch {
+                    let Some(sample) = self.windows.receive()? else {
+                        break;
+                    };
+                    let w = sample.payload();
+                    if w.end_of_stream != 0 {
+                        eos = Some(w.header.recording);
+                        break;
+                    }
+                    report.received += 1;
+                    match w.agents() {
+                        Ok(_) if w.obs_len >= 2 => batch.push(sample),
+                        Ok(_) => {
+                            report.rejected += 1;
+                            tracing::warn!(
+                                service = self.windows.name(),
+                                seq = w.header.seq,
+                                obs_len = w.obs_len,
+                                "infer: rejected a window with fewer than 2 observed steps"
+                            );
+                        }
+                        Err(e) => {
+                            report.rejected += 1;
+                            tracing::warn!(
+                                service = self.windows.name(),
+                                seq = w.header.seq,
+                                error = %e,
+                                "infer: rejected a window payload"
+                            );
+                        }
+                    }
+                }
+                if batch.is_empty() {
+                    break;
+                }
+                match serve(
+                    self.forecaster.as_mut(),
+                    &mut self.predictions,
+                    &self.cfg,
+                    &batch,
+                    &mut report,
+                ) {
+                    Ok(()) => {}
+                    Err(InferError::Ipc(IpcError::Stopped(s, _))) => {
+                        stopped = Some(s);
+                        break 'outer;
+                    }
+                    Err(e) => return Err(e),
+                }
+                if eos.is_some() {
+                    break;
+                }
+            }
+        }
+        drop(batch);
+        report.dropped = self.windows.dropped();
+        report.discarded = self.predictions.discarded();
+        report.complete = u32::from(eos.is_some());
+        report.ended_ns = now_ns();
+        self.windows.finish()?;
+        if let Err(e) = self.stats.send_value(&report) {
+            tracing::warn!(error = %e, "infer: cannot publish the stage report");
+        }
+        let mut p = self.predictions.loan()?;
+        {
+            let p = p.payload_mut();
+            p.header.layout_version = LAYOUT_VERSION;
+            p.header.recording = eos.unwrap_or(0);
+            p.model_version = self.forecaster.version();
+            ipc::mark_prediction_eos(p);
+            p.stamps.infer_end_ns = now_ns();
+        }
+        match self.predictions.send(p) {
+            Ok(_) => {}
+            Err(e) if stopped.is_some() => {
+                tracing::debug!(error = %e, "infer: end of stream not delivered after stop")
+            }
+            Err(e) => return Err(e.into()),
+        }
+        if stopped.is_none() {
+            self.predictions.finish(&self.node, LINGER)?;
+            self.stats.finish(&self.node, LINGER)?;
+        }
+        let summary = InferSummary {
+            windows_received: report.received,
+            windows_dropped: report.dropped,
+            windows_rejected: report.rejected,
+            predictions_published: report.published,
+            batches: report.groups,
+            largest_batch: report.extra,
+            model_version: self.forecaster.version(),
+            ending: Some(match stopped {
+                None if eos.is_some() => Ending::Complete,
+                None => Ending::Stopped(0),
+                Some(s) => Ending::Stopped(s),
+            }),
+        };
+        tracing::info!(?summary, "infer done");
+        Ok(summary)
+    }
+}
+
+fn serve(
+    forecaster: &mut dyn Forecaster,
+    predictions: &mut Outlet<Prediction>,
+    cfg: &InferConfig,
+    batch: &[iceoryx2::sample::Sample<ipc::Ipc, Window, ()>],
+    report: &mut StageReport,
+) -> Result<(), InferError> {
+    let start_ns = now_ns();
+    let (k, pred_len) = (cfg.k, cfg.pred_len);
+    let version = forecaster.version();
+    let mut loans = Vec::with_capacity(batch.len());
+    for s in batch {
+        let w = s.payload();
+        let mut p = predictions.loan()?;
+        let out = p.payload_mut();
+        let seq = out.header.seq;
+        out.header = w.header;
+        out.header.seq = seq;
+        out.stamps = w.stamps;
+        out.stamps.infer_start_ns = start_ns;
+        out.model_version = version;
+        out.k = k as u16;
+        out.pred_len = pred_len as u16;
+        out.part = w.part;
+        out.parts = w.parts.max(1);
+        // Checked when the batch was built.
+        let agents = w.agents().map_err(|e| ForecastError::Failed {
+            name: "infer",
+            msg: e.to_string(),
+        })?;
+        for (i, a) in agents.iter().enumerate() {
+            out.ids[i] = a.id;
+            out.classes[i] = a.class;
+        }
+        loans.push(p);
+    }
+    {
+        let windows: Vec<&Window> = batch.iter().map(|s| s.payload()).collect();
+        let mut outs: Vec<&mut Prediction> = loans.iter_mut().map(|p| p.payload_mut()).collect();
+        forecaster.predict(&windows, k, pred_len, &mut outs)?;
+    }
+    let end_ns = now_ns();
+    for mut p in loans {
+        p.payload_mut().stamps.infer_end_ns = end_ns;
+        predictions.send_quiet(p)?;
+        report.published += 1;
+    }
+    predictions.wake()?;
+    report.groups += 1;
+    report.agents += batch
+        .iter()
+        .map(|s| s.payload().header.agent_count as u64)
+        .sum::<u64>();
+    report.extra = report.extra.max(batch.len() as u64);
+    Ok(())
+}

@@ -1,0 +1,1143 @@
+//! The iceoryx2 plumbing every pipeline stage shares: service names under a per-run
+//! prefix, the quality of service of each channel, typed [`Outlet`]s (publisher + wake-up
+//! notifier) and [`Inlet`]s (subscriber + wake-up listener + drop counting), the
+//! ready/done handshakes, the per-stage [`StageReport`] and dead-node cleanup.
+//!
+//! It exists so that the four stage processes agree on names and settings by
+//! construction (an iceoryx2 service opened with different settings fails), and so that
+//! the rules below live in one place:
+//!
+//! * **Names.** `<prefix>/frames`, `<prefix>/windows`, `<prefix>/predictions` and
+//!   `<prefix>/stats` are publish-subscribe services; each has an event service of the
+//!   same name that its publisher notifies after sending (the subscribers' wake-up), and
+//!   an event service `<name>/done` on which its subscribers announce that they have
+//!   consumed the stream. `<prefix>/ready` carries "subscribed" notices to the launcher.
+//!   The prefix defaults to `$KIGAN_PREFIX`, else `kigan/<pid>`.
+//! * **QoS.** No service overflows (`enable_safe_overflow(false)`): a full subscriber
+//!   buffer is the publisher's problem, settled per sample by a backpressure handler.
+//!   [`Delivery::Lossy`] (the default) discards the sample for that subscriber, so a slow
+//!   stage never stalls replay; [`Delivery::Lossless`] retries until delivered, so
+//!   backpressure propagates up to replay. End-of-stream markers are always retried. A
+//!   stop request (SIGINT/SIGTERM) aborts a retrying send.
+//! * **Drops.** Every payload carries a per-publisher `seq`; an [`Inlet`] counts the gaps.
+//! * **End of stream.** Frames and windows have an `end_of_stream` field. A
+//!   [`Prediction`] marks it with `parts == 0 && agent_count == 0` (a real prediction
+//!   has at least one part) — see [`Sequenced::is_eos`]. An end-of-stream payload is a
+//!   marker only and carries no data.
+//! * **Shutdown.** A consumer that has seen the end of stream drops its subscriber and
+//!   notifies `<name>/done`; the producer waits ([`Outlet::finish`]) until no subscriber
+//!   is left before it exits, so it never tears down a segment that is still being read.
+
+pub mod stop;
+
+use std::cell::{Cell, RefCell};
+use std::fmt::Debug;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use bytemuck::{Pod, Zeroable};
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::sample_mut::SampleMut;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use kigan_common::msg::{Frame, Prediction, Window};
+
+/// The iceoryx2 service flavour of the pipeline (inter-process, shared memory).
+pub type Ipc = ipc::Service;
+
+/// Environment variable that sets the default service prefix.
+pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
+
+/// Most windows the inference stage may hold (borrow) at once, and the most
+/// predictions it may loan at once: the upper bound of `--max-batch`.
+pub const MAX_BATCH: usize = 32;
+
+/// Version of the [`StageReport`] layout.
+pub const REPORT_VERSION: u32 = 1;
+
+const EVENT_DATA: EventId = EventId::new(0);
+const EVENT_DONE: EventId = EventId::new(1);
+const EVENT_DONE_DROPPED: EventId = EventId::new(2);
+/// Producer → consumers on the wake-up service: "I am here, attach to me".
+const EVENT_HELLO: EventId = EventId::new(3);
+/// Consumer → producer on the done service: "attached".
+const EVENT_ATTACHED: EventId = EventId::new(4);
+
+/// The default prefix: `$KIGAN_PREFIX`, else `kigan/<pid>`.
+pub fn default_prefix() -> String {
+    match std::env::var(PREFIX_ENV) {
+        Ok(p) if !p.is_empty() => p,
+        _ => format!("kigan/{}", std::process::id()),
+    }
+}
+
+/// Delivery guarantee of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Delivery {
+    /// A full subscriber buffer drops the sample for that subscriber (counted).
+    Lossy,
+    /// A full subscriber buffer blocks the publisher until there is room.
+    Lossless,
+}
+
+impl Delivery {
+    /// From the `--lossless` flag.
+    pub fn from_flag(lossless: bool) -> Delivery {
+        if lossless {
+            Delivery::Lossless
+        } else {
+            Delivery::Lossy
+        }
+    }
+}
+
+/// How a stage ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// It processed its whole input up to the end of stream.
+    Complete,
+    /// A stop was requested (the signal number).
+    Stopped(i32),
+}
+
+impl Ending {
+    /// The process exit code for this ending: 0, or 128 + the signal.
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Ending::Complete => 0,
+            Ending::Stopped(s) => (128 + s).clamp(1, 255) as u8,
+        }
+    }
+}
+
+/// How long a producer waits after its end of stream for its subscribers to finish.
+pub const LINGER: Duration = Duration::from_secs(120);
+
+/// How long a producer waits for its subscribers to attach before its first sample.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// The pipeline stages, as named in logs, reports and the ready handshake.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+#[repr(u32)]
+pub enum Stage {
+    Replay = 0,
+    Assemble = 1,
+    Infer = 2,
+    Metrics = 3,
+}
+
+impl Stage {
+    /// All stages, upstream first.
+    pub const ALL: [Stage; 4] = [Stage::Replay, Stage::Assemble, Stage::Infer, Stage::Metrics];
+
+    /// The subcommand / log name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Replay => "replay",
+            Stage::Assemble => "assemble",
+            Stage::Infer => "infer",
+            Stage::Metrics => "metrics",
+        }
+    }
+
+    /// Inverse of `as u32`.
+    pub fn from_code(code: u32) -> Option<Stage> {
+        Stage::ALL.get(code as usize).copied()
+    }
+}
+
+impl std::fmt::Display for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Settings of one publish-subscribe channel. Every process opens a channel with the
+/// same spec, so `open_or_create` never meets incompatible settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChannelSpec {
+    /// Last path element of the service name.
+    pub name: &'static str,
+    /// Subscriber queue depth (the bounded buffer).
+    pub buffer: usize,
+    /// Samples a subscriber may hold at once.
+    pub borrowed: usize,
+    /// Samples the publisher may loan at once.
+    pub loaned: usize,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+}
+
+/// `<prefix>/frames`: replay → assemble, metrics. 10 KB payloads.
+pub const FRAMES: ChannelSpec = ChannelSpec {
+    name: "frames",
+    buffer: 64,
+    borrowed: 2,
+    loaned: 2,
+    max_publishers: 2,
+    max_subscribers: 4,
+};
+
+/// `<prefix>/windows`: assemble → infer. 78 KB payloads; infer borrows a whole batch.
+pub const WINDOWS: ChannelSpec = ChannelSpec {
+    name: "windows",
+    buffer: 32,
+    borrowed: MAX_BATCH,
+    loaned: 2,
+    max_publishers: 2,
+    max_subscribers: 4,
+};
+
+/// `<prefix>/predictions`: infer → metrics. 739 KB payloads; infer loans a whole batch.
+pub const PREDICTIONS: ChannelSpec = ChannelSpec {
+    name: "predictions",
+    buffer: 16,
+    borrowed: 2,
+    loaned: MAX_BATCH,
+    max_publishers: 2,
+    max_subscribers: 3,
+};
+
+/// `<prefix>/stats`: every stage's [`StageReport`] → metrics.
+pub const STATS: ChannelSpec = ChannelSpec {
+    name: "stats",
+    buffer: 16,
+    borrowed: 2,
+    loaned: 2,
+    max_publishers: 8,
+    max_subscribers: 4,
+};
+
+/// Service names of one run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Names {
+    prefix: String,
+}
+
+impl Names {
+    /// Names under `prefix` (no trailing slash).
+    pub fn new(prefix: &str) -> Names {
+        Names {
+            prefix: prefix.trim_end_matches('/').to_string(),
+        }
+    }
+
+    /// The prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// `<prefix>/<channel>` (the pub/sub service and its wake-up event service).
+    pub fn channel(&self, spec: &ChannelSpec) -> String {
+        format!("{}/{}", self.prefix, spec.name)
+    }
+
+    /// `<prefix>/<channel>/done`.
+    pub fn done(&self, spec: &ChannelSpec) -> String {
+        format!("{}/{}/done", self.prefix, spec.name)
+    }
+
+    /// `<prefix>/ready`.
+    pub fn ready(&self) -> String {
+        format!("{}/ready", self.prefix)
+    }
+}
+
+/// Why an iceoryx2 operation failed. Every message names the iceoryx2 service.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("ipc: invalid service name {service:?}: {cause}")]
+    Name { service: String, cause: String },
+    #[error("ipc: cannot create the iceoryx2 node {node:?}: {cause}")]
+    Node { node: String, cause: String },
+    #[error("ipc: cannot open or create service {service} ({pattern}): {cause}")]
+    Service {
+        service: String,
+        pattern: &'static str,
+        cause: String,
+    },
+    #[error("ipc: cannot create the {port} port on service {service}: {cause}")]
+    Port {
+        service: String,
+        port: &'static str,
+        cause: String,
+    },
+    #[error("ipc: cannot loan a sample on service {service}: {cause}")]
+    Loan { service: String, cause: String },
+    #[error("ipc: cannot send on service {service}: {cause}")]
+    Send { service: String, cause: String },
+    #[error("ipc: cannot receive on service {service}: {cause}")]
+    Receive { service: String, cause: String },
+    #[error("ipc: event on service {service} failed: {cause}")]
+    Event { service: String, cause: String },
+    #[error("ipc: waitset failed: {0}")]
+    WaitSet(String),
+    #[error("ipc: {0}")]
+    Stop(#[from] stop::StopError),
+    #[error("ipc: stopped by signal {0} while sending on service {1}")]
+    Stopped(i32, String),
+    #[error("ipc: cannot list iceoryx2 nodes or services: {0}")]
+    List(String),
+}
+
+fn service_name(s: &str) -> Result<ServiceName, IpcError> {
+    ServiceName::new(s).map_err(|e| IpcError::Name {
+        service: s.to_string(),
+        cause: format!("{e:?}"),
+    })
+}
+
+/// Creates this process's iceoryx2 node (named `kigan-<stage>`), removing the stale
+/// resources of dead nodes first. iceoryx2 is told not to handle signals: [`stop`] does.
+pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
+    set_log_level_from_env_or(LogLevel::Warn);
+    let node_name = NodeName::new(name).map_err(|e| IpcError::Node {
+        node: name.to_string(),
+        cause: format!("{e:?}"),
+    })?;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| IpcError::Node {
+            node: name.to_string(),
+            cause: e.to_string(),
+        })?;
+    let c = node.try_cleanup_dead_nodes();
+    if c.cleanups > 0 || c.failed_cleanups > 0 {
+        tracing::info!(
+            node = name,
+            removed = c.cleanups,
+            failed = c.failed_cleanups,
+            "removed stale resources of dead iceoryx2 nodes"
+        );
+    }
+    Ok(node)
+}
+
+/// A waitset that leaves signals to [`stop`].
+pub fn waitset() -> Result<WaitSet<Ipc>, IpcError> {
+    WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Ipc>()
+        .map_err(|e| IpcError::WaitSet(e.to_string()))
+}
+
+/// What one wait on a waitset ended with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// Something was handled (or the wait timed out, or a harmless signal woke it).
+    Ran,
+    /// A stop was requested.
+    Stop(i32),
+}
+
+/// Waits once (at most `timeout`, `None` = no limit) and runs `f` for each attachment
+/// that fired. Returns [`Wake::Stop`] as soon as a stop was requested.
+pub fn wait_once<F: FnMut(WaitSetAttachmentId<Ipc>) -> CallbackProgression>(
+    ws: &WaitSet<Ipc>,
+    timeout: Option<Duration>,
+    f: F,
+) -> Result<Wake, IpcError> {
+    if let Some(s) = stop::requested() {
+        return Ok(Wake::Stop(s));
+    }
+    let r = match timeout {
+        Some(t) => ws.wait_and_process_once_with_timeout(f, t),
+        None => ws.wait_and_process_once(f),
+    };
+    match r {
+        // `Interrupt`: some signal interrupted the wait; a stop is visible below.
+        Ok(_) => {}
+        Err(e) => return Err(IpcError::WaitSet(e.to_string())),
+    }
+    Ok(match stop::requested() {
+        Some(s) => Wake::Stop(s),
+        None => Wake::Ran,
+    })
+}
+
+fn event_service(node: &Node<Ipc>, name: &str) -> Result<EventFactory<Ipc>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(16)
+        .max_listeners(16)
+        .event_id_max_value(15)
+        .notifier_dropped_event(EVENT_DONE_DROPPED)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            service: name.to_string(),
+            pattern: "event",
+            cause: e.to_string(),
+        })
+}
+
+fn pubsub_service<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<Ipc>,
+    name: &str,
+    spec: &ChannelSpec,
+) -> Result<PubSubFactory<Ipc, T, ()>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(false)
+        .history_size(0)
+        .subscriber_max_buffer_size(spec.buffer)
+        .subscriber_max_borrowed_samples(spec.borrowed)
+        .max_publishers(spec.max_publishers)
+        .max_subscribers(spec.max_subscribers)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            service: name.to_string(),
+            pattern: "publish-subscribe",
+            cause: e.to_string(),
+        })
+}
+
+/// A payload with a per-publisher sequence number and an end-of-stream marker.
+pub trait Sequenced: Pod + Debug + ZeroCopySend + 'static {
+    fn seq(&self) -> u64;
+    fn set_seq(&mut self, seq: u64);
+    fn is_eos(&self) -> bool;
+}
+
+impl Sequenced for Frame {
+    fn seq(&self) -> u64 {
+        self.header.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.header.seq = seq;
+    }
+    fn is_eos(&self) -> bool {
+        self.end_of_stream != 0
+    }
+}
+
+impl Sequenced for Window {
+    fn seq(&self) -> u64 {
+        self.header.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.header.seq = seq;
+    }
+    fn is_eos(&self) -> bool {
+        self.end_of_stream != 0
+    }
+}
+
+impl Sequenced for Prediction {
+    fn seq(&self) -> u64 {
+        self.header.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.header.seq = seq;
+    }
+    /// A prediction end-of-stream marker has no parts and no agents.
+    fn is_eos(&self) -> bool {
+        self.parts == 0 && self.header.agent_count == 0
+    }
+}
+
+/// Marks `p` as the prediction end-of-stream marker.
+pub fn mark_prediction_eos(p: &mut Prediction) {
+    p.parts = 0;
+    p.part = 0;
+    p.header.agent_count = 0;
+}
+
+/// Counters and timing of one stage, published on `<prefix>/stats` before the stage
+/// forwards its end of stream (and read by metrics into the final report).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("kigan::StageReport")]
+pub struct StageReport {
+    pub layout_version: u32,
+    /// [`Stage`] code.
+    pub stage: u32,
+    pub pid: u32,
+    /// 1 when the stage saw its input's end of stream, 0 when it stopped early.
+    pub complete: u32,
+    /// Payloads received (data only; replay: frames read from the recording).
+    pub received: u64,
+    /// Payloads missing from the input (sequence gaps).
+    pub dropped: u64,
+    /// Payloads received but rejected (bad layout, capacity, order, values).
+    pub rejected: u64,
+    /// Payloads published (data only).
+    pub published: u64,
+    /// Times the backpressure handler discarded a sample for a full subscriber (an upper
+    /// bound of what the subscribers then miss; they count the exact gaps).
+    pub discarded: u64,
+    /// Assemble: scene windows (a split scene counts once). Infer: batches.
+    pub groups: u64,
+    /// Assemble / infer: agent-windows.
+    pub agents: u64,
+    /// Assemble: scenes split for capacity. Infer: largest batch.
+    pub extra: u64,
+    pub started_ns: u64,
+    pub ended_ns: u64,
+}
+
+impl StageReport {
+    /// An empty report for `stage` of this process.
+    pub fn new(stage: Stage) -> StageReport {
+        StageReport {
+            layout_version: REPORT_VERSION,
+            stage: stage as u32,
+            pid: std::process::id(),
+            started_ns: kigan_common::msg::now_ns(),
+            ..Default::default()
+        }
+    }
+}
+
+impl Sequenced for StageReport {
+    fn seq(&self) -> u64 {
+        0
+    }
+    fn set_seq(&mut self, _seq: u64) {}
+    fn is_eos(&self) -> bool {
+        false
+    }
+}
+
+/// The publishing end of a channel: a publisher, the wake-up notifier and the listener
+/// on which subscribers announce they are done.
+pub struct Outlet<T: Sequenced> {
+    service: PubSubFactory<Ipc, T, ()>,
+    publisher: Publisher<Ipc, T, ()>,
+    wake: Notifier<Ipc>,
+    done: Listener<Ipc>,
+    _wake_service: EventFactory<Ipc>,
+    _done_service: EventFactory<Ipc>,
+    name: String,
+    next_seq: u64,
+    critical: Arc<AtomicBool>,
+    discarded: Arc<AtomicU64>,
+}
+
+impl<T: Sequenced> Debug for Outlet<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Outlet")
+            .field("service", &self.name)
+            .field("next_seq", &self.next_seq)
+            .finish()
+    }
+}
+
+impl<T: Sequenced> Outlet<T> {
+    /// Opens (or creates) the channel and its event services, and a publisher with the
+    /// backpressure policy of `delivery`.
+    pub fn open(
+        node: &Node<Ipc>,
+        names: &Names,
+        spec: &ChannelSpec,
+        delivery: Delivery,
+    ) -> Result<Outlet<T>, IpcError> {
+        let name = names.channel(spec);
+        let service = pubsub_service::<T>(node, &name, spec)?;
+        let critical = Arc::new(AtomicBool::new(false));
+        let discarded = Arc::new(AtomicU64::new(0));
+        let (c, d) = (critical.clone(), discarded.clone());
+        let lossless = delivery == Delivery::Lossless;
+        let publisher = service
+            .publisher_builder()
+            .max_loaned_samples(spec.loaned)
+            .backpressure_strategy(if lossless {
+                BackpressureStrategy::RetryUntilDelivered
+            } else {
+                BackpressureStrategy::DiscardData
+            })
+            .set_backpressure_handler(move |info: &iceoryx2::port::BackpressureInfo| {
+                if stop::requested().is_some() {
+                    BackpressureAction::DiscardDataAndFail
+                } else if lossless || c.load(Ordering::Relaxed) {
+                    BackpressureAction::Retry
+                } else {
+                    if info.retries == 0 {
+                        d.fetch_add(1, Ordering::Relaxed);
+                    }
+                    BackpressureAction::DiscardData
+                }
+            })
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: name.clone(),
+                port: "publisher",
+                cause: e.to_string(),
+            })?;
+        let wake_service = event_service(node, &name)?;
+        let wake = wake_service
+            .notifier_builder()
+            .default_event_id(EVENT_DATA)
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: name.clone(),
+                port: "notifier",
+                cause: e.to_string(),
+            })?;
+        let done_name = names.done(spec);
+        let done_service = event_service(node, &done_name)?;
+        let done = done_service
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: done_name.clone(),
+                port: "listener",
+                cause: e.to_string(),
+            })?;
+        Ok(Outlet {
+            service,
+            publisher,
+            wake,
+            done,
+            _wake_service: wake_service,
+            _done_service: done_service,
+            name,
+            next_seq: 0,
+            critical,
+            discarded,
+        })
+    }
+
+    /// The service name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// Subscribers currently registered on the service.
+    pub fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Samples discarded for full subscribers so far (lossy delivery).
+    pub fn discarded(&self) -> u64 {
+        self.discarded.load(Ordering::Relaxed)
+    }
+
+    /// Loans a sample, zeroed in place (no large value ever crosses the stack), with the
+    /// next sequence number already set.
+    pub fn loan(&mut self) -> Result<SampleMut<Ipc, T, ()>, IpcError> {
+        let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
+            service: self.name.clone(),
+            cause: e.to_string(),
+        })?;
+        // SAFETY: `T: Pod`, so the all-zero bit pattern is a valid `T`; `write_bytes`
+        // with count 1 initialises every byte of the payload, which makes
+        // `assume_init` sound.
+        let mut s = unsafe {
+            std::ptr::write_bytes(s.payload_mut().as_mut_ptr(), 0, 1);
+            s.assume_init()
+        };
+        s.payload_mut().set_seq(self.next_seq);
+        self.next_seq += 1;
+        Ok(s)
+    }
+
+    /// Sends a loaned sample without waking the subscribers (see [`Outlet::wake`]).
+    /// Returns the number of subscribers it reached.
+    pub fn send_quiet(&self, sample: SampleMut<Ipc, T, ()>) -> Result<usize, IpcError> {
+        let eos = sample.payload().is_eos();
+        if eos {
+            self.critical.store(true, Ordering::Relaxed);
+        }
+        let r = sample.send();
+        if eos {
+            self.critical.store(false, Ordering::Relaxed);
+        }
+        r.map_err(|e| match stop::requested() {
+            Some(s) => IpcError::Stopped(s, self.name.clone()),
+            None => IpcError::Send {
+                service: self.name.clone(),
+                cause: e.to_string(),
+            },
+        })
+    }
+
+    /// Wakes the subscribers.
+    pub fn wake(&self) -> Result<(), IpcError> {
+        self.wake.notify().map(|_| ()).map_err(|e| IpcError::Event {
+            service: self.name.clone(),
+            cause: e.to_string(),
+        })
+    }
+
+    /// Sends and wakes.
+    pub fn send(&self, sample: SampleMut<Ipc, T, ()>) -> Result<usize, IpcError> {
+        let n = self.send_quiet(sample)?;
+        self.wake()?;
+        Ok(n)
+    }
+
+    /// Copies a small payload into a loaned sample and sends it (for [`StageReport`]).
+    pub fn send_value(&mut self, value: &T) -> Result<usize, IpcError> {
+        let mut s = self.loan()?;
+        let seq = s.payload().seq();
+        *s.payload_mut() = *value;
+        s.payload_mut().set_seq(seq);
+        self.send(s)
+    }
+
+    /// Connection handshake, before the first sample: creates the connections to every
+    /// subscriber present, says hello on the wake-up service and waits (at most
+    /// `timeout`) until each has attached and acknowledged. Without it a burst sent
+    /// before a subscriber has attached is lost even with lossless delivery (iceoryx2
+    /// does not block on a connection whose receiver has not attached yet). Returns the
+    /// number of subscribers that acknowledged.
+    pub fn connect(&self, timeout: Duration) -> Result<usize, IpcError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| IpcError::Send {
+                service: self.name.clone(),
+                cause: format!("cannot connect to the subscribers: {e:?}"),
+            })?;
+        let expected = self.subscribers();
+        if expected == 0 {
+            return Ok(0);
+        }
+        let ws = waitset()?;
+        let stop_waker = stop::waker()?;
+        let _g1 = ws
+            .attach_notification(&self.done)
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let _g2 = ws
+            .attach_notification(&stop_waker)
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        self.wake
+            .notify_with_custom_event_id(EVENT_HELLO)
+            .map_err(|e| IpcError::Event {
+                service: self.name.clone(),
+                cause: e.to_string(),
+            })?;
+        let start = Instant::now();
+        let mut acked = 0u64;
+        loop {
+            self.done
+                .try_wait(|a| {
+                    if a.id == EVENT_ATTACHED {
+                        acked += a.count.max(1);
+                    }
+                })
+                .map_err(|e| IpcError::Event {
+                    service: self.name.clone(),
+                    cause: e.to_string(),
+                })?;
+            if acked as usize >= expected {
+                return Ok(acked as usize);
+            }
+            let elapsed = start.elapsed();
+            if elapsed >= timeout {
+                tracing::warn!(
+                    service = %self.name,
+                    expected,
+                    acked,
+                    "not every subscriber acknowledged the connection; the first samples may be lost"
+                );
+                return Ok(acked as usize);
+            }
+            if let Wake::Stop(_) = wait_once(&ws, Some(timeout - elapsed), |_| {
+                CallbackProgression::Continue
+            })? {
+                return Ok(acked as usize);
+            }
+        }
+    }
+
+    /// After the end of stream: waits until every subscriber has let go of the service
+    /// (they drop their subscriber after consuming the end of stream), at most
+    /// `timeout`. Subscribers of dead processes are removed along the way (a one-second
+    /// housekeeping tick runs iceoryx2's dead-node cleanup). Returns how many were still
+    /// there when it gave up (0 = clean).
+    pub fn finish(&self, node: &Node<Ipc>, timeout: Duration) -> Result<usize, IpcError> {
+        let ws = waitset()?;
+        let stop_waker = stop::waker()?;
+        let _g1 = ws
+            .attach_notification(&self.done)
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let _g2 = ws
+            .attach_notification(&stop_waker)
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let tick = ws
+            .attach_interval(Duration::from_secs(1))
+            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let start = Instant::now();
+        loop {
+            // Consume the notices before looking, so none is missed in between.
+            self.done.try_wait(|_| {}).map_err(|e| IpcError::Event {
+                service: self.name.clone(),
+                cause: e.to_string(),
+            })?;
+            let left = self.subscribers();
+            if left == 0 {
+                return Ok(0);
+            }
+            let elapsed = start.elapsed();
+            if elapsed >= timeout {
+                tracing::warn!(
+                    service = %self.name,
+                    subscribers = left,
+                    "gave up waiting for subscribers to finish"
+                );
+                return Ok(left);
+            }
+            let mut ticked = false;
+            let w = wait_once(&ws, Some(timeout - elapsed), |id| {
+                if id.has_event_from(&tick) {
+                    ticked = true;
+                }
+                CallbackProgression::Continue
+            })?;
+            if let Wake::Stop(_) = w {
+                return Ok(self.subscribers());
+            }
+            if ticked {
+                node.try_cleanup_dead_nodes();
+            }
+        }
+    }
+}
+
+/// Counts sequence gaps of one input.
+#[derive(Debug, Default)]
+struct SeqTracker {
+    next: Cell<Option<u64>>,
+    dropped: Cell<u64>,
+    resets: Cell<u64>,
+}
+
+impl SeqTracker {
+    fn see(&self, seq: u64) {
+        if let Some(n) = self.next.get() {
+            if seq > n {
+                self.dropped.set(self.dropped.get() + (seq - n));
+            } else if seq < n {
+                // A new publisher (restarted upstream) starts again at 0.
+                self.resets.set(self.resets.get() + 1);
+            }
+        } else if seq > 0 {
+            // Joined late: what was sent before we subscribed is not a drop.
+            tracing::debug!(seq, "first sample has seq > 0");
+        }
+        self.next.set(Some(seq + 1));
+    }
+}
+
+/// The subscribing end of a channel: a subscriber with a bounded buffer, the wake-up
+/// listener, and the notifier that announces "done" to the producer.
+pub struct Inlet<T: Sequenced> {
+    // Field order matters: the subscriber is dropped before the done notifier, so the
+    // producer's "done" wake-up (sent on drop) finds the subscriber count already lower.
+    subscriber: RefCell<Option<Subscriber<Ipc, T, ()>>>,
+    listener: Listener<Ipc>,
+    done: Notifier<Ipc>,
+    _service: PubSubFactory<Ipc, T, ()>,
+    _wake_service: EventFactory<Ipc>,
+    _done_service: EventFactory<Ipc>,
+    name: String,
+    seq: SeqTracker,
+}
+
+impl<T: Sequenced> Debug for Inlet<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Inlet")
+            .field("service", &self.name)
+            .field("dropped", &self.seq.dropped.get())
+            .finish()
+    }
+}
+
+impl<T: Sequenced> Inlet<T> {
+    /// Opens (or creates) the channel and subscribes with the channel's buffer depth.
+    pub fn open(node: &Node<Ipc>, names: &Names, spec: &ChannelSpec) -> Result<Inlet<T>, IpcError> {
+        let name = names.channel(spec);
+        let service = pubsub_service::<T>(node, &name, spec)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(spec.buffer)
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: name.clone(),
+                port: "subscriber",
+                cause: e.to_string(),
+            })?;
+        let wake_service = event_service(node, &name)?;
+        let listener = wake_service
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: name.clone(),
+                port: "listener",
+                cause: e.to_string(),
+            })?;
+        let done_name = names.done(spec);
+        let done_service = event_service(node, &done_name)?;
+        let done = done_service
+            .notifier_builder()
+            .default_event_id(EVENT_DONE)
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: done_name.clone(),
+                port: "notifier",
+                cause: e.to_string(),
+            })?;
+        Ok(Inlet {
+            subscriber: RefCell::new(Some(subscriber)),
+            listener,
+            done,
+            _service: service,
+            _wake_service: wake_service,
+            _done_service: done_service,
+            name,
+            seq: SeqTracker::default(),
+        })
+    }
+
+    /// The service name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The wake-up listener, to attach to a waitset.
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+
+    /// Consumes pending wake-ups (call before draining with [`Inlet::receive`]). A
+    /// producer's hello is answered here: the subscriber attaches to the producer's
+    /// connection and acknowledges on the done service.
+    pub fn clear_wakeups(&self) -> Result<(), IpcError> {
+        let mut hello = false;
+        self.listener
+            .try_wait(|a| hello |= a.id == EVENT_HELLO)
+            .map_err(|e| IpcError::Event {
+                service: self.name.clone(),
+                cause: e.to_string(),
+            })?;
+        if hello && let Some(sub) = self.subscriber.borrow().as_ref() {
+            sub.update_connections().map_err(|e| IpcError::Receive {
+                service: self.name.clone(),
+                cause: format!("cannot attach to the publisher: {e:?}"),
+            })?;
+            self.done
+                .notify_with_custom_event_id(EVENT_ATTACHED)
+                .map_err(|e| IpcError::Event {
+                    service: self.name.clone(),
+                    cause: e.to_string(),
+                })?;
+        }
+        Ok(())
+    }
+
+    /// The next sample, if any; counts sequence gaps.
+    pub fn receive(&self) -> Result<Option<Sample<Ipc, T, ()>>, IpcError> {
+        let guard = self.subscriber.borrow();
+        let Some(sub) = guard.as_ref() else {
+            return Ok(None);
+        };
+        let s = sub.receive().map_err(|e| IpcError::Receive {
+            service: self.name.clone(),
+            cause: e.to_string(),
+        })?;
+        if let Some(s) = &s {
+            self.seq.see(s.payload().seq());
+        }
+        Ok(s)
+    }
+
+    /// Payloads missing so far (sequence gaps).
+    pub fn dropped(&self) -> u64 {
+        self.seq.dropped.get()
+    }
+
+    /// Upstream publisher restarts seen (sequence went backwards).
+    pub fn resets(&self) -> u64 {
+        self.seq.resets.get()
+    }
+
+    /// Lets go of the channel (unsubscribes) and tells the producer.
+    pub fn finish(&self) -> Result<(), IpcError> {
+        self.subscriber.borrow_mut().take();
+        self.done.notify().map(|_| ()).map_err(|e| IpcError::Event {
+            service: self.name.clone(),
+            cause: e.to_string(),
+        })
+    }
+}
+
+/// Announces on `<prefix>/ready` that `stage` has subscribed to its inputs.
+pub fn announce_ready(node: &Node<Ipc>, names: &Names, stage: Stage) -> Result<(), IpcError> {
+    let name = names.ready();
+    let svc = event_service(node, &name)?;
+    let n = svc
+        .notifier_builder()
+        .create()
+        .map_err(|e| IpcError::Port {
+            service: name.clone(),
+            port: "notifier",
+            cause: e.to_string(),
+        })?;
+    n.notify_with_custom_event_id(EventId::new(stage as usize + 4))
+        .map_err(|e| IpcError::Event {
+            service: name.clone(),
+            cause: e.to_string(),
+        })?;
+    Ok(())
+}
+
+/// The launcher's end of `<prefix>/ready`.
+pub struct ReadyListener {
+    listener: Listener<Ipc>,
+    _service: EventFactory<Ipc>,
+    name: String,
+}
+
+impl Debug for ReadyListener {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReadyListener")
+            .field("service", &self.name)
+            .finish()
+    }
+}
+
+impl ReadyListener {
+    /// Opens `<prefix>/ready` for listening.
+    pub fn open(node: &Node<Ipc>, names: &Names) -> Result<ReadyListener, IpcError> {
+        let name = names.ready();
+        let svc = event_service(node, &name)?;
+        let listener = svc
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: name.clone(),
+                port: "listener",
+                cause: e.to_string(),
+            })?;
+        Ok(ReadyListener {
+            listener,
+            _service: svc,
+            name,
+        })
+    }
+
+    /// The listener, to attach to a waitset.
+    pub fn listener(&self) -> &Listener<Ipc> {
+        &self.listener
+    }
+
+    /// Stages that announced themselves since the last call.
+    pub fn take(&self) -> Result<Vec<Stage>, IpcError> {
+        let mut out = Vec::new();
+        self.listener
+            .try_wait(|a| {
+                let v = a.id.as_value();
+                if v >= 4
+                    && let Some(s) = Stage::from_code((v - 4) as u32)
+                {
+                    out.push(s);
+                }
+            })
+            .map_err(|e| IpcError::Event {
+                service: self.name.clone(),
+                cause: e.to_string(),
+            })?;
+        Ok(out)
+    }
+}
+
+/// What [`cleanup`] did.
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CleanupReport {
+    /// Dead nodes whose stale resources were removed.
+    pub dead_nodes_removed: u64,
+    /// Dead nodes that could not be removed (permissions, another cleaner).
+    pub dead_nodes_failed: u64,
+    /// Services under the prefix that still exist afterwards, as `name (pattern)`.
+    pub services_left: Vec<String>,
+}
+
+/// Removes the stale shared memory of every dead iceoryx2 node and lists the services
+/// under `prefix` that remain (a service disappears with its last node).
+pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
+    set_log_level_from_env_or(LogLevel::Warn);
+    let mut report = CleanupReport::default();
+    let config = Config::global_config();
+    let mut dead = Vec::new();
+    Node::<Ipc>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::List(format!("{e:?}")))?;
+    for view in dead {
+        match view.blocking_remove_stale_resources(Duration::from_secs(2)) {
+            Ok(()) => report.dead_nodes_removed += 1,
+            Err(e) => {
+                tracing::warn!(error = ?e, "cannot remove the stale resources of a dead node");
+                report.dead_nodes_failed += 1;
+            }
+        }
+    }
+    report.services_left = services_under(prefix)?;
+    Ok(report)
+}
+
+/// Services whose name starts with `<prefix>/`, as `name (pattern)`.
+pub fn services_under(prefix: &str) -> Result<Vec<String>, IpcError> {
+    let want = format!("{}/", prefix.trim_end_matches('/'));
+    let mut out = Vec::new();
+    <Ipc as Service>::list(Config::global_config(), |details| {
+        let name = details.static_details.name().to_string();
+        if name.starts_with(&want) {
+            out.push(format!(
+                "{name} ({})",
+                details.static_details.messaging_pattern()
+            ));
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| IpcError::List(format!("{e:?}")))?;
+    out.sort();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_and_eos() {
+        let n = Names::new("kigan/42/");
+        assert_eq!(n.channel(&FRAMES), "kigan/42/frames");
+        assert_eq!(n.done(&WINDOWS), "kigan/42/windows/done");
+        assert_eq!(n.ready(), "kigan/42/ready");
+        let mut p: Box<Prediction> = bytemuck::zeroed_box();
+        p.parts = 1;
+        p.header.agent_count = 1;
+        assert!(!p.is_eos());
+        mark_prediction_eos(&mut p);
+        assert!(p.is_eos());
+    }
+
+    #[test]
+    fn seq_gaps_are_counted() {
+        let t = SeqTracker::default();
+        for s in [0, 1, 2, 5, 6, 9] {
+            t.see(s);
+        }
+        assert_eq!(t.dropped.get(), 4);
+        t.see(0);
+        assert_eq!(t.resets.get(), 1);
+        assert_eq!(t.dropped.get(), 4);
+    }
+}

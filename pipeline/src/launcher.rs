@@ -1,0 +1,564 @@
+//! `kigan run`: starts the four stages as separate processes of this very binary and
+//! supervises them, so that one command runs the whole live pipeline and the processes
+//! still share nothing but iceoryx2 shared memory.
+//!
+//! Start-up is ordered so that nothing is lost in lossless mode: the consumers
+//! (metrics, infer, assemble) start first, each announces on `<prefix>/ready` once its
+//! subscribers exist, and only then does replay start publishing. The launcher waits
+//! for children with a waitset on two self-pipes (SIGCHLD, SIGINT/SIGTERM), never by
+//! polling. A stage that dies or exits non-zero before the run is over is named, the
+//! others get SIGTERM (SIGKILL after a grace period) and the run fails. Ctrl-C / SIGTERM
+//! to the launcher is forwarded to every child (a second one escalates to SIGKILL);
+//! metrics still writes its partial report, which is printed. Children get
+//! `PR_SET_PDEATHSIG` so that they do not outlive a killed launcher. Stale shared
+//! memory of dead nodes is removed before and after the run.
+
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::CallbackProgression;
+
+use crate::ipc::{self, IpcError, Names, ReadyListener, Stage, stop};
+use crate::replay::{self, ReplayError, Speed};
+
+/// Settings of a whole run.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    pub data: PathBuf,
+    pub lossless: bool,
+    pub speed: Speed,
+    pub looped: bool,
+    pub report: Option<PathBuf>,
+    pub k: usize,
+    pub pred_len: usize,
+    pub max_batch: usize,
+    /// Observed frames (default: the dataset's, 12 for SinD, 8 for ETH/UCY).
+    pub obs_len: Option<usize>,
+    pub stride: u32,
+    /// Service prefix (default `$KIGAN_PREFIX`, else `kigan/<launcher pid>`).
+    pub prefix: Option<String>,
+    /// Seconds between metrics' rolling lines (0 = none).
+    pub rolling_s: f64,
+    /// How long the consumers may take to subscribe.
+    pub startup_timeout: Duration,
+    /// How long stages get between SIGTERM and SIGKILL.
+    pub grace: Duration,
+    /// The binary to start (default: this executable).
+    pub exe: Option<PathBuf>,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            data: PathBuf::new(),
+            lossless: false,
+            speed: Speed::Factor(1.0),
+            looped: false,
+            report: None,
+            k: 20,
+            pred_len: 12,
+            max_batch: 16,
+            obs_len: None,
+            stride: 1,
+            prefix: None,
+            rolling_s: 5.0,
+            startup_timeout: Duration::from_secs(60),
+            grace: Duration::from_secs(5),
+            exe: None,
+        }
+    }
+}
+
+/// Why a run could not be carried out.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    #[error("run: {0}")]
+    Data(#[from] ReplayError),
+    #[error(
+        "run: prefix {prefix} is in use by live processes (services {services:?}); pick another --prefix"
+    )]
+    PrefixInUse {
+        prefix: String,
+        services: Vec<String>,
+    },
+    #[error("run: cannot find this executable to start the stages: {0}")]
+    Exe(std::io::Error),
+    #[error("run: cannot start stage {stage}: {source}")]
+    Spawn {
+        stage: Stage,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("run: {0}")]
+    Ipc(#[from] IpcError),
+    #[error("run: cannot read the metrics report {path}: {source}")]
+    Report {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// A stage that ended badly.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StageFailure {
+    pub stage: Stage,
+    pub pid: i32,
+    /// "exited with status 1", "was killed by signal 9 (SIGKILL)", ...
+    pub status: String,
+}
+
+impl std::fmt::Display for StageFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stage {} (pid {}) {}", self.stage, self.pid, self.status)
+    }
+}
+
+/// How the run ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RunStatus {
+    /// Every stage exited 0.
+    Ok,
+    /// Stopped on request (the signal).
+    Interrupted(i32),
+    /// A stage failed (the first is the cause; later ones are listed too).
+    Failed(Vec<StageFailure>),
+    /// The consumers did not all announce readiness in time.
+    NotReady(Vec<Stage>),
+}
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    pub prefix: String,
+    pub status: RunStatus,
+    /// The metrics report (JSON text), when metrics wrote one.
+    pub report: Option<String>,
+}
+
+/// Name of a signal, for messages.
+pub fn signal_name(s: i32) -> &'static str {
+    match s {
+        libc::SIGHUP => "SIGHUP",
+        libc::SIGINT => "SIGINT",
+        libc::SIGQUIT => "SIGQUIT",
+        libc::SIGILL => "SIGILL",
+        libc::SIGABRT => "SIGABRT",
+        libc::SIGBUS => "SIGBUS",
+        libc::SIGFPE => "SIGFPE",
+        libc::SIGKILL => "SIGKILL",
+        libc::SIGSEGV => "SIGSEGV",
+        libc::SIGPIPE => "SIGPIPE",
+        libc::SIGTERM => "SIGTERM",
+        _ => "signal",
+    }
+}
+
+fn describe(status: libc::c_int) -> (bool, String) {
+    if libc::WIFEXITED(status) {
+        let code = libc::WEXITSTATUS(status);
+        (code == 0, format!("exited with status {code}"))
+    } else if libc::WIFSIGNALED(status) {
+        let s = libc::WTERMSIG(status);
+        (
+            false,
+            format!("was killed by signal {s} ({})", signal_name(s)),
+        )
+    } else {
+        (false, format!("ended with wait status {status:#x}"))
+    }
+}
+
+struct Child {
+    stage: Stage,
+    pid: i32,
+    exited: Option<(bool, String)>,
+}
+
+fn send_signal(pid: i32, sig: i32) {
+    // SAFETY: kill(2) with a pid we spawned and have not reaped yet (so it cannot have
+    // been reused) and a valid signal number.
+    unsafe {
+        libc::kill(pid, sig);
+    }
+}
+
+/// Reaps `pid` if it has exited; returns its wait status.
+fn try_reap(pid: i32) -> Option<libc::c_int> {
+    let mut status: libc::c_int = 0;
+    // SAFETY: `status` is a valid out-pointer; WNOHANG never blocks.
+    let r = unsafe { libc::waitpid(pid, &mut status, libc::WNOHANG) };
+    (r == pid).then_some(status)
+}
+
+/// The launcher.
+#[derive(Debug)]
+pub struct Launcher {
+    cfg: RunConfig,
+}
+
+impl Launcher {
+    pub fn new(cfg: RunConfig) -> Launcher {
+        Launcher { cfg }
+    }
+
+    fn spawn(&self, exe: &Path, stage: Stage, args: &[String]) -> Result<Child, LaunchError> {
+        let mut cmd = Command::new(exe);
+        cmd.arg(stage.name()).args(args).stdin(Stdio::null());
+        // SAFETY: the closure runs in the forked child before exec and only calls
+        // prctl(2), which is async-signal-safe; it allocates nothing and takes no locks.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = cmd
+            .spawn()
+            .map_err(|source| LaunchError::Spawn { stage, source })?;
+        let pid = child.id() as i32;
+        // The child is reaped with waitpid below; std's handle is not needed (dropping it
+        // neither waits nor kills).
+        drop(child);
+        eprintln!("kigan run: started {stage} (pid {pid})");
+        Ok(Child {
+            stage,
+            pid,
+            exited: None,
+        })
+    }
+
+    /// Runs the pipeline to the end (or until it fails or is stopped).
+    pub fn run(&self) -> Result<RunOutcome, LaunchError> {
+        let cfg = &self.cfg;
+        stop::install_child_notices().map_err(IpcError::from)?;
+        let ds = replay::load(&cfg.data)?;
+        let (obs_default, _) = ds.default_obs_pred();
+        let obs = cfg.obs_len.unwrap_or(obs_default);
+        let dt_s = ds.dt_s;
+        drop(ds);
+        let exe = match &cfg.exe {
+            Some(p) => p.clone(),
+            None => std::env::current_exe().map_err(LaunchError::Exe)?,
+        };
+        let prefix = cfg.prefix.clone().unwrap_or_else(ipc::default_prefix);
+        let names = Names::new(&prefix);
+
+        // Leftovers of a crashed run under this prefix go; a live run's do not.
+        let cleaned = ipc::cleanup(&prefix)?;
+        if cleaned.dead_nodes_removed > 0 {
+            eprintln!(
+                "kigan run: removed the stale resources of {} dead iceoryx2 node(s)",
+                cleaned.dead_nodes_removed
+            );
+        }
+        if !cleaned.services_left.is_empty() {
+            return Err(LaunchError::PrefixInUse {
+                prefix,
+                services: cleaned.services_left,
+            });
+        }
+        let node = ipc::node("kigan-run")?;
+        let ready = ReadyListener::open(&node, &names)?;
+
+        let (report_path, temp_report) = match &cfg.report {
+            Some(p) => (p.clone(), false),
+            None => (
+                std::env::temp_dir().join(format!(
+                    "kigan-report-{}-{}.json",
+                    std::process::id(),
+                    kigan_common::msg::now_ns()
+                )),
+                true,
+            ),
+        };
+        let _ = std::fs::remove_file(&report_path);
+
+        let common = |extra: &[String]| {
+            let mut v = vec!["--prefix".to_string(), prefix.clone()];
+            v.extend_from_slice(extra);
+            v
+        };
+        let lossless: Vec<String> = if cfg.lossless {
+            vec!["--lossless".into()]
+        } else {
+            vec![]
+        };
+        let mut children: Vec<Child> = Vec::new();
+        let start_order = [
+            (
+                Stage::Metrics,
+                common(&[
+                    "--report".into(),
+                    report_path.display().to_string(),
+                    "--rolling-s".into(),
+                    cfg.rolling_s.to_string(),
+                ]),
+            ),
+            (
+                Stage::Infer,
+                common(
+                    &[
+                        vec![
+                            "--k".into(),
+                            cfg.k.to_string(),
+                            "--pred".into(),
+                            cfg.pred_len.to_string(),
+                            "--max-batch".into(),
+                            cfg.max_batch.to_string(),
+                            "--dt-s".into(),
+                            dt_s.to_string(),
+                        ],
+                        lossless.clone(),
+                    ]
+                    .concat(),
+                ),
+            ),
+            (
+                Stage::Assemble,
+                common(
+                    &[
+                        vec![
+                            "--obs".into(),
+                            obs.to_string(),
+                            "--stride".into(),
+                            cfg.stride.to_string(),
+                        ],
+                        lossless.clone(),
+                    ]
+                    .concat(),
+                ),
+            ),
+        ];
+
+        let mut sup = Supervisor {
+            children: &mut children,
+            teardown_since: None,
+            failures: Vec::new(),
+            interrupted: None,
+            stops_handled: 0,
+            grace: cfg.grace,
+        };
+        // One consumer at a time: each must have subscribed (and so be ready to attach
+        // to its producer's connection handshake) before its producer starts.
+        let mut status_override = None;
+        {
+            let ws = ipc::waitset()?;
+            let stop_waker = stop::waker().map_err(IpcError::from)?;
+            let child_waker = stop::child_waker().map_err(IpcError::from)?;
+            let att =
+                |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.to_string());
+            let _g1 = ws.attach_notification(ready.listener()).map_err(att)?;
+            let _g2 = ws.attach_notification(&stop_waker).map_err(att)?;
+            let _g3 = ws.attach_notification(&child_waker).map_err(att)?;
+            let mut announced: Vec<Stage> = Vec::new();
+            for (stage, args) in &start_order {
+                let c = self.spawn(&exe, *stage, args)?;
+                sup.children.push(c);
+                let deadline = Instant::now() + cfg.startup_timeout;
+                loop {
+                    announced.extend(ready.take()?);
+                    if announced.contains(stage) || sup.busy() {
+                        break;
+                    }
+                    let now = Instant::now();
+                    if now >= deadline {
+                        eprintln!(
+                            "kigan run: {stage} did not announce readiness within {:?}; stopping",
+                            cfg.startup_timeout
+                        );
+                        status_override = Some(RunStatus::NotReady(vec![*stage]));
+                        sup.begin_teardown(libc::SIGTERM);
+                        break;
+                    }
+                    ws.wait_and_process_once_with_timeout(
+                        |_| CallbackProgression::Continue,
+                        deadline - now,
+                    )
+                    .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+                    sup.react();
+                }
+                if sup.busy() {
+                    break;
+                }
+            }
+        }
+        if !sup.busy() {
+            let mut args = common(&[
+                "--data".into(),
+                cfg.data.display().to_string(),
+                "--speed".into(),
+                cfg.speed.to_string(),
+            ]);
+            if cfg.looped {
+                args.push("--loop".into());
+            }
+            args.extend(lossless.clone());
+            let c = self.spawn(&exe, Stage::Replay, &args)?;
+            sup.children.push(c);
+        }
+
+        sup.supervise()?;
+        let status = if let Some(s) = status_override {
+            s
+        } else if !sup.failures.is_empty() {
+            RunStatus::Failed(sup.failures.clone())
+        } else if let Some(s) = sup.interrupted {
+            RunStatus::Interrupted(s)
+        } else {
+            RunStatus::Ok
+        };
+        drop(ready);
+        drop(node);
+        match ipc::cleanup(&prefix) {
+            Ok(c) => {
+                if c.dead_nodes_removed > 0 {
+                    eprintln!(
+                        "kigan run: removed the stale resources of {} dead iceoryx2 node(s)",
+                        c.dead_nodes_removed
+                    );
+                }
+                if !c.services_left.is_empty() {
+                    eprintln!(
+                        "kigan run: services left under {prefix}: {:?}",
+                        c.services_left
+                    );
+                }
+            }
+            Err(e) => eprintln!("kigan run: cleanup after the run failed: {e}"),
+        }
+        let report = match std::fs::read_to_string(&report_path) {
+            Ok(s) => Some(s),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(source) => {
+                return Err(LaunchError::Report {
+                    path: report_path,
+                    source,
+                });
+            }
+        };
+        if temp_report {
+            let _ = std::fs::remove_file(&report_path);
+        }
+        Ok(RunOutcome {
+            prefix,
+            status,
+            report,
+        })
+    }
+}
+
+struct Supervisor<'a> {
+    children: &'a mut Vec<Child>,
+    teardown_since: Option<Instant>,
+    failures: Vec<StageFailure>,
+    interrupted: Option<i32>,
+    stops_handled: i32,
+    grace: Duration,
+}
+
+impl Supervisor<'_> {
+    /// True once the run is being torn down (a failure or a stop).
+    fn busy(&self) -> bool {
+        self.teardown_since.is_some()
+    }
+
+    fn live(&self) -> impl Iterator<Item = &Child> {
+        self.children.iter().filter(|c| c.exited.is_none())
+    }
+
+    fn begin_teardown(&mut self, sig: i32) {
+        if self.teardown_since.is_none() {
+            self.teardown_since = Some(Instant::now());
+        }
+        for c in self.children.iter().filter(|c| c.exited.is_none()) {
+            send_signal(c.pid, sig);
+        }
+    }
+
+    /// Handles child exits and stop requests.
+    fn react(&mut self) {
+        stop::drain_child_notices();
+        for i in 0..self.children.len() {
+            if self.children[i].exited.is_some() {
+                continue;
+            }
+            if let Some(st) = try_reap(self.children[i].pid) {
+                let (ok, what) = describe(st);
+                let c = &mut self.children[i];
+                c.exited = Some((ok, what.clone()));
+                if !ok && self.teardown_since.is_none() {
+                    let f = StageFailure {
+                        stage: c.stage,
+                        pid: c.pid,
+                        status: what,
+                    };
+                    eprintln!("kigan run: {f}; stopping the other stages");
+                    self.failures.push(f);
+                    self.begin_teardown(libc::SIGTERM);
+                } else if !ok {
+                    tracing::info!(stage = %c.stage, status = %what, "stage ended during teardown");
+                }
+            }
+        }
+        let n = stop::count();
+        if n > self.stops_handled {
+            stop::drain_stop_notices();
+            self.stops_handled = n;
+            let sig = stop::requested().unwrap_or(libc::SIGTERM);
+            if self.interrupted.is_none() && self.failures.is_empty() {
+                self.interrupted = Some(sig);
+                eprintln!(
+                    "kigan run: {} received; stopping the stages",
+                    signal_name(sig)
+                );
+            }
+            if n >= 2 {
+                eprintln!("kigan run: second stop request; killing the stages");
+                self.begin_teardown(libc::SIGKILL);
+            } else {
+                // Forward the signal itself so that stages see what the user sent.
+                self.begin_teardown(sig);
+            }
+        }
+    }
+
+    /// Waits until every child has exited.
+    fn supervise(&mut self) -> Result<(), LaunchError> {
+        let ws = ipc::waitset()?;
+        let stop_waker = stop::waker().map_err(IpcError::from)?;
+        let child_waker = stop::child_waker().map_err(IpcError::from)?;
+        let att = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.to_string());
+        let _g1 = ws.attach_notification(&stop_waker).map_err(att)?;
+        let _g2 = ws.attach_notification(&child_waker).map_err(att)?;
+        let mut killed = false;
+        loop {
+            self.react();
+            if self.live().next().is_none() {
+                return Ok(());
+            }
+            let timeout = match self.teardown_since {
+                Some(t) if !killed => {
+                    let left = self.grace.saturating_sub(t.elapsed());
+                    if left.is_zero() {
+                        for c in self.live() {
+                            eprintln!(
+                                "kigan run: {} (pid {}) did not stop within {:?}; killing it",
+                                c.stage, c.pid, self.grace
+                            );
+                        }
+                        self.begin_teardown(libc::SIGKILL);
+                        killed = true;
+                        continue;
+                    }
+                    left
+                }
+                _ => Duration::MAX,
+            };
+            ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+                .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        }
+    }
+}

@@ -1,0 +1,930 @@
+//! `kigan metrics`: the pipeline's sink and referee. It subscribes to the ground-truth
+//! frames and to the predictions, joins each prediction with the future positions of
+//! its agents as those frames arrive, and reports forecast accuracy (minADE / minFDE,
+//! best of K per agent, per model version and per class, rolling and final), latency
+//! per stage and end to end, throughput and losses — so that a live run yields the same
+//! kind of numbers as an offline evaluation, plus the serving costs.
+//!
+//! Join rule: an agent-prediction anchored at frame `a` is scored once frames
+//! `a+1 ..= a+pred_len` (of the same recording id) have all arrived and all contain the
+//! agent; if one of them lacks the agent, was lost, or will never come (end of stream),
+//! the agent-prediction is `unscorable`. Ground truth is kept in a bounded buffer of the
+//! most recent frames (`--frame-buffer`).
+//!
+//! Latency: the stages stamp wall-clock nanoseconds (`msg::now_ns`, one clock for every
+//! process on the box); metrics adds its receive time. With `--lossless` at `--speed
+//! max` these include queueing behind backpressure, by design.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use hdrhistogram::Histogram;
+use iceoryx2::prelude::CallbackProgression;
+
+use kigan_common::AgentClass;
+use kigan_common::msg::{Frame, Prediction, now_ns};
+
+use crate::ipc::{
+    self, Ending, FRAMES, Inlet, IpcError, Names, PREDICTIONS, STATS, Stage, StageReport, Wake,
+};
+
+/// Settings of the metrics stage.
+#[derive(Debug, Clone)]
+pub struct MetricsConfig {
+    pub prefix: String,
+    /// Where to write the final report (JSON); printed to stdout when `None`.
+    pub report: Option<PathBuf>,
+    /// Ground-truth frames kept for the join.
+    pub frame_buffer: usize,
+    /// Seconds between rolling lines on stderr (0 = none).
+    pub rolling_s: f64,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        MetricsConfig {
+            prefix: ipc::default_prefix(),
+            report: None,
+            frame_buffer: 4096,
+            rolling_s: 5.0,
+        }
+    }
+}
+
+/// Why metrics failed.
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsError {
+    #[error("metrics: --frame-buffer must be at least 1")]
+    FrameBuffer,
+    #[error("metrics: cannot write the report {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("metrics: cannot serialise the report: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("metrics: {0}")]
+    Ipc(#[from] IpcError),
+}
+
+/// Mean minADE / minFDE over scored agent-predictions.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Acc {
+    n: u64,
+    ade: f64,
+    fde: f64,
+}
+
+impl Acc {
+    fn add(&mut self, ade: f64, fde: f64) {
+        self.n += 1;
+        self.ade += ade;
+        self.fde += fde;
+    }
+    fn ade(&self) -> Option<f64> {
+        (self.n > 0).then(|| self.ade / self.n as f64)
+    }
+    fn fde(&self) -> Option<f64> {
+        (self.n > 0).then(|| self.fde / self.n as f64)
+    }
+}
+
+/// Accuracy of one group (all, one class).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Accuracy {
+    pub scored: u64,
+    pub ade: Option<f64>,
+    pub fde: Option<f64>,
+}
+
+impl From<&Acc> for Accuracy {
+    fn from(a: &Acc) -> Accuracy {
+        Accuracy {
+            scored: a.n,
+            ade: a.ade(),
+            fde: a.fde(),
+        }
+    }
+}
+
+#[derive(Debug, Default)]
+struct VersionAcc {
+    predictions: u64,
+    agent_predictions: u64,
+    unscorable: u64,
+    all: Acc,
+    by_class: BTreeMap<u8, Acc>,
+}
+
+/// Per model version.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct VersionReport {
+    pub predictions: u64,
+    pub agent_predictions: u64,
+    pub scored: u64,
+    pub unscorable: u64,
+    pub ade: Option<f64>,
+    pub fde: Option<f64>,
+    pub by_class: BTreeMap<String, Accuracy>,
+}
+
+/// Percentiles of one latency, milliseconds.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Latency {
+    pub count: u64,
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+    pub mean: f64,
+}
+
+/// End-to-end latency plus the per-stage split.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LatencyReport {
+    /// End to end (replay stamp of the window's last frame → metrics receive).
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+    pub mean: f64,
+    pub stages: BTreeMap<&'static str, Latency>,
+}
+
+/// Losses per service and place.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct Drops {
+    pub total: u64,
+    pub frames_at_assemble: Option<u64>,
+    pub frames_at_metrics: u64,
+    pub windows_at_infer: Option<u64>,
+    pub predictions_at_metrics: u64,
+}
+
+/// Rates over the time metrics saw data.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct Throughput {
+    pub wall_s: f64,
+    pub frames_per_s: f64,
+    pub predictions_per_s: f64,
+    pub agent_predictions_per_s: f64,
+}
+
+/// One rolling line.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Rolling {
+    pub t_s: f64,
+    pub predictions: u64,
+    pub scored: u64,
+    pub ade: Option<f64>,
+    pub fde: Option<f64>,
+    pub e2e_p50_ms: Option<f64>,
+    pub e2e_p99_ms: Option<f64>,
+}
+
+/// A stage's own account, as published on `<prefix>/stats`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StageAccount {
+    pub pid: u32,
+    pub complete: bool,
+    pub received: u64,
+    pub dropped: u64,
+    pub rejected: u64,
+    pub published: u64,
+    pub discarded: u64,
+    pub groups: u64,
+    pub agents: u64,
+    pub extra: u64,
+    pub wall_s: f64,
+}
+
+impl From<&StageReport> for StageAccount {
+    fn from(r: &StageReport) -> StageAccount {
+        StageAccount {
+            pid: r.pid,
+            complete: r.complete != 0,
+            received: r.received,
+            dropped: r.dropped,
+            rejected: r.rejected,
+            published: r.published,
+            discarded: r.discarded,
+            groups: r.groups,
+            agents: r.agents,
+            extra: r.extra,
+            wall_s: r.ended_ns.saturating_sub(r.started_ns) as f64 * 1e-9,
+        }
+    }
+}
+
+/// The final report.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct MetricsReport {
+    /// Both inputs reached their end of stream.
+    pub complete: bool,
+    pub prefix: String,
+    /// Data frames received by metrics.
+    pub frames: u64,
+    /// Frames replay published (from its stage report).
+    pub frames_replayed: Option<u64>,
+    /// Window parts assemble published (from its stage report).
+    pub windows: Option<u64>,
+    /// Predictions received.
+    pub predictions: u64,
+    /// Predictions with at least one scored agent / with none.
+    pub windows_scored: u64,
+    pub windows_unscorable: u64,
+    /// Agent-predictions received, scored and unscorable.
+    pub agent_predictions: u64,
+    pub scored: u64,
+    pub unscorable: u64,
+    /// Predictions and frames rejected by metrics' checks.
+    pub rejected: u64,
+    pub dropped: Drops,
+    pub ade: Option<f64>,
+    pub fde: Option<f64>,
+    pub by_class: BTreeMap<String, Accuracy>,
+    pub model_versions: BTreeMap<String, VersionReport>,
+    pub latency_ms: LatencyReport,
+    pub throughput: Throughput,
+    pub stages: BTreeMap<&'static str, StageAccount>,
+    pub rolling: Vec<Rolling>,
+}
+
+struct PendingAgent {
+    id: u32,
+    class: u8,
+    /// `k × pred_len` positions, sample-major.
+    pos: Vec<[f32; 2]>,
+}
+
+struct Pending {
+    recording: u32,
+    anchor: u32,
+    k: usize,
+    pred_len: usize,
+    version: u64,
+    agents: Vec<PendingAgent>,
+}
+
+const HIST_MAX_US: u64 = 3_600_000_000;
+
+fn hist() -> Histogram<u64> {
+    // 1 µs .. 1 h with 3 significant digits; cannot fail for these bounds.
+    Histogram::new_with_bounds(1, HIST_MAX_US, 3).expect("valid histogram bounds")
+}
+
+fn record(h: &mut Histogram<u64>, ns: u64) {
+    let us = (ns / 1000).clamp(1, HIST_MAX_US);
+    let _ = h.record(us);
+}
+
+fn latency(h: &Histogram<u64>) -> Latency {
+    let ms = |us: u64| us as f64 / 1000.0;
+    Latency {
+        count: h.len(),
+        p50: ms(h.value_at_quantile(0.50)),
+        p90: ms(h.value_at_quantile(0.90)),
+        p99: ms(h.value_at_quantile(0.99)),
+        max: ms(h.max()),
+        mean: h.mean() / 1000.0,
+    }
+}
+
+fn class_name(code: u8) -> String {
+    AgentClass::from_code(code)
+        .map(|c| c.as_str().to_string())
+        .unwrap_or_else(|| format!("class{code}"))
+}
+
+/// The accumulating state of metrics, independent of iceoryx2 (unit-testable).
+pub struct Scorer {
+    frame_cap: usize,
+    frames: BTreeMap<(u32, u32), HashMap<u32, [f32; 2]>>,
+    newest: HashMap<u32, u32>,
+    pending: Vec<Pending>,
+    versions: BTreeMap<u64, VersionAcc>,
+    all: Acc,
+    by_class: BTreeMap<u8, Acc>,
+    roll: Acc,
+    roll_predictions: u64,
+    roll_e2e: Histogram<u64>,
+    windows_scored: u64,
+    windows_unscorable: u64,
+    predictions: u64,
+    agent_predictions: u64,
+    unscorable: u64,
+    frames_seen: u64,
+    rejected: u64,
+    h: BTreeMap<&'static str, Histogram<u64>>,
+    first_ns: Option<u64>,
+    last_ns: u64,
+}
+
+impl std::fmt::Debug for Scorer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Scorer")
+            .field("frames", &self.frames.len())
+            .field("pending", &self.pending.len())
+            .field("scored", &self.all.n)
+            .finish()
+    }
+}
+
+/// Latency names, in pipeline order.
+pub const LATENCIES: [&str; 6] = [
+    "replay_to_assemble",
+    "assemble_to_infer",
+    "infer",
+    "infer_to_metrics",
+    "end_to_end",
+    "frame_transport",
+];
+
+impl Scorer {
+    /// A scorer keeping at most `frame_cap` ground-truth frames.
+    pub fn new(frame_cap: usize) -> Scorer {
+        Scorer {
+            frame_cap: frame_cap.max(1),
+            frames: BTreeMap::new(),
+            newest: HashMap::new(),
+            pending: Vec::new(),
+            versions: BTreeMap::new(),
+            all: Acc::default(),
+            by_class: BTreeMap::new(),
+            roll: Acc::default(),
+            roll_predictions: 0,
+            roll_e2e: hist(),
+            windows_scored: 0,
+            windows_unscorable: 0,
+            predictions: 0,
+            agent_predictions: 0,
+            unscorable: 0,
+            frames_seen: 0,
+            rejected: 0,
+            h: LATENCIES.iter().map(|&n| (n, hist())).collect(),
+            first_ns: None,
+            last_ns: 0,
+        }
+    }
+
+    fn seen_at(&mut self, t: u64) {
+        self.first_ns.get_or_insert(t);
+        self.last_ns = self.last_ns.max(t);
+    }
+
+    /// A ground-truth frame (data, not end of stream) received at `recv_ns`.
+    pub fn frame(&mut self, f: &Frame, recv_ns: u64) {
+        let agents = match f.agents() {
+            Ok(a) => a,
+            Err(e) => {
+                self.rejected += 1;
+                tracing::warn!(error = %e, seq = f.header.seq, "metrics: rejected a frame payload");
+                return;
+            }
+        };
+        self.frames_seen += 1;
+        self.seen_at(recv_ns);
+        if let Some(h) = self.h.get_mut("frame_transport") {
+            record(h, recv_ns.saturating_sub(f.stamps.replay_ns));
+        }
+        let key = (f.header.recording, f.header.frame);
+        let map: HashMap<u32, [f32; 2]> = agents.iter().map(|a| (a.id, [a.x, a.y])).collect();
+        self.frames.insert(key, map);
+        let n = self.newest.entry(key.0).or_insert(key.1);
+        *n = (*n).max(key.1);
+        while self.frames.len() > self.frame_cap {
+            self.frames.pop_first();
+        }
+    }
+
+    /// A prediction (data, not end of stream) received at `recv_ns`.
+    pub fn prediction(&mut self, p: &Prediction, recv_ns: u64) {
+        let (n, k, pred_len) = match p.checked_dims() {
+            Ok(d) => d,
+            Err(e) => {
+                self.rejected += 1;
+                tracing::warn!(error = %e, seq = p.header.seq, "metrics: rejected a prediction payload");
+                return;
+            }
+        };
+        self.seen_at(recv_ns);
+        let s = &p.stamps;
+        let pairs = [
+            (
+                "replay_to_assemble",
+                s.assemble_ns.saturating_sub(s.replay_ns),
+            ),
+            (
+                "assemble_to_infer",
+                s.infer_start_ns.saturating_sub(s.assemble_ns),
+            ),
+            ("infer", s.infer_end_ns.saturating_sub(s.infer_start_ns)),
+            ("infer_to_metrics", recv_ns.saturating_sub(s.infer_end_ns)),
+            ("end_to_end", recv_ns.saturating_sub(s.replay_ns)),
+        ];
+        for (name, v) in pairs {
+            if let Some(h) = self.h.get_mut(name) {
+                record(h, v);
+            }
+        }
+        record(&mut self.roll_e2e, recv_ns.saturating_sub(s.replay_ns));
+        self.predictions += 1;
+        self.roll_predictions += 1;
+        self.agent_predictions += n as u64;
+        let v = self.versions.entry(p.model_version).or_default();
+        v.predictions += 1;
+        v.agent_predictions += n as u64;
+        let agents = (0..n)
+            .map(|a| PendingAgent {
+                id: p.ids[a],
+                class: p.classes[a],
+                pos: (0..k)
+                    .flat_map(|s| p.positions[s][a][..pred_len].iter().copied())
+                    .collect(),
+            })
+            .collect();
+        self.pending.push(Pending {
+            recording: p.header.recording,
+            anchor: p.header.frame,
+            k,
+            pred_len,
+            version: p.model_version,
+            agents,
+        });
+    }
+
+    /// Scores every pending prediction whose future is complete (or, with `ended`,
+    /// will never be).
+    pub fn resolve(&mut self, ended: bool) {
+        let pending = std::mem::take(&mut self.pending);
+        for p in pending {
+            let newest = self.newest.get(&p.recording).copied();
+            let mut future: Vec<Option<&HashMap<u32, [f32; 2]>>> = Vec::with_capacity(p.pred_len);
+            let mut ready = true;
+            for t in 1..=p.pred_len as u32 {
+                let f = p.anchor.saturating_add(t);
+                match self.frames.get(&(p.recording, f)) {
+                    Some(m) => future.push(Some(m)),
+                    None if ended || newest.is_some_and(|n| n >= f) => future.push(None),
+                    None => {
+                        ready = false;
+                        break;
+                    }
+                }
+            }
+            if !ready {
+                self.pending.push(p);
+                continue;
+            }
+            let mut scored_any = false;
+            let v = self.versions.entry(p.version).or_default();
+            for a in &p.agents {
+                let gt: Option<Vec<[f32; 2]>> = future
+                    .iter()
+                    .map(|m| m.and_then(|m| m.get(&a.id).copied()))
+                    .collect();
+                let Some(gt) = gt else {
+                    v.unscorable += 1;
+                    self.unscorable += 1;
+                    continue;
+                };
+                let (ade, fde) = min_ade_fde(&a.pos, &gt, p.k, p.pred_len);
+                scored_any = true;
+                v.all.add(ade, fde);
+                v.by_class.entry(a.class).or_default().add(ade, fde);
+                self.all.add(ade, fde);
+                self.by_class.entry(a.class).or_default().add(ade, fde);
+                self.roll.add(ade, fde);
+            }
+            if scored_any {
+                self.windows_scored += 1;
+            } else {
+                self.windows_unscorable += 1;
+            }
+        }
+    }
+
+    /// Predictions still waiting for their future.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// The rolling line since the last call (and resets it).
+    pub fn roll(&mut self, t_s: f64) -> Rolling {
+        let e2e = &self.roll_e2e;
+        let has = !e2e.is_empty();
+        let r = Rolling {
+            t_s,
+            predictions: self.roll_predictions,
+            scored: self.roll.n,
+            ade: self.roll.ade(),
+            fde: self.roll.fde(),
+            e2e_p50_ms: has.then(|| e2e.value_at_quantile(0.5) as f64 / 1000.0),
+            e2e_p99_ms: has.then(|| e2e.value_at_quantile(0.99) as f64 / 1000.0),
+        };
+        self.roll = Acc::default();
+        self.roll_predictions = 0;
+        self.roll_e2e.reset();
+        r
+    }
+
+    /// The report so far.
+    pub fn report(
+        &self,
+        complete: bool,
+        prefix: &str,
+        drops_at_metrics: (u64, u64),
+        stages: &BTreeMap<Stage, StageReport>,
+        rolling: &[Rolling],
+    ) -> MetricsReport {
+        let classes = |m: &BTreeMap<u8, Acc>| {
+            m.iter()
+                .map(|(c, a)| (class_name(*c), Accuracy::from(a)))
+                .collect::<BTreeMap<_, _>>()
+        };
+        let model_versions = self
+            .versions
+            .iter()
+            .map(|(v, a)| {
+                (
+                    v.to_string(),
+                    VersionReport {
+                        predictions: a.predictions,
+                        agent_predictions: a.agent_predictions,
+                        scored: a.all.n,
+                        unscorable: a.unscorable,
+                        ade: a.all.ade(),
+                        fde: a.all.fde(),
+                        by_class: classes(&a.by_class),
+                    },
+                )
+            })
+            .collect();
+        let lat: BTreeMap<&'static str, Latency> =
+            self.h.iter().map(|(n, h)| (*n, latency(h))).collect();
+        let e2e = lat["end_to_end"].clone();
+        let wall_s = self
+            .first_ns
+            .map(|f| self.last_ns.saturating_sub(f) as f64 * 1e-9)
+            .unwrap_or(0.0);
+        let rate = |n: u64| if wall_s > 0.0 { n as f64 / wall_s } else { 0.0 };
+        let get = |s: Stage| stages.get(&s);
+        let mut drops = Drops {
+            total: 0,
+            frames_at_assemble: get(Stage::Assemble).map(|r| r.dropped),
+            frames_at_metrics: drops_at_metrics.0,
+            windows_at_infer: get(Stage::Infer).map(|r| r.dropped),
+            predictions_at_metrics: drops_at_metrics.1,
+        };
+        drops.total = drops.frames_at_assemble.unwrap_or(0)
+            + drops.frames_at_metrics
+            + drops.windows_at_infer.unwrap_or(0)
+            + drops.predictions_at_metrics;
+        MetricsReport {
+            complete,
+            prefix: prefix.to_string(),
+            frames: self.frames_seen,
+            frames_replayed: get(Stage::Replay).map(|r| r.published),
+            windows: get(Stage::Assemble).map(|r| r.published),
+            predictions: self.predictions,
+            windows_scored: self.windows_scored,
+            windows_unscorable: self.windows_unscorable,
+            agent_predictions: self.agent_predictions,
+            scored: self.all.n,
+            unscorable: self.unscorable,
+            rejected: self.rejected,
+            dropped: drops,
+            ade: self.all.ade(),
+            fde: self.all.fde(),
+            by_class: classes(&self.by_class),
+            model_versions,
+            latency_ms: LatencyReport {
+                p50: e2e.p50,
+                p90: e2e.p90,
+                p99: e2e.p99,
+                max: e2e.max,
+                mean: e2e.mean,
+                stages: lat,
+            },
+            throughput: Throughput {
+                wall_s,
+                frames_per_s: rate(self.frames_seen),
+                predictions_per_s: rate(self.predictions),
+                agent_predictions_per_s: rate(self.agent_predictions),
+            },
+            stages: stages
+                .iter()
+                .map(|(s, r)| (s.name(), StageAccount::from(r)))
+                .collect(),
+            rolling: rolling.to_vec(),
+        }
+    }
+}
+
+/// minADE and minFDE (best of K, chosen independently) of one agent: `pos` is
+/// `k × pred_len` sample-major, `gt` has `pred_len` positions.
+pub fn min_ade_fde(pos: &[[f32; 2]], gt: &[[f32; 2]], k: usize, pred_len: usize) -> (f64, f64) {
+    let mut best_ade = f64::INFINITY;
+    let mut best_fde = f64::INFINITY;
+    for s in 0..k {
+        let mut sum = 0.0;
+        let mut last = 0.0;
+        for t in 0..pred_len {
+            let p = pos[s * pred_len + t];
+            let g = gt[t];
+            let d =
+                ((p[0] as f64 - g[0] as f64).powi(2) + (p[1] as f64 - g[1] as f64).powi(2)).sqrt();
+            sum += d;
+            last = d;
+        }
+        best_ade = best_ade.min(sum / pred_len as f64);
+        best_fde = best_fde.min(last);
+    }
+    (best_ade, best_fde)
+}
+
+/// The metrics stage with its ports open.
+pub struct Metrics {
+    cfg: MetricsConfig,
+    frames: Inlet<Frame>,
+    predictions: Inlet<Prediction>,
+    stats: Inlet<StageReport>,
+    _node: iceoryx2::prelude::Node<ipc::Ipc>,
+}
+
+impl std::fmt::Debug for Metrics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Metrics").field("cfg", &self.cfg).finish()
+    }
+}
+
+impl Metrics {
+    /// Opens the three subscribers and announces readiness.
+    pub fn new(cfg: MetricsConfig) -> Result<Metrics, MetricsError> {
+        if cfg.frame_buffer == 0 {
+            return Err(MetricsError::FrameBuffer);
+        }
+        ipc::stop::install().map_err(IpcError::from)?;
+        let names = Names::new(&cfg.prefix);
+        let node = ipc::node("kigan-metrics")?;
+        let frames = Inlet::<Frame>::open(&node, &names, &FRAMES)?;
+        let predictions = Inlet::<Prediction>::open(&node, &names, &PREDICTIONS)?;
+        let stats = Inlet::<StageReport>::open(&node, &names, &STATS)?;
+        ipc::announce_ready(&node, &names, Stage::Metrics)?;
+        Ok(Metrics {
+            cfg,
+            frames,
+            predictions,
+            stats,
+            _node: node,
+        })
+    }
+
+    /// Runs until both inputs ended (or a stop request), then writes the report.
+    pub fn run(self) -> Result<(MetricsReport, Ending), MetricsError> {
+        let ws = ipc::waitset()?;
+        let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
+        let attach =
+            |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.to_string());
+        let _g1 = ws
+            .attach_notification(self.frames.listener())
+            .map_err(attach)?;
+        let _g2 = ws
+            .attach_notification(self.predictions.listener())
+            .map_err(attach)?;
+        let _g3 = ws
+            .attach_notification(self.stats.listener())
+            .map_err(attach)?;
+        let _g4 = ws.attach_notification(&stop_waker).map_err(attach)?;
+        let tick = if self.cfg.rolling_s > 0.0 {
+            Some(
+                ws.attach_interval(Duration::from_secs_f64(self.cfg.rolling_s))
+                    .map_err(attach)?,
+            )
+        } else {
+            None
+        };
+        let start = Instant::now();
+        let mut scorer = Scorer::new(self.cfg.frame_buffer);
+        let mut stages: BTreeMap<Stage, StageReport> = BTreeMap::new();
+        let mut rolling: Vec<Rolling> = Vec::new();
+        let (mut frames_eos, mut preds_eos) = (false, false);
+        let mut stopped = None;
+        let (mut frames_dropped, mut preds_dropped) = (0, 0);
+        tracing::info!(
+            frames = self.frames.name(),
+            predictions = self.predictions.name(),
+            "metrics starting"
+        );
+        while !(frames_eos && preds_eos) {
+            let mut ticked = false;
+            let w = ipc::wait_once(&ws, None, |id| {
+                if tick.as_ref().is_some_and(|t| id.has_event_from(t)) {
+                    ticked = true;
+                }
+                CallbackProgression::Continue
+            })?;
+            if let Wake::Stop(s) = w {
+                stopped = Some(s);
+                break;
+            }
+            self.frames.clear_wakeups()?;
+            self.predictions.clear_wakeups()?;
+            self.stats.clear_wakeups()?;
+            if !frames_eos {
+                while let Some(s) = self.frames.receive()? {
+                    let now = now_ns();
+                    if s.payload().end_of_stream != 0 {
+                        frames_eos = true;
+                        break;
+                    }
+                    scorer.frame(s.payload(), now);
+                }
+                if frames_eos {
+                    frames_dropped = self.frames.dropped();
+                    self.frames.finish()?;
+                }
+            }
+            if !preds_eos {
+                while let Some(s) = self.predictions.receive()? {
+                    let now = now_ns();
+                    if ipc::Sequenced::is_eos(s.payload()) {
+                        preds_eos = true;
+                        break;
+                    }
+                    scorer.prediction(s.payload(), now);
+                }
+                if preds_eos {
+                    preds_dropped = self.predictions.dropped();
+                    self.predictions.finish()?;
+                }
+            }
+            self.drain_stats(&mut stages)?;
+            scorer.resolve(frames_eos);
+            if ticked {
+                let r = scorer.roll(start.elapsed().as_secs_f64());
+                eprintln!(
+                    "metrics: t={:.1}s predictions={} scored={} minADE={} minFDE={} e2e_p50={}ms e2e_p99={}ms pending={}",
+                    r.t_s,
+                    r.predictions,
+                    r.scored,
+                    fmt_opt(r.ade),
+                    fmt_opt(r.fde),
+                    fmt_opt(r.e2e_p50_ms),
+                    fmt_opt(r.e2e_p99_ms),
+                    scorer.pending()
+                );
+                rolling.push(r);
+                if rolling.len() > 120 {
+                    rolling.remove(0);
+                }
+            }
+        }
+        if !frames_eos {
+            frames_dropped = self.frames.dropped();
+        }
+        if !preds_eos {
+            preds_dropped = self.predictions.dropped();
+        }
+        // Everything upstream published its report before its end of stream.
+        self.drain_stats(&mut stages)?;
+        let complete = frames_eos && preds_eos;
+        scorer.resolve(true);
+        let report = scorer.report(
+            complete,
+            &self.cfg.prefix,
+            (frames_dropped, preds_dropped),
+            &stages,
+            &rolling,
+        );
+        let json = serde_json::to_string_pretty(&report)?;
+        match &self.cfg.report {
+            Some(path) => {
+                std::fs::write(path, format!("{json}\n")).map_err(|source| {
+                    MetricsError::Write {
+                        path: path.clone(),
+                        source,
+                    }
+                })?;
+            }
+            None => println!("{json}"),
+        }
+        self.stats.finish()?;
+        let ending = match stopped {
+            Some(s) => Ending::Stopped(s),
+            None => Ending::Complete,
+        };
+        Ok((report, ending))
+    }
+
+    fn drain_stats(&self, stages: &mut BTreeMap<Stage, StageReport>) -> Result<(), MetricsError> {
+        while let Some(s) = self.stats.receive()? {
+            let r = *s.payload();
+            if r.layout_version != ipc::REPORT_VERSION {
+                tracing::warn!(
+                    version = r.layout_version,
+                    "metrics: ignored a stage report of another layout"
+                );
+                continue;
+            }
+            match Stage::from_code(r.stage) {
+                Some(stage) => {
+                    stages.insert(stage, r);
+                }
+                None => tracing::warn!(
+                    stage = r.stage,
+                    "metrics: ignored a report of an unknown stage"
+                ),
+            }
+        }
+        Ok(())
+    }
+}
+
+fn fmt_opt(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use kigan_common::msg::{AgentRecord, Header};
+
+    fn frame(f: u32, agents: &[(u32, f32, f32)]) -> Box<Frame> {
+        let mut fr: Box<Frame> = bytemuck::zeroed_box();
+        fr.header = Header::new(0, f as u64, f, agents.len() as u32, f as f64 * 100.0);
+        for (slot, &(id, x, y)) in fr.agents.iter_mut().zip(agents) {
+            *slot = AgentRecord {
+                id,
+                x,
+                y,
+                class: 6,
+                ..Default::default()
+            };
+        }
+        fr
+    }
+
+    #[test]
+    fn joins_predictions_with_the_future() {
+        let mut s = Scorer::new(100);
+        let mut p: Box<Prediction> = bytemuck::zeroed_box();
+        p.header = Header::new(0, 0, 10, 2, 1000.0);
+        p.k = 2;
+        p.pred_len = 2;
+        p.parts = 1;
+        p.ids[0] = 1;
+        p.ids[1] = 2;
+        p.classes[0] = 6;
+        p.classes[1] = 0;
+        // Agent 1: sample 0 off by 1 m, sample 1 exact.
+        p.positions[0][0] = [[1.0, 0.0], [2.0, 0.0]];
+        p.positions[1][0] = [[0.0, 0.0], [1.0, 0.0]];
+        s.prediction(&p, 1);
+        s.frame(&frame(11, &[(1, 0.0, 0.0), (2, 5.0, 5.0)]), 2);
+        s.resolve(false);
+        assert_eq!(s.pending(), 1, "needs frame 12");
+        // Agent 2 vanished at frame 12.
+        s.frame(&frame(12, &[(1, 1.0, 0.0)]), 3);
+        s.resolve(false);
+        assert_eq!(s.pending(), 0);
+        let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
+        assert_eq!(r.scored, 1);
+        assert_eq!(r.unscorable, 1);
+        assert_eq!(r.windows_scored, 1);
+        assert!((r.ade.unwrap() - 0.0).abs() < 1e-12);
+        assert_eq!(r.model_versions["0"].unscorable, 1);
+        assert!(r.by_class.contains_key("pedestrian"));
+    }
+
+    #[test]
+    fn end_of_stream_resolves_the_rest() {
+        let mut s = Scorer::new(100);
+        let mut p: Box<Prediction> = bytemuck::zeroed_box();
+        p.header = Header::new(0, 0, 10, 1, 1000.0);
+        p.k = 1;
+        p.pred_len = 3;
+        p.parts = 1;
+        s.prediction(&p, 1);
+        s.frame(&frame(11, &[(0, 0.0, 0.0)]), 2);
+        s.resolve(false);
+        assert_eq!(s.pending(), 1);
+        s.resolve(true);
+        assert_eq!(s.pending(), 0);
+        let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
+        assert_eq!((r.scored, r.unscorable, r.windows_unscorable), (0, 1, 1));
+        assert_eq!(r.ade, None);
+    }
+
+    #[test]
+    fn min_over_k_is_per_metric() {
+        let gt = [[0.0, 0.0], [0.0, 0.0]];
+        // Sample 0: ADE 1.5 (1, 2), FDE 2; sample 1: ADE 2 (3, 1), FDE 1.
+        let pos = [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [1.0, 0.0]];
+        let (ade, fde) = min_ade_fde(&pos, &gt, 2, 2);
+        assert!((ade - 1.5).abs() < 1e-12);
+        assert!((fde - 1.0).abs() < 1e-12);
+    }
+}
