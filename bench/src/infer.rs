@@ -106,6 +106,14 @@ fn scene(scenes: usize, agents: usize, obs_len: usize, seed: u64) -> HostBatch {
     h
 }
 
+/// CPU time this thread has run (Linux `/proc/thread-self/schedstat`, ns), if known.
+/// Unlike wall time it does not grow when other processes take the cores, so it is the
+/// figure to compare on a shared machine (it misses work done on other threads).
+fn thread_cpu_ns() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    text.split_whitespace().next()?.parse().ok()
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -123,7 +131,8 @@ fn bench<B: Backend>(
     let model: KiGan<B> = config.init(device).context("building the model")?;
     let host = scene(args.scenes, args.agents, config.obs_len, 42);
     let mut rng = StdRng::seed_from_u64(7);
-    let mut once = || -> anyhow::Result<f64> {
+    let mut once = || -> anyhow::Result<(f64, Option<f64>)> {
+        let cpu0 = thread_cpu_ns();
         let start = Instant::now();
         let batch = SceneBatch::<B>::from_host(&host, device)?;
         let noise = sample_noise(
@@ -138,19 +147,27 @@ fn bench<B: Backend>(
             .to_vec()
             .map_err(|e| anyhow::anyhow!("readback: {e:?}"))?;
         let elapsed = start.elapsed().as_secs_f64() * 1e3;
+        let cpu = cpu0
+            .zip(thread_cpu_ns())
+            .map(|(a, b)| b.saturating_sub(a) as f64 / 1e6);
         if positions.iter().any(|v| !v.is_finite()) {
             bail!("non-finite forecast");
         }
-        Ok(elapsed)
+        Ok((elapsed, cpu))
     };
     for _ in 0..args.warmup {
         once()?;
     }
     let mut times = Vec::with_capacity(args.iters);
+    let mut cpu_times = Vec::with_capacity(args.iters);
     for _ in 0..args.iters {
-        times.push(once()?);
+        let (wall, cpu) = once()?;
+        times.push(wall);
+        cpu_times.extend(cpu);
     }
     times.sort_by(f64::total_cmp);
+    cpu_times.sort_by(f64::total_cmp);
+    let cpu_p50 = (!cpu_times.is_empty()).then(|| percentile(&cpu_times, 0.5));
     let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
     let params = burn::module::Module::num_params(&model);
@@ -163,6 +180,7 @@ fn bench<B: Backend>(
             "p50_ms": p50,
             "p99_ms": p99,
             "mean_ms": mean,
+            "thread_cpu_p50_ms": cpu_p50,
             "min_ms": times.first(),
             "max_ms": times.last(),
             "agents": args.agents,
@@ -190,7 +208,8 @@ fn bench<B: Backend>(
             args.k,
             args.iters,
         );
-        println!("p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3}");
+        let cpu = cpu_p50.map_or_else(|| "n/a".to_string(), |c| format!("{c:.3}"));
+        println!("p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3} thread_cpu_p50_ms={cpu}");
     }
     Ok(())
 }

@@ -11,7 +11,9 @@
 //! * `unix-socket`: a `std::os::unix::net::UnixStream`; the publisher encodes the header and
 //!   the valid entries field by field, little endian, behind a `u32` length prefix; the
 //!   subscriber reads the message and decodes it into a freshly allocated struct (see
-//!   [`payload`]). The reader blocks in `read` (the kernel wakes it): reported as `event`.
+//!   [`payload`]). The reader blocks in `read` (the kernel wakes it): reported as `event`;
+//!   the `socket-busy` variant makes both ends non-blocking and spin, for a like-for-like
+//!   comparison with busy-polled iceoryx2.
 //!
 //! plus the reference row: iceoryx2's minimal case, a `u64` payload, zero-copy, busy-polled.
 //!
@@ -23,14 +25,18 @@
 //! `t1`; it returns `t1 − t0` in a small ack (an iceoryx2 `Ack` service, or the socket's
 //! reverse direction), and the publisher sends `n + 1` only after that ack. `t0` is the
 //! stamp inside the payload, taken once the producer's own data is written, right before
-//! the transport work: zero-copy, right before `send()` (the `loan_uninit` that precedes
-//! the in-place writing is outside; it is reported as `loan_p50_ns`); copy: before
-//! `send_copy` (which loans and copies); socket: before encoding. The producer's writing of
-//! the payload is the same work for every transport (into the loaned sample, or into the
-//! local box), is not part of the hop, and is reported separately as `fill_p50_ns`. `t1`
-//! comes after the consumer has a checked payload: in place (zero-copy), in its fresh box
-//! (copy), decoded (socket). Every latency contains one `now_ns()` call (reported as
-//! `clock_read_ns`).
+//! the transport work: zero-copy, right before `send()`, back-dated by the duration of the
+//! `loan_uninit` that preceded the in-place writing (so the loan counts, as it does inside
+//! `send_copy`, and the writing does not; the loan is also reported as `loan_p50_ns`); copy:
+//! before `send_copy` (which loans and copies); socket: before encoding. The producer's
+//! writing of the payload is the same work for every transport (into the loaned sample, or
+//! into the local box), is not part of the hop, and is reported separately as
+//! `fill_p50_ns`. `t1` comes after the consumer has a checked payload: in place
+//! (zero-copy), in its fresh box (copy), decoded (socket). Every latency contains the cost
+//! of one `now_ns()` call (`clock_read_ns`), zero-copy latencies two (one inside the timed
+//! loan): conservative against zero-copy. Zero-copy rows also report the latency without
+//! the loan (`p50_excl_loan_ns`: `send()` → checked in place, per message), since a
+//! producer that writes in place loans before its data exists, off the data's path.
 //!
 //! Throughput is a second, open-loop phase of the same number of messages: the publisher
 //! produces (fills) and sends back to back, the subscriber receives and checks every one
@@ -76,13 +82,13 @@ pub struct IpcArgs {
     #[arg(long, value_delimiter = ',')]
     payload_bytes: Option<Vec<usize>>,
     /// Timed messages per row, for the latency phase and again for the throughput phase
-    /// [default: 20,000 up to 16 KiB, 10,000 up to 128 KiB, 2,000 above].
+    /// [default: 20,000 up to 16 KiB, 5,000 up to 128 KiB, 2,000 above].
     #[arg(long)]
     iterations: Option<usize>,
     /// Untimed warm-up messages per row [default: iterations / 10, at most 1,000].
     #[arg(long)]
     warmup: Option<usize>,
-    /// Only these transports (comma separated) [default: all four].
+    /// Only these transports (comma separated) [default: all but socket-busy].
     #[arg(long, value_enum, value_delimiter = ',')]
     transport: Option<Vec<Variant>>,
     /// Print the JSON report to stdout (instead of the table).
@@ -114,8 +120,10 @@ enum Variant {
     ZeroCopyEvent,
     /// iceoryx2 with a copy on each side, busy-polled.
     CopyBusy,
-    /// Unix domain socket with field-wise (de)serialisation.
+    /// Unix domain socket with field-wise (de)serialisation, blocking reads.
     Socket,
+    /// The same socket, non-blocking, both ends spinning on EAGAIN (not in the default set).
+    SocketBusy,
 }
 
 impl Variant {
@@ -125,6 +133,7 @@ impl Variant {
             Variant::ZeroCopyEvent => (Transport::Iceoryx2ZeroCopy, Wake::Event),
             Variant::CopyBusy => (Transport::Iceoryx2Copy, Wake::Busy),
             Variant::Socket => (Transport::UnixSocket, Wake::Event),
+            Variant::SocketBusy => (Transport::UnixSocket, Wake::Busy),
         }
     }
 }
@@ -469,6 +478,9 @@ pub struct Measured {
     pub latency: Histogram<u64>,
     pub fill: Histogram<u64>,
     pub loan: Option<Histogram<u64>>,
+    /// Zero-copy only: the latency without the loan (`send()` → checked in place), per
+    /// message `latency − loan`.
+    pub latency_excl_loan: Option<Histogram<u64>>,
     pub throughput_ns: u64,
     pub throughput_msgs: u64,
     pub wire_bytes: Option<usize>,
@@ -493,6 +505,7 @@ pub fn drive(link: &mut dyn ParentLink, peer: &mut Peer, case: &Case) -> Result<
     let mut latency = histogram();
     let mut fill = histogram();
     let mut loan: Option<Histogram<u64>> = None;
+    let mut excl_loan: Option<Histogram<u64>> = None;
     let mut negative = 0;
     let closed = (case.warmup + case.iterations) as u64;
     for seq in 0..closed {
@@ -512,6 +525,11 @@ pub fn drive(link: &mut dyn ParentLink, peer: &mut Peer, case: &Case) -> Result<
                 negative += 1;
             } else {
                 latency.saturating_record(ack.value.max(1));
+                if let Some(l) = times.loan_ns {
+                    excl_loan
+                        .get_or_insert_with(histogram)
+                        .saturating_record(ack.value.saturating_sub(l).max(1));
+                }
             }
             fill.saturating_record(times.fill_ns.max(1));
             if let Some(l) = times.loan_ns {
@@ -539,6 +557,7 @@ pub fn drive(link: &mut dyn ParentLink, peer: &mut Peer, case: &Case) -> Result<
         latency,
         fill,
         loan,
+        latency_excl_loan: excl_loan,
         throughput_ns: elapsed.as_nanos() as u64,
         throughput_msgs: n,
         wire_bytes: link.wire_bytes(),
@@ -583,7 +602,7 @@ pub fn peer_drive(link: &mut dyn PeerLink, case: &Case) -> Result<()> {
 fn default_iterations(bytes: usize) -> usize {
     match bytes {
         0..=16_384 => 20_000,
-        16_385..=131_072 => 10_000,
+        16_385..=131_072 => 5_000,
         _ => 2_000,
     }
 }
@@ -717,8 +736,9 @@ pub fn run(args: &IpcArgs) -> Result<()> {
         if !args.json {
             eprintln!("[{}/{}] {} …", i + 1, cases.len(), case.label());
         }
+        let t = Instant::now();
         let m = run_case(case, i).with_context(|| format!("row {}: {}", i + 1, case.label()))?;
-        rows.push(report::Row::new(case, &m));
+        rows.push(report::Row::new(case, &m, t.elapsed()));
     }
     let machine = machine_before.finish();
     let rep = report::Report::new(machine, rows, started.elapsed());

@@ -298,10 +298,16 @@ fn service_name(s: &str) -> Result<ServiceName, IpcError> {
     })
 }
 
+/// iceoryx2's own log level: errors only (it warns on every start that no config file
+/// exists), unless `IOX2_LOG_LEVEL` says otherwise.
+pub fn quiet_iceoryx2() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
 /// Creates this process's iceoryx2 node (named `kigan-<stage>`), removing the stale
 /// resources of dead nodes first. iceoryx2 is told not to handle signals: [`stop`] does.
 pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
-    set_log_level_from_env_or(LogLevel::Warn);
+    quiet_iceoryx2();
     let node_name = NodeName::new(name).map_err(|e| IpcError::Node {
         node: name.to_string(),
         cause: format!("{e:?}"),
@@ -706,13 +712,19 @@ impl<T: Sequenced> Outlet<T> {
             return Ok(0);
         }
         let ws = waitset()?;
-        let stop_waker = stop::waker()?;
+        // Without stop handlers (a library user that did not install them) only the
+        // done notices and the timeout end the wait.
+        let stop_waker = stop::waker().ok();
         let _g1 = ws
             .attach_notification(&self.done)
             .map_err(|e| IpcError::WaitSet(e.to_string()))?;
-        let _g2 = ws
-            .attach_notification(&stop_waker)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let _g2 = match &stop_waker {
+            Some(w) => Some(
+                ws.attach_notification(w)
+                    .map_err(|e| IpcError::WaitSet(e.to_string()))?,
+            ),
+            None => None,
+        };
         self.wake
             .notify_with_custom_event_id(EVENT_HELLO)
             .map_err(|e| IpcError::Event {
@@ -760,13 +772,19 @@ impl<T: Sequenced> Outlet<T> {
     /// there when it gave up (0 = clean).
     pub fn finish(&self, node: &Node<Ipc>, timeout: Duration) -> Result<usize, IpcError> {
         let ws = waitset()?;
-        let stop_waker = stop::waker()?;
+        // Without stop handlers (a library user that did not install them) only the
+        // done notices and the timeout end the wait.
+        let stop_waker = stop::waker().ok();
         let _g1 = ws
             .attach_notification(&self.done)
             .map_err(|e| IpcError::WaitSet(e.to_string()))?;
-        let _g2 = ws
-            .attach_notification(&stop_waker)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+        let _g2 = match &stop_waker {
+            Some(w) => Some(
+                ws.attach_notification(w)
+                    .map_err(|e| IpcError::WaitSet(e.to_string()))?,
+            ),
+            None => None,
+        };
         let tick = ws
             .attach_interval(Duration::from_secs(1))
             .map_err(|e| IpcError::WaitSet(e.to_string()))?;
@@ -1068,7 +1086,7 @@ pub struct CleanupReport {
 /// Removes the stale shared memory of every dead iceoryx2 node and lists the services
 /// under `prefix` that remain (a service disappears with its last node).
 pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
-    set_log_level_from_env_or(LogLevel::Warn);
+    quiet_iceoryx2();
     let mut report = CleanupReport::default();
     let config = Config::global_config();
     let mut dead = Vec::new();

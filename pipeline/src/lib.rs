@@ -9,4 +9,5 @@ pub mod inspect;
 pub mod ipc;
 pub mod launcher;
 pub mod metrics;
+pub mod plot;
 pub mod replay;

@@ -69,3 +69,50 @@ pub fn bin(name: &str) -> PathBuf {
         .unwrap_or_else(|e| panic!("{e}"));
     dir.join(name)
 }
+
+/// Writes a small SinD-format recording (`Veh_smoothed_tracks.csv` + a constant
+/// NS-green light timeline) of `agents` cars driving circular arcs of different radii
+/// and directions at 8 m/s for `frames` frames — motion a constant-velocity forecast
+/// gets wrong but a model that sees the history can learn. Returns the folder.
+pub fn write_arc_recording(dir: &Path, agents: usize, frames: usize) -> PathBuf {
+    use std::fmt::Write as _;
+    let rec = dir.join("arcs");
+    std::fs::create_dir_all(&rec).unwrap();
+    let mut s = String::from(
+        "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,yaw_rad,heading_rad,length,width,ax,ay,v_lon,v_lat,a_lon,a_lat\n",
+    );
+    let dt = 0.1f64;
+    let speed = 8.0f64;
+    for a in 0..agents {
+        let radius = 15.0 + 5.0 * (a % 3) as f64;
+        let dir = if a % 2 == 0 { 1.0 } else { -1.0 };
+        let omega = dir * speed / radius;
+        let (cx, cy) = (-30.0 + 20.0 * (a % 4) as f64, -20.0 + 25.0 * (a / 4) as f64);
+        let phase0 = a as f64 * 0.7;
+        for f in 0..frames {
+            let th = phase0 + omega * f as f64 * dt;
+            let (x, y) = (cx + radius * th.cos(), cy + radius * th.sin());
+            let (vx, vy) = (-radius * omega * th.sin(), radius * omega * th.cos());
+            let (ax, ay) = (
+                -radius * omega * omega * th.cos(),
+                -radius * omega * omega * th.sin(),
+            );
+            let yaw = vy.atan2(vx);
+            let _ = writeln!(
+                s,
+                "{},{},{},car,{x},{y},{vx},{vy},{yaw},{yaw},4.5,1.8,{ax},{ay},{speed},0,0,{}",
+                a + 1,
+                f,
+                f as f64 * 100.1001001001,
+                speed * omega
+            );
+        }
+    }
+    std::fs::write(rec.join("Veh_smoothed_tracks.csv"), s).unwrap();
+    std::fs::write(
+        rec.join("TrafficLight_arcs.csv"),
+        "RawFrameID,timestamp(ms),Traffic light 1,Traffic light 2,Traffic light 3,Traffic light 4,Traffic light 5,Traffic light 6,Traffic light 7,Traffic light 8\n0,0,1,0,0,1,1,0,0,1\n",
+    )
+    .unwrap();
+    rec
+}

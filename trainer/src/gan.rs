@@ -51,6 +51,8 @@ pub struct TrainConfig {
     pub checkpoint_every: u64,
     /// Checkpoints kept.
     pub keep: usize,
+    /// Checkpoint (and validate) at the end of every this many epochs.
+    pub epochs_per_checkpoint: usize,
 }
 
 impl Default for TrainConfig {
@@ -70,6 +72,7 @@ impl Default for TrainConfig {
             val_windows: 512,
             checkpoint_every: 0,
             keep: 5,
+            epochs_per_checkpoint: 1,
         }
     }
 }

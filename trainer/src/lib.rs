@@ -194,6 +194,9 @@ pub fn run<B: AutodiffBackend>(
             }
         }
         t.epoch += 1;
+        if t.epoch % t.cfg.epochs_per_checkpoint.max(1) != 0 && t.epoch < t.cfg.epochs {
+            continue;
+        }
         val = match t.validate(&data.val) {
             Some((a, f)) => (Some(a), Some(f)),
             None => (None, None),

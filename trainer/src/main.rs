@@ -109,6 +109,9 @@ struct Args {
     /// Checkpoints kept.
     #[arg(long, default_value_t = 5)]
     keep: usize,
+    /// Checkpoint and validate every N epochs.
+    #[arg(long, default_value_t = 1)]
+    epochs_per_checkpoint: usize,
     /// Validation windows scored per checkpoint (0 = all).
     #[arg(long, default_value_t = 512)]
     val_windows: usize,
@@ -194,6 +197,7 @@ fn run_main() -> anyhow::Result<ExitCode> {
             val_windows: a.val_windows,
             checkpoint_every: a.checkpoint_every,
             keep: a.keep,
+            epochs_per_checkpoint: a.epochs_per_checkpoint,
             ..TrainConfig::default()
         },
         out: a.out.clone(),

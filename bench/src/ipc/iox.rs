@@ -247,7 +247,9 @@ impl<P: Payload> ParentLink for TypedParent<'_, P> {
                 sample.assume_init()
             };
             let t0 = now_ns();
-            sample.payload_mut().set_stamp(t0);
+            // The loan is part of the hop (as it is inside `send_copy`), the in-place
+            // writing is not: back-date the stamp by the loan's duration.
+            sample.payload_mut().set_stamp(t0 - (t_loaned - t_loan));
             sample
                 .send()
                 .map_err(|e| anyhow!("cannot send on iceoryx2 service '{what}': {e:?}"))?;
@@ -303,7 +305,8 @@ impl ParentLink for BytesParent<'_> {
                 sample.assume_init()
             };
             let t0 = now_ns();
-            payload::set_stamp_bytes(sample.payload_mut(), t0);
+            // The loan is part of the hop, the in-place writing is not (see above).
+            payload::set_stamp_bytes(sample.payload_mut(), t0 - (t_loaned - t_loan));
             sample
                 .send()
                 .map_err(|e| anyhow!("cannot send on iceoryx2 service '{what}': {e:?}"))?;

@@ -94,17 +94,22 @@ pub struct Row {
     /// part of the latency above.
     pub fill_p50_ns: u64,
     /// Zero-copy only: the `loan_uninit` before the producer writes in place (measured with
-    /// a pair of clock reads, so it includes one `now_ns()` call); not part of the latency.
+    /// a pair of clock reads, so it includes one `now_ns()` call); included in the latency.
     pub loan_p50_ns: Option<u64>,
+    /// Zero-copy only: latency without the loan (`send()` → checked in place).
+    pub p50_excl_loan_ns: Option<u64>,
+    pub p99_excl_loan_ns: Option<u64>,
     /// Latency samples dropped because the wall clock stepped backwards (t1 < t0).
     pub clock_steps: u64,
     pub throughput_messages: u64,
     pub msgs_per_s: f64,
     pub gb_per_s: f64,
+    /// Wall time of the row (peer start to peer exit).
+    pub row_seconds: f64,
 }
 
 impl Row {
-    pub fn new(case: &Case, m: &Measured) -> Row {
+    pub fn new(case: &Case, m: &Measured, took: Duration) -> Row {
         let h = &m.latency;
         let secs = m.throughput_ns as f64 / 1e9;
         let msgs_per_s = if secs > 0.0 {
@@ -129,10 +134,19 @@ impl Row {
             mean_ns: h.mean(),
             fill_p50_ns: m.fill.value_at_quantile(0.50),
             loan_p50_ns: m.loan.as_ref().map(|h| h.value_at_quantile(0.50)),
+            p50_excl_loan_ns: m
+                .latency_excl_loan
+                .as_ref()
+                .map(|h| h.value_at_quantile(0.50)),
+            p99_excl_loan_ns: m
+                .latency_excl_loan
+                .as_ref()
+                .map(|h| h.value_at_quantile(0.99)),
             clock_steps: m.negative_latencies,
             throughput_messages: m.throughput_msgs,
             msgs_per_s,
             gb_per_s: msgs_per_s * case.payload_bytes as f64 / 1e9,
+            row_seconds: took.as_secs_f64(),
         }
     }
 
@@ -163,10 +177,18 @@ pub struct Targets {
     pub socket_vs_hop: Option<f64>,
     pub socket_vs_hop_p99: Option<f64>,
     pub at_least_10x_better_than_socket: Option<bool>,
-    /// socket p50 / zero-copy event-woken p50 (informative: both sides block in the kernel).
+    /// socket p50 / zero-copy event-woken p50 (like for like: both block in the kernel).
     pub socket_vs_event_hop: Option<f64>,
+    pub socket_busy_p50_ns: Option<u64>,
+    /// busy socket p50 / zero-copy busy p50 (like for like: both spin).
+    pub socket_busy_vs_hop: Option<f64>,
     /// messages/s zero-copy busy / socket at 64 KiB (informative).
     pub throughput_vs_socket: Option<f64>,
+    /// The same two ratios with the zero-copy loan excluded on both zero-copy rows.
+    pub reference_p50_excl_loan_ns: Option<u64>,
+    pub zero_copy_busy_p50_excl_loan_ns: Option<u64>,
+    pub hop_vs_reference_excl_loan: Option<f64>,
+    pub socket_vs_hop_excl_loan: Option<f64>,
 }
 
 impl Targets {
@@ -188,6 +210,12 @@ impl Targets {
         let so = find(
             Transport::UnixSocket,
             Wake::Event,
+            PayloadKind::Bytes,
+            TARGET_BYTES,
+        );
+        let sob = find(
+            Transport::UnixSocket,
+            Wake::Busy,
             PayloadKind::Bytes,
             TARGET_BYTES,
         );
@@ -213,10 +241,22 @@ impl Targets {
             socket_vs_hop_p99: ratio(so.map(|r| r.p99_ns), zc.map(|r| r.p99_ns)),
             at_least_10x_better_than_socket: sock.map(|r| r >= 10.0),
             socket_vs_event_hop: ratio(so.map(|r| r.p50_ns), zce.map(|r| r.p50_ns)),
+            socket_busy_p50_ns: sob.map(|r| r.p50_ns),
+            socket_busy_vs_hop: ratio(sob.map(|r| r.p50_ns), zc.map(|r| r.p50_ns)),
             throughput_vs_socket: match (zc, so) {
                 (Some(z), Some(s)) if s.msgs_per_s > 0.0 => Some(z.msgs_per_s / s.msgs_per_s),
                 _ => None,
             },
+            reference_p50_excl_loan_ns: reference.and_then(|r| r.p50_excl_loan_ns),
+            zero_copy_busy_p50_excl_loan_ns: zc.and_then(|r| r.p50_excl_loan_ns),
+            hop_vs_reference_excl_loan: ratio(
+                zc.and_then(|r| r.p50_excl_loan_ns),
+                reference.and_then(|r| r.p50_excl_loan_ns),
+            ),
+            socket_vs_hop_excl_loan: ratio(
+                so.map(|r| r.p50_ns),
+                zc.and_then(|r| r.p50_excl_loan_ns),
+            ),
         }
     }
 }
@@ -233,11 +273,12 @@ pub struct Method {
 const METHOD: Method = Method {
     latency: "one-way, closed loop, on the shared wall clock (kigan_common::msg::now_ns, CLOCK_REALTIME): \
               the publisher stamps t0 into the payload right before the transport work (zero-copy: right before \
-              send(), the loan_uninit preceding the in-place write is outside and reported as loan_p50_ns; copy: \
-              before send_copy, which loans and copies; socket: before encoding); the subscriber stamps t1 after \
-              receiving and checking the payload (in place / in its fresh box / decoded) and returns t1-t0 in an \
-              ack; the next message is sent only after that ack. Same for every transport; each latency includes \
-              one now_ns() call (clock_read_ns).",
+              send(), back-dated by the duration of the loan_uninit that preceded the in-place write, so the loan \
+              counts and the writing does not; copy: before send_copy, which loans and copies; socket: before \
+              encoding); the subscriber stamps t1 after receiving and checking the payload (in place / in its \
+              fresh box / decoded) and returns t1-t0 in an ack; the next message is sent only after that ack. \
+              Same for every transport; each latency includes the cost of one now_ns() call (clock_read_ns), \
+              zero-copy two (one inside the timed loan): conservative against zero-copy.",
     throughput: "open loop: the same number of messages produced (filled) and sent back to back; the subscriber \
                  receives and checks each and acks the count; msgs/s = count / (first send .. final ack); \
                  GB/s = msgs/s x payload_bytes",
@@ -245,7 +286,8 @@ const METHOD: Method = Method {
                    producer writes every field each message; its cost is fill_p50_ns, outside the latency",
     socket_encoding: "field-wise little endian of the header, stamps, scalars and valid entries only, u32 length \
                       prefix, decoded into a freshly allocated struct; raw bytes are sent as is behind the prefix \
-                      (one writev) and read into a fresh Vec",
+                      (one writev) and read into a fresh Vec; wake event = blocking reads (what users write), \
+                      busy = non-blocking socket, both ends spinning on EAGAIN",
     iceoryx2_qos: "ipc::Service, 1 publisher / 1 subscriber, subscriber buffer 8, no history, no safe overflow, \
                    RetryUntilDelivered; event-woken: one event service per direction, notify after each send, \
                    the receiver blocks in a WaitSet",
@@ -254,7 +296,10 @@ const METHOD: Method = Method {
 #[derive(Debug, Clone, Serialize)]
 pub struct Report {
     pub bench: &'static str,
+    /// The exact command line of this process.
     pub command: String,
+    /// "cargo run" when cargo launched it (cargo sets CARGO_PKG_NAME for `cargo run`).
+    pub launched_by: Option<String>,
     pub git_commit: Option<String>,
     pub git_worktree_dirty: Option<bool>,
     pub unix_time_s: u64,
@@ -295,8 +340,11 @@ fn us(ns: u64) -> String {
 }
 
 fn ratio(v: Option<f64>) -> String {
-    v.map(|r| format!("{r:.1}×"))
-        .unwrap_or_else(|| "n/a".into())
+    match v {
+        Some(r) if r < 0.1 => format!("{r:.4}×"),
+        Some(r) => format!("{r:.1}×"),
+        None => "n/a".into(),
+    }
 }
 
 fn verdict(v: Option<bool>) -> &'static str {
@@ -313,6 +361,8 @@ impl Report {
         Report {
             bench: "ipc",
             command: command_line(),
+            launched_by: (std::env::var("CARGO_PKG_NAME").as_deref() == Ok("kigan-bench"))
+                .then(|| "cargo run".to_owned()),
             git_commit: git(&["rev-parse", "--short", "HEAD"]),
             git_worktree_dirty: git(&["status", "--porcelain"]).map(|s| !s.is_empty()),
             unix_time_s: now_ns() / 1_000_000_000,
@@ -328,7 +378,15 @@ impl Report {
         let mut s = String::new();
         let m = &self.machine;
         let _ = writeln!(s, "# kigan-bench ipc\n");
-        let _ = writeln!(s, "Command: `{}`  ", self.command);
+        let _ = writeln!(
+            s,
+            "Command: `{}`{}  ",
+            self.command,
+            match &self.launched_by {
+                Some(l) => format!(" (launched by {l})"),
+                None => String::new(),
+            }
+        );
         let _ = writeln!(
             s,
             "Commit: {}{}; run took {:.1} s  ",
@@ -358,11 +416,11 @@ impl Report {
         let _ = writeln!(s, "iceoryx2: {}\n", self.method.iceoryx2_qos);
         let _ = writeln!(
             s,
-            "| transport | wake | payload | bytes | p50 µs | p99 µs | p99.9 µs | max µs | fill p50 µs | msgs/s | GB/s | n |"
+            "| transport | wake | payload | bytes | p50 µs | p99 µs | p99.9 µs | max µs | p50 w/o loan µs | fill p50 µs | msgs/s | GB/s | n |"
         );
         let _ = writeln!(
             s,
-            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
         );
         for r in &self.results {
             let payload = if r.reference {
@@ -376,7 +434,7 @@ impl Report {
             };
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.3} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.0} | {:.3} | {} |",
                 r.transport,
                 r.wake,
                 payload,
@@ -385,6 +443,7 @@ impl Report {
                 us(r.p99_ns),
                 us(r.p999_ns),
                 us(r.max_ns),
+                r.p50_excl_loan_ns.map(us).unwrap_or_else(|| "–".into()),
                 us(r.fill_p50_ns),
                 r.msgs_per_s,
                 r.gb_per_s,
@@ -396,6 +455,25 @@ impl Report {
             let _ = writeln!(
                 s,
                 "\n{steps} latency samples dropped: the wall clock stepped backwards."
+            );
+        }
+        let load = |l: &str| {
+            l.split_whitespace()
+                .next()
+                .and_then(|v| v.parse::<f64>().ok())
+        };
+        let busiest = load(&m.loadavg_start)
+            .into_iter()
+            .chain(load(&m.loadavg_end))
+            .fold(0.0, f64::max);
+        if busiest > m.nproc as f64 {
+            let _ = writeln!(
+                s,
+                "\nNote: the 1-minute load average reached {busiest:.1} on {} CPUs during this run: other \
+                 work competed for the cores. Busy-polled rows keep both processes spinning, so whenever a \
+                 third runnable task takes a core one of them waits a scheduler time slice (milliseconds): \
+                 their p99 and above measure that preemption, not the transport. p50 is robust to it.",
+                m.nproc
             );
         }
         let t = &self.targets;
@@ -429,8 +507,23 @@ impl Report {
         );
         let _ = writeln!(
             s,
-            "- informative: socket / event-woken zero-copy = {}; zero-copy busy / socket throughput = {}",
+            "- the same without the zero-copy loan (`send()` → checked in place; the loan precedes \
+             the in-place write): hop {} / reference {} µs = {}; socket / hop = {}",
+            t.zero_copy_busy_p50_excl_loan_ns
+                .map(us)
+                .unwrap_or_else(|| "n/a".into()),
+            t.reference_p50_excl_loan_ns
+                .map(us)
+                .unwrap_or_else(|| "n/a".into()),
+            ratio(t.hop_vs_reference_excl_loan),
+            ratio(t.socket_vs_hop_excl_loan)
+        );
+        let _ = writeln!(
+            s,
+            "- like for like (informative): blocking socket / event-woken zero-copy = {}; \
+             busy socket / busy zero-copy = {}; zero-copy busy / blocking socket throughput = {}",
             ratio(t.socket_vs_event_hop),
+            ratio(t.socket_busy_vs_hop),
             ratio(t.throughput_vs_socket)
         );
         s

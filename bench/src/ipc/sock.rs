@@ -6,6 +6,10 @@
 //! to encode) behind the prefix, with one vectored write, and read into a fresh `Vec`.
 //! Acks travel back on the same stream.
 //!
+//! Wake: `event` (the default `socket` variant) is what users write: blocking reads, the
+//! kernel wakes the reader. `busy` (`socket-busy`) sets both ends non-blocking and spins on
+//! `EAGAIN`, isolating the cost of copying and (de)serialising from the wake-up.
+//!
 //! The socket lives in the temporary directory under a name unique to the parent's pid and
 //! the row, and is removed when the row ends.
 
@@ -19,7 +23,7 @@ use kigan_common::msg::now_ns;
 use super::payload::{self, Payload};
 use super::{
     Ack, Alive, Case, Measured, ParentLink, ParentWatch, Patience, Peer, PeerLink, PeerSpec,
-    SendTimes,
+    SendTimes, Wake,
 };
 
 /// Blocking reads and writes return after this long so that the waiting side can check
@@ -32,74 +36,83 @@ fn is_timeout(e: &std::io::Error) -> bool {
     matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut)
 }
 
-fn write_all_vectored(
-    stream: &mut UnixStream,
-    mut bufs: &mut [IoSlice<'_>],
-    alive: &mut dyn Alive,
-    what: &str,
-) -> Result<()> {
-    let mut patience = Patience::new();
-    while !bufs.is_empty() {
-        match stream.write_vectored(bufs) {
-            Ok(0) => bail!("{what}: connection closed by the other side"),
-            Ok(n) => IoSlice::advance_slices(&mut bufs, n),
-            Err(e) if e.kind() == ErrorKind::Interrupted => {}
-            Err(e) if is_timeout(&e) => {
-                patience.idle(alive, &|| format!("writing to {what}"), true)?
-            }
-            Err(e) => return Err(e).with_context(|| format!("cannot write to {what}")),
+/// One end of the stream. Blocking (`busy == false`): reads and writes sleep in the
+/// kernel, with [`IO_SLICE`] timeouts for liveness checks. Busy: the socket is non-blocking
+/// and the caller spins on `EAGAIN`.
+struct Conn {
+    stream: UnixStream,
+    busy: bool,
+    what: String,
+}
+
+impl Conn {
+    fn new(stream: UnixStream, busy: bool, what: String) -> Result<Conn> {
+        let ctx = || format!("configuring {what}");
+        stream.set_nonblocking(busy).with_context(ctx)?;
+        if !busy {
+            stream.set_read_timeout(Some(IO_SLICE)).with_context(ctx)?;
+            stream.set_write_timeout(Some(IO_SLICE)).with_context(ctx)?;
         }
+        Ok(Conn { stream, busy, what })
     }
-    Ok(())
-}
 
-fn write_all(stream: &mut UnixStream, buf: &[u8], alive: &mut dyn Alive, what: &str) -> Result<()> {
-    write_all_vectored(stream, &mut [IoSlice::new(buf)], alive, what)
-}
-
-fn read_exact(
-    stream: &mut UnixStream,
-    mut buf: &mut [u8],
-    alive: &mut dyn Alive,
-    what: &str,
-) -> Result<()> {
-    let mut patience = Patience::new();
-    while !buf.is_empty() {
-        match stream.read(buf) {
-            Ok(0) => bail!("{what}: connection closed by the other side"),
-            Ok(n) => buf = &mut buf[n..],
-            Err(e) if e.kind() == ErrorKind::Interrupted => {}
-            Err(e) if is_timeout(&e) => {
-                patience.idle(alive, &|| format!("reading from {what}"), true)?
+    fn write_all_vectored(
+        &mut self,
+        mut bufs: &mut [IoSlice<'_>],
+        alive: &mut dyn Alive,
+    ) -> Result<()> {
+        let mut patience = Patience::new();
+        while !bufs.is_empty() {
+            match self.stream.write_vectored(bufs) {
+                Ok(0) => bail!("{}: connection closed by the other side", self.what),
+                Ok(n) => IoSlice::advance_slices(&mut bufs, n),
+                Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                Err(e) if is_timeout(&e) => {
+                    patience.idle(alive, &|| format!("writing to {}", self.what), !self.busy)?
+                }
+                Err(e) => return Err(e).with_context(|| format!("cannot write to {}", self.what)),
             }
-            Err(e) => return Err(e).with_context(|| format!("cannot read from {what}")),
         }
+        Ok(())
     }
-    Ok(())
-}
 
-fn read_len(stream: &mut UnixStream, alive: &mut dyn Alive, what: &str) -> Result<usize> {
-    let mut prefix = [0u8; 4];
-    read_exact(stream, &mut prefix, alive, what)?;
-    let len = u32::from_le_bytes(prefix) as usize;
-    ensure!(
-        len <= MAX_MESSAGE,
-        "{what}: message of {len} bytes announced, limit is {MAX_MESSAGE}"
-    );
-    Ok(len)
-}
+    fn write_all(&mut self, buf: &[u8], alive: &mut dyn Alive) -> Result<()> {
+        self.write_all_vectored(&mut [IoSlice::new(buf)], alive)
+    }
 
-fn configure(stream: &UnixStream, what: &str) -> Result<()> {
-    stream
-        .set_nonblocking(false)
-        .with_context(|| format!("configuring {what}"))?;
-    stream
-        .set_read_timeout(Some(IO_SLICE))
-        .with_context(|| format!("configuring {what}"))?;
-    stream
-        .set_write_timeout(Some(IO_SLICE))
-        .with_context(|| format!("configuring {what}"))?;
-    Ok(())
+    fn read_exact(&mut self, mut buf: &mut [u8], alive: &mut dyn Alive) -> Result<()> {
+        let mut patience = Patience::new();
+        while !buf.is_empty() {
+            match self.stream.read(buf) {
+                Ok(0) => bail!("{}: connection closed by the other side", self.what),
+                Ok(n) => buf = &mut buf[n..],
+                Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                Err(e) if is_timeout(&e) => {
+                    patience.idle(alive, &|| format!("reading from {}", self.what), !self.busy)?
+                }
+                Err(e) => return Err(e).with_context(|| format!("cannot read from {}", self.what)),
+            }
+        }
+        Ok(())
+    }
+
+    fn read_len(&mut self, alive: &mut dyn Alive) -> Result<usize> {
+        let mut prefix = [0u8; 4];
+        self.read_exact(&mut prefix, alive)?;
+        let len = u32::from_le_bytes(prefix) as usize;
+        ensure!(
+            len <= MAX_MESSAGE,
+            "{}: message of {len} bytes announced, limit is {MAX_MESSAGE}",
+            self.what
+        );
+        Ok(len)
+    }
+
+    fn read_ack(&mut self, alive: &mut dyn Alive) -> Result<Ack> {
+        let mut b = [0u8; Ack::WIRE];
+        self.read_exact(&mut b, alive)?;
+        Ok(Ack::from_bytes(&b))
+    }
 }
 
 /// Removes the socket file when the row ends, however it ends.
@@ -112,7 +125,7 @@ impl Drop for SocketFile {
 }
 
 /// Binds, starts the peer and accepts its connection.
-fn connect_peer(case: &Case, path: &str) -> Result<(SocketFile, Peer, UnixStream, String)> {
+fn connect_peer(case: &Case, path: &str) -> Result<(SocketFile, Peer, Conn)> {
     let what = format!("unix socket {path}");
     let _ = std::fs::remove_file(path);
     let listener = UnixListener::bind(path).with_context(|| format!("cannot create {what}"))?;
@@ -140,14 +153,8 @@ fn connect_peer(case: &Case, path: &str) -> Result<(SocketFile, Peer, UnixStream
             Err(e) => return Err(e).with_context(|| format!("cannot accept on {what}")),
         }
     };
-    configure(&stream, &what)?;
-    Ok((file, peer, stream, what))
-}
-
-fn read_ack(stream: &mut UnixStream, peer: &mut Peer, what: &str) -> Result<Ack> {
-    let mut b = [0u8; Ack::WIRE];
-    read_exact(stream, &mut b, peer, what)?;
-    Ok(Ack::from_bytes(&b))
+    let conn = Conn::new(stream, case.wake == Wake::Busy, what)?;
+    Ok((file, peer, conn))
 }
 
 fn conclude(result: Result<Measured>, peer: Peer) -> Result<Measured> {
@@ -158,10 +165,9 @@ fn conclude(result: Result<Measured>, peer: Peer) -> Result<Measured> {
 }
 
 struct TypedParent<P: Payload> {
-    stream: UnixStream,
+    conn: Conn,
     local: Box<P>,
     buf: Vec<u8>,
-    what: String,
 }
 
 impl<P: Payload> ParentLink for TypedParent<P> {
@@ -175,7 +181,7 @@ impl<P: Payload> ParentLink for TypedParent<P> {
         self.local.encode(&mut self.buf);
         let len = (self.buf.len() - 4) as u32;
         self.buf[..4].copy_from_slice(&len.to_le_bytes());
-        write_all(&mut self.stream, &self.buf, peer, &self.what)?;
+        self.conn.write_all(&self.buf, peer)?;
         Ok(SendTimes {
             fill_ns: t0.saturating_sub(t_fill),
             loan_ns: None,
@@ -183,7 +189,7 @@ impl<P: Payload> ParentLink for TypedParent<P> {
     }
 
     fn ack(&mut self, peer: &mut Peer) -> Result<Ack> {
-        read_ack(&mut self.stream, peer, &self.what)
+        self.conn.read_ack(peer)
     }
 
     fn wire_bytes(&self) -> Option<usize> {
@@ -192,21 +198,19 @@ impl<P: Payload> ParentLink for TypedParent<P> {
 }
 
 pub fn parent_typed<P: Payload>(case: &Case, path: &str) -> Result<Measured> {
-    let (_file, mut peer, stream, what) = connect_peer(case, path)?;
+    let (_file, mut peer, conn) = connect_peer(case, path)?;
     let mut link = TypedParent {
-        stream,
+        conn,
         local: payload::local_box::<P>(),
         buf: Vec::new(),
-        what,
     };
     let result = super::drive(&mut link, &mut peer, case);
     conclude(result, peer)
 }
 
 struct BytesParent {
-    stream: UnixStream,
+    conn: Conn,
     local: Vec<u8>,
-    what: String,
 }
 
 impl ParentLink for BytesParent {
@@ -218,11 +222,9 @@ impl ParentLink for BytesParent {
         let t0 = now_ns();
         payload::set_stamp_bytes(&mut self.local, t0);
         let prefix = (len as u32).to_le_bytes();
-        write_all_vectored(
-            &mut self.stream,
+        self.conn.write_all_vectored(
             &mut [IoSlice::new(&prefix), IoSlice::new(&self.local)],
             peer,
-            &self.what,
         )?;
         Ok(SendTimes {
             fill_ns: t0.saturating_sub(t_fill),
@@ -231,7 +233,7 @@ impl ParentLink for BytesParent {
     }
 
     fn ack(&mut self, peer: &mut Peer) -> Result<Ack> {
-        read_ack(&mut self.stream, peer, &self.what)
+        self.conn.read_ack(peer)
     }
 
     fn wire_bytes(&self) -> Option<usize> {
@@ -244,11 +246,10 @@ pub fn parent_bytes(case: &Case, path: &str) -> Result<Measured> {
         case.payload_bytes <= MAX_MESSAGE,
         "raw payload over the socket message limit of {MAX_MESSAGE} B"
     );
-    let (_file, mut peer, stream, what) = connect_peer(case, path)?;
+    let (_file, mut peer, conn) = connect_peer(case, path)?;
     let mut link = BytesParent {
-        stream,
+        conn,
         local: vec![0; case.payload_bytes],
-        what,
     };
     let result = super::drive(&mut link, &mut peer, case);
     conclude(result, peer)
@@ -257,100 +258,79 @@ pub fn parent_bytes(case: &Case, path: &str) -> Result<Measured> {
 // ---------------------------------------------------------------------------------------
 // Peer side
 
-fn connect(path: &str) -> Result<(UnixStream, String)> {
+fn connect(case: &Case, path: &str) -> Result<Conn> {
     let what = format!("unix socket {path}");
     let stream = UnixStream::connect(path).with_context(|| format!("cannot connect to {what}"))?;
-    configure(&stream, &what)?;
-    Ok((stream, what))
+    Conn::new(stream, case.wake == Wake::Busy, what)
 }
 
 struct TypedPeer<P: Payload> {
-    stream: UnixStream,
+    conn: Conn,
     buf: Vec<u8>,
     parent: ParentWatch,
-    what: String,
     _p: std::marker::PhantomData<P>,
 }
 
 impl<P: Payload> PeerLink for TypedPeer<P> {
     fn recv(&mut self, seq: u64) -> Result<(u64, u64)> {
-        let len = read_len(&mut self.stream, &mut self.parent, &self.what)?;
+        let len = self.conn.read_len(&mut self.parent)?;
         self.buf.resize(len, 0);
-        read_exact(
-            &mut self.stream,
-            &mut self.buf,
-            &mut self.parent,
-            &self.what,
-        )?;
-        let p = P::decode(&self.buf)
-            .with_context(|| format!("decoding a message from {}", self.what))?;
-        p.check(seq).with_context(|| format!("on {}", self.what))?;
+        self.conn.read_exact(&mut self.buf, &mut self.parent)?;
+        let what = &self.conn.what;
+        let p = P::decode(&self.buf).with_context(|| format!("decoding a message from {what}"))?;
+        p.check(seq).with_context(|| format!("on {what}"))?;
         let t1 = now_ns();
         Ok((p.stamp(), t1))
     }
 
     fn ack(&mut self, ack: Ack) -> Result<()> {
-        write_all(
-            &mut self.stream,
-            &ack.to_bytes(),
-            &mut self.parent,
-            &self.what,
-        )
+        self.conn.write_all(&ack.to_bytes(), &mut self.parent)
     }
 }
 
 pub fn peer_typed<P: Payload>(case: &Case, path: &str) -> Result<()> {
-    let (stream, what) = connect(path)?;
     let mut link = TypedPeer::<P> {
-        stream,
+        conn: connect(case, path)?,
         buf: Vec::new(),
         parent: ParentWatch::new(),
-        what,
         _p: std::marker::PhantomData,
     };
     super::peer_drive(&mut link, case)
 }
 
 struct BytesPeer {
-    stream: UnixStream,
+    conn: Conn,
     parent: ParentWatch,
     len: usize,
-    what: String,
 }
 
 impl PeerLink for BytesPeer {
     fn recv(&mut self, seq: u64) -> Result<(u64, u64)> {
-        let len = read_len(&mut self.stream, &mut self.parent, &self.what)?;
+        let len = self.conn.read_len(&mut self.parent)?;
         ensure!(
             len == self.len,
             "{}: raw message of {len} bytes, expected {}",
-            self.what,
+            self.conn.what,
             self.len
         );
         let mut b = vec![0u8; len];
-        read_exact(&mut self.stream, &mut b, &mut self.parent, &self.what)?;
-        payload::check_bytes(&b, self.len, seq).with_context(|| format!("on {}", self.what))?;
+        self.conn.read_exact(&mut b, &mut self.parent)?;
+        payload::check_bytes(&b, self.len, seq)
+            .with_context(|| format!("on {}", self.conn.what))?;
         let t1 = now_ns();
         Ok((payload::stamp_bytes(&b), t1))
     }
 
     fn ack(&mut self, ack: Ack) -> Result<()> {
-        write_all(
-            &mut self.stream,
-            &ack.to_bytes(),
-            &mut self.parent,
-            &self.what,
-        )
+        self.conn.write_all(&ack.to_bytes(), &mut self.parent)
     }
 }
 
 pub fn peer_bytes(case: &Case, path: &str) -> Result<()> {
-    let (stream, what) = connect(path)?;
     let mut link = BytesPeer {
-        stream,
+        conn: connect(case, path)?,
         parent: ParentWatch::new(),
         len: case.payload_bytes,
-        what,
     };
     super::peer_drive(&mut link, case)
 }

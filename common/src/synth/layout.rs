@@ -31,8 +31,8 @@ pub const BIKE_STRIP_WIDTH: f64 = 1.2;
 const UPSTREAM: f64 = 150.0;
 /// Simulated road past the view edge on each exit (m).
 const EXIT_OVERRUN: f64 = 30.0;
-/// Paths closer than this are one lane (m).
-const SAME_LANE: f64 = 0.8;
+/// Paths closer than this are one lane: bodies on them would touch (m).
+const SAME_LANE: f64 = 2.0;
 
 /// An arm of the intersection, named by compass direction. For a vehicle it is the arm
 /// it arrives from: `West` traffic drives east.
@@ -311,6 +311,9 @@ pub(crate) struct Conflict {
     pub my_s: f64,
     pub other_s: f64,
     pub kind: ConflictKind,
+    /// Half-length of the conflict area along either path (m): longer for shallow
+    /// crossings, where bodies overlap over a longer stretch.
+    pub zone: f64,
 }
 
 /// Another route ending in the same exit lane: past the merge, a position `s` on the
@@ -710,19 +713,18 @@ impl Intersection {
                     lo_b = s + 0.5;
                 }
                 if ra.out_lane == rb.out_lane {
-                    let mut s = ra.s_exit;
-                    let mut sb = rb.s_exit;
-                    while s > ra.s_bar {
-                        let (sb_near, d) = nearest_on(&samples[b], ra.path.point(s));
-                        if d >= SAME_LANE {
-                            break;
-                        }
-                        sb = sb_near;
-                        s -= 0.25;
-                    }
+                    // Computed on the lower-numbered route so that both directions of
+                    // the pair agree exactly (a position ahead of the other is then
+                    // ahead from both sides).
+                    let (s, sb) = if a < b {
+                        merge_point(ra, &samples[b])
+                    } else {
+                        let (x, y) = merge_point(rb, &samples[a]);
+                        (y, x)
+                    };
                     suffix[a].push(Suffix {
                         other: b,
-                        offset: rb.s_exit - ra.s_exit,
+                        offset: sb - s,
                         other_merge: sb,
                     });
                     conflicts[a].push(Conflict {
@@ -730,6 +732,7 @@ impl Intersection {
                         my_s: s,
                         other_s: sb,
                         kind: ConflictKind::Merge,
+                        zone: 2.0,
                     });
                     hi_a = s - 0.5;
                     hi_b = sb - 0.5;
@@ -748,11 +751,13 @@ impl Intersection {
                             let sa = wa[0].0 + ta * (wa[1].0 - wa[0].0);
                             let sb = wb[0].0 + tb * (wb[1].0 - wb[0].0);
                             if last.is_none_or(|l| (sa - l).abs() > 2.0) {
+                                let sin = ra.path.at(sa).dir.perp_dot(rb.path.at(sb).dir).abs();
                                 conflicts[a].push(Conflict {
                                     other: b,
                                     my_s: sa,
                                     other_s: sb,
                                     kind: ConflictKind::Cross,
+                                    zone: (1.6 / sin.max(1e-3)).clamp(1.5, 8.0),
                                 });
                                 last = Some(sa);
                             }
@@ -874,6 +879,23 @@ fn sample_between(path: &Path, from: f64, to: f64, step: f64) -> Vec<(f64, DVec2
             (s, path.point(s))
         })
         .collect()
+}
+
+/// Where route `r` joins the sampled path of another route ending in the same exit
+/// lane: walking back from the box edge, the last point closer than [`SAME_LANE`], as
+/// (arc length on `r`, arc length on the other).
+fn merge_point(r: &Route, other: &[(f64, DVec2)]) -> (f64, f64) {
+    let mut best = (r.s_exit, nearest_on(other, r.path.point(r.s_exit)).0);
+    let mut s = r.s_exit;
+    while s > r.s_bar {
+        let (so, d) = nearest_on(other, r.path.point(s));
+        if d >= SAME_LANE {
+            break;
+        }
+        best = (s, so);
+        s -= 0.25;
+    }
+    best
 }
 
 /// Nearest point of a sampled polyline: (arc length, distance).

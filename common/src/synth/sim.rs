@@ -172,6 +172,27 @@ impl<'a> World<'a> {
             self.step(k);
             self.remove_finished(rec)?;
         }
+        if std::env::var_os("KIGAN_SYNTH_DEBUG").is_some() {
+            let t = last as f64 * FRAME_DT;
+            for v in &self.vehicles {
+                if let Some(t0) = v.stopped_since {
+                    if t - t0 > 30.0 {
+                        let r = &self.x.routes()[v.route];
+                        eprintln!(
+                            "stuck {:.0}s {:?} {:?} {:?} {:?} s-bar={:.1} dec={:?} commit={:.1}",
+                            t - t0,
+                            v.class,
+                            r.approach,
+                            r.kind,
+                            r.movement,
+                            v.s - r.s_bar,
+                            v.decision,
+                            v.yield_commit - r.s_bar
+                        );
+                    }
+                }
+            }
+        }
         for i in 0..self.vehicles.len() {
             self.close_vehicle(i, rec)?;
         }
@@ -391,7 +412,7 @@ impl<'a> World<'a> {
             } else {
                 (v.s + v.v * dt + 0.5 * a * dt * dt, v.v + a * dt)
             };
-            if s > c.limit {
+            if s > c.limit + 1e-9 {
                 if std::env::var_os("KIGAN_SYNTH_DEBUG").is_some() {
                     eprintln!(
                         "hard stop k={k} {:?} {:?} {:?} s-bar={:.2} v={:.2} a={:.2} over={:.3} dec={:?} crossed={}",

@@ -18,15 +18,13 @@ use rand::rngs::StdRng;
 use crate::AgentClass;
 use crate::sind::{LightState, Violation};
 
-use super::layout::{ConflictKind, Intersection, Movement, Route};
+use super::layout::{Conflict, ConflictKind, Intersection, Movement, Route};
 use super::population::Dynamics;
 use super::record::TrackBuf;
 use super::signal::{FRAME_DT, SignalPlan};
 
 /// Standstill distance kept to a stop line or a yield line (m).
 const LINE_S0: f64 = 0.5;
-/// Half-length of a conflict point's occupied area along the other route (m).
-const OCCUPY: f64 = 1.5;
 /// How far ahead conflicts and crosswalks are looked at (m).
 const LOOKAHEAD: f64 = 60.0;
 /// Maximum rate at which acceleration may rise (m/s³); braking may rise at once.
@@ -108,12 +106,12 @@ impl Violations {
     }
 
     /// Whether this opportunity is taken: never without a deficit, otherwise with the
-    /// class's relative propensity, raised as the deficit grows.
+    /// class's relative propensity, raised (at most threefold) as the deficit grows.
     fn take(deficit: f64, w: f64, rng: &mut StdRng) -> bool {
         if deficit <= 0.0 {
             return false;
         }
-        let p = (w * (1.0 + (deficit - 1.0).max(0.0))).min(1.0);
+        let p = (w * (1.0 + (deficit - 1.0).max(0.0)).min(3.0)).min(1.0);
         rng.random::<f64>() < p
     }
 
@@ -295,7 +293,7 @@ fn find_leader(i: usize, r: &Route, ctx: &Ctx) -> Option<Leader> {
         let k = list.partition_point(|&j| ctx.snaps[j].s - sf.offset <= me.s);
         for &j in list.iter().skip(k).take(4) {
             let o = ctx.snaps[j];
-            if o.s + 0.5 * o.len >= sf.other_merge {
+            if o.s + 0.5 * o.len >= sf.other_merge - 2.0 {
                 consider(j, o.s - sf.offset, false);
                 break;
             }
@@ -315,23 +313,19 @@ fn yields_to(a: &Route, b: &Route, ctx: &Ctx) -> bool {
     !ga && gb && a.approach != b.approach
 }
 
-/// Vehicles of route `other` near its conflict point at `other_s`, with the distance
-/// of their front to the conflict area (negative inside it), until the first one whose
-/// rear has left the area.
-fn around<'c>(
-    other: usize,
-    other_s: f64,
-    ctx: &'c Ctx<'c>,
-) -> impl Iterator<Item = (Snap, f64)> + 'c {
-    let list = &ctx.by_route[other];
-    let k = list.partition_point(|&j| ctx.snaps[j].s < other_s - 80.0);
+/// Vehicles of route `c.other` near the conflict area (`c.other_s` ± `c.zone`), with
+/// the distance of their front to the area (negative inside it); vehicles whose rear
+/// has left the area are skipped.
+fn around<'c>(c: &'c Conflict, ctx: &'c Ctx<'c>) -> impl Iterator<Item = (Snap, f64)> + 'c {
+    let list = &ctx.by_route[c.other];
+    let k = list.partition_point(|&j| ctx.snaps[j].s < c.other_s - 80.0);
     list[k..]
         .iter()
         .map(move |&j| {
             let o = ctx.snaps[j];
-            (o, other_s - OCCUPY - (o.s + 0.5 * o.len))
+            (o, c.other_s - c.zone - (o.s + 0.5 * o.len))
         })
-        .filter(move |(o, _)| o.s - 0.5 * o.len <= other_s + OCCUPY)
+        .filter(move |(o, _)| o.s - 0.5 * o.len <= c.other_s + c.zone)
 }
 
 /// What is going on at a conflict point of another route.
@@ -345,17 +339,14 @@ struct ConflictView {
     boxed_eta: f64,
 }
 
-fn conflict_state(other: usize, other_s: f64, ctx: &Ctx) -> ConflictView {
-    let s_bar = ctx.x.routes()[other].s_bar;
+fn conflict_state(c: &Conflict, ctx: &Ctx) -> ConflictView {
+    let s_bar = ctx.x.routes()[c.other].s_bar;
     let mut view = ConflictView {
         occupied: false,
         eta: f64::INFINITY,
         boxed_eta: f64::INFINITY,
     };
-    for (o, dist) in around(other, other_s, ctx) {
-        if dist < -2.0 * OCCUPY - o.len + 1e-9 {
-            continue;
-        }
+    for (o, dist) in around(c, ctx) {
         if dist <= 0.0 {
             view.occupied = true;
             view.eta = 0.0;
@@ -383,35 +374,34 @@ fn peds_block(peds: &[PedOnWalk], u: f64, t_clear: f64) -> bool {
 }
 
 /// True when a vehicle may run the light now: nothing is in its way, and every vehicle
-/// that would reach one of its conflict points while it is there could still stop
-/// comfortably (3 m/s²) when it arrives.
+/// with right of way that would reach one of its conflict areas while it is there
+/// could still stop firmly (5 m/s²) when it arrives.
 fn safe_to_run(me: &Vehicle, r: &Route, ctx: &Ctx) -> bool {
     let front = me.s + 0.5 * me.length;
     let d = &me.drv.dynamics;
     for c in r
         .conflicts
         .iter()
-        .filter(|c| c.my_s > front && c.my_s < r.s_exit + 2.0)
+        .filter(|c| c.my_s + c.zone > front && c.my_s < r.s_exit + 2.0)
     {
-        let reach = time_to_cover(c.my_s - OCCUPY - front, me.v, d.a_max, me.drv.v0);
+        let reach = time_to_cover(c.my_s - c.zone - front, me.v, d.a_max, me.drv.v0);
         let clear = time_to_cover(
-            c.my_s + OCCUPY + me.length - front,
+            c.my_s + c.zone + me.length - front,
             me.v,
             d.a_max,
             me.drv.v0,
         );
-        for (o, dist) in around(c.other, c.other_s, ctx) {
-            if dist < -2.0 * OCCUPY - o.len + 1e-9 {
-                continue;
-            }
+        // Routes that give way to this one only matter if something is in the way.
+        let gives_way = yields_to(&ctx.x.routes()[c.other], r, ctx);
+        for (o, dist) in around(c, ctx) {
             if dist <= 0.0 {
                 return false;
             }
-            if dist / o.v.max(0.1) > clear + 0.5 {
+            if gives_way || dist / o.v.max(0.1) > clear + 0.5 {
                 continue;
             }
             let then = dist - o.v * reach;
-            if then < o.v * o.v / 6.0 + 2.0 {
+            if then < o.v * o.v / 10.0 + 2.0 {
                 return false;
             }
         }
@@ -539,6 +529,10 @@ fn signal_stop(
                         ctrl.red_wanted += u64::from(want);
                         let safe = want && safe_to_run(me, r, ctx);
                         ctrl.red_unsafe += u64::from(want && !safe);
+                        if want && !safe {
+                            // Wants to go: watches for a gap.
+                            me.next_red_try = ctx.t + 0.5;
+                        }
                         if safe {
                             ctrl.set(me, Decision::Go(GoReason::RedRun));
                         } else {
@@ -578,7 +572,11 @@ pub(crate) fn control(
     let mut lane_front = true;
     if let Some(l) = &leader {
         a = a.min(idm(&d, v, v0, l.gap, v - l.v, d.s0));
-        limit = limit.min(l.rear - 0.05 - 0.5 * me.length);
+        // A leader found already overlapping (two vehicles reached a merge side by
+        // side) is braked for but not turned into a wall: it pulls away.
+        if l.gap >= 0.0 {
+            limit = limit.min(l.rear - 0.05 - 0.5 * me.length);
+        }
         lane_front = !l.same_lane_before_bar;
     }
     // Curve speeds.
@@ -594,7 +592,8 @@ pub(crate) fn control(
     // Signal.
     if let Some(stop) = signal_stop(me, r, lane_front, ctx, ctrl, rng) {
         line(&mut a, stop);
-        limit = limit.min(stop - 0.5 * me.length);
+        // Never beyond the line; one already a hair past the stop target stays put.
+        limit = limit.min((stop - 0.5 * me.length).max(me.s));
     }
     let can_stop = |at: f64| {
         let g = at - front - 0.1;
@@ -609,25 +608,25 @@ pub(crate) fn control(
         for c in r
             .conflicts
             .iter()
-            .filter(|c| c.my_s > front - 0.5 && c.my_s - front < LOOKAHEAD)
+            .filter(|c| c.my_s + c.zone > front && c.my_s - front < LOOKAHEAD)
         {
             let other = &ctx.x.routes()[c.other];
-            let margin = if c.kind == ConflictKind::Merge {
-                1.0
-            } else {
-                2.5
-            };
-            let yl = c.my_s - margin;
-            let view = conflict_state(c.other, c.other_s, ctx);
-            let (occ, eta) = (view.occupied, view.eta);
-            if occ && front < c.my_s - 0.5 {
-                let at = if front < yl { yl } else { c.my_s - 0.5 };
+            let start = c.my_s - c.zone;
+            let yl = start
+                - if c.kind == ConflictKind::Merge {
+                    0.3
+                } else {
+                    1.0
+                };
+            let view = conflict_state(c, ctx);
+            if view.occupied && front < start {
+                let at = if front < yl { yl } else { start - 0.1 };
                 if can_stop(at) {
                     line(&mut a, at);
                 }
             } else if front < yl && view.boxed_eta.is_finite() {
                 // First come, first served with vehicles already committed in the box.
-                let mine = time_to_cover(c.my_s - OCCUPY - front, v, d.a_max, v0);
+                let mine = time_to_cover(start - front, v, d.a_max, v0);
                 if view.boxed_eta + 0.3 < mine && can_stop(yl) {
                     line(&mut a, yl);
                 }
@@ -641,9 +640,8 @@ pub(crate) fn control(
                 } else {
                     1.0
                 };
-                let clear =
-                    time_to_cover(c.my_s - front + me.length + 2.0 * OCCUPY, v, d.a_max, v0);
-                if eta < clear + safety {
+                let clear = time_to_cover(c.my_s + c.zone + me.length - front, v, d.a_max, v0);
+                if view.eta < clear + safety {
                     yield_blocked = true;
                 }
             }

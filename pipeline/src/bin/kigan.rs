@@ -43,6 +43,10 @@ enum Cmd {
     },
     /// minADE/minFDE of checkpoints and baselines (paper Tables 2–4 style).
     Eval(jobs::EvalArgs),
+    /// Generate a SinD-format recording of a signalized intersection.
+    Synth(jobs::SynthArgs),
+    /// Draw one scene: observed and true futures (reds), K samples (greens), stop bars.
+    Plot(jobs::PlotArgs),
     /// Pipeline stage: publish a recording's frames on <prefix>/frames.
     Replay(stages::ReplayArgs),
     /// Pipeline stage: frames → observation windows on <prefix>/windows.
@@ -87,6 +91,8 @@ fn run() -> anyhow::Result<ExitCode> {
             }
         }
         Cmd::Eval(a) => return jobs::eval(a),
+        Cmd::Synth(a) => return jobs::synth(a),
+        Cmd::Plot(a) => return jobs::plot(a),
         Cmd::Replay(a) => return stages::replay(a),
         Cmd::Assemble(a) => return stages::assemble(a),
         Cmd::Infer(a) => return stages::infer(a),

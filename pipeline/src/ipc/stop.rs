@@ -107,6 +107,7 @@ fn set_handler(signal: i32, handler: libc::sighandler_t) -> Result<(), StopError
 /// Makes iceoryx2 create its process-wide signal singleton now (it installs its capture
 /// handlers when it does), so that it cannot later overwrite ours.
 fn settle_iceoryx2_signals() -> Result<(), StopError> {
+    super::quiet_iceoryx2();
     let ws = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<ipc::Service>()

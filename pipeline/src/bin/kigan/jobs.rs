@@ -122,3 +122,143 @@ fn is_eth(paths: &[PathBuf]) -> bool {
                         .unwrap_or(false))
         })
 }
+
+/// `kigan synth`.
+#[derive(Args, Debug)]
+pub struct SynthArgs {
+    /// Output folder (created); the recording's files are written into it.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Recording length in minutes.
+    #[arg(long, default_value_t = 20.0)]
+    pub minutes: f64,
+    /// Multiple of SinD Tianjin's arrival rate.
+    #[arg(long, default_value_t = 1.0)]
+    pub density: f64,
+    /// A SinD light timeline to follow (e.g. tianjin_8_2_1/TrafficLight_8_2_1.csv).
+    #[arg(long)]
+    pub lights: Option<PathBuf>,
+    /// A Veh_tracks_meta.csv to fit class mix, sizes, turn shares and rates to.
+    #[arg(long)]
+    pub meta: Option<PathBuf>,
+    /// Share of straight/left vehicles that run the red light.
+    #[arg(long)]
+    pub red_runners: Option<f64>,
+    /// Share of straight/left vehicles that run the yellow light.
+    #[arg(long)]
+    pub yellow_runners: Option<f64>,
+    /// Forbid right turns on red.
+    #[arg(long)]
+    pub no_right_on_red: bool,
+    /// Recording name (the light file is TrafficLight_<name>.csv).
+    #[arg(long, default_value = "synth")]
+    pub name: String,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
+    use kigan_common::synth::{SynthConfig, generate};
+    let mut cfg = SynthConfig {
+        seed: a.seed,
+        minutes: a.minutes,
+        density: a.density,
+        lights: a.lights.clone(),
+        meta: a.meta.clone(),
+        right_on_red: !a.no_right_on_red,
+        name: a.name.clone(),
+        ..SynthConfig::default()
+    };
+    if let Some(r) = a.red_runners {
+        cfg.red_runner_share = r;
+    }
+    if let Some(y) = a.yellow_runners {
+        cfg.yellow_runner_share = y;
+    }
+    let t = std::time::Instant::now();
+    let s = generate(&cfg, &a.out).map_err(|e| anyhow::anyhow!("kigan synth: {e}"))?;
+    let secs = t.elapsed().as_secs_f64();
+    if a.json {
+        let v = serde_json::json!({
+            "out": s.out_dir,
+            "frames": s.frames,
+            "duration_s": s.duration_s,
+            "vehicle_tracks": s.vehicle_tracks,
+            "pedestrian_tracks": s.pedestrian_tracks,
+            "vehicle_rows": s.vehicle_rows,
+            "pedestrian_rows": s.pedestrian_rows,
+            "tracks_per_class": s.tracks_per_class.iter().map(|(c, n)| (c.to_string(), *n)).collect::<std::collections::BTreeMap<_, _>>(),
+            "red_runners": s.red_runners,
+            "yellow_runners": s.yellow_runners,
+            "generate_s": secs,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        eprintln!(
+            "kigan synth: {} — {:.0} s, {} vehicles ({} rows), {} pedestrians ({} rows), {} red / {} yellow runners, in {:.2} s",
+            s.out_dir.display(),
+            s.duration_s,
+            s.vehicle_tracks,
+            s.vehicle_rows,
+            s.pedestrian_tracks,
+            s.pedestrian_rows,
+            s.red_runners,
+            s.yellow_runners,
+            secs
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `kigan plot`.
+#[derive(Args, Debug)]
+pub struct PlotArgs {
+    /// Checkpoint folder or directory; without it the constant-velocity baseline is drawn.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// The recording.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Anchor frame: the first window at or after it is drawn.
+    #[arg(long, default_value_t = 0)]
+    pub frame: u32,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 20)]
+    pub k: usize,
+    #[arg(long, default_value_t = 12)]
+    pub obs: usize,
+    #[arg(long, default_value_t = 12)]
+    pub pred: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Do not draw the generator's stop bars (for recordings of other sites).
+    #[arg(long)]
+    pub no_stop_bars: bool,
+    #[arg(long, default_value_t = 1000)]
+    pub width: u32,
+    #[arg(long, default_value_t = 1000)]
+    pub height: u32,
+}
+
+pub fn plot(a: PlotArgs) -> anyhow::Result<ExitCode> {
+    let args = kigan_pipeline::plot::PlotArgs {
+        checkpoint: a.checkpoint,
+        data: a.data,
+        frame: a.frame,
+        out: a.out.clone(),
+        k: a.k,
+        obs: a.obs,
+        pred: a.pred,
+        seed: a.seed,
+        stop_bars: !a.no_stop_bars,
+        width: a.width,
+        height: a.height,
+    };
+    let f = kigan_pipeline::plot::plot(&args)?;
+    eprintln!("kigan plot: window at frame {f} → {}", a.out.display());
+    Ok(ExitCode::SUCCESS)
+}

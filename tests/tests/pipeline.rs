@@ -1,0 +1,593 @@
+//! The live pipeline as real processes talking over iceoryx2: a lossless run over a real
+//! SinD recording loses nothing and scores exactly what an offline evaluation of the
+//! same windows scores; a stage killed with SIGKILL is named by the launcher and leaves
+//! nothing behind that would stop a re-run; a window payload claiming more agents than
+//! it can hold is rejected by the inference stage, never read.
+//!
+//! Every test uses its own service prefix, removes leftover shared memory on drop, and
+//! guards each process with a watchdog that kills it after a generous timeout (instead
+//! of asserting on timings).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Output, Stdio};
+use std::sync::mpsc;
+use std::time::Duration;
+
+use iceoryx2::prelude::CallbackProgression;
+
+use kigan_common::AgentClass;
+use kigan_common::dataset::Dataset;
+use kigan_common::msg::{MAX_AGENTS, Prediction, Window};
+use kigan_common::window::{Assembler, SceneWindow, WindowAgent, WindowConfig};
+use kigan_pipeline::assemble::fill_window;
+use kigan_pipeline::infer::ConstantVelocity;
+use kigan_pipeline::ipc::{
+    self, Delivery, Inlet, Names, Outlet, PREDICTIONS, ReadyListener, STATS, Sequenced, Stage,
+    StageReport, WINDOWS,
+};
+use kigan_tests::{bin, data_or_skip};
+
+/// Generous: debug builds on two shared cores.
+const WATCHDOG: Duration = Duration::from_secs(300);
+
+fn unique_prefix(test: &str) -> String {
+    format!(
+        "kigan-test/{test}/{}-{}",
+        std::process::id(),
+        kigan_common::msg::now_ns() % 1_000_000_000
+    )
+}
+
+/// Removes the prefix's leftover iceoryx2 resources when the test ends (pass or fail).
+struct Prefix(String);
+
+impl Prefix {
+    fn new(test: &str) -> Prefix {
+        Prefix(unique_prefix(test))
+    }
+
+    fn leftovers(&self) -> Vec<String> {
+        let out = Command::new(bin("kigan"))
+            .args(["clean", "--prefix", &self.0])
+            .output()
+            .expect("run kigan clean");
+        assert!(
+            out.status.success(),
+            "kigan clean failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("clean JSON");
+        v["services_left"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|s| s.as_str().unwrap_or("").to_string())
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+}
+
+impl Drop for Prefix {
+    fn drop(&mut self) {
+        let _ = Command::new(bin("kigan"))
+            .args(["clean", "--prefix", &self.0])
+            .output();
+    }
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) on a pid this test started (or that its launcher reported) with a
+    // valid signal number; a pid that already exited only yields ESRCH.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+/// Kills `pid` (SIGTERM, then SIGKILL) unless the returned sender is dropped first.
+fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
+    let (tx, rx) = mpsc::channel::<()>();
+    std::thread::spawn(move || {
+        if let Err(mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(WATCHDOG) {
+            eprintln!("watchdog: {what} (pid {pid}) still running after {WATCHDOG:?}; killing it");
+            signal(pid, libc::SIGTERM);
+            if let Err(mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(Duration::from_secs(10)) {
+                signal(pid, libc::SIGKILL);
+            }
+        }
+    });
+    tx
+}
+
+/// Runs a command to completion under the watchdog.
+fn run_guarded(mut cmd: Command, what: &str) -> Output {
+    let child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    let guard = watchdog(child.id(), what.to_string());
+    let out = child.wait_with_output().expect("wait");
+    drop(guard);
+    out
+}
+
+fn real_recording(test: &str, name: &str) -> Option<PathBuf> {
+    let root = data_or_skip(test)?;
+    let p = root.join("sind").join(name);
+    if !p.is_dir() {
+        eprintln!("SKIP {test}: {} is missing", p.display());
+        return None;
+    }
+    Some(p)
+}
+
+/// minADE/minFDE of the constant-velocity baseline over the windows the offline
+/// assembler (with future) produces: (agent-windows, mean minADE, mean minFDE).
+fn offline_cv(data: &Path, obs: usize, pred: usize) -> (u64, f64, f64) {
+    let ds = Dataset::load(data).expect("load dataset");
+    let cfg = WindowConfig {
+        obs_len: obs,
+        pred_len: pred,
+        stride: 1,
+        max_agents: MAX_AGENTS,
+        with_future: true,
+    };
+    let (windows, _) = Assembler::run_all(cfg, &ds.frames).expect("offline windows");
+    let (mut n, mut ade, mut fde) = (0u64, 0.0f64, 0.0f64);
+    for w in &windows {
+        for a in &w.agents {
+            let last = a.obs[obs - 1];
+            let mut sum = 0.0;
+            let mut fin = 0.0;
+            for (t, gt) in a.future.iter().enumerate() {
+                // Independent of the pipeline code: f64 throughout.
+                let h = (t + 1) as f64 * ds.dt_s;
+                let px = last[0] as f64 + last[2] as f64 * h;
+                let py = last[1] as f64 + last[3] as f64 * h;
+                let d = ((px - gt[0] as f64).powi(2) + (py - gt[1] as f64).powi(2)).sqrt();
+                sum += d;
+                fin = d;
+            }
+            n += 1;
+            ade += sum / pred as f64;
+            fde += fin;
+        }
+    }
+    (n, ade / n as f64, fde / n as f64)
+}
+
+fn u(v: &serde_json::Value, path: &[&str]) -> u64 {
+    let mut x = v;
+    for k in path {
+        x = &x[*k];
+    }
+    x.as_u64()
+        .unwrap_or_else(|| panic!("{} is not a count in the report: {x}", path.join(".")))
+}
+
+fn lossless_run_matches_offline(name: &str) {
+    let test = "lossless_run_matches_offline";
+    let Some(data) = real_recording(test, name) else {
+        return;
+    };
+    let prefix = Prefix::new(name);
+    let dir = tempfile::tempdir().unwrap();
+    let report_path = dir.path().join("report.json");
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .arg("--lossless")
+        .args(["--speed", "max", "--rolling-s", "0", "--prefix", &prefix.0])
+        .arg("--data")
+        .arg(&data)
+        .arg("--report")
+        .arg(&report_path);
+    let out = run_guarded(cmd, "kigan run");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "kigan run failed ({}):\n{stderr}",
+        out.status
+    );
+    let printed: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("the launcher prints the report");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    assert_eq!(printed, r, "printed and written reports differ");
+    for k in [
+        "frames",
+        "windows",
+        "predictions",
+        "scored",
+        "dropped",
+        "ade",
+        "fde",
+        "latency_ms",
+        "model_versions",
+    ] {
+        assert!(r.get(k).is_some(), "report lacks {k}: {r}");
+    }
+    assert_eq!(r["complete"], true);
+
+    // Nothing lost anywhere, every count agrees across the stages.
+    let ds_frames = Dataset::load(&data).unwrap().frames.len() as u64;
+    assert_eq!(u(&r, &["dropped", "total"]), 0, "{}", r["dropped"]);
+    assert_eq!(u(&r, &["frames_replayed"]), ds_frames);
+    assert_eq!(u(&r, &["stages", "replay", "published"]), ds_frames);
+    assert_eq!(u(&r, &["stages", "assemble", "received"]), ds_frames);
+    assert_eq!(u(&r, &["frames"]), ds_frames, "frames received by metrics");
+    let windows = u(&r, &["windows"]);
+    assert!(windows > 1000, "{windows} windows");
+    assert_eq!(u(&r, &["stages", "infer", "received"]), windows);
+    assert_eq!(u(&r, &["stages", "infer", "rejected"]), 0);
+    assert_eq!(u(&r, &["stages", "infer", "published"]), windows);
+    assert_eq!(u(&r, &["predictions"]), windows);
+    assert_eq!(
+        u(&r, &["windows_scored"]) + u(&r, &["windows_unscorable"]),
+        windows
+    );
+    assert_eq!(
+        u(&r, &["scored"]) + u(&r, &["unscorable"]),
+        u(&r, &["agent_predictions"])
+    );
+    assert_eq!(
+        u(&r, &["agent_predictions"]),
+        u(&r, &["stages", "assemble", "agents"])
+    );
+
+    // The same accuracy as an offline evaluation of the same windows.
+    let (n, ade, fde) = offline_cv(&data, 12, 12);
+    assert_eq!(
+        u(&r, &["scored"]),
+        n,
+        "scored agent-predictions vs offline windows"
+    );
+    let live_ade = r["ade"].as_f64().unwrap();
+    let live_fde = r["fde"].as_f64().unwrap();
+    assert!(
+        (live_ade - ade).abs() < 1e-4,
+        "live minADE {live_ade} vs offline {ade}"
+    );
+    assert!(
+        (live_fde - fde).abs() < 1e-4,
+        "live minFDE {live_fde} vs offline {fde}"
+    );
+    let v0 = &r["model_versions"]["0"];
+    assert_eq!(u(v0, &["scored"]), n);
+    assert!((v0["ade"].as_f64().unwrap() - ade).abs() < 1e-4);
+    assert_eq!(u(&r, &["by_class", "pedestrian", "scored"]), n);
+    let lat = &r["latency_ms"];
+    let (p50, p99) = (lat["p50"].as_f64().unwrap(), lat["p99"].as_f64().unwrap());
+    assert!(p50 > 0.0 && p99 >= p50, "latency {lat}");
+    for s in [
+        "replay_to_assemble",
+        "assemble_to_infer",
+        "infer",
+        "infer_to_metrics",
+    ] {
+        assert_eq!(
+            u(lat, &["stages", s, "count"]),
+            windows,
+            "latency samples of {s}"
+        );
+    }
+    assert!(
+        prefix.leftovers().is_empty(),
+        "services left after a clean run: {:?}",
+        prefix.leftovers()
+    );
+    eprintln!(
+        "{name}: {ds_frames} frames, {windows} windows, {n} scored, minADE {live_ade:.4} (offline {ade:.4}), e2e p50 {p50} ms p99 {p99} ms"
+    );
+}
+
+#[test]
+fn lossless_run_matches_offline_chongqing() {
+    lossless_run_matches_offline("chongqing_6_22_NR_1");
+}
+
+#[test]
+fn lossless_run_matches_offline_changchun() {
+    lossless_run_matches_offline("changchun_pudong_507_009");
+}
+
+/// Stage pids as the launcher reports them on stderr, plus the full stderr text once
+/// the launcher has exited.
+struct Launched {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+    log: Vec<String>,
+}
+
+impl Launched {
+    fn wait_for_line(&mut self, contains: &str) -> Option<String> {
+        loop {
+            match self.lines.recv_timeout(WATCHDOG) {
+                Ok(l) => {
+                    self.log.push(l.clone());
+                    if l.contains(contains) {
+                        return Some(l);
+                    }
+                }
+                Err(_) => return None,
+            }
+        }
+    }
+
+    fn finish(mut self) -> (ExitStatus, String) {
+        let guard = watchdog(self.child.id(), "kigan run".into());
+        let status = self.child.wait().expect("wait launcher");
+        drop(guard);
+        while let Ok(l) = self.lines.recv() {
+            self.log.push(l);
+        }
+        (status, self.log.join("\n"))
+    }
+}
+
+fn launch(args: &[&str], data: &Path) -> Launched {
+    let mut child = Command::new(bin("kigan"))
+        .arg("run")
+        .args(args)
+        .arg("--data")
+        .arg(data)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn kigan run");
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = mpsc::channel();
+    std::thread::spawn(move || {
+        for l in BufReader::new(stderr).lines() {
+            let Ok(l) = l else { break };
+            if tx.send(l).is_err() {
+                break;
+            }
+        }
+    });
+    Launched {
+        child,
+        lines: rx,
+        log: Vec::new(),
+    }
+}
+
+fn pid_in(line: &str) -> u32 {
+    let i = line.find("(pid ").expect("pid in line") + 5;
+    line[i..]
+        .trim_end_matches(')')
+        .parse()
+        .unwrap_or_else(|_| panic!("no pid in {line:?}"))
+}
+
+#[test]
+fn killed_stage_is_named_and_rerun_starts_clean() {
+    let test = "killed_stage_is_named_and_rerun_starts_clean";
+    let Some(data) = real_recording(test, "chongqing_6_22_NR_1") else {
+        return;
+    };
+    let prefix = Prefix::new("kill");
+    // Real time: the run lasts minutes, so infer is surely mid-stream when killed.
+    let mut run = launch(
+        &[
+            "--lossless",
+            "--speed",
+            "1",
+            "--rolling-s",
+            "0",
+            "--grace-s",
+            "3",
+            "--prefix",
+            &prefix.0,
+        ],
+        &data,
+    );
+    let watchdog_guard = watchdog(run.child.id(), "kigan run (kill test)".into());
+    let infer = run
+        .wait_for_line("started infer (pid")
+        .expect("launcher started infer");
+    let infer_pid = pid_in(&infer);
+    run.wait_for_line("started replay (pid")
+        .expect("launcher started replay");
+    signal(infer_pid, libc::SIGKILL);
+    let (status, log) = run.finish();
+    drop(watchdog_guard);
+    assert!(
+        !status.success(),
+        "launcher succeeded after a stage was killed:\n{log}"
+    );
+    assert!(
+        log.contains(&format!(
+            "stage infer (pid {infer_pid}) was killed by signal 9 (SIGKILL)"
+        )),
+        "launcher did not name the killed stage:\n{log}"
+    );
+    assert!(
+        log.contains("error: kigan run") && log.contains("stage infer"),
+        "final error does not name the stage:\n{log}"
+    );
+    assert!(
+        prefix.leftovers().is_empty(),
+        "the failed run left services behind: {:?}",
+        prefix.leftovers()
+    );
+
+    // Same prefix again: starts and completes cleanly.
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("r.json");
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args([
+            "--lossless",
+            "--speed",
+            "max",
+            "--rolling-s",
+            "0",
+            "--prefix",
+            &prefix.0,
+        ])
+        .arg("--data")
+        .arg(&data)
+        .arg("--report")
+        .arg(&report);
+    let out = run_guarded(cmd, "kigan run (re-run)");
+    assert!(
+        out.status.success(),
+        "re-run with the same prefix failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["complete"], true);
+    assert_eq!(u(&r, &["dropped", "total"]), 0);
+    assert_eq!(u(&r, &["predictions"]), u(&r, &["windows"]));
+}
+
+fn scene(frame: u32, agents: usize) -> SceneWindow {
+    SceneWindow {
+        frame,
+        timestamp_ms: frame as f64 * 100.0,
+        part: 0,
+        parts: 1,
+        phases: vec![1; 12],
+        agents: (0..agents)
+            .map(|i| WindowAgent {
+                id: 100 + i as u32,
+                class: AgentClass::Car,
+                length: 4.5,
+                width: 1.8,
+                obs: (0..12)
+                    .map(|t| [t as f32, i as f32, 2.0, -1.0, 0.0, 0.0])
+                    .collect(),
+                future: vec![],
+            })
+            .collect(),
+    }
+}
+
+#[test]
+fn oversized_window_is_rejected_by_infer() {
+    let prefix = Prefix::new("reject");
+    let names = Names::new(&prefix.0);
+    let node = ipc::node("kigan-test-reject").unwrap();
+    let ready = ReadyListener::open(&node, &names).unwrap();
+    // This test plays assemble (publisher) and metrics (subscriber) around a real
+    // `kigan infer` process.
+    let preds = Inlet::<Prediction>::open(&node, &names, &PREDICTIONS).unwrap();
+    let stats = Inlet::<StageReport>::open(&node, &names, &STATS).unwrap();
+    let dt_s = 0.1;
+    let child = Command::new(bin("kigan"))
+        .args([
+            "infer",
+            "--lossless",
+            "--k",
+            "3",
+            "--pred",
+            "4",
+            "--prefix",
+            &prefix.0,
+        ])
+        .args(["--dt-s", &dt_s.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn kigan infer");
+    let guard = watchdog(child.id(), "kigan infer".into());
+
+    let ws = ipc::waitset().unwrap();
+    let _g1 = ws.attach_notification(ready.listener()).unwrap();
+    let _g2 = ws.attach_notification(preds.listener()).unwrap();
+    let _g3 = ws.attach_notification(stats.listener()).unwrap();
+    // Answer infer's connection handshake until it says it is ready.
+    let mut announced = Vec::new();
+    while !announced.contains(&Stage::Infer) {
+        ipc::wait_once(&ws, None, |_| CallbackProgression::Continue).unwrap();
+        preds.clear_wakeups().unwrap();
+        stats.clear_wakeups().unwrap();
+        announced.extend(ready.take().unwrap());
+    }
+
+    let mut windows = Outlet::<Window>::open(&node, &names, &WINDOWS, Delivery::Lossless).unwrap();
+    assert_eq!(windows.connect(Duration::from_secs(60)).unwrap(), 1);
+    fn too_many(w: &mut Window) {
+        // More agents than a Window holds (the array has 256 slots).
+        w.header.agent_count = 300;
+    }
+    fn absurd(w: &mut Window) {
+        w.header.agent_count = u32::MAX;
+    }
+    fn other_layout(w: &mut Window) {
+        w.header.layout_version = 99;
+    }
+    let send =
+        |windows: &mut Outlet<Window>, sw: &SceneWindow, corrupt: Option<fn(&mut Window)>| {
+            let mut s = windows.loan().unwrap();
+            fill_window(s.payload_mut(), sw, 0, kigan_common::msg::now_ns());
+            if let Some(c) = corrupt {
+                c(s.payload_mut());
+            }
+            windows.send(s).unwrap();
+        };
+    send(&mut windows, &scene(20, 3), None);
+    send(&mut windows, &scene(21, 2), Some(too_many));
+    send(&mut windows, &scene(22, 2), Some(absurd));
+    send(&mut windows, &scene(23, 2), Some(other_layout));
+    send(&mut windows, &scene(24, 1), None);
+    let mut eos = windows.loan().unwrap();
+    eos.payload_mut().header.layout_version = kigan_common::msg::LAYOUT_VERSION;
+    eos.payload_mut().end_of_stream = 1;
+    windows.send(eos).unwrap();
+
+    let mut got: Vec<(u32, u32, Vec<[f32; 2]>)> = Vec::new();
+    let mut report = None;
+    let mut preds_done = false;
+    while !(preds_done && report.is_some()) {
+        ipc::wait_once(&ws, None, |_| CallbackProgression::Continue).unwrap();
+        preds.clear_wakeups().unwrap();
+        stats.clear_wakeups().unwrap();
+        while let Some(s) = preds.receive().unwrap() {
+            let p = s.payload();
+            if p.is_eos() {
+                preds_done = true;
+                break;
+            }
+            let (n, k, pl) = p.checked_dims().expect("infer publishes valid predictions");
+            assert_eq!((k, pl), (3, 4));
+            got.push((p.header.frame, n as u32, p.positions[2][0][..pl].to_vec()));
+            assert_eq!(p.ids[0], 100);
+            assert_eq!(p.classes[0], AgentClass::Car.code());
+        }
+        while let Some(s) = stats.receive().unwrap() {
+            if s.payload().stage == Stage::Infer as u32 {
+                report = Some(*s.payload());
+            }
+        }
+    }
+    preds.finish().unwrap();
+    stats.finish().unwrap();
+    let out = child.wait_with_output().expect("wait infer");
+    drop(guard);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "kigan infer failed:\n{stderr}");
+    let r = report.unwrap();
+    assert_eq!(r.received, 5, "{r:?}");
+    assert_eq!(r.rejected, 3, "{r:?}");
+    assert_eq!(r.published, 2, "{r:?}");
+    assert_eq!(r.dropped, 0, "{r:?}");
+    assert_eq!(
+        got.iter().map(|g| (g.0, g.1)).collect::<Vec<_>>(),
+        vec![(20, 3), (24, 1)],
+        "only the valid windows are forecast"
+    );
+    // Constant velocity from the last observed state (11, 0, 2, -1).
+    let last = [11.0f32, 0.0, 2.0, -1.0, 0.0, 0.0];
+    for (t, xy) in got[0].2.iter().enumerate() {
+        assert_eq!(*xy, ConstantVelocity::at(&last, t, dt_s));
+    }
+    assert!(
+        stderr.contains("rejected a window payload") && stderr.contains("capacity is 256"),
+        "infer did not log the rejection:\n{stderr}"
+    );
+    drop(windows);
+}

@@ -1,0 +1,87 @@
+//! `kigan plot` produces a valid PNG, for the baseline and for a real checkpoint.
+
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use kigan_common::model::KiGanConfig;
+use kigan_tests::{bin, write_arc_recording};
+use kigan_trainer::data::DataSpec;
+use kigan_trainer::gan::TrainConfig;
+use kigan_trainer::{CpuBackend, RunOptions, run};
+
+fn png_ok(p: &std::path::Path) -> bool {
+    let b = std::fs::read(p).unwrap_or_default();
+    // PNG signature, then the IHDR chunk.
+    b.len() > 33 && b.starts_with(b"\x89PNG\r\n\x1a\n") && &b[12..16] == b"IHDR"
+}
+
+#[test]
+fn plot_writes_a_png_for_a_checkpoint_and_for_cv() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 40);
+    let out = tmp.path().join("ckpt");
+    let opts = RunOptions {
+        data: DataSpec {
+            train: vec![rec.clone()],
+            val: vec![],
+            eth: None,
+            obs_len: 12,
+            pred_len: 12,
+            stride: 4,
+            val_fraction: 0.2,
+        },
+        model: KiGanConfig::small(),
+        train: TrainConfig {
+            epochs: 1,
+            batch: 4,
+            k_train: 2,
+            k_val: 2,
+            ..TrainConfig::default()
+        },
+        out: out.clone(),
+        resume: false,
+        max_steps: 2,
+        progress: false,
+    };
+    run::<CpuBackend>(
+        &opts,
+        Default::default(),
+        Arc::new(AtomicBool::new(false)),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    for (name, ckpt) in [("model.png", Some(&out)), ("cv.png", None)] {
+        let png = tmp.path().join(name);
+        let mut cmd = Command::new(bin("kigan"));
+        cmd.arg("plot")
+            .arg("--data")
+            .arg(&rec)
+            .arg("--frame")
+            .arg("15")
+            .arg("--out")
+            .arg(&png)
+            .args(["--k", "5"]);
+        if let Some(c) = ckpt {
+            cmd.arg("--checkpoint").arg(c);
+        }
+        let o = cmd.output().unwrap();
+        assert!(
+            o.status.success(),
+            "{name}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(png_ok(&png), "{name} is not a PNG");
+    }
+    // A frame past the end is a clean error.
+    let o = Command::new(bin("kigan"))
+        .arg("plot")
+        .arg("--data")
+        .arg(&rec)
+        .args(["--frame", "100000", "--out"])
+        .arg(tmp.path().join("x.png"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no 12+12 window"));
+}

@@ -1,0 +1,214 @@
+//! The trainer: a tiny model overfits a small set (ADE well below constant velocity),
+//! resume continues exactly as an uninterrupted run, checkpoints round-trip, and
+//! `kigan-train` writes a final checkpoint on Ctrl-C with `latest` pointing at it.
+
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use burn::backend::NdArray;
+use kigan_common::dataset::Dataset;
+use kigan_common::eval::{EvalConfig, dataset_windows, evaluate_windows};
+use kigan_common::model::{ConstantVelocity, KiGanConfig, KiGanPredictor, load_model};
+use kigan_tests::{bin, write_arc_recording};
+use kigan_trainer::ckpt::{CheckpointDir, LATEST};
+use kigan_trainer::data::DataSpec;
+use kigan_trainer::gan::TrainConfig;
+use kigan_trainer::{CpuBackend, RunOptions, run};
+
+fn spec(rec: &std::path::Path) -> DataSpec {
+    DataSpec {
+        train: vec![rec.to_path_buf()],
+        val: vec![rec.to_path_buf()],
+        eth: None,
+        obs_len: 8,
+        pred_len: 8,
+        stride: 2,
+        val_fraction: 0.2,
+    }
+}
+
+fn opts(rec: &std::path::Path, out: &std::path::Path, epochs: usize, steps: u64) -> RunOptions {
+    RunOptions {
+        data: spec(rec),
+        model: KiGanConfig::small(),
+        train: TrainConfig {
+            epochs,
+            batch: 8,
+            k_train: 4,
+            k_val: 4,
+            lr_g: 3e-3,
+            val_windows: 0,
+            seed: 7,
+            ..TrainConfig::default()
+        },
+        out: out.to_path_buf(),
+        resume: false,
+        max_steps: steps,
+        progress: false,
+    }
+}
+
+fn ade_of(ckpt: &std::path::Path, rec: &std::path::Path, k: usize) -> (f64, f64) {
+    let ds = Dataset::load(rec).unwrap();
+    let windows = dataset_windows(&ds, 8, 8, 2).unwrap();
+    let cfg = EvalConfig {
+        obs_len: 8,
+        pred_len: 8,
+        stride: 2,
+        k,
+        batch: 16,
+    };
+    let (model, mcfg) = load_model::<NdArray>(ckpt, &Default::default()).unwrap();
+    let p = KiGanPredictor::<NdArray> {
+        model,
+        device: Default::default(),
+        seed: 0,
+        obs_len: mcfg.obs_len,
+    };
+    let m = evaluate_windows(&p, &windows, &cfg, "arcs").unwrap();
+    let cv = evaluate_windows(
+        &ConstantVelocity {
+            pred_len: 8,
+            dt: ds.dt_s as f32,
+        },
+        &windows,
+        &cfg,
+        "arcs",
+    )
+    .unwrap();
+    (m.ade, cv.ade)
+}
+
+#[test]
+fn tiny_model_overfits_a_small_set_well_below_cv() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 6, 40);
+    let out = tmp.path().join("ckpt");
+    let mut o = opts(&rec, &out, 240, 0);
+    o.train.epochs_per_checkpoint = 80;
+    o.train.adv_weight = 0.1;
+    let summary = run::<CpuBackend>(
+        &o,
+        Default::default(),
+        Arc::new(AtomicBool::new(false)),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let (_, latest) = CheckpointDir::open(&out)
+        .unwrap()
+        .pointer(LATEST)
+        .unwrap()
+        .unwrap();
+    let (ade, cv) = ade_of(&latest, &rec, 1);
+    eprintln!(
+        "overfit: {} steps, model ADE {ade:.3} m (K=1), CV ADE {cv:.3} m, summary {summary:?}",
+        summary.steps
+    );
+    assert!(cv > 0.1, "the arcs must defeat CV ({cv})");
+    assert!(ade < 0.5 * cv, "model ADE {ade} not well below CV {cv}");
+}
+
+#[test]
+fn resume_equals_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 30);
+    let stop = || Arc::new(AtomicBool::new(false));
+    // A: 2 epochs straight.
+    let a = tmp.path().join("a");
+    run::<CpuBackend>(
+        &opts(&rec, &a, 2, 0),
+        Default::default(),
+        stop(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    // B: 1 epoch, then resume for the second.
+    let b = tmp.path().join("b");
+    run::<CpuBackend>(
+        &opts(&rec, &b, 1, 0),
+        Default::default(),
+        stop(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let mut ob = opts(&rec, &b, 2, 0);
+    ob.resume = true;
+    let sb = run::<CpuBackend>(&ob, Default::default(), stop(), &mut |_, _| {}).unwrap();
+    assert_eq!(sb.epochs, 2);
+    let la = CheckpointDir::open(&a)
+        .unwrap()
+        .pointer(LATEST)
+        .unwrap()
+        .unwrap();
+    let lb = CheckpointDir::open(&b)
+        .unwrap()
+        .pointer(LATEST)
+        .unwrap()
+        .unwrap();
+    let ma = CheckpointDir::meta(&la.1).unwrap();
+    let mb = CheckpointDir::meta(&lb.1).unwrap();
+    assert_eq!(ma.step, mb.step);
+    let (ea, _) = ade_of(&la.1, &rec, 3);
+    let (eb, _) = ade_of(&lb.1, &rec, 3);
+    assert!((ea - eb).abs() < 1e-6, "uninterrupted {ea} vs resumed {eb}");
+    assert!(
+        (ma.loss_g - mb.loss_g).abs() < 1e-6,
+        "{} vs {}",
+        ma.loss_g,
+        mb.loss_g
+    );
+}
+
+#[test]
+fn ctrl_c_writes_a_final_checkpoint_and_latest_points_at_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 6, 60);
+    let out = tmp.path().join("ckpt");
+    let mut child = Command::new(bin("kigan-train"))
+        .arg("--data")
+        .arg(&rec)
+        .arg("--out")
+        .arg(&out)
+        .args([
+            "--small",
+            "--obs",
+            "8",
+            "--pred",
+            "8",
+            "--batch",
+            "2",
+            "--k",
+            "2",
+            "--epochs",
+            "100000",
+            "--no-progress",
+            "--val-windows",
+            "8",
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait (watchdog-bounded) for the first end-of-epoch checkpoint, then interrupt.
+    let dir = CheckpointDir::open(&out).unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while dir.pointer(LATEST).ok().flatten().is_none() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint within the watchdog time"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // SAFETY: plain kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "exit status {status:?}");
+    let (v, path) = dir.pointer(LATEST).unwrap().unwrap();
+    let meta = CheckpointDir::meta(&path).unwrap();
+    assert!(
+        v >= 2,
+        "a final checkpoint after the first one (latest = v{v})"
+    );
+    assert!(meta.has_optimizer);
+    load_model::<NdArray>(&path, &Default::default()).unwrap();
+}
