@@ -71,7 +71,11 @@ enum PoolKind {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum DeviceKind {
+    /// burn-ndarray (the default CPU backend).
     Cpu,
+    /// burn-flex CPU backend (build with `--features flex`).
+    Flex,
+    /// CUDA (build with `--features cuda`).
     Cuda,
 }
 
@@ -242,8 +246,19 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         DeviceKind::Cpu => {
             bench::<burn::backend::NdArray>(args, &config, &Default::default(), "cpu-ndarray")
         }
+        DeviceKind::Flex => run_flex(args, &config),
         DeviceKind::Cuda => run_cuda(args, &config),
     }
+}
+
+#[cfg(feature = "flex")]
+fn run_flex(args: &InferArgs, config: &KiGanConfig) -> anyhow::Result<()> {
+    bench::<burn::backend::Flex>(args, config, &Default::default(), "cpu-flex")
+}
+
+#[cfg(not(feature = "flex"))]
+fn run_flex(_: &InferArgs, _: &KiGanConfig) -> anyhow::Result<()> {
+    bail!("this kigan-bench was built without burn-flex; rebuild with `--features flex`")
 }
 
 #[cfg(feature = "cuda")]

@@ -880,8 +880,8 @@ mod tests {
         p.classes[0] = 6;
         p.classes[1] = 0;
         // Agent 1: sample 0 off by 1 m, sample 1 exact.
-        p.positions[0][0] = [[1.0, 0.0], [2.0, 0.0]];
-        p.positions[1][0] = [[0.0, 0.0], [1.0, 0.0]];
+        p.positions[0][0][..2].copy_from_slice(&[[1.0, 0.0], [2.0, 0.0]]);
+        p.positions[1][0][..2].copy_from_slice(&[[0.0, 0.0], [1.0, 0.0]]);
         s.prediction(&p, 1);
         s.frame(&frame(11, &[(1, 0.0, 0.0), (2, 5.0, 5.0)]), 2);
         s.resolve(false);

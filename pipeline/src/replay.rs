@@ -74,7 +74,7 @@ pub enum ReplayError {
     Load {
         path: PathBuf,
         #[source]
-        source: DatasetError,
+        source: Box<DatasetError>,
     },
     #[error("replay: {path} has no frames")]
     Empty { path: PathBuf },
@@ -105,7 +105,7 @@ pub struct ReplaySummary {
 pub fn load(path: &std::path::Path) -> Result<Dataset, ReplayError> {
     let ds = Dataset::load(path).map_err(|source| ReplayError::Load {
         path: path.to_path_buf(),
-        source,
+        source: Box::new(source),
     })?;
     if ds.frames.is_empty() {
         return Err(ReplayError::Empty {
@@ -292,5 +292,22 @@ impl Replay {
         p.stamps.replay_ns = now_ns();
         self.frames.send(s)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn speeds_parse() {
+        assert_eq!("max".parse::<Speed>().unwrap(), Speed::Max);
+        assert_eq!("MAX".parse::<Speed>().unwrap(), Speed::Max);
+        assert_eq!("1".parse::<Speed>().unwrap(), Speed::Factor(1.0));
+        assert_eq!("10x".parse::<Speed>().unwrap(), Speed::Factor(10.0));
+        assert_eq!("2.5".parse::<Speed>().unwrap(), Speed::Factor(2.5));
+        for bad in ["0", "-1", "fast", "nan", "inf", ""] {
+            assert!(bad.parse::<Speed>().is_err(), "{bad:?}");
+        }
     }
 }

@@ -292,6 +292,60 @@ fn lossless_run_matches_offline_changchun() {
     lossless_run_matches_offline("changchun_pudong_507_009");
 }
 
+#[test]
+fn lossy_run_counts_every_drop() {
+    let test = "lossy_run_counts_every_drop";
+    let Some(data) = real_recording(test, "chongqing_6_22_NR_1") else {
+        return;
+    };
+    let prefix = Prefix::new("lossy");
+    let dir = tempfile::tempdir().unwrap();
+    let report_path = dir.path().join("report.json");
+    // Default delivery at full speed: replay does not wait for anyone, so the other
+    // stages lose frames and windows; every loss must show up as a counted gap.
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args(["--speed", "max", "--rolling-s", "0", "--prefix", &prefix.0])
+        .arg("--data")
+        .arg(&data)
+        .arg("--report")
+        .arg(&report_path);
+    let out = run_guarded(cmd, "kigan run (lossy)");
+    assert!(
+        out.status.success(),
+        "lossy run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    assert_eq!(
+        r["complete"], true,
+        "end of stream must survive a lossy run"
+    );
+    let replayed = u(&r, &["stages", "replay", "published"]);
+    assert_eq!(
+        u(&r, &["stages", "assemble", "received"]) + u(&r, &["dropped", "frames_at_assemble"]),
+        replayed
+    );
+    assert_eq!(
+        u(&r, &["frames"]) + u(&r, &["dropped", "frames_at_metrics"]),
+        replayed
+    );
+    assert_eq!(
+        u(&r, &["stages", "infer", "received"]) + u(&r, &["dropped", "windows_at_infer"]),
+        u(&r, &["windows"])
+    );
+    assert_eq!(
+        u(&r, &["predictions"]) + u(&r, &["dropped", "predictions_at_metrics"]),
+        u(&r, &["stages", "infer", "published"])
+    );
+    assert_eq!(
+        u(&r, &["windows_scored"]) + u(&r, &["windows_unscorable"]),
+        u(&r, &["predictions"])
+    );
+    eprintln!("lossy: dropped {}", r["dropped"]);
+}
+
 /// Stage pids as the launcher reports them on stderr, plus the full stderr text once
 /// the launcher has exited.
 struct Launched {

@@ -115,8 +115,7 @@ impl<B: Backend> FusedLstm<B> {
     /// - output: `[N, H]` each
     pub fn gate_update_scaled(&self, scaled: Tensor<B, 2>, cell: Tensor<B, 2>) -> LstmCellState<B> {
         let h = self.d_hidden;
-        let act = scaled
-            .clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
+        let act = clamp_for_grad(scaled)
             .exp()
             .add_scalar(1.0)
             .recip(); // [N,4H]
@@ -202,11 +201,18 @@ const SIGMOID_CLAMP: f64 = 30.0;
 /// # Shapes
 /// - `x`: any; output: same
 pub fn exp_sigmoid<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
-    x.clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
-        .neg()
-        .exp()
-        .add_scalar(1.0)
-        .recip()
+    clamp_for_grad(x.neg()).exp().add_scalar(1.0).recip()
+}
+
+/// Clamps to ±[`SIGMOID_CLAMP`] only on an autodiff backend: without a backward pass
+/// `exp` may overflow to `∞` harmlessly (`1/(1+∞) = 0`), and the clamp would be one
+/// more pass over the data.
+fn clamp_for_grad<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
+    if B::ad_enabled(&x.device()) {
+        x.clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
+    } else {
+        x
+    }
 }
 
 /// `tanh(x) = 2σ(2x) − 1` through [`exp_sigmoid`].
@@ -214,8 +220,7 @@ pub fn exp_sigmoid<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> 
 /// # Shapes
 /// - `x`: any; output: same
 pub fn exp_tanh<B: Backend, const D: usize>(x: Tensor<B, D>) -> Tensor<B, D> {
-    x.mul_scalar(-2.0)
-        .clamp(-SIGMOID_CLAMP, SIGMOID_CLAMP)
+    clamp_for_grad(x.mul_scalar(-2.0))
         .exp()
         .add_scalar(1.0)
         .recip()
@@ -319,6 +324,19 @@ mod tests {
             assert!((s - 1.0 / (1.0 + (-x).exp())).abs() < 1e-6, "σ({x}) = {s}");
             assert!((t - x.tanh()).abs() < 1e-6, "tanh({x}) = {t}");
         }
+    }
+
+    /// Saturated activations keep finite gradients (the clamp under autodiff).
+    #[test]
+    fn exp_activations_have_finite_gradients_when_saturated() {
+        type AB = burn::backend::Autodiff<B>;
+        let dev = Default::default();
+        let x = Tensor::<AB, 1>::from_data(burn::tensor::TensorData::new(vec![-300.0f32, -60.0, 0.0, 60.0, 300.0], [5]), &dev).require_grad();
+        let y = (exp_sigmoid(x.clone().mul_scalar(1.0)) + exp_tanh(x.clone().mul_scalar(1.0))).sum();
+        let grads = y.backward();
+        let g: Vec<f32> = x.grad(&grads).expect("grad").into_data().to_vec().expect("f32");
+        assert!(g.iter().all(|v| v.is_finite()), "{g:?}");
+        assert!((g[2] - 1.25).abs() < 1e-5, "{g:?}");
     }
 
     /// The fused LSTM computes the same function as `burn::nn::Lstm` with the same weights.

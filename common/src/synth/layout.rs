@@ -722,9 +722,11 @@ impl Intersection {
                         let (x, y) = merge_point(rb, &samples[a]);
                         (y, x)
                     };
+                    // One coordinate per exit lane (distance past the box edge) keeps the
+                    // "who is ahead" relation transitive among all routes merging there.
                     suffix[a].push(Suffix {
                         other: b,
-                        offset: sb - s,
+                        offset: rb.s_exit - ra.s_exit,
                         other_merge: sb,
                     });
                     conflicts[a].push(Conflict {

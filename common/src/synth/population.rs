@@ -508,6 +508,13 @@ impl Population {
         self.classes.iter().map(|c| (c.class, c.weight)).collect()
     }
 
+    /// Relative (red, yellow) running propensities of a class (1 = the most prone
+    /// class). Red running is drawn with the red propensity; yellow chances are rare
+    /// and always taken while the yellow share is short.
+    pub fn violation_propensity(&self, class: AgentClass) -> Option<(f64, f64)> {
+        self.classes.iter().find(|c| c.class == class).map(|c| (c.red_w, c.yellow_w))
+    }
+
     /// P(straight), P(left), P(right) of a class.
     pub fn turn_shares(&self, class: AgentClass) -> Option<[f64; 3]> {
         self.classes

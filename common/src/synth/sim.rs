@@ -64,7 +64,6 @@ pub(crate) struct World<'a> {
     backlog: Vec<VecDeque<Pending>>,
     profiles: Vec<Vec<Vec<f64>>>,
     red_w: Vec<f64>,
-    yellow_w: Vec<f64>,
     ctrl: Violations,
     next_arrival: [f64; 4],
     next_walker: f64,
@@ -144,7 +143,6 @@ impl<'a> World<'a> {
             route_lane,
             profiles,
             red_w: pop.classes.iter().map(|c| c.red_w).collect(),
-            yellow_w: pop.classes.iter().map(|c| c.yellow_w).collect(),
             ctrl: Violations {
                 red_share: cfg.red_runner_share,
                 yellow_share: cfg.yellow_runner_share,
@@ -179,7 +177,7 @@ impl<'a> World<'a> {
                     if t - t0 > 30.0 {
                         let r = &self.x.routes()[v.route];
                         eprintln!(
-                            "stuck {:.0}s {:?} {:?} {:?} {:?} s-bar={:.1} dec={:?} commit={:.1}",
+                            "stuck {:.0}s {:?} {:?} {:?} {:?} s-bar={:.1} dec={:?} commit={:.1} why={:?} v={:.2}",
                             t - t0,
                             v.class,
                             r.approach,
@@ -187,7 +185,9 @@ impl<'a> World<'a> {
                             r.movement,
                             v.s - r.s_bar,
                             v.decision,
-                            v.yield_commit - r.s_bar
+                            v.yield_commit - r.s_bar,
+                            v.why,
+                            v.v
                         );
                     }
                 }
@@ -323,6 +323,7 @@ impl<'a> World<'a> {
                 label: Violation::None,
                 yield_commit: f64::NEG_INFINITY,
                 stopped_since: None,
+                why: (0, 0.0),
                 track: None,
                 track_done: false,
             });
@@ -387,7 +388,6 @@ impl<'a> World<'a> {
             peds: &peds,
             profiles: &self.profiles,
             red_w: &self.red_w,
-            yellow_w: &self.yellow_w,
             frame: k,
             t,
             right_on_red: self.right_on_red,

@@ -29,6 +29,9 @@ const LINE_S0: f64 = 0.5;
 const LOOKAHEAD: f64 = 60.0;
 /// Maximum rate at which acceleration may rise (m/s³); braking may rise at once.
 const JERK: f64 = 8.0;
+/// A vehicle that would need more than this share of its hard braking limit to stop
+/// at the yellow onset is in the dilemma zone and goes on without a violation.
+const DILEMMA_SHARE: f64 = 0.6;
 /// Grid of the curve-speed profiles (m).
 pub(crate) const PROFILE_STEP: f64 = 0.5;
 
@@ -79,6 +82,8 @@ pub(crate) struct Vehicle {
     /// Yield checks are waived for conflicts up to this arc length (gap accepted).
     pub yield_commit: f64,
     pub stopped_since: Option<f64>,
+    /// Debug: what bound the last acceleration (code, detail).
+    pub why: (u8, f64),
     pub track: Option<TrackBuf>,
     pub track_done: bool,
 }
@@ -163,9 +168,8 @@ pub(crate) struct Ctx<'a> {
     pub peds: &'a [Vec<PedOnWalk>],
     /// Curve-speed profile per route and class index.
     pub profiles: &'a [Vec<Vec<f64>>],
-    /// Relative red / yellow propensity per class index.
+    /// Relative red-running propensity per class index.
     pub red_w: &'a [f64],
-    pub yellow_w: &'a [f64],
     pub frame: i64,
     pub t: f64,
     pub right_on_red: bool,
@@ -254,13 +258,15 @@ struct Leader {
     v: f64,
     rear: f64,
     same_lane_before_bar: bool,
+    /// Found through a merge (another route into the same exit lane).
+    merged: bool,
 }
 
 fn find_leader(i: usize, r: &Route, ctx: &Ctx) -> Option<Leader> {
     let me = ctx.snaps[i];
     let front = me.s + 0.5 * me.len;
     let mut best: Option<Leader> = None;
-    let mut consider = |j: usize, s_proj: f64, same_lane: bool| {
+    let mut consider = |j: usize, s_proj: f64, same_lane: bool, merged: bool| {
         let o = ctx.snaps[j];
         let rear = s_proj - 0.5 * o.len;
         let gap = rear - front;
@@ -271,12 +277,13 @@ fn find_leader(i: usize, r: &Route, ctx: &Ctx) -> Option<Leader> {
                 v: o.v,
                 rear,
                 same_lane_before_bar: before_bar,
+                merged,
             });
         }
     };
     let own = &ctx.by_route[me.route];
     if let Some(&j) = own.get(ctx.rank[i] + 1) {
-        consider(j, ctx.snaps[j].s, true);
+        consider(j, ctx.snaps[j].s, true, false);
     }
     for &(b, until) in &r.prefix {
         let list = &ctx.by_route[b];
@@ -284,7 +291,7 @@ fn find_leader(i: usize, r: &Route, ctx: &Ctx) -> Option<Leader> {
         if let Some(&j) = list.get(k) {
             let o = ctx.snaps[j];
             if o.s - 0.5 * o.len < until {
-                consider(j, o.s, true);
+                consider(j, o.s, true, false);
             }
         }
     }
@@ -294,7 +301,7 @@ fn find_leader(i: usize, r: &Route, ctx: &Ctx) -> Option<Leader> {
         for &j in list.iter().skip(k).take(4) {
             let o = ctx.snaps[j];
             if o.s + 0.5 * o.len >= sf.other_merge - 2.0 {
-                consider(j, o.s - sf.offset, false);
+                consider(j, o.s - sf.offset, false, true);
                 break;
             }
         }
@@ -373,6 +380,10 @@ fn peds_block(peds: &[PedOnWalk], u: f64, t_clear: f64) -> bool {
     })
 }
 
+/// How far past its front a red runner checks its way before it goes (m); beyond, it
+/// gives way conflict by conflict like any vehicle without priority.
+const RUN_CHECK: f64 = 12.0;
+
 /// True when a vehicle may run the light now: nothing is in its way, and every vehicle
 /// with right of way that would reach one of its conflict areas while it is there
 /// could still stop firmly (5 m/s²) when it arrives.
@@ -382,7 +393,7 @@ fn safe_to_run(me: &Vehicle, r: &Route, ctx: &Ctx) -> bool {
     for c in r
         .conflicts
         .iter()
-        .filter(|c| c.my_s + c.zone > front && c.my_s < r.s_exit + 2.0)
+        .filter(|c| c.my_s + c.zone > front && c.my_s - c.zone - front < RUN_CHECK)
     {
         let reach = time_to_cover(c.my_s - c.zone - front, me.v, d.a_max, me.drv.v0);
         let clear = time_to_cover(
@@ -407,7 +418,7 @@ fn safe_to_run(me: &Vehicle, r: &Route, ctx: &Ctx) -> bool {
         }
     }
     for h in &r.crosswalks {
-        if h.s_out > front {
+        if h.s_out > front && h.s_in - front < RUN_CHECK {
             let clear = time_to_cover(h.s_out - front + me.length, me.v, d.a_max, me.drv.v0);
             if peds_block(&ctx.peds[h.crosswalk], h.u, clear) {
                 return false;
@@ -458,7 +469,13 @@ fn signal_stop(
         LightState::Yellow => {
             let t_left = ctx.plan.time_to_change(light, ctx.frame);
             let reach = coverable(t_left - 0.15, me.v, d.a_max, me.drv.v0) > dist + 0.2;
-            let w = ctx.yellow_w[me.class_idx].max(0.5);
+            // Dilemma zone: stopping would take more than firm braking (60 % of the
+            // hard limit), so going on is legal.
+            let dilemma = DILEMMA_SHARE * d.b_max;
+            // Chances are scarce (the window between firm stopping and reaching the line
+            // in time is short), so every one is taken while there is a deficit; who
+            // is in the window decides the class mix.
+            let w = 1.0;
             let chance = move |ctrl: &mut Violations, rng: &mut StdRng| {
                 ctrl.yellow_chances += 1;
                 Violations::take(
@@ -475,7 +492,7 @@ fn signal_stop(
             match me.decision {
                 Decision::Undecided => {
                     me.next_red_try = ctx.t + 0.5;
-                    let dec = if b_need > d.b_comf {
+                    let dec = if b_need > dilemma {
                         if reach {
                             Decision::Go(GoReason::Dilemma)
                         } else if b_need <= d.b_max {
@@ -492,7 +509,7 @@ fn signal_stop(
                 }
                 // A vehicle that meant to stop may still decide to run while it can.
                 Decision::Stop
-                    if eligible && reach && b_need <= d.b_comf && ctx.t >= me.next_red_try =>
+                    if eligible && reach && b_need <= dilemma && ctx.t >= me.next_red_try =>
                 {
                     me.next_red_try = ctx.t + 0.5;
                     if chance(ctrl, rng) {
@@ -568,14 +585,18 @@ pub(crate) fn control(
     let front = me.s + 0.5 * me.length;
     let mut a = d.a_max * (1.0 - (v / v0).powi(4));
     let mut limit = f64::INFINITY;
-    let leader = find_leader(i, r, ctx);
+    let stuck = me.stopped_since.is_some_and(|t0| ctx.t - t0 > 20.0) && me.s > r.s_bar;
+    // A vehicle stuck in the box for 20 s ignores vehicles met through merges (this
+    // breaks rare circular waits) and conflict points below.
+    let leader = find_leader(i, r, ctx).filter(|l| !(stuck && l.merged));
     let mut lane_front = true;
     if let Some(l) = &leader {
         a = a.min(idm(&d, v, v0, l.gap, v - l.v, d.s0));
-        // A leader found already overlapping (two vehicles reached a merge side by
-        // side) is braked for but not turned into a wall: it pulls away.
-        if l.gap >= 0.0 {
-            limit = limit.min(l.rear - 0.05 - 0.5 * me.length);
+        me.why = (1, l.gap);
+        // A leader met through a merge at (nearly) no gap — two vehicles reached the
+        // merge side by side — is braked for but not turned into a wall: it pulls away.
+        if !l.merged || l.gap >= 0.3 {
+            limit = limit.min((l.rear - 0.05 - 0.5 * me.length).max(me.s));
         }
         lane_front = !l.same_lane_before_bar;
     }
@@ -586,12 +607,17 @@ pub(crate) fn control(
     if vp < v + 2.0 {
         a = a.min((vp * vp - v * v) / (2.0 * ds));
     }
-    let line = |a: &mut f64, at: f64| {
-        *a = a.min(idm(&d, v, v0, at - front, v, LINE_S0));
+    let mut why = 0u8;
+    let mut line = |a: &mut f64, at: f64, code: u8| {
+        let c = idm(&d, v, v0, at - front, v, LINE_S0);
+        if c < *a {
+            *a = c;
+            why = code;
+        }
     };
     // Signal.
     if let Some(stop) = signal_stop(me, r, lane_front, ctx, ctrl, rng) {
-        line(&mut a, stop);
+        line(&mut a, stop, 3);
         // Never beyond the line; one already a hair past the stop target stays put.
         limit = limit.min((stop - 0.5 * me.length).max(me.s));
     }
@@ -599,12 +625,13 @@ pub(crate) fn control(
         let g = at - front - 0.1;
         g > 0.0 && v * v / (2.0 * g) <= d.b_max
     };
-    let stuck = me.stopped_since.is_some_and(|t0| ctx.t - t0 > 20.0) && me.s > r.s_bar;
     // Conflicts: occupancy for everyone, gap acceptance for the yielding side, all gaps
     // of the box checked at the first yield line.
     if !stuck {
         let mut first_yield_line: Option<f64> = None;
         let mut yield_blocked = false;
+        let weaving = me.decision == Decision::Go(GoReason::RedRun) || me.label == Violation::RedLightRunning;
+        let mut weave_blocked = false;
         for c in r
             .conflicts
             .iter()
@@ -622,13 +649,13 @@ pub(crate) fn control(
             if view.occupied && front < start {
                 let at = if front < yl { yl } else { start - 0.1 };
                 if can_stop(at) {
-                    line(&mut a, at);
+                    line(&mut a, at, 4);
                 }
             } else if front < yl && view.boxed_eta.is_finite() {
                 // First come, first served with vehicles already committed in the box.
                 let mine = time_to_cover(start - front, v, d.a_max, v0);
                 if view.boxed_eta + 0.3 < mine && can_stop(yl) {
-                    line(&mut a, yl);
+                    line(&mut a, yl, 5);
                 }
             }
             if c.my_s > me.yield_commit && front < yl + 0.5 && yields_to(r, other, ctx) {
@@ -641,15 +668,24 @@ pub(crate) fn control(
                     1.0
                 };
                 let clear = time_to_cover(c.my_s + c.zone + me.length - front, v, d.a_max, v0);
-                if view.eta < clear + safety {
+                let blocked = view.eta < clear + safety;
+                if weaving {
+                    // A red runner works through the box one conflict at a time.
+                    if blocked && can_stop(yl) {
+                        line(&mut a, yl, 6);
+                        weave_blocked = true;
+                    } else if !weave_blocked && (blocked || yl - front < 1.0 + v * v / (2.0 * d.b_comf)) {
+                        me.yield_commit = me.yield_commit.max(c.my_s);
+                    }
+                } else if blocked {
                     yield_blocked = true;
                 }
             }
         }
-        if let Some(first) = first_yield_line {
+        if let Some(first) = first_yield_line.filter(|_| !weaving) {
             if yield_blocked {
                 if can_stop(first) {
-                    line(&mut a, first);
+                    line(&mut a, first, 7);
                 } else {
                     me.yield_commit = r.s_exit + 5.0;
                 }
@@ -663,10 +699,13 @@ pub(crate) fn control(
             if front < h.s_in - 0.3 && h.s_in - front < LOOKAHEAD {
                 let clear = time_to_cover(h.s_out - front + me.length, v, d.a_max, v0);
                 if peds_block(&ctx.peds[h.crosswalk], h.u, clear) && can_stop(at) {
-                    line(&mut a, at);
+                    line(&mut a, at, 8);
                 }
             }
         }
+    }
+    if why != 0 {
+        me.why = (why, 0.0);
     }
     let mut a = a.clamp(-d.b_max, d.a_max);
     if a > me.a {
