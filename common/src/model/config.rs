@@ -81,7 +81,10 @@ pub struct KiGanConfig {
     /// Output width of the pooling modules.
     #[config(default = 1024)]
     pub bottleneck_dim: usize,
-    /// Hidden width of the pairwise MLP inside VAP-Net / PoolHiddenNet.
+    /// Hidden width of the pairwise MLP inside VAP-Net / PoolHiddenNet (512 as in
+    /// Social-GAN's `mlp_pre_pool`, on which the public KI-GAN code builds). With the
+    /// 1024-wide bottleneck this `[A², 512] · [512, 1024]` matmul is the largest single
+    /// cost of a forward call on CPU.
     #[config(default = 512)]
     pub pool_hidden: usize,
     /// Size of the noise vector `z ~ N(0, 1)` appended to the decoder's initial state.

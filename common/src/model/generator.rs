@@ -220,22 +220,10 @@ impl<B: Backend> KiGan<B> {
                 .expand([k, b, a, d])
                 .reshape([n, d]) // [N,d]
         };
-        // h0 = [context ; z], c0 = 0.
-        let ctx = rep(&encoded.context); // [N,H_dec−Z]
-        let h0 = if z > 0 {
-            Tensor::cat(vec![ctx, noise.reshape([n, z])], 1)
-        } else {
-            ctx
-        }; // [N,H_dec]
-        debug_assert_eq!(h0.dims()[1], hc + z);
-        let device = h0.device();
-        let mut state = LstmCellState {
-            hidden: h0,
-            cell: Tensor::zeros([n, h_dec], &device),
-        };
-        let mut pos = rep(&encoded.last_pos); // [N,2]
-        let mut disp = rep(&encoded.last_disp); // [N,2]
-        let mut positions = Vec::with_capacity(p);
+        let noise_flat = (z > 0).then(|| noise.reshape([n, z])); // [N,Z]
+        let device = encoded.context.device();
+        let cell0 = Tensor::zeros([n, h_dec], &device);
+        let pos = rep(&encoded.last_pos); // [N,2]
 
         if self.fold_decoder && self.step_pool.is_none() {
             // disp_t = h_t·W_o + b_o and gates_x(t+1) = (disp_t·W_e + b_e)·W_x + b_x, so
@@ -274,9 +262,20 @@ impl<B: Backend> KiGan<B> {
             // The activation's column scale goes into the matrices too (one pass less per step).
             let scale = self.dec_lstm.gate_scale(&device).unsqueeze_dim::<2>(0); // [1,4H]
             let (w_rec, b_rec) = (w_rec * scale.clone(), b_rec * scale);
-            // Step 0 from the last observed displacement.
-            let gx0 = self.dec_lstm.input_gates(self.dec_embed.forward(disp)); // [N,4H]
-            state = self.dec_lstm.step(gx0, Some(state));
+            // Step 0 from the last observed displacement. Everything but the noise is the
+            // same for the K samples of an agent, so the step-0 gates are computed per
+            // agent and only `z·W_h[z rows]` per sample:
+            // gates(0) = emb(d_T)·W_x + b_x + ctx·W_h[ctx rows] + z·W_h[z rows].
+            let wh = self.dec_lstm.hidden.weight.val(); // [H,4H]
+            let per_agent = self
+                .dec_lstm
+                .input_gates(self.dec_embed.forward(encoded.last_disp.clone())) // [B,A,4H]
+                + affine(encoded.context.clone(), wh.clone().narrow(0, 0, hc), None); // [B,A,4H]
+            let mut gates0 = rep(&per_agent); // [N,4H]
+            if let Some(nf) = &noise_flat {
+                gates0 = gates0 + nf.clone().matmul(wh.narrow(0, hc, z)); // [N,Z]·[Z,4H]
+            }
+            let mut state = self.dec_lstm.gate_update(gates0, cell0);
             let mut hiddens = vec![state.hidden.clone()];
             for _ in 1..p {
                 let scaled = state.hidden.clone().matmul(w_rec.clone()) + b_rec.clone(); // [N,4H]
@@ -293,6 +292,19 @@ impl<B: Backend> KiGan<B> {
             return Ok(self.finish(abs, encoded, k));
         }
 
+        // Reference path (and the one that can re-pool): h0 = [context ; z], c0 = 0.
+        let ctx = rep(&encoded.context); // [N,H_dec−Z]
+        let h0 = match noise_flat {
+            Some(nf) => Tensor::cat(vec![ctx, nf], 1),
+            None => ctx,
+        }; // [N,H_dec]
+        let mut state = LstmCellState {
+            hidden: h0,
+            cell: cell0,
+        };
+        let mut pos = pos;
+        let mut disp = rep(&encoded.last_disp); // [N,2]
+        let mut positions = Vec::with_capacity(p);
         let step_mask = encoded
             .mask
             .clone()

@@ -115,10 +115,7 @@ impl<B: Backend> FusedLstm<B> {
     /// - output: `[N, H]` each
     pub fn gate_update_scaled(&self, scaled: Tensor<B, 2>, cell: Tensor<B, 2>) -> LstmCellState<B> {
         let h = self.d_hidden;
-        let act = clamp_for_grad(scaled)
-            .exp()
-            .add_scalar(1.0)
-            .recip(); // [N,4H]
+        let act = clamp_for_grad(scaled).exp().add_scalar(1.0).recip(); // [N,4H]
         let i = act.clone().narrow(1, 0, h);
         let f = act.clone().narrow(1, h, h);
         let o = act.clone().narrow(1, 2 * h, h);
@@ -331,10 +328,20 @@ mod tests {
     fn exp_activations_have_finite_gradients_when_saturated() {
         type AB = burn::backend::Autodiff<B>;
         let dev = Default::default();
-        let x = Tensor::<AB, 1>::from_data(burn::tensor::TensorData::new(vec![-300.0f32, -60.0, 0.0, 60.0, 300.0], [5]), &dev).require_grad();
-        let y = (exp_sigmoid(x.clone().mul_scalar(1.0)) + exp_tanh(x.clone().mul_scalar(1.0))).sum();
+        let x = Tensor::<AB, 1>::from_data(
+            burn::tensor::TensorData::new(vec![-300.0f32, -60.0, 0.0, 60.0, 300.0], [5]),
+            &dev,
+        )
+        .require_grad();
+        let y =
+            (exp_sigmoid(x.clone().mul_scalar(1.0)) + exp_tanh(x.clone().mul_scalar(1.0))).sum();
         let grads = y.backward();
-        let g: Vec<f32> = x.grad(&grads).expect("grad").into_data().to_vec().expect("f32");
+        let g: Vec<f32> = x
+            .grad(&grads)
+            .expect("grad")
+            .into_data()
+            .to_vec()
+            .expect("f32");
         assert!(g.iter().all(|v| v.is_finite()), "{g:?}");
         assert!((g[2] - 1.25).abs() < 1e-5, "{g:?}");
     }

@@ -155,6 +155,9 @@ impl PoolingConfig {
 }
 
 /// One of the pooling modules (the `None` choice is an absent `Option<PoolingNet>`).
+// One pooling module exists per model; boxing variants would buy nothing and Burn's
+// `Module` derive does not see through `Box`.
+#[allow(clippy::large_enum_variant)]
 #[derive(Module, Debug)]
 pub enum PoolingNet<B: Backend> {
     /// KI-GAN's VAP-Net.

@@ -38,6 +38,9 @@ use std::path::{Path, PathBuf};
 use crate::AgentClass;
 
 pub use geom::{Path as RoutePath, PathPoint};
+/// The vector type of the generator's geometry (re-exported so callers need no glam
+/// dependency of their own).
+pub use glam::DVec2;
 pub use layout::{
     Approach, BIKE_STRIP_WIDTH, Crosswalk, Intersection, Lane, LaneId, LaneKind, Movement, Rect,
     Route, StopBar,
@@ -357,9 +360,6 @@ pub fn generate(cfg: &SynthConfig, out_dir: &Path) -> Result<SynthSummary, Synth
         eligible = c.eligible,
         "violation controller"
     );
-    if std::env::var_os("KIGAN_SYNTH_DEBUG").is_some() {
-        eprintln!("controller: {c:?}");
-    }
     tracing::info!(
         dir = %out_dir.display(),
         vehicles = summary.vehicle_tracks,
@@ -420,38 +420,5 @@ mod tests {
         assert!(s.vehicle_tracks > 10 && s.vehicle_rows > 1000, "{s:?}");
         assert_eq!(s.frames, 600);
         assert_eq!(s.hard_stops, 0, "{s:?}");
-    }
-
-    /// `SYNTH_OUT=/tmp/x SYNTH_MINUTES=20 cargo test -p kigan-common synth::tests::explore -- --ignored --nocapture`
-    #[test]
-    #[ignore]
-    fn explore() {
-        let out = std::env::var("SYNTH_OUT").unwrap_or_else(|_| "/tmp/synth_explore".into());
-        let minutes: f64 = std::env::var("SYNTH_MINUTES")
-            .ok()
-            .and_then(|m| m.parse().ok())
-            .unwrap_or(20.0);
-        let density: f64 = std::env::var("SYNTH_DENSITY")
-            .ok()
-            .and_then(|m| m.parse().ok())
-            .unwrap_or(1.0);
-        let seed: u64 = std::env::var("SYNTH_SEED")
-            .ok()
-            .and_then(|m| m.parse().ok())
-            .unwrap_or(1);
-        let cfg = SynthConfig {
-            minutes,
-            density,
-            seed,
-            ..SynthConfig::default()
-        };
-        let t = std::time::Instant::now();
-        let s = generate(&cfg, Path::new(&out)).unwrap();
-        eprintln!("{:.2} s: {s:#?}", t.elapsed().as_secs_f64());
-        eprintln!(
-            "red share {:.4} yellow share {:.4}",
-            s.red_share(),
-            s.yellow_share()
-        );
     }
 }

@@ -512,7 +512,10 @@ impl Population {
     /// class). Red running is drawn with the red propensity; yellow chances are rare
     /// and always taken while the yellow share is short.
     pub fn violation_propensity(&self, class: AgentClass) -> Option<(f64, f64)> {
-        self.classes.iter().find(|c| c.class == class).map(|c| (c.red_w, c.yellow_w))
+        self.classes
+            .iter()
+            .find(|c| c.class == class)
+            .map(|c| (c.red_w, c.yellow_w))
     }
 
     /// P(straight), P(left), P(right) of a class.

@@ -267,9 +267,12 @@ fn trim(changes: Vec<PlanChange>, from_raw: i64) -> Vec<PlanChange> {
     changes.into_iter().skip(first).collect()
 }
 
-type Key = ([LightState; LIGHTS], [LightState; LIGHTS]);
+/// The states of all heads as plain codes (orderable map keys).
+type Code = [u8; LIGHTS];
+/// (previous, current) phase → following (or preceding) phase → (count, states).
+type Transitions = BTreeMap<(Code, Code), BTreeMap<Code, (usize, [LightState; LIGHTS])>>;
 
-fn code(s: &[LightState; LIGHTS]) -> [u8; LIGHTS] {
+fn code(s: &[LightState; LIGHTS]) -> Code {
     let mut c = [0u8; LIGHTS];
     for (o, v) in c.iter_mut().zip(s.iter()) {
         *o = *v as u8;
@@ -283,24 +286,18 @@ fn code(s: &[LightState; LIGHTS]) -> [u8; LIGHTS] {
 /// duration (keyed on the phase and its successor). Where a transition was never seen
 /// the sequence stops and the last state holds.
 fn extend(mut changes: Vec<PlanChange>, from_raw: i64, to_raw: i64) -> Vec<PlanChange> {
-    let mut next: BTreeMap<
-        ([u8; LIGHTS], [u8; LIGHTS]),
-        BTreeMap<[u8; LIGHTS], (usize, [LightState; LIGHTS])>,
-    > = BTreeMap::new();
-    let mut prev: BTreeMap<
-        ([u8; LIGHTS], [u8; LIGHTS]),
-        BTreeMap<[u8; LIGHTS], (usize, [LightState; LIGHTS])>,
-    > = BTreeMap::new();
-    let mut dur: BTreeMap<([u8; LIGHTS], [u8; LIGHTS]), (i64, i64)> = BTreeMap::new();
+    let mut next: Transitions = BTreeMap::new();
+    let mut prev: Transitions = BTreeMap::new();
+    let mut dur: BTreeMap<(Code, Code), (i64, i64)> = BTreeMap::new();
     for w in changes.windows(3) {
-        let k: Key = (w[0].states, w[1].states);
+        let k = (w[0].states, w[1].states);
         let e = next
             .entry((code(&k.0), code(&k.1)))
             .or_default()
             .entry(code(&w[2].states))
             .or_insert((0, w[2].states));
         e.0 += 1;
-        let k2: Key = (w[1].states, w[2].states);
+        let k2 = (w[1].states, w[2].states);
         let e = prev
             .entry((code(&k2.0), code(&k2.1)))
             .or_default()

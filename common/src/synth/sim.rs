@@ -170,29 +170,6 @@ impl<'a> World<'a> {
             self.step(k);
             self.remove_finished(rec)?;
         }
-        if std::env::var_os("KIGAN_SYNTH_DEBUG").is_some() {
-            let t = last as f64 * FRAME_DT;
-            for v in &self.vehicles {
-                if let Some(t0) = v.stopped_since {
-                    if t - t0 > 30.0 {
-                        let r = &self.x.routes()[v.route];
-                        eprintln!(
-                            "stuck {:.0}s {:?} {:?} {:?} {:?} s-bar={:.1} dec={:?} commit={:.1} why={:?} v={:.2}",
-                            t - t0,
-                            v.class,
-                            r.approach,
-                            r.kind,
-                            r.movement,
-                            v.s - r.s_bar,
-                            v.decision,
-                            v.yield_commit - r.s_bar,
-                            v.why,
-                            v.v
-                        );
-                    }
-                }
-            }
-        }
         for i in 0..self.vehicles.len() {
             self.close_vehicle(i, rec)?;
         }
@@ -281,7 +258,7 @@ impl<'a> World<'a> {
                 tail[li] = Some((rear, v.v));
             }
         }
-        for li in 0..self.in_lanes.len() {
+        for (li, lane_tail) in tail.iter().enumerate() {
             let Some(p) = self.backlog[li].front() else {
                 continue;
             };
@@ -292,7 +269,7 @@ impl<'a> World<'a> {
             let d = Dynamics::of(class);
             let mut v =
                 p.v0.min(profile_at(&self.profiles[p.route][p.class_idx], 0.0));
-            if let Some((rear, v_tail)) = tail[li] {
+            if let Some((rear, v_tail)) = *lane_tail {
                 let gap = rear - p.length;
                 if gap < d.s0 + 0.5 {
                     continue;
@@ -323,7 +300,7 @@ impl<'a> World<'a> {
                 label: Violation::None,
                 yield_commit: f64::NEG_INFINITY,
                 stopped_since: None,
-                why: (0, 0.0),
+                forcing: false,
                 track: None,
                 track_done: false,
             });
@@ -413,20 +390,6 @@ impl<'a> World<'a> {
                 (v.s + v.v * dt + 0.5 * a * dt * dt, v.v + a * dt)
             };
             if s > c.limit + 1e-9 {
-                if std::env::var_os("KIGAN_SYNTH_DEBUG").is_some() {
-                    eprintln!(
-                        "hard stop k={k} {:?} {:?} {:?} s-bar={:.2} v={:.2} a={:.2} over={:.3} dec={:?} crossed={}",
-                        v.class,
-                        r.approach,
-                        r.movement,
-                        v.s - r.s_bar,
-                        v.v,
-                        a,
-                        s - c.limit,
-                        v.decision,
-                        v.crossed
-                    );
-                }
                 s = c.limit.max(v.s);
                 vel = 0.0;
                 self.stats.hard_stops += 1;

@@ -82,8 +82,8 @@ pub(crate) struct Vehicle {
     /// Yield checks are waived for conflicts up to this arc length (gap accepted).
     pub yield_commit: f64,
     pub stopped_since: Option<f64>,
-    /// Debug: what bound the last acceleration (code, detail).
-    pub why: (u8, f64),
+    /// Pushing through the box after being stuck there (see `control`).
+    pub forcing: bool,
     pub track: Option<TrackBuf>,
     pub track_done: bool,
 }
@@ -585,14 +585,19 @@ pub(crate) fn control(
     let front = me.s + 0.5 * me.length;
     let mut a = d.a_max * (1.0 - (v / v0).powi(4));
     let mut limit = f64::INFINITY;
-    let stuck = me.stopped_since.is_some_and(|t0| ctx.t - t0 > 20.0) && me.s > r.s_bar;
-    // A vehicle stuck in the box for 20 s ignores vehicles met through merges (this
-    // breaks rare circular waits) and conflict points below.
+    // A vehicle stuck in the box for 20 s pushes through until it leaves the box,
+    // ignoring vehicles met through merges and conflict points: this breaks the rare
+    // circular waits (gridlock) that conflict rules alone can form.
+    if me.s > r.s_exit {
+        me.forcing = false;
+    } else if me.s > r.s_bar && me.stopped_since.is_some_and(|t0| ctx.t - t0 > 20.0) {
+        me.forcing = true;
+    }
+    let stuck = me.forcing;
     let leader = find_leader(i, r, ctx).filter(|l| !(stuck && l.merged));
     let mut lane_front = true;
     if let Some(l) = &leader {
         a = a.min(idm(&d, v, v0, l.gap, v - l.v, d.s0));
-        me.why = (1, l.gap);
         // A leader met through a merge at (nearly) no gap — two vehicles reached the
         // merge side by side — is braked for but not turned into a wall: it pulls away.
         if !l.merged || l.gap >= 0.3 {
@@ -607,17 +612,12 @@ pub(crate) fn control(
     if vp < v + 2.0 {
         a = a.min((vp * vp - v * v) / (2.0 * ds));
     }
-    let mut why = 0u8;
-    let mut line = |a: &mut f64, at: f64, code: u8| {
-        let c = idm(&d, v, v0, at - front, v, LINE_S0);
-        if c < *a {
-            *a = c;
-            why = code;
-        }
+    let line = |a: &mut f64, at: f64| {
+        *a = a.min(idm(&d, v, v0, at - front, v, LINE_S0));
     };
     // Signal.
     if let Some(stop) = signal_stop(me, r, lane_front, ctx, ctrl, rng) {
-        line(&mut a, stop, 3);
+        line(&mut a, stop);
         // Never beyond the line; one already a hair past the stop target stays put.
         limit = limit.min((stop - 0.5 * me.length).max(me.s));
     }
@@ -630,7 +630,8 @@ pub(crate) fn control(
     if !stuck {
         let mut first_yield_line: Option<f64> = None;
         let mut yield_blocked = false;
-        let weaving = me.decision == Decision::Go(GoReason::RedRun) || me.label == Violation::RedLightRunning;
+        let weaving =
+            me.decision == Decision::Go(GoReason::RedRun) || me.label == Violation::RedLightRunning;
         let mut weave_blocked = false;
         for c in r
             .conflicts
@@ -649,13 +650,13 @@ pub(crate) fn control(
             if view.occupied && front < start {
                 let at = if front < yl { yl } else { start - 0.1 };
                 if can_stop(at) {
-                    line(&mut a, at, 4);
+                    line(&mut a, at);
                 }
             } else if front < yl && view.boxed_eta.is_finite() {
                 // First come, first served with vehicles already committed in the box.
                 let mine = time_to_cover(start - front, v, d.a_max, v0);
                 if view.boxed_eta + 0.3 < mine && can_stop(yl) {
-                    line(&mut a, yl, 5);
+                    line(&mut a, yl);
                 }
             }
             if c.my_s > me.yield_commit && front < yl + 0.5 && yields_to(r, other, ctx) {
@@ -672,9 +673,11 @@ pub(crate) fn control(
                 if weaving {
                     // A red runner works through the box one conflict at a time.
                     if blocked && can_stop(yl) {
-                        line(&mut a, yl, 6);
+                        line(&mut a, yl);
                         weave_blocked = true;
-                    } else if !weave_blocked && (blocked || yl - front < 1.0 + v * v / (2.0 * d.b_comf)) {
+                    } else if !weave_blocked
+                        && (blocked || yl - front < 1.0 + v * v / (2.0 * d.b_comf))
+                    {
                         me.yield_commit = me.yield_commit.max(c.my_s);
                     }
                 } else if blocked {
@@ -685,7 +688,7 @@ pub(crate) fn control(
         if let Some(first) = first_yield_line.filter(|_| !weaving) {
             if yield_blocked {
                 if can_stop(first) {
-                    line(&mut a, first, 7);
+                    line(&mut a, first);
                 } else {
                     me.yield_commit = r.s_exit + 5.0;
                 }
@@ -699,13 +702,10 @@ pub(crate) fn control(
             if front < h.s_in - 0.3 && h.s_in - front < LOOKAHEAD {
                 let clear = time_to_cover(h.s_out - front + me.length, v, d.a_max, v0);
                 if peds_block(&ctx.peds[h.crosswalk], h.u, clear) && can_stop(at) {
-                    line(&mut a, at, 8);
+                    line(&mut a, at);
                 }
             }
         }
-    }
-    if why != 0 {
-        me.why = (why, 0.0);
     }
     let mut a = a.clamp(-d.b_max, d.a_max);
     if a > me.a {

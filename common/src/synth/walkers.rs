@@ -55,9 +55,9 @@ impl Walker {
         let corners = x.corners();
         let cws = x.crosswalks();
         let c0 = rng.random_range(0..corners.len());
-        let leg = corners[c0].legs[rng.random_range(0..2)];
-        let start = leg + (corners[c0].hub - leg) * rng.random_range(0.0..0.85);
-        let mut pts = vec![start, corners[c0].hub];
+        let (far, near) = corners[c0].legs[rng.random_range(0..2)];
+        let start = far + (near - far) * rng.random_range(0.0..0.9);
+        let mut pts = vec![start, near];
         let mut plan: Vec<(usize, f64)> = Vec::new();
         let mut at = c0;
         let mut last_cw = usize::MAX;
@@ -81,13 +81,13 @@ impl Walker {
             };
             pts.push(from);
             pts.push(to);
-            pts.push(corners[next].hub);
             plan.push((cw, dir));
             at = next;
             last_cw = cw;
         }
-        let leg = corners[at].legs[rng.random_range(0..2)];
-        pts.push(leg + (corners[at].hub - leg) * rng.random_range(0.0..0.85));
+        let (far, near) = corners[at].legs[rng.random_range(0..2)];
+        pts.push(near);
+        pts.push(far + (near - far) * rng.random_range(0.0..0.9));
         let path = smoothed_polyline(&pts, CORNER_RADIUS);
         let crossings = plan
             .iter()
