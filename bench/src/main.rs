@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod e2e;
 mod infer;
 mod ipc;
 
@@ -19,11 +20,14 @@ enum Command {
     Infer(infer::InferArgs),
     /// One-hop IPC latency/throughput: iceoryx2 zero-copy vs copy vs Unix socket.
     Ipc(ipc::IpcArgs),
+    /// The whole pipeline (kigan run --lossless): rates, latency, CPU per process.
+    E2e(e2e::E2eArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Infer(args) => infer::run(&args),
         Command::Ipc(args) => ipc::run(&args),
+        Command::E2e(args) => e2e::run(&args),
     }
 }

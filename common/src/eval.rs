@@ -13,7 +13,9 @@ use std::collections::BTreeMap;
 
 use crate::agent::AgentClass;
 use crate::dataset::Dataset;
-use crate::model::{AgentTrack, HostBatch, HostPrediction, HostScene, PredictError, Predictor};
+use crate::model::{
+    AgentTrack, HostBatch, HostPrediction, HostScene, PredictError, Predictor, scene_key,
+};
 use crate::signal::phase;
 use crate::window::{Assembler, SceneWindow, WindowConfig, WindowError};
 
@@ -45,6 +47,7 @@ pub enum EvalError {
 /// Converts a window to the model's host scene layout (positions, motion, class, size).
 pub fn window_to_scene(w: &SceneWindow) -> HostScene {
     HostScene {
+        key: scene_key(w.frame, w.part),
         phase: w.phases.clone(),
         agents: w
             .agents
@@ -173,7 +176,56 @@ pub fn dataset_windows(
     Ok(Assembler::run_all(cfg, &ds.frames)?.0)
 }
 
-/// Scores `predictor` on `windows`.
+/// The live pipeline's windows: every agent with `obs_len` observed frames at the
+/// anchor is in the scene (as `kigan infer` sees it), and only those whose next
+/// `pred_len` frames are in the data get a `future` and are scored; the others are
+/// neighbours only (empty `future`). Windows without a scorable agent are left out. For
+/// a social model this differs from [`dataset_windows`] (the literature's protocol,
+/// where a scene holds only agents present over the whole obs + pred span), because
+/// the neighbour sets differ; for CV and CA both give the same scores.
+pub fn live_windows(
+    ds: &Dataset,
+    obs_len: usize,
+    pred_len: usize,
+    stride: u32,
+) -> Result<Vec<SceneWindow>, WindowError> {
+    let cfg = WindowConfig {
+        obs_len,
+        pred_len,
+        stride,
+        with_future: false,
+        ..WindowConfig::default()
+    };
+    let (mut windows, _) = Assembler::run_all(cfg, &ds.frames)?;
+    let index: std::collections::HashMap<u32, std::collections::HashMap<u32, [f32; 2]>> = ds
+        .frames
+        .iter()
+        .map(|f| {
+            (
+                f.frame,
+                f.agents.iter().map(|a| (a.id, [a.x, a.y])).collect(),
+            )
+        })
+        .collect();
+    for w in &mut windows {
+        for a in &mut w.agents {
+            let fut: Option<Vec<[f32; 2]>> = (1..=pred_len as u32)
+                .map(|t| {
+                    index
+                        .get(&(w.frame + t))
+                        .and_then(|m| m.get(&a.id))
+                        .copied()
+                })
+                .collect();
+            a.future = fut.unwrap_or_default();
+        }
+    }
+    windows.retain(|w| w.agents.iter().any(|a| a.future.len() == pred_len));
+    Ok(windows)
+}
+
+/// Scores `predictor` on `windows`. Agents whose `future` is shorter than `pred_len`
+/// are neighbours only: they take part in the forecast but are not scored.
 pub fn evaluate_windows(
     predictor: &dyn Predictor,
     windows: &[SceneWindow],
@@ -282,18 +334,24 @@ fn score_batch(
                 fde[s * n + a] = last;
             }
         }
+        let scored: Vec<bool> = w.agents.iter().map(|a| a.future.len() >= p).collect();
         let best_scene = |v: &[f64]| -> usize {
+            let sum = |x: usize| -> f64 {
+                (0..n)
+                    .filter(|&a| scored[a])
+                    .map(|a| v[x * n + a])
+                    .sum()
+            };
             (0..k)
-                .min_by(|&x, &y| {
-                    let sx: f64 = v[x * n..x * n + n].iter().sum();
-                    let sy: f64 = v[y * n..y * n + n].iter().sum();
-                    sx.total_cmp(&sy)
-                })
+                .min_by(|&x, &y| sum(x).total_cmp(&sum(y)))
                 .unwrap_or(0)
         };
         let ka = best_scene(&ade);
         let kf = best_scene(&fde);
         for (a, ag) in w.agents.iter().enumerate() {
+            if !scored[a] {
+                continue;
+            }
             let min_ade = (0..k).map(|s| ade[s * n + a]).fold(f64::INFINITY, f64::min);
             let min_fde = (0..k).map(|s| fde[s * n + a]).fold(f64::INFINITY, f64::min);
             sink(w, ag, [min_ade, min_fde, ade[ka * n + a], fde[kf * n + a]]);

@@ -4,6 +4,7 @@
 //! One code path for all consumers, so that offline numbers and live numbers agree.
 
 pub mod agent;
+pub mod announce;
 pub mod dataset;
 pub mod ethucy;
 pub mod eval;

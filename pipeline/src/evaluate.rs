@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use burn::backend::NdArray;
 use kigan_common::dataset::Dataset;
 use kigan_common::ethucy;
-use kigan_common::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows};
+use kigan_common::eval::{
+    EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows,
+};
 use kigan_common::model::{
     CheckpointError, ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling,
     Predictor, load_model,
@@ -108,6 +110,7 @@ pub fn load_windows(
     obs: usize,
     pred: usize,
     stride: u32,
+    protocol: Protocol,
 ) -> Result<(Vec<SceneWindow>, f64, String), EvalCmdError> {
     let paths = match data {
         EvalData::Paths(p) => p.clone(),
@@ -120,13 +123,39 @@ pub fn load_windows(
         let ds = Dataset::load(p)?;
         dt.get_or_insert(ds.dt_s);
         names.push(ds.name.clone());
-        windows.extend(dataset_windows(&ds, obs, pred, stride)?);
+        windows.extend(match protocol {
+            Protocol::Standard => dataset_windows(&ds, obs, pred, stride)?,
+            Protocol::Live => live_windows(&ds, obs, pred, stride)?,
+        });
     }
     let name = match data {
         EvalData::EthScene { scene, .. } => format!("eth_ucy/{scene}"),
         EvalData::Paths(_) => names.join("+"),
     };
     Ok((windows, dt.unwrap_or(0.1), name))
+}
+
+/// Which agents make up a scene (see [`kigan_common::eval::live_windows`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Protocol {
+    /// The literature's: agents present over the whole observed + predicted span.
+    #[default]
+    Standard,
+    /// The live pipeline's: every agent observed at the anchor is a neighbour; those
+    /// with a complete future are scored.
+    Live,
+}
+
+/// Settings of an evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalOptions {
+    pub obs: usize,
+    pub pred: usize,
+    pub stride: u32,
+    pub k: usize,
+    pub batch: usize,
+    pub seed: u64,
+    pub protocol: Protocol,
 }
 
 /// One thing to score.
@@ -140,14 +169,18 @@ pub enum Subject {
 pub fn run_eval(
     subjects: &[Subject],
     data: &EvalData,
-    obs: usize,
-    pred: usize,
-    stride: u32,
-    k: usize,
-    batch: usize,
-    seed: u64,
+    o: &EvalOptions,
 ) -> Result<Vec<EvalReport>, EvalCmdError> {
-    let (windows, dt, name) = load_windows(data, obs, pred, stride)?;
+    let EvalOptions {
+        obs,
+        pred,
+        stride,
+        k,
+        batch,
+        seed,
+        protocol,
+    } = *o;
+    let (windows, dt, name) = load_windows(data, obs, pred, stride, protocol)?;
     let cfg = EvalConfig {
         obs_len: obs,
         pred_len: pred,

@@ -3,14 +3,23 @@
 //! writes straight into loaned [`Prediction`] payloads, and publishes one prediction
 //! per window (ids, classes, K × pred_len absolute positions, stamps).
 //!
-//! The forecaster is a trait object so that the KI-GAN model can replace the
-//! constant-velocity baseline ([`ConstantVelocity`], model version 0) without touching
-//! the stage. Seam for checkpoint hot reload: [`Infer::swap_forecaster`] may be called
-//! between batches; a reload trigger (an iceoryx2 event such as `<prefix>/model`
-//! attached to the stage's waitset) is not wired yet.
+//! The forecaster is a trait object: the constant-velocity baseline
+//! ([`ConstantVelocity`], model version 0) serves until a checkpoint exists, then the
+//! KI-GAN model ([`model::ModelForecaster`]). With `--checkpoint DIR` the stage loads the
+//! newest checkpoint before it announces itself ready, and a loader thread
+//! ([`reload::Reloader`]) takes newer ones into service while the stage runs: loaded,
+//! validated and warmed up off the hot path, swapped in between two batches, stamped on
+//! every prediction as `model_version`. A broken checkpoint is logged and counted and
+//! the old model keeps serving.
 //!
 //! A window whose header fails [`Window::agents`] (wrong layout version, an agent count
 //! or `obs_len` beyond capacity) is counted as rejected, logged, and never read.
+
+pub mod model;
+pub mod reload;
+
+use std::path::PathBuf;
+use std::time::Duration;
 
 use kigan_common::dataset::SIND_DT_S;
 use kigan_common::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, Prediction, Window, now_ns};
@@ -35,11 +44,15 @@ pub enum ForecastError {
 /// it, with header, ids, classes, `k` and `pred_len` already set by the stage. The
 /// forecaster writes `out[i].positions[s][a][t]` for `s < k`, `a <` the window's agent
 /// count, `t < pred_len`: absolute (x, y) metres.
-pub trait Forecaster {
+pub trait Forecaster: Send {
     /// Model version (0 = constant-velocity baseline; checkpoints count up).
     fn version(&self) -> u64;
     /// Name for logs.
     fn name(&self) -> &'static str;
+    /// The observation length the forecaster needs (`None`: any).
+    fn obs_len(&self) -> Option<usize> {
+        None
+    }
     /// Forecasts a batch in place.
     fn predict(
         &mut self,
@@ -126,13 +139,21 @@ pub struct InferConfig {
     pub k: usize,
     pub pred_len: usize,
     pub max_batch: usize,
-    /// `cpu` (the baseline runs on the host; a device choice matters once the model
-    /// is plugged in).
+    /// Where the model runs: `cpu` (ndarray) or `cuda` (builds with `--features
+    /// cuda`). The baseline always runs on the host.
     pub device: String,
-    /// Seconds per data frame, for the baseline.
+    /// Seconds per data frame.
     pub dt_s: f64,
     pub prefix: String,
     pub delivery: Delivery,
+    /// Checkpoint root to watch (or one checkpoint folder); `None`: baseline only.
+    pub checkpoint: Option<PathBuf>,
+    /// Observed frames of the windows (checked against a checkpoint's).
+    pub obs_len: usize,
+    /// Noise seed of the model's samples.
+    pub seed: u64,
+    /// How often the checkpoint folder is rescanned without an announcement.
+    pub rescan: Duration,
 }
 
 impl Default for InferConfig {
@@ -145,6 +166,10 @@ impl Default for InferConfig {
             dt_s: SIND_DT_S,
             prefix: ipc::default_prefix(),
             delivery: Delivery::Lossy,
+            checkpoint: None,
+            obs_len: 12,
+            seed: 0,
+            rescan: Duration::from_secs(2),
         }
     }
 }
@@ -160,10 +185,8 @@ pub enum InferError {
     MaxBatch(usize),
     #[error("infer: --dt-s {0} must be positive")]
     Dt(f64),
-    #[error(
-        "infer: device {0:?} is not available: the constant-velocity baseline (model version 0) runs on cpu"
-    )]
-    Device(String),
+    #[error("infer: device {0:?} is not available{1}")]
+    Device(String, &'static str),
     #[error("infer: {0}")]
     Forecast(#[from] ForecastError),
     #[error("infer: {0}")]
@@ -180,6 +203,9 @@ pub struct InferSummary {
     pub batches: u64,
     pub largest_batch: u64,
     pub model_version: u64,
+    /// Checkpoints taken into service while running / rejected.
+    pub reloads: u64,
+    pub reload_failures: u64,
     #[serde(skip)]
     pub ending: Option<Ending>,
 }
@@ -188,6 +214,9 @@ pub struct InferSummary {
 pub struct Infer {
     cfg: InferConfig,
     forecaster: Box<dyn Forecaster>,
+    reloader: Option<reload::Reloader>,
+    /// A broken initial checkpoint (counted in the report).
+    initial_failures: u64,
     node: iceoryx2::prelude::Node<ipc::Ipc>,
     windows: Inlet<Window>,
     predictions: Outlet<Prediction>,
@@ -218,8 +247,59 @@ impl Infer {
         if !(cfg.dt_s.is_finite() && cfg.dt_s > 0.0) {
             return Err(InferError::Dt(cfg.dt_s));
         }
-        if !cfg.device.eq_ignore_ascii_case("cpu") {
-            return Err(InferError::Device(cfg.device.clone()));
+        let cuda = cfg.device.eq_ignore_ascii_case("cuda");
+        if !cfg.device.eq_ignore_ascii_case("cpu") && !cuda {
+            return Err(InferError::Device(cfg.device.clone(), " (cpu or cuda)"));
+        }
+        if cuda && !cfg!(feature = "cuda") {
+            return Err(InferError::Device(
+                cfg.device.clone(),
+                ": this build has no CUDA backend (build with --features cuda)",
+            ));
+        }
+        let mut forecaster = forecaster;
+        let mut reloader = None;
+        let mut initial_failures = 0;
+        if let Some(source) = &cfg.checkpoint {
+            let spec = model::ModelSpec {
+                source: source.clone(),
+                device: cfg.device.clone(),
+                seed: cfg.seed,
+                obs_len: cfg.obs_len,
+                pred_len: cfg.pred_len,
+                dt_s: cfg.dt_s,
+                k: cfg.k,
+            };
+            let mut failed = None;
+            match reload::initial(&spec) {
+                Ok(Some(m)) => {
+                    tracing::info!(
+                        version = m.version(),
+                        dir = %source.display(),
+                        device = cfg.device,
+                        "infer: serving a checkpoint from the start"
+                    );
+                    forecaster = m;
+                }
+                Ok(None) => tracing::info!(
+                    dir = %source.display(),
+                    "infer: no checkpoint yet; serving {} (version {}) until one arrives",
+                    forecaster.name(),
+                    forecaster.version()
+                ),
+                Err((version, e)) => {
+                    tracing::warn!(error = %e, "infer: the initial checkpoint is not usable; serving the baseline");
+                    initial_failures = 1;
+                    failed = Some(version);
+                }
+            }
+            reloader = Some(reload::Reloader::spawn(
+                spec,
+                Some(cfg.prefix.clone()),
+                forecaster.version(),
+                failed,
+                cfg.rescan,
+            ));
         }
         ipc::stop::install().map_err(IpcError::from)?;
         let names = Names::new(&cfg.prefix);
@@ -233,6 +313,8 @@ impl Infer {
         Ok(Infer {
             cfg,
             forecaster,
+            reloader,
+            initial_failures,
             node,
             windows,
             predictions,
@@ -256,6 +338,7 @@ impl Infer {
     /// Runs until the end of stream (or a stop request).
     pub fn run(mut self) -> Result<InferSummary, InferError> {
         let mut report = StageReport::new(Stage::Infer);
+        report.reload_failures = self.initial_failures;
         let ws = ipc::waitset()?;
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
         let _g1 = ws
@@ -295,7 +378,18 @@ impl Infer {
                         break;
                     }
                     report.received += 1;
+                    let want = self.forecaster.obs_len();
                     match w.agents() {
+                        Ok(_) if want.is_some_and(|o| o != w.obs_len as usize) => {
+                            report.rejected += 1;
+                            tracing::warn!(
+                                service = self.windows.name(),
+                                seq = w.header.seq,
+                                obs_len = w.obs_len,
+                                model_obs_len = want,
+                                "infer: rejected a window whose observation length the model does not take"
+                            );
+                        }
                         Ok(_) if w.obs_len >= 2 => batch.push(sample),
                         Ok(_) => {
                             report.rejected += 1;
@@ -320,6 +414,7 @@ impl Infer {
                 if batch.is_empty() {
                     break;
                 }
+                take_reloads(self.reloader.as_ref(), &mut self.forecaster, &mut report);
                 match serve(
                     self.forecaster.as_mut(),
                     &mut self.predictions,
@@ -376,6 +471,8 @@ impl Infer {
             batches: report.groups,
             largest_batch: report.extra,
             model_version: self.forecaster.version(),
+            reloads: report.reloads,
+            reload_failures: report.reload_failures,
             ending: Some(match stopped {
                 None if eos.is_some() => Ending::Complete,
                 None => Ending::Stopped(0),
@@ -384,6 +481,39 @@ impl Infer {
         };
         tracing::info!(?summary, "infer done");
         Ok(summary)
+    }
+}
+
+/// Swaps in what the loader thread has ready (called between batches).
+fn take_reloads(
+    reloader: Option<&reload::Reloader>,
+    forecaster: &mut Box<dyn Forecaster>,
+    report: &mut StageReport,
+) {
+    let Some(r) = reloader else { return };
+    while let Some(ev) = r.take() {
+        match ev {
+            reload::Reload::Ready(m) => {
+                report.reloads += 1;
+                tracing::info!(
+                    from = forecaster.name(),
+                    from_version = forecaster.version(),
+                    to = m.name(),
+                    to_version = m.version(),
+                    "infer: forecaster replaced"
+                );
+                *forecaster = m;
+            }
+            reload::Reload::Failed { version, error } => {
+                report.reload_failures += 1;
+                tracing::warn!(
+                    version,
+                    error,
+                    serving = forecaster.version(),
+                    "infer: checkpoint ignored, the serving model stays"
+                );
+            }
+        }
     }
 }
 

@@ -62,7 +62,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 1;
+pub const REPORT_VERSION: u32 = 2;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -492,6 +492,9 @@ pub struct StageReport {
     pub extra: u64,
     pub started_ns: u64,
     pub ended_ns: u64,
+    /// Infer: checkpoints taken into service while running / rejected.
+    pub reloads: u64,
+    pub reload_failures: u64,
 }
 
 impl StageReport {

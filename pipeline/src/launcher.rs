@@ -47,6 +47,28 @@ pub struct RunConfig {
     pub grace: Duration,
     /// The binary to start (default: this executable).
     pub exe: Option<PathBuf>,
+    /// Checkpoint root (or one checkpoint) the infer stage serves and watches.
+    pub checkpoint: Option<PathBuf>,
+    /// Where the model runs: `cpu` or `cuda`.
+    pub device: String,
+    /// Noise seed of the model's samples.
+    pub seed: u64,
+    /// Also run the trainer (writing into `checkpoint`).
+    pub train: Option<TrainSpec>,
+}
+
+/// The trainer process of a run (`kigan run --train`).
+#[derive(Debug, Clone, Default)]
+pub struct TrainSpec {
+    /// The `kigan-train` binary (default: next to this executable).
+    pub exe: Option<PathBuf>,
+    /// Training recordings.
+    pub data: Vec<PathBuf>,
+    /// Extra arguments, appended last (e.g. `--small --checkpoint-every 20`).
+    pub args: Vec<String>,
+    /// How long the trainer may take to write its final checkpoint after the
+    /// pipeline ended (SIGINT), before it is killed.
+    pub grace: Duration,
 }
 
 impl Default for RunConfig {
@@ -67,6 +89,10 @@ impl Default for RunConfig {
             startup_timeout: Duration::from_secs(60),
             grace: Duration::from_secs(5),
             exe: None,
+            checkpoint: None,
+            device: "cpu".into(),
+            seed: 0,
+            train: None,
         }
     }
 }
@@ -85,9 +111,10 @@ pub enum LaunchError {
     },
     #[error("run: cannot find this executable to start the stages: {0}")]
     Exe(std::io::Error),
-    #[error("run: cannot start stage {stage}: {source}")]
+    #[error("run: cannot start {process} ({exe}): {source}")]
     Spawn {
-        stage: Stage,
+        process: String,
+        exe: PathBuf,
         #[source]
         source: std::io::Error,
     },
@@ -104,7 +131,8 @@ pub enum LaunchError {
 /// A stage that ended badly.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StageFailure {
-    pub stage: Stage,
+    /// The stage, or `None` for the trainer.
+    pub stage: Option<Stage>,
     pub pid: i32,
     /// "exited with status 1", "was killed by signal 9 (SIGKILL)", ...
     pub status: String,
@@ -112,7 +140,10 @@ pub struct StageFailure {
 
 impl std::fmt::Display for StageFailure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "stage {} (pid {}) {}", self.stage, self.pid, self.status)
+        match self.stage {
+            Some(s) => write!(f, "stage {s} (pid {}) {}", self.pid, self.status),
+            None => write!(f, "trainer (pid {}) {}", self.pid, self.status),
+        }
     }
 }
 
@@ -172,9 +203,31 @@ fn describe(status: libc::c_int) -> (bool, String) {
 }
 
 struct Child {
-    stage: Stage,
+    /// `None`: the trainer.
+    stage: Option<Stage>,
     pid: i32,
     exited: Option<(bool, String)>,
+    /// The trainer was asked to stop (SIGINT) because the pipeline ended.
+    asked_to_stop: bool,
+    usage: Option<Usage>,
+}
+
+impl Child {
+    fn name(&self) -> String {
+        match self.stage {
+            Some(s) => format!("stage {s}"),
+            None => "trainer".into(),
+        }
+    }
+}
+
+/// CPU time and peak memory of a reaped child (from `wait4`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Usage {
+    pub pid: i32,
+    pub user_s: f64,
+    pub sys_s: f64,
+    pub max_rss_kib: i64,
 }
 
 fn send_signal(pid: i32, sig: i32) {
@@ -185,12 +238,25 @@ fn send_signal(pid: i32, sig: i32) {
     }
 }
 
-/// Reaps `pid` if it has exited; returns its wait status.
-fn try_reap(pid: i32) -> Option<libc::c_int> {
+/// Reaps `pid` if it has exited; returns its wait status and resource usage.
+fn try_reap(pid: i32) -> Option<(libc::c_int, Usage)> {
     let mut status: libc::c_int = 0;
-    // SAFETY: `status` is a valid out-pointer; WNOHANG never blocks.
-    let r = unsafe { libc::waitpid(pid, &mut status, libc::WNOHANG) };
-    (r == pid).then_some(status)
+    // SAFETY: all-zero bytes are a valid `rusage` (plain integers and timevals).
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: `status` and `ru` are valid out-pointers; WNOHANG never blocks.
+    let r = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut ru) };
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    (r == pid).then(|| {
+        (
+            status,
+            Usage {
+                pid,
+                user_s: secs(ru.ru_utime),
+                sys_s: secs(ru.ru_stime),
+                max_rss_kib: ru.ru_maxrss,
+            },
+        )
+    })
 }
 
 /// The launcher.
@@ -204,9 +270,18 @@ impl Launcher {
         Launcher { cfg }
     }
 
-    fn spawn(&self, exe: &Path, stage: Stage, args: &[String]) -> Result<Child, LaunchError> {
+    /// Starts `exe` (a stage subcommand of it when `stage` is given, else the trainer).
+    fn spawn(
+        &self,
+        exe: &Path,
+        stage: Option<Stage>,
+        args: &[String],
+    ) -> Result<Child, LaunchError> {
         let mut cmd = Command::new(exe);
-        cmd.arg(stage.name()).args(args).stdin(Stdio::null());
+        if let Some(s) = stage {
+            cmd.arg(s.name());
+        }
+        cmd.args(args).stdin(Stdio::null());
         // SAFETY: the closure runs in the forked child before exec and only calls
         // prctl(2), which is async-signal-safe; it allocates nothing and takes no locks.
         unsafe {
@@ -215,19 +290,24 @@ impl Launcher {
                 Ok(())
             });
         }
-        let child = cmd
-            .spawn()
-            .map_err(|source| LaunchError::Spawn { stage, source })?;
-        let pid = child.id() as i32;
-        // The child is reaped with waitpid below; std's handle is not needed (dropping it
+        let mut c = Child {
+            stage,
+            pid: 0,
+            exited: None,
+            asked_to_stop: false,
+            usage: None,
+        };
+        let child = cmd.spawn().map_err(|source| LaunchError::Spawn {
+            process: c.name(),
+            exe: exe.to_path_buf(),
+            source,
+        })?;
+        c.pid = child.id() as i32;
+        // The child is reaped with wait4 below; std's handle is not needed (dropping it
         // neither waits nor kills).
         drop(child);
-        eprintln!("kigan run: started {stage} (pid {pid})");
-        Ok(Child {
-            stage,
-            pid,
-            exited: None,
-        })
+        eprintln!("kigan run: started {} (pid {})", c.name(), c.pid);
+        Ok(c)
     }
 
     /// Runs the pipeline to the end (or until it fails or is stopped).
@@ -286,6 +366,10 @@ impl Launcher {
         } else {
             vec![]
         };
+        let checkpoint: Vec<String> = match &cfg.checkpoint {
+            Some(p) => vec!["--checkpoint".into(), p.display().to_string()],
+            None => vec![],
+        };
         let mut children: Vec<Child> = Vec::new();
         let start_order = [
             (
@@ -310,7 +394,14 @@ impl Launcher {
                             cfg.max_batch.to_string(),
                             "--dt-s".into(),
                             dt_s.to_string(),
+                            "--obs".into(),
+                            obs.to_string(),
+                            "--device".into(),
+                            cfg.device.clone(),
+                            "--seed".into(),
+                            cfg.seed.to_string(),
                         ],
+                        checkpoint.clone(),
                         lossless.clone(),
                     ]
                     .concat(),
@@ -340,6 +431,8 @@ impl Launcher {
             interrupted: None,
             stops_handled: 0,
             grace: cfg.grace,
+            trainer_stop_since: None,
+            trainer_grace: cfg.train.as_ref().map(|t| t.grace).unwrap_or_default(),
         };
         // One consumer at a time: each must have subscribed (and so be ready to attach
         // to its producer's connection handshake) before its producer starts.
@@ -355,7 +448,7 @@ impl Launcher {
             let _g3 = ws.attach_notification(&child_waker).map_err(att)?;
             let mut announced: Vec<Stage> = Vec::new();
             for (stage, args) in &start_order {
-                let c = self.spawn(&exe, *stage, args)?;
+                let c = self.spawn(&exe, Some(*stage), args)?;
                 sup.children.push(c);
                 let deadline = Instant::now() + cfg.startup_timeout;
                 loop {
@@ -396,7 +489,32 @@ impl Launcher {
                 args.push("--loop".into());
             }
             args.extend(lossless.clone());
-            let c = self.spawn(&exe, Stage::Replay, &args)?;
+            if let Some(t) = &cfg.train {
+                let texe = match &t.exe {
+                    Some(p) => p.clone(),
+                    None => exe.with_file_name("kigan-train"),
+                };
+                let mut targs = vec!["--data".to_string()];
+                targs.extend(t.data.iter().map(|d| d.display().to_string()));
+                let out = cfg.checkpoint.clone().unwrap_or_else(|| PathBuf::from("checkpoints"));
+                targs.extend([
+                    "--out".into(),
+                    out.display().to_string(),
+                    "--announce".into(),
+                    prefix.clone(),
+                    "--obs".into(),
+                    obs.to_string(),
+                    "--pred".into(),
+                    cfg.pred_len.to_string(),
+                    "--device".into(),
+                    cfg.device.clone(),
+                    "--no-progress".into(),
+                ]);
+                targs.extend(t.args.iter().cloned());
+                let c = self.spawn(&texe, None, &targs)?;
+                sup.children.push(c);
+            }
+            let c = self.spawn(&exe, Some(Stage::Replay), &args)?;
             sup.children.push(c);
         }
 
@@ -429,8 +547,16 @@ impl Launcher {
             }
             Err(e) => eprintln!("kigan run: cleanup after the run failed: {e}"),
         }
+        let usages: Vec<(String, Usage)> = sup
+            .children
+            .iter()
+            .filter_map(|c| {
+                let key = c.stage.map(|s| s.name().to_string()).unwrap_or("trainer".into());
+                c.usage.map(|u| (key, u))
+            })
+            .collect();
         let report = match std::fs::read_to_string(&report_path) {
-            Ok(s) => Some(s),
+            Ok(s) => Some(with_processes(&s, &usages)),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(source) => {
                 return Err(LaunchError::Report {
@@ -441,6 +567,13 @@ impl Launcher {
         };
         if temp_report {
             let _ = std::fs::remove_file(&report_path);
+        } else if let Some(r) = &report
+            && let Err(source) = std::fs::write(&report_path, r)
+        {
+            return Err(LaunchError::Report {
+                path: report_path,
+                source,
+            });
         }
         Ok(RunOutcome {
             prefix,
@@ -457,6 +590,9 @@ struct Supervisor<'a> {
     interrupted: Option<i32>,
     stops_handled: i32,
     grace: Duration,
+    /// When the trainer was asked to stop because the pipeline ended.
+    trainer_stop_since: Option<Instant>,
+    trainer_grace: Duration,
 }
 
 impl Supervisor<'_> {
@@ -478,6 +614,30 @@ impl Supervisor<'_> {
         }
     }
 
+    /// Once every stage is done, the trainer gets SIGINT (it writes a final checkpoint
+    /// and exits 130).
+    fn stop_trainer_when_stages_done(&mut self) {
+        if self.trainer_stop_since.is_some()
+            || self
+                .children
+                .iter()
+                .any(|c| c.stage.is_some() && c.exited.is_none())
+        {
+            return;
+        }
+        for c in self.children.iter_mut() {
+            if c.stage.is_none() && c.exited.is_none() {
+                eprintln!(
+                    "kigan run: the pipeline is done; asking the trainer (pid {}) to write its final checkpoint and stop",
+                    c.pid
+                );
+                c.asked_to_stop = true;
+                send_signal(c.pid, libc::SIGINT);
+                self.trainer_stop_since = Some(Instant::now());
+            }
+        }
+    }
+
     /// Handles child exits and stop requests.
     fn react(&mut self) {
         stop::drain_child_notices();
@@ -485,21 +645,36 @@ impl Supervisor<'_> {
             if self.children[i].exited.is_some() {
                 continue;
             }
-            if let Some(st) = try_reap(self.children[i].pid) {
-                let (ok, what) = describe(st);
+            if let Some((st, usage)) = try_reap(self.children[i].pid) {
+                let (mut ok, what) = describe(st);
                 let c = &mut self.children[i];
+                c.usage = Some(usage);
+                if c.stage.is_none() && (c.asked_to_stop || self.teardown_since.is_some()) {
+                    // Interrupted on our request: 130 (Ctrl-C handled), or the signal.
+                    ok = ok
+                        || (libc::WIFEXITED(st) && libc::WEXITSTATUS(st) == 130)
+                        || libc::WIFSIGNALED(st);
+                }
                 c.exited = Some((ok, what.clone()));
-                if !ok && self.teardown_since.is_none() {
-                    let f = StageFailure {
-                        stage: c.stage,
-                        pid: c.pid,
-                        status: what,
-                    };
+                if ok {
+                    continue;
+                }
+                let f = StageFailure {
+                    stage: c.stage,
+                    pid: c.pid,
+                    status: what.clone(),
+                };
+                if c.stage.is_none() {
+                    // The pipeline keeps serving without the trainer; the run fails at
+                    // the end.
+                    eprintln!("kigan run: {f}; the pipeline keeps serving the last model");
+                    self.failures.push(f);
+                } else if self.teardown_since.is_none() {
                     eprintln!("kigan run: {f}; stopping the other stages");
                     self.failures.push(f);
                     self.begin_teardown(libc::SIGTERM);
-                } else if !ok {
-                    tracing::info!(stage = %c.stage, status = %what, "stage ended during teardown");
+                } else {
+                    tracing::info!(process = %c.name(), status = %what, "ended during teardown");
                 }
             }
         }
@@ -522,6 +697,9 @@ impl Supervisor<'_> {
                 // Forward the signal itself so that stages see what the user sent.
                 self.begin_teardown(sig);
             }
+        }
+        if self.teardown_since.is_none() {
+            self.stop_trainer_when_stages_done();
         }
     }
 
@@ -546,7 +724,9 @@ impl Supervisor<'_> {
                         for c in self.live() {
                             eprintln!(
                                 "kigan run: {} (pid {}) did not stop within {:?}; killing it",
-                                c.stage, c.pid, self.grace
+                                c.name(),
+                                c.pid,
+                                self.grace
                             );
                         }
                         self.begin_teardown(libc::SIGKILL);
@@ -555,10 +735,47 @@ impl Supervisor<'_> {
                     }
                     left
                 }
-                _ => Duration::MAX,
+                _ => match self.trainer_stop_since {
+                    Some(t) => {
+                        let left = self.trainer_grace.saturating_sub(t.elapsed());
+                        if left.is_zero() {
+                            for c in self.live() {
+                                eprintln!(
+                                    "kigan run: the trainer (pid {}) did not stop within {:?}; killing it",
+                                    c.pid, self.trainer_grace
+                                );
+                            }
+                            self.begin_teardown(libc::SIGKILL);
+                            killed = true;
+                            continue;
+                        }
+                        left
+                    }
+                    None => Duration::MAX,
+                },
             };
             ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
                 .map_err(|e| IpcError::WaitSet(e.to_string()))?;
         }
     }
+}
+
+/// The metrics report with each process's CPU time and peak memory added under
+/// `processes` (the report is returned unchanged when it is not a JSON object).
+fn with_processes(report: &str, usages: &[(String, Usage)]) -> String {
+    let Ok(serde_json::Value::Object(mut map)) = serde_json::from_str::<serde_json::Value>(report)
+    else {
+        return report.to_string();
+    };
+    let procs: serde_json::Map<String, serde_json::Value> = usages
+        .iter()
+        .filter_map(|(k, u)| serde_json::to_value(u).ok().map(|v| (k.clone(), v)))
+        .collect();
+    map.insert("processes".into(), serde_json::Value::Object(procs));
+    serde_json::to_string_pretty(&serde_json::Value::Object(map))
+        .map(|mut s| {
+            s.push('\n');
+            s
+        })
+        .unwrap_or_else(|_| report.to_string())
 }

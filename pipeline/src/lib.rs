@@ -3,6 +3,7 @@
 //! as a library type driven by a thin subcommand.
 
 pub mod assemble;
+pub mod cache;
 pub mod evaluate;
 pub mod infer;
 pub mod inspect;

@@ -176,6 +176,8 @@ pub struct Throughput {
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Rolling {
     pub t_s: f64,
+    /// Newest model version scored in this interval.
+    pub model_version: Option<u64>,
     pub predictions: u64,
     pub scored: u64,
     pub ade: Option<f64>,
@@ -197,6 +199,9 @@ pub struct StageAccount {
     pub groups: u64,
     pub agents: u64,
     pub extra: u64,
+    /// Infer: checkpoints swapped in / rejected while running.
+    pub reloads: u64,
+    pub reload_failures: u64,
     pub wall_s: f64,
 }
 
@@ -213,6 +218,8 @@ impl From<&StageReport> for StageAccount {
             groups: r.groups,
             agents: r.agents,
             extra: r.extra,
+            reloads: r.reloads,
+            reload_failures: r.reload_failures,
             wall_s: r.ended_ns.saturating_sub(r.started_ns) as f64 * 1e-9,
         }
     }
@@ -308,6 +315,7 @@ pub struct Scorer {
     all: Acc,
     by_class: BTreeMap<u8, Acc>,
     roll: Acc,
+    roll_version: Option<u64>,
     roll_predictions: u64,
     roll_e2e: Histogram<u64>,
     windows_scored: u64,
@@ -354,6 +362,7 @@ impl Scorer {
             all: Acc::default(),
             by_class: BTreeMap::new(),
             roll: Acc::default(),
+            roll_version: None,
             roll_predictions: 0,
             roll_e2e: hist(),
             windows_scored: 0,
@@ -479,6 +488,7 @@ impl Scorer {
                 continue;
             }
             let mut scored_any = false;
+            self.roll_version = self.roll_version.max(Some(p.version));
             let v = self.versions.entry(p.version).or_default();
             for a in &p.agents {
                 let gt: Option<Vec<[f32; 2]>> = future
@@ -512,11 +522,21 @@ impl Scorer {
     }
 
     /// The rolling line since the last call (and resets it).
+    /// Cumulative minADE of every model version scored so far, `v0 0.412 · v3 0.287`.
+    pub fn versions_line(&self) -> String {
+        self.versions
+            .iter()
+            .filter_map(|(v, a)| a.all.ade().map(|ade| format!("v{v} {ade:.3}")))
+            .collect::<Vec<_>>()
+            .join(" · ")
+    }
+
     pub fn roll(&mut self, t_s: f64) -> Rolling {
         let e2e = &self.roll_e2e;
         let has = !e2e.is_empty();
         let r = Rolling {
             t_s,
+            model_version: self.roll_version,
             predictions: self.roll_predictions,
             scored: self.roll.n,
             ade: self.roll.ade(),
@@ -525,6 +545,7 @@ impl Scorer {
             e2e_p99_ms: has.then(|| e2e.value_at_quantile(0.99) as f64 / 1000.0),
         };
         self.roll = Acc::default();
+        self.roll_version = None;
         self.roll_predictions = 0;
         self.roll_e2e.reset();
         r
@@ -766,15 +787,17 @@ impl Metrics {
             if ticked {
                 let r = scorer.roll(start.elapsed().as_secs_f64());
                 eprintln!(
-                    "metrics: t={:.1}s predictions={} scored={} minADE={} minFDE={} e2e_p50={}ms e2e_p99={}ms pending={}",
+                    "metrics: t={:.1}s model=v{} predictions={} scored={} minADE={} minFDE={} e2e_p50={}ms e2e_p99={}ms pending={} | minADE by version: {}",
                     r.t_s,
+                    r.model_version.map_or("-".to_string(), |v| v.to_string()),
                     r.predictions,
                     r.scored,
                     fmt_opt(r.ade),
                     fmt_opt(r.fde),
                     fmt_opt(r.e2e_p50_ms),
                     fmt_opt(r.e2e_p99_ms),
-                    scorer.pending()
+                    scorer.pending(),
+                    scorer.versions_line()
                 );
                 rolling.push(r);
                 if rolling.len() > 120 {

@@ -122,6 +122,10 @@ struct Args {
     json: bool,
     #[arg(long)]
     no_progress: bool,
+    /// After every checkpoint, notify the iceoryx2 event `<PREFIX>/model` so that a
+    /// running `kigan infer --checkpoint` under that prefix loads it at once.
+    #[arg(long, value_name = "PREFIX")]
+    announce: Option<String>,
 }
 
 fn model_config(a: &Args) -> anyhow::Result<KiGanConfig> {
@@ -218,8 +222,21 @@ fn run_main() -> anyhow::Result<ExitCode> {
         })
         .context("kigan-train: installing the Ctrl-C handler")?;
     }
+    let announcer = match &a.announce {
+        Some(prefix) => Some(
+            kigan_common::announce::Announcer::open(prefix)
+                .context("kigan-train: --announce")?,
+        ),
+        None => None,
+    };
     let mut announce = |v: u64, p: &std::path::Path| {
         eprintln!("kigan-train: checkpoint v{v} at {}", p.display());
+        if let Some(an) = &announcer {
+            match an.announce() {
+                Ok(n) => tracing::debug!(version = v, listeners = n, service = an.service(), "announced"),
+                Err(e) => tracing::warn!(error = %e, "kigan-train: announcing checkpoint v{v} failed"),
+            }
+        }
     };
     let summary = match a.device {
         Device::Cpu => {

@@ -6,12 +6,12 @@
 //! implemented by [`ConstantVelocity`], [`ConstantAcceleration`] and [`KiGanPredictor`].
 
 use burn::tensor::backend::Backend;
-use rand::SeedableRng;
+use burn::tensor::{Tensor, TensorData};
 use rand::rngs::StdRng;
 
 use super::ModelError;
 use super::batch::{BatchError, HostBatch, SceneBatch};
-use super::generator::KiGan;
+use super::generator::{GeneratorOutput, KiGan, keyed_noise};
 
 /// Forecast on the host: `positions` is `[K, B, A, P, 2]` row-major absolute metres,
 /// zeros for padding slots.
@@ -157,8 +157,9 @@ impl Predictor for ConstantAcceleration {
     }
 }
 
-/// The generator behind the [`Predictor`] interface. Each call draws its noise from
-/// `StdRng::seed_from_u64(seed)`, so the same batch always gets the same samples.
+/// The generator behind the [`Predictor`] interface. [`Predictor::predict`] draws the
+/// noise with [`keyed_noise`] from `seed` and the scenes' keys, so a scene always gets
+/// the same samples, whatever batch it is served in.
 #[derive(Debug, Clone)]
 pub struct KiGanPredictor<B: Backend> {
     /// The generator.
@@ -172,13 +173,7 @@ pub struct KiGanPredictor<B: Backend> {
 }
 
 impl<B: Backend> KiGanPredictor<B> {
-    /// Like [`Predictor::predict`] but with the caller's RNG.
-    pub fn predict_with_rng(
-        &self,
-        batch: &HostBatch,
-        k: usize,
-        rng: &mut StdRng,
-    ) -> Result<HostPrediction, PredictError> {
+    fn check(&self, batch: &HostBatch, k: usize) -> Result<(), PredictError> {
         if k == 0 {
             return Err(PredictError::NoSamples);
         }
@@ -188,8 +183,15 @@ impl<B: Backend> KiGanPredictor<B> {
                 got: batch.obs_len,
             });
         }
-        let scene = SceneBatch::<B>::from_host(batch, &self.device)?;
-        let out = self.model.sample(&scene, k, rng)?;
+        Ok(())
+    }
+
+    fn read_back(
+        &self,
+        batch: &HostBatch,
+        k: usize,
+        out: GeneratorOutput<B>,
+    ) -> Result<HostPrediction, PredictError> {
         let positions = out
             .positions
             .into_data()
@@ -203,6 +205,20 @@ impl<B: Backend> KiGanPredictor<B> {
             positions,
         })
     }
+
+    /// Like [`Predictor::predict`] but with noise drawn from the caller's RNG for the
+    /// whole `[K, B, A, Z]` batch (so the samples depend on the batch layout).
+    pub fn predict_with_rng(
+        &self,
+        batch: &HostBatch,
+        k: usize,
+        rng: &mut StdRng,
+    ) -> Result<HostPrediction, PredictError> {
+        self.check(batch, k)?;
+        let scene = SceneBatch::<B>::from_host(batch, &self.device)?;
+        let out = self.model.sample(&scene, k, rng)?;
+        self.read_back(batch, k, out)
+    }
 }
 
 impl<B: Backend> Predictor for KiGanPredictor<B> {
@@ -213,7 +229,18 @@ impl<B: Backend> Predictor for KiGanPredictor<B> {
         self.model.pred_len
     }
     fn predict(&self, batch: &HostBatch, k: usize) -> Result<HostPrediction, PredictError> {
-        self.predict_with_rng(batch, k, &mut StdRng::seed_from_u64(self.seed))
+        self.check(batch, k)?;
+        let scene = SceneBatch::<B>::from_host(batch, &self.device)?;
+        let shape = [k, batch.scenes, batch.agents, self.model.noise_dim];
+        let noise = Tensor::from_data(
+            TensorData::new(
+                keyed_noise(batch, k, self.model.noise_dim, self.seed),
+                shape,
+            ),
+            &self.device,
+        );
+        let out = self.model.forward(&scene, noise)?;
+        self.read_back(batch, k, out)
     }
 }
 

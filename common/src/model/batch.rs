@@ -125,6 +125,8 @@ pub struct HostBatch {
     pub phase: Vec<i64>,
     /// `[B,A]`.
     pub mask: Vec<f32>,
+    /// `[B]`: the noise key of each scene (see [`HostScene::key`]).
+    pub noise_keys: Vec<u64>,
 }
 
 /// One agent's observed track, for [`HostBatch::from_scenes`].
@@ -143,10 +145,21 @@ pub struct AgentTrack {
 /// One scene (all agents of one observation window), for [`HostBatch::from_scenes`].
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct HostScene {
+    /// Identifies the scene for the model's noise: with the predictor's seed it fixes
+    /// the samples of this scene whatever batch it is served in (offline evaluation and
+    /// the live pipeline use the anchor frame and part, so their samples agree).
+    pub key: u64,
     /// `T` phase codes (0..=5).
     pub phase: Vec<u8>,
     /// The real agents of the scene.
     pub agents: Vec<AgentTrack>,
+}
+
+/// The [`HostScene::key`] of an observation window: its anchor frame and part. Offline
+/// evaluation and the live pipeline both use it, so the model draws the same noise for
+/// the same window in both.
+pub fn scene_key(anchor_frame: u32, part: u16) -> u64 {
+    (u64::from(part) << 32) | u64::from(anchor_frame)
 }
 
 impl HostBatch {
@@ -163,6 +176,7 @@ impl HostBatch {
             size: vec![0.0; ba * 2],
             phase: vec![0; scenes * obs_len],
             mask: vec![0.0; ba],
+            noise_keys: vec![0; scenes],
         }
     }
 
@@ -188,6 +202,7 @@ impl HostBatch {
             for (t, &p) in scene.phase.iter().enumerate() {
                 out.phase[b * obs_len + t] = i64::from(p);
             }
+            out.noise_keys[b] = scene.key;
             for (a, track) in scene.agents.iter().enumerate() {
                 let check = |field, got| {
                     if got == obs_len {
@@ -238,6 +253,7 @@ impl HostBatch {
             ("size", b * a * 2, self.size.len()),
             ("phase", b * t, self.phase.len()),
             ("mask", b * a, self.mask.len()),
+            ("noise_keys", b, self.noise_keys.len()),
         ];
         for (field, expected, got) in lengths {
             if expected != got {
@@ -338,6 +354,7 @@ impl HostBatch {
         let (t, a_new) = (self.obs_len, order.len());
         let mut out = Self::zeroed(self.scenes, a_new, t);
         out.phase.clone_from(&self.phase);
+        out.noise_keys.clone_from(&self.noise_keys);
         for b in 0..self.scenes {
             for (a, src) in order.iter().enumerate() {
                 let Some(src) = *src else { continue };
@@ -431,6 +448,7 @@ mod tests {
 
     fn one_scene() -> HostScene {
         HostScene {
+            key: 0,
             phase: vec![1, 1, 2],
             agents: vec![AgentTrack {
                 xy: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]],

@@ -19,11 +19,12 @@
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Tensor, TensorData, backend::Backend};
+use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 
 use super::ModelError;
-use super::batch::SceneBatch;
+use super::batch::{HostBatch, SceneBatch};
 use super::config::KiGanConfig;
 use super::encoder::{AgentEncoder, AgentEncoderConfig, TrafficEncoder, TrafficEncoderConfig};
 use super::nn::{FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine, materialize};
@@ -140,6 +141,46 @@ pub fn sample_noise<B: Backend>(
     let n: usize = shape.iter().product();
     let values: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
     Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// SplitMix64's finaliser: a bijective mix of 64 bits.
+fn mix64(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// Noise `[K, B, A, Z]` (row-major) that depends only on `seed`, each scene's
+/// [`HostBatch::noise_keys`] entry and each agent's rank among the scene's real agents,
+/// never on the batch around it: real agent `j` of a scene with key `key` gets its
+/// `K × Z` values from `StdRng::seed_from_u64(mix(seed, key, j))`, and padding slots get
+/// zeros. So a scene gets the same samples alone, in any batch, padded to any width, and
+/// the first `K` samples of a larger `K` equal those of the smaller one.
+pub fn keyed_noise(batch: &HostBatch, k: usize, noise_dim: usize, seed: u64) -> Vec<f32> {
+    let (b, a, z) = (batch.scenes, batch.agents, noise_dim);
+    let mut out = vec![0.0f32; k * b * a * z];
+    if z == 0 {
+        return out;
+    }
+    for bi in 0..b {
+        let scene = mix64(seed ^ mix64(batch.noise_keys[bi]));
+        let mut rank = 0u64;
+        for ai in 0..a {
+            if batch.mask[bi * a + ai] == 0.0 {
+                continue;
+            }
+            let mut rng = StdRng::seed_from_u64(mix64(scene ^ mix64(rank.wrapping_add(1))));
+            rank += 1;
+            for kk in 0..k {
+                let i = ((kk * b + bi) * a + ai) * z;
+                for v in &mut out[i..i + z] {
+                    *v = StandardNormal.sample(&mut rng);
+                }
+            }
+        }
+    }
+    out
 }
 
 impl<B: Backend> KiGan<B> {

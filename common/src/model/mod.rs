@@ -35,13 +35,13 @@ pub use agreement::{Agreement, AgreementError, backend_agreement};
 pub use baseline::{
     ConstantAcceleration, ConstantVelocity, HostPrediction, KiGanPredictor, PredictError, Predictor,
 };
-pub use batch::{AgentTrack, BatchError, HostBatch, HostScene, SceneBatch};
+pub use batch::{AgentTrack, BatchError, HostBatch, HostScene, SceneBatch, scene_key};
 pub use checkpoint::{
     CheckpointError, load_discriminator, load_model, save_discriminator, save_model,
 };
 pub use config::{KiGanConfig, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
 pub use discriminator::{Discriminator, DiscriminatorConfig};
-pub use generator::{EncodedScene, GeneratorOutput, KiGan, sample_noise};
+pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
 pub use loss::{
     DisplacementErrors, discriminator_loss, displacement_errors, generator_adversarial_loss,
     variety_loss,

@@ -8,7 +8,7 @@ use anyhow::bail;
 use clap::Args;
 
 use kigan_common::eval::EvalReport;
-use kigan_pipeline::evaluate::{EvalData, Subject, run_eval};
+use kigan_pipeline::evaluate::{EvalData, EvalOptions, Protocol, Subject, run_eval};
 
 /// `kigan eval`.
 #[derive(Args, Debug)]
@@ -50,6 +50,11 @@ pub struct EvalArgs {
     /// Also print the per-class and per-phase breakdown.
     #[arg(long)]
     pub breakdown: bool,
+    /// Scene composition: `standard` (agents present over obs + pred, as in the
+    /// literature) or `live` (every agent observed at the anchor, as `kigan run`
+    /// serves them; only agents with a complete future are scored).
+    #[arg(long, value_enum, default_value_t = Protocol::Standard)]
+    pub protocol: Protocol,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -83,12 +88,15 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     let reports = run_eval(
         &subjects,
         &data,
-        a.obs.unwrap_or(obs_d),
-        a.pred.unwrap_or(pred_d),
-        a.stride,
-        a.k,
-        a.batch,
-        a.seed,
+        &EvalOptions {
+            obs: a.obs.unwrap_or(obs_d),
+            pred: a.pred.unwrap_or(pred_d),
+            stride: a.stride,
+            k: a.k,
+            batch: a.batch,
+            seed: a.seed,
+            protocol: a.protocol,
+        },
     )?;
     if a.json {
         if reports.len() == 1 {

@@ -10,7 +10,7 @@ use clap::Args;
 use kigan_pipeline::assemble::{Assemble, AssembleConfig};
 use kigan_pipeline::infer::{ConstantVelocity, Infer, InferConfig};
 use kigan_pipeline::ipc::{self, Delivery};
-use kigan_pipeline::launcher::{Launcher, RunConfig, RunStatus};
+use kigan_pipeline::launcher::{Launcher, RunConfig, RunStatus, TrainSpec};
 use kigan_pipeline::metrics::{Metrics, MetricsConfig};
 use kigan_pipeline::replay::{Replay, ReplayConfig, Speed};
 
@@ -72,7 +72,7 @@ pub struct InferArgs {
     /// Most windows per batch.
     #[arg(long, default_value_t = 16)]
     max_batch: usize,
-    /// Compute device (the constant-velocity baseline runs on cpu).
+    /// Where the model runs: cpu (ndarray) or cuda (a build with --features cuda).
     #[arg(long, default_value = "cpu")]
     device: String,
     /// Seconds per data frame (default: SinD's 0.1001 s).
@@ -81,6 +81,20 @@ pub struct InferArgs {
     /// Block on full subscriber buffers instead of dropping predictions.
     #[arg(long)]
     lossless: bool,
+    /// A checkpoint folder (its `latest` is served and newer ones are hot-reloaded as
+    /// the trainer writes them) or one checkpoint. Without: the constant-velocity
+    /// baseline (model version 0).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Observed frames of the windows (must match the checkpoint's).
+    #[arg(long, default_value_t = 12)]
+    obs: usize,
+    /// Noise seed of the model's samples.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Seconds between rescans of the checkpoint folder (announcements wake it at once).
+    #[arg(long, default_value_t = 2.0)]
+    rescan_s: f64,
     #[command(flatten)]
     common: Common,
 }
@@ -102,10 +116,39 @@ pub struct MetricsArgs {
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
-    /// A SinD recording folder or an ETH/UCY file/folder (required until the
-    /// generator provides a default).
+    /// A SinD recording folder or an ETH/UCY file/folder. Without: a generated
+    /// SinD-format recording (made once into the cache), and unless --checkpoint is
+    /// given the trainer runs too (the main job).
     #[arg(long)]
-    data: PathBuf,
+    data: Option<PathBuf>,
+    /// Serve this checkpoint folder (hot-reloading newer checkpoints) or checkpoint.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Also run kigan-train, writing into --checkpoint (default: <cache>/main/checkpoints,
+    /// emptied first) and announcing each checkpoint to the infer stage.
+    #[arg(long)]
+    train: bool,
+    /// Training recordings for --train (default: a generated recording of another seed
+    /// than the one served).
+    #[arg(long, num_args = 1..)]
+    train_data: Vec<PathBuf>,
+    /// Extra kigan-train arguments (default for the main job: a small model that
+    /// checkpoints every 25 steps).
+    #[arg(long, allow_hyphen_values = true)]
+    train_args: Option<String>,
+    /// Minutes of the generated recording that is served when --data is not given.
+    #[arg(long, default_value_t = 5.0)]
+    minutes: f64,
+    /// Cache folder for generated data and the main job's checkpoints (default:
+    /// $KIGAN_CACHE, else ./cache).
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Where the model runs (infer and trainer): cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Noise seed of the model's samples.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
     /// Lossless delivery: backpressure reaches replay, nothing is dropped.
     #[arg(long)]
     lossless: bool,
@@ -143,6 +186,11 @@ pub struct RunArgs {
     #[arg(long)]
     prefix: Option<String>,
 }
+
+/// The main job's trainer settings: a small model that checkpoints often, so that a
+/// new user sees versions arrive within a minute on a laptop CPU.
+const MAIN_JOB_TRAIN_ARGS: &str =
+    "--small --batch 16 --checkpoint-every 25 --epochs 1000 --keep 5 --val-windows 256";
 
 #[derive(Args, Debug)]
 pub struct CleanArgs {
@@ -187,6 +235,10 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
         dt_s: a.dt_s,
         prefix: a.common.prefix(),
         delivery: Delivery::from_flag(a.lossless),
+        checkpoint: a.checkpoint,
+        obs_len: a.obs,
+        seed: a.seed,
+        rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
@@ -205,8 +257,72 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
+    use kigan_pipeline::cache::{self, Recipe};
+    let root = a.cache.clone().unwrap_or_else(cache::cache_root);
+    let main_job = a.data.is_none() && a.checkpoint.is_none();
+    let data = match a.data {
+        Some(d) => d,
+        None => {
+            let recipe = Recipe {
+                seed: 2,
+                minutes: a.minutes,
+                density: 1.0,
+            };
+            let (dir, made) = cache::recording(&root, recipe)
+                .context("kigan run: the default recording")?;
+            eprintln!(
+                "kigan run: serving the generated recording {}{}",
+                dir.display(),
+                if made { " (generated now)" } else { "" }
+            );
+            dir
+        }
+    };
+    let train = a.train || main_job;
+    let mut checkpoint = a.checkpoint.clone();
+    let train_spec = if train {
+        let dir = match &checkpoint {
+            Some(d) => d.clone(),
+            None => {
+                let d = root.join("main").join("checkpoints");
+                if d.exists() {
+                    std::fs::remove_dir_all(&d)
+                        .with_context(|| format!("kigan run: emptying {}", d.display()))?;
+                }
+                d
+            }
+        };
+        checkpoint = Some(dir.clone());
+        let train_data = if a.train_data.is_empty() {
+            let recipe = Recipe {
+                seed: 1,
+                minutes: 10.0,
+                density: 1.0,
+            };
+            let (d, made) = cache::recording(&root, recipe)
+                .context("kigan run: the default training recording")?;
+            eprintln!(
+                "kigan run: training on the generated recording {}{}; checkpoints in {}",
+                d.display(),
+                if made { " (generated now)" } else { "" },
+                dir.display()
+            );
+            vec![d]
+        } else {
+            a.train_data.clone()
+        };
+        let args = a.train_args.clone().unwrap_or_else(|| MAIN_JOB_TRAIN_ARGS.to_string());
+        Some(TrainSpec {
+            exe: None,
+            data: train_data,
+            args: args.split_whitespace().map(str::to_string).collect(),
+            grace: std::time::Duration::from_secs(120),
+        })
+    } else {
+        None
+    };
     let cfg = RunConfig {
-        data: a.data,
+        data,
         lossless: a.lossless,
         speed: a.speed,
         looped: a.looped,
@@ -219,6 +335,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         prefix: a.prefix,
         rolling_s: a.rolling_s,
         grace: std::time::Duration::from_secs_f64(a.grace_s.max(0.0)),
+        checkpoint,
+        device: a.device,
+        seed: a.seed,
+        train: train_spec,
         ..RunConfig::default()
     };
     let out = Launcher::new(cfg).run()?;

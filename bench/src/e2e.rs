@@ -1,0 +1,1677 @@
+//! `kigan-bench e2e`: the whole live pipeline, measured the way a user runs it.
+//!
+//! Why it exists: the IPC bench times one hop in isolation; what a user of the edge box
+//! needs to know is whether the real pipeline (`kigan run --lossless`: replay → assemble →
+//! infer → metrics as four processes over iceoryx2) keeps up with the recording's frame
+//! rate, how the cost grows with traffic density (agents per frame), what the latency
+//! looks like under real pacing, and which process burns the CPU — on 2 pinned cores, the
+//! headless throughput test of issue 7.
+//!
+//! It drives the real `kigan` binary as a subprocess (nothing is re-implemented here):
+//!
+//! * recordings: `--data DIR`, or `--density X[,Y..]` generated once with `kigan synth`
+//!   into `cache/bench/synth-d<X>-m<M>/` (reused afterwards);
+//! * model: `--model cv` (the infer stage's constant-velocity baseline, version 0),
+//!   `untrained-full` / `untrained-small` (a one-step KI-GAN checkpoint made here with
+//!   `kigan-train --max-steps 1`, cached in `cache/bench/ckpt-{full,small}`: random-ish
+//!   weights cost what trained weights cost), or a checkpoint directory, passed through as
+//!   `kigan run --checkpoint DIR`;
+//! * each run: `kigan run --data D --lossless --speed S --k K --report R --prefix
+//!   kigan-bench/<pid>/<n>`, optionally pinned to `--cores` (CPU affinity set in the child
+//!   before exec; the stages inherit it);
+//! * output: rates (frames/s, windows/s, agent predictions/s, over the time metrics saw
+//!   data), end-to-end and per-stage latency percentiles, drops, CPU seconds per process
+//!   (the report's `processes`, when the launcher provides it) and for the whole process
+//!   tree (`getrusage(RUSAGE_CHILDREN)` around the run), agents per frame of the recording
+//!   (`kigan inspect --json`: rows / frames), to `bench/results/e2e.{json,md}`.
+//!
+//! At `--speed max` with `--lossless`, latencies include queueing behind backpressure by
+//! design (replay outruns inference); the latency target is therefore judged on runs at
+//! real pacing (`--speed 1`), throughput on runs at max speed.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::fs::File;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail, ensure};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// The latency target at SinD density on 2 cores with K = 20 (end to end, p99).
+const TARGET_P99_MS: f64 = 50.0;
+/// The K of the stated target.
+const TARGET_K: usize = 20;
+/// Cores of the stated target.
+const TARGET_CORES: usize = 2;
+/// The GPU end-to-end target (for a later GPU run).
+const GPU_TARGET_P99_MS: f64 = 10.0;
+/// Grace between SIGTERM and SIGKILL when a run overstays `--timeout-s`.
+const KILL_GRACE: Duration = Duration::from_secs(10);
+
+/// Arguments of `kigan-bench e2e`.
+#[derive(Debug, Args)]
+pub struct E2eArgs {
+    /// A recording to replay (SinD folder or ETH/UCY file/folder) instead of generated ones.
+    #[arg(long, conflicts_with = "density")]
+    data: Option<PathBuf>,
+    /// Generate SinD-format recordings at these multiples of SinD density (comma
+    /// separated) and run each [default: 1,3,10 unless --data is given].
+    #[arg(long, value_delimiter = ',', value_parser = parse_density)]
+    density: Option<Vec<f64>>,
+    /// Length in minutes of generated recordings replayed at max speed.
+    #[arg(long, default_value_t = 2.0)]
+    minutes: f64,
+    /// Length in minutes of generated recordings replayed at a finite speed (1× takes
+    /// that long in real time).
+    #[arg(long, default_value_t = 1.0)]
+    paced_minutes: f64,
+    /// Generator seed of generated recordings.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Replay speed(s), comma separated: "max" and/or a factor (1 = real time); every
+    /// recording is run at each.
+    #[arg(long, value_delimiter = ',', value_parser = parse_speed, default_value = "max")]
+    speed: Vec<Speed>,
+    /// Samples per agent.
+    #[arg(long, default_value_t = 20)]
+    k: usize,
+    /// Pin every process of a run to these CPUs ("0,1", "0-3"); recorded in the output.
+    #[arg(long, value_parser = parse_cores)]
+    cores: Option<Cores>,
+    /// The model(s) the infer stage serves, comma separated; every recording and speed is
+    /// run with each: cv (constant velocity, version 0), untrained-full / untrained-small
+    /// (a one-step KI-GAN checkpoint made by this bench, paper / test size), or a
+    /// checkpoint directory [default: cv, or only --checkpoint when given].
+    #[arg(long, value_delimiter = ',', value_parser = parse_model)]
+    model: Option<Vec<Model>>,
+    /// A KI-GAN checkpoint directory to serve (same as adding DIR to --model).
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Most windows per inference batch (kigan run's default when not given).
+    #[arg(long)]
+    max_batch: Option<usize>,
+    /// The kigan binary [default: next to this executable].
+    #[arg(long)]
+    kigan: Option<PathBuf>,
+    /// The kigan-train binary, for --model untrained-* [default: next to this executable].
+    #[arg(long)]
+    kigan_train: Option<PathBuf>,
+    /// Where generated recordings, checkpoints, reports and logs are kept
+    /// [default: <workspace>/cache/bench].
+    #[arg(long)]
+    cache: Option<PathBuf>,
+    /// Fail a run that takes longer than this (seconds).
+    #[arg(long, default_value_t = 1800.0)]
+    timeout_s: f64,
+    /// A free-text note on the conditions of the run, written into e2e.md and e2e.json.
+    #[arg(long)]
+    note: Option<String>,
+    /// Print the JSON report on stdout too.
+    #[arg(long)]
+    json: bool,
+    /// Where to write e2e.md and e2e.json [default: bench/results].
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// A replay speed: as fast as the pipeline takes it, or N× real time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Speed {
+    Max,
+    Factor(f64),
+}
+
+impl std::fmt::Display for Speed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Speed::Max => f.write_str("max"),
+            Speed::Factor(x) => write!(f, "{x}"),
+        }
+    }
+}
+
+fn parse_speed(s: &str) -> Result<Speed, String> {
+    let t = s.trim();
+    if t.eq_ignore_ascii_case("max") {
+        return Ok(Speed::Max);
+    }
+    let num = t.strip_suffix(['x', 'X']).unwrap_or(t);
+    match num.parse::<f64>() {
+        Ok(x) if x.is_finite() && x > 0.0 => Ok(Speed::Factor(x)),
+        _ => Err(format!(
+            "invalid speed {s:?}: expected \"max\" or a positive factor (1, 2.5, 10x)"
+        )),
+    }
+}
+
+fn parse_density(s: &str) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
+        _ => Err(format!(
+            "invalid density {s:?}: expected a positive multiple of SinD density"
+        )),
+    }
+}
+
+/// A CPU list as `taskset -c` takes it: sorted, without duplicates.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Cores(Vec<usize>);
+
+impl std::fmt::Display for Cores {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let s: Vec<String> = self.0.iter().map(|c| c.to_string()).collect();
+        f.write_str(&s.join(","))
+    }
+}
+
+fn parse_cores(s: &str) -> Result<Cores, String> {
+    let bad = |why: &str| format!("invalid CPU list {s:?}: {why} (expected e.g. 0,1 or 0-3,6)");
+    let mut v = Vec::new();
+    for part in s.split(',') {
+        let part = part.trim();
+        if part.is_empty() {
+            return Err(bad("empty item"));
+        }
+        let num = |x: &str| {
+            x.trim()
+                .parse::<usize>()
+                .map_err(|_| bad("not a CPU number"))
+        };
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b) = (num(a)?, num(b)?);
+                if a > b {
+                    return Err(bad("descending range"));
+                }
+                v.extend(a..=b);
+            }
+            None => v.push(num(part)?),
+        }
+    }
+    if let Some(&c) = v.iter().find(|&&c| c >= libc::CPU_SETSIZE as usize) {
+        return Err(bad(&format!("CPU {c} is beyond CPU_SETSIZE")));
+    }
+    v.sort_unstable();
+    v.dedup();
+    Ok(Cores(v))
+}
+
+/// What the infer stage serves.
+#[derive(Debug, Clone, PartialEq)]
+enum Model {
+    /// The constant-velocity baseline (model version 0).
+    Cv,
+    /// A one-step KI-GAN checkpoint of the paper's size, made by this bench.
+    UntrainedFull,
+    /// A one-step KI-GAN checkpoint of the small test size, made by this bench.
+    UntrainedSmall,
+    /// A checkpoint directory (or one checkpoint folder).
+    Checkpoint(PathBuf),
+}
+
+fn parse_model(s: &str) -> Result<Model, String> {
+    Ok(match s.trim() {
+        "" => return Err("empty --model".into()),
+        "cv" => Model::Cv,
+        "untrained-full" => Model::UntrainedFull,
+        "untrained-small" => Model::UntrainedSmall,
+        p => Model::Checkpoint(PathBuf::from(p)),
+    })
+}
+
+impl Model {
+    fn is_cv(&self) -> bool {
+        *self == Model::Cv
+    }
+
+    /// Short name for run labels.
+    fn tag(&self) -> String {
+        match self {
+            Model::Cv => "cv".into(),
+            Model::UntrainedFull => "full".into(),
+            Model::UntrainedSmall => "small".into(),
+            Model::Checkpoint(p) => p
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "ckpt".into()),
+        }
+    }
+
+    fn name(&self) -> String {
+        match self {
+            Model::Cv => "cv".into(),
+            Model::UntrainedFull => "untrained-full".into(),
+            Model::UntrainedSmall => "untrained-small".into(),
+            Model::Checkpoint(p) => format!("checkpoint {}", p.display()),
+        }
+    }
+}
+
+/// One planned run.
+#[derive(Debug, Clone)]
+struct Plan {
+    recording: PathBuf,
+    density: Option<f64>,
+    minutes: Option<f64>,
+    speed: Speed,
+    model: Model,
+}
+
+/// What `kigan inspect --json` says of a recording.
+#[derive(Debug, Clone, Serialize)]
+struct RecordingInfo {
+    frames: u64,
+    duration_s: f64,
+    /// Track rows (agent-frames).
+    rows: u64,
+    tracks: u64,
+    /// rows / frames.
+    agents_per_frame: f64,
+    /// frames / duration_s.
+    frame_hz: f64,
+}
+
+/// One latency, milliseconds (from the report's `latency_ms`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+struct Lat {
+    #[serde(default)]
+    count: Option<u64>,
+    p50: f64,
+    #[serde(default)]
+    p90: f64,
+    p99: f64,
+    #[serde(default)]
+    max: f64,
+    #[serde(default)]
+    mean: f64,
+}
+
+/// End to end plus per stage.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+struct LatencyMs {
+    p50: f64,
+    p90: f64,
+    p99: f64,
+    max: f64,
+    mean: f64,
+    stages: BTreeMap<String, Lat>,
+}
+
+/// CPU time of one stage process, as the launcher's wait4 rusage reports it.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+struct ProcCpu {
+    #[serde(default)]
+    pid: Option<u64>,
+    #[serde(default)]
+    user_s: Option<f64>,
+    #[serde(default)]
+    sys_s: Option<f64>,
+    #[serde(default)]
+    max_rss_kib: Option<u64>,
+}
+
+impl ProcCpu {
+    fn cpu_s(&self) -> Option<f64> {
+        match (self.user_s, self.sys_s) {
+            (None, None) => None,
+            (u, s) => Some(u.unwrap_or(0.0) + s.unwrap_or(0.0)),
+        }
+    }
+}
+
+/// The numbers this bench takes from one `kigan run` report.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+struct Rates {
+    complete: bool,
+    /// Data frames metrics received.
+    frames: u64,
+    /// Window parts assemble published (the report's `windows`; predictions when absent).
+    windows: u64,
+    /// Scene windows (assemble's `groups`; a split scene counts once).
+    scene_windows: Option<u64>,
+    /// Prediction messages metrics received.
+    predictions: u64,
+    /// Agent-predictions metrics received (one per agent per window, K samples each).
+    agent_predictions: u64,
+    scored: u64,
+    dropped: u64,
+    ade: Option<f64>,
+    fde: Option<f64>,
+    /// Seconds from the first to the last data metrics received (the rates' denominator).
+    data_wall_s: f64,
+    frames_per_s: f64,
+    windows_per_s: f64,
+    /// Agent predictions per second.
+    predictions_per_s: f64,
+    /// Agent-windows per window sent to infer (assemble's agents / groups).
+    agents_per_window: Option<f64>,
+    latency_ms: LatencyMs,
+    /// Model versions the predictions carried (0 = constant velocity).
+    model_versions: Vec<String>,
+    /// Per-stage wall time from the stages' own accounts.
+    stage_wall_s: BTreeMap<String, f64>,
+    /// CPU per stage process (the report's `processes`; None until the launcher has it).
+    processes: Option<BTreeMap<String, ProcCpu>>,
+}
+
+fn f64_at(v: &Value, path: &[&str]) -> Option<f64> {
+    let mut cur = v;
+    for p in path {
+        cur = cur.get(p)?;
+    }
+    cur.as_f64()
+}
+
+fn u64_at(v: &Value, path: &[&str]) -> Option<u64> {
+    let mut cur = v;
+    for p in path {
+        cur = cur.get(p)?;
+    }
+    cur.as_u64()
+}
+
+/// Takes the rates and latencies out of a `kigan run` report (JSON text).
+fn rates_from_report(text: &str) -> Result<Rates> {
+    let v: Value = serde_json::from_str(text).context("the run report is not JSON")?;
+    let frames = u64_at(&v, &["frames"]).context("the run report has no `frames`")?;
+    let predictions =
+        u64_at(&v, &["predictions"]).context("the run report has no `predictions`")?;
+    let agent_predictions =
+        u64_at(&v, &["agent_predictions"]).context("the run report has no `agent_predictions`")?;
+    let windows = u64_at(&v, &["windows"]).unwrap_or(predictions);
+    let dropped = match v.get("dropped") {
+        Some(Value::Number(n)) => n.as_u64().unwrap_or(0),
+        Some(d) => u64_at(d, &["total"]).context("the run report's `dropped` has no `total`")?,
+        None => bail!("the run report has no `dropped`"),
+    };
+    let data_wall_s = f64_at(&v, &["throughput", "wall_s"]).unwrap_or(0.0);
+    let rate = |n: u64| {
+        if data_wall_s > 0.0 {
+            n as f64 / data_wall_s
+        } else {
+            0.0
+        }
+    };
+    let lat = v
+        .get("latency_ms")
+        .context("the run report has no `latency_ms`")?;
+    let num = |k: &str| lat.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN);
+    let stages: BTreeMap<String, Lat> = match lat.get("stages") {
+        Some(s) => serde_json::from_value(s.clone())
+            .context("the run report's `latency_ms.stages` is malformed")?,
+        None => BTreeMap::new(),
+    };
+    let latency_ms = LatencyMs {
+        p50: num("p50"),
+        p90: num("p90"),
+        p99: num("p99"),
+        max: num("max"),
+        mean: num("mean"),
+        stages,
+    };
+    let stage_accounts = v.get("stages").and_then(Value::as_object);
+    let assemble = stage_accounts.and_then(|s| s.get("assemble"));
+    let scene_windows = assemble.and_then(|a| u64_at(a, &["groups"]));
+    let agent_windows = assemble.and_then(|a| u64_at(a, &["agents"]));
+    let agents_per_window = match (agent_windows, scene_windows) {
+        (Some(a), Some(g)) if g > 0 => Some(a as f64 / g as f64),
+        _ => None,
+    };
+    let stage_wall_s = stage_accounts
+        .map(|s| {
+            s.iter()
+                .filter_map(|(k, a)| f64_at(a, &["wall_s"]).map(|w| (k.clone(), w)))
+                .collect()
+        })
+        .unwrap_or_default();
+    let processes = match v.get("processes") {
+        None | Some(Value::Null) => None,
+        Some(p) => Some(
+            serde_json::from_value(p.clone())
+                .context("the run report's `processes` is malformed")?,
+        ),
+    };
+    Ok(Rates {
+        complete: v.get("complete").and_then(Value::as_bool).unwrap_or(false),
+        frames,
+        windows,
+        scene_windows,
+        predictions,
+        agent_predictions,
+        scored: u64_at(&v, &["scored"]).unwrap_or(0),
+        dropped,
+        ade: f64_at(&v, &["ade"]),
+        fde: f64_at(&v, &["fde"]),
+        data_wall_s,
+        frames_per_s: rate(frames),
+        windows_per_s: rate(windows),
+        predictions_per_s: rate(agent_predictions),
+        agents_per_window,
+        latency_ms,
+        model_versions: v
+            .get("model_versions")
+            .and_then(Value::as_object)
+            .map(|m| m.keys().cloned().collect())
+            .unwrap_or_default(),
+        stage_wall_s,
+        processes,
+    })
+}
+
+/// CPU of the whole process tree of one run (launcher + stages), from
+/// `getrusage(RUSAGE_CHILDREN)` before and after waiting for the launcher (which reaps
+/// its stages, so their time is folded into its own children's).
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+struct TreeCpu {
+    user_s: f64,
+    sys_s: f64,
+    /// (user + sys) / run wall time: cores kept busy on average.
+    cores_busy: f64,
+}
+
+fn children_cpu() -> (f64, f64) {
+    // SAFETY: `rusage` is plain old data, valid when zeroed.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: a valid `who` and a valid out-pointer; getrusage only writes `ru`.
+    let r = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) };
+    if r != 0 {
+        return (0.0, 0.0);
+    }
+    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    (s(ru.ru_utime), s(ru.ru_stime))
+}
+
+/// One measured run.
+#[derive(Debug, Clone, Serialize)]
+struct RunEntry {
+    label: String,
+    recording: String,
+    /// Multiple of SinD density (generated recordings only).
+    density: Option<f64>,
+    /// Length of a generated recording.
+    minutes: Option<f64>,
+    recording_info: RecordingInfo,
+    /// Mean agents per frame of the recording.
+    agents_per_frame: f64,
+    speed: String,
+    k: usize,
+    model: String,
+    checkpoint: Option<String>,
+    cores: Option<Vec<usize>>,
+    command: String,
+    #[serde(flatten)]
+    rates: Rates,
+    /// frames_per_s / the recording's frame rate (≥ 1: keeps up with real time).
+    realtime_factor: f64,
+    cpu_tree: TreeCpu,
+    /// Wall time of the `kigan run` process (start-up and teardown included).
+    wall_s: f64,
+    report: String,
+    log: String,
+    warnings: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct MachineInfo {
+    cpu_model: String,
+    nproc: usize,
+    kernel: String,
+    loadavg_start: String,
+    loadavg_end: String,
+}
+
+fn read_trim(path: &str) -> String {
+    std::fs::read_to_string(path)
+        .map(|s| s.trim().to_owned())
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+impl MachineInfo {
+    fn probe() -> MachineInfo {
+        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
+            .ok()
+            .and_then(|s| {
+                s.lines()
+                    .find(|l| l.starts_with("model name"))
+                    .and_then(|l| l.split_once(':'))
+                    .map(|(_, v)| v.trim().to_owned())
+            })
+            .unwrap_or_else(|| "unknown".into());
+        MachineInfo {
+            cpu_model,
+            nproc: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(0),
+            kernel: read_trim("/proc/sys/kernel/osrelease"),
+            loadavg_start: read_trim("/proc/loadavg"),
+            loadavg_end: String::new(),
+        }
+    }
+}
+
+/// A stated target and how this run fared against it.
+#[derive(Debug, Clone, Serialize)]
+struct Target {
+    target: String,
+    /// The model whose runs are judged.
+    model: Option<String>,
+    /// "met", "missed" or "not evaluated".
+    verdict: String,
+    why: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct Report {
+    bench: &'static str,
+    command: String,
+    launched_by: Option<String>,
+    commit: Option<String>,
+    git_worktree_dirty: Option<bool>,
+    unix_time_s: u64,
+    duration_s: f64,
+    machine: MachineInfo,
+    note: Option<String>,
+    kigan: String,
+    /// Whether `kigan run --help` offers `--checkpoint`.
+    run_has_checkpoint: bool,
+    method: &'static str,
+    runs: Vec<RunEntry>,
+    targets: Vec<Target>,
+}
+
+const METHOD: &str = "each run is `kigan run --lossless` (four processes over iceoryx2, nothing dropped: \
+    backpressure reaches replay) on the recording named; frames/s, windows/s and agent predictions/s are \
+    counts received by metrics (windows: parts published by assemble) over the time metrics saw data \
+    (first to last receive); latency is the report's, replay stamp of a window's last frame -> metrics \
+    receive (end to end) and per hop; at --speed max it includes queueing behind backpressure by design, \
+    so the latency target is judged at real pacing (--speed 1) and throughput at max speed; CPU per \
+    process is the launcher's wait4 rusage (report key `processes`), CPU of the tree is \
+    getrusage(RUSAGE_CHILDREN) around the run; agents per frame = track rows / frames of the recording \
+    (kigan inspect --json)";
+
+fn git(args: &[&str]) -> Option<String> {
+    let out = Command::new("git")
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stderr(Stdio::null())
+        .output()
+        .ok()?;
+    out.status
+        .success()
+        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_owned())
+}
+
+fn quote(a: &str) -> String {
+    if a.is_empty() || a.contains(|c: char| c.is_whitespace() || "'\"$\\".contains(c)) {
+        format!("'{}'", a.replace('\'', r"'\''"))
+    } else {
+        a.to_owned()
+    }
+}
+
+fn command_line() -> String {
+    std::env::args()
+        .map(|a| quote(&a))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+fn show_command(cmd: &Command) -> String {
+    std::iter::once(cmd.get_program())
+        .chain(cmd.get_args())
+        .map(|a| quote(&a.to_string_lossy()))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// The last `lines` lines of a log file.
+fn tail(path: &Path, lines: usize) -> String {
+    match std::fs::read(path) {
+        Ok(b) => {
+            let s = String::from_utf8_lossy(&b);
+            let v: Vec<&str> = s.lines().collect();
+            v[v.len().saturating_sub(lines)..].join("\n")
+        }
+        Err(e) => format!("(cannot read {}: {e})", path.display()),
+    }
+}
+
+/// `1` → "1", `2.5` → "2.5": for folder names.
+fn num_name(x: f64) -> String {
+    format!("{x}")
+}
+
+/// Runs a helper command to completion, its output into `log`; an error names the
+/// command and the log's tail.
+fn run_logged(mut cmd: Command, log: &Path) -> Result<()> {
+    let shown = show_command(&cmd);
+    let f = File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
+    let f2 = f
+        .try_clone()
+        .with_context(|| format!("cannot reopen {}", log.display()))?;
+    let status = cmd
+        .stdin(Stdio::null())
+        .stdout(f)
+        .stderr(f2)
+        .status()
+        .with_context(|| format!("cannot start `{shown}`"))?;
+    if !status.success() {
+        bail!(
+            "`{shown}` failed ({status}); last lines of {}:\n{}",
+            log.display(),
+            tail(log, 30)
+        );
+    }
+    Ok(())
+}
+
+fn sibling_exe(name: &str, given: &Option<PathBuf>) -> Result<PathBuf> {
+    let p = match given {
+        Some(p) => p.clone(),
+        None => std::env::current_exe()
+            .context("cannot find the kigan-bench executable")?
+            .with_file_name(name),
+    };
+    ensure!(
+        p.is_file(),
+        "{} not found at {} (build it: cargo build --release -p {} --bin {name}, or pass --{name})",
+        name,
+        p.display(),
+        if name == "kigan" {
+            "kigan-pipeline"
+        } else {
+            "kigan-trainer"
+        }
+    );
+    Ok(p)
+}
+
+/// The workspace's cache folder for the bench.
+fn default_cache() -> PathBuf {
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
+    match manifest.parent() {
+        Some(root) if root.join("Cargo.toml").is_file() => root.join("cache").join("bench"),
+        _ => PathBuf::from("cache").join("bench"),
+    }
+}
+
+struct Ctx {
+    kigan: PathBuf,
+    cache: PathBuf,
+    logs: PathBuf,
+}
+
+/// A generated recording in the cache, made once (into a temporary folder, then renamed).
+fn synth(ctx: &Ctx, density: f64, minutes: f64, seed: u64) -> Result<PathBuf> {
+    let mut name = format!("synth-d{}-m{}", num_name(density), num_name(minutes));
+    if seed != 1 {
+        name.push_str(&format!("-s{seed}"));
+    }
+    let dir = ctx.cache.join(&name);
+    if dir.is_dir() {
+        eprintln!("e2e: reusing {}", dir.display());
+        return Ok(dir);
+    }
+    let tmp = ctx
+        .cache
+        .join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    eprintln!("e2e: generating {} …", dir.display());
+    let mut cmd = Command::new(&ctx.kigan);
+    cmd.arg("synth")
+        .arg("--out")
+        .arg(&tmp)
+        .args(["--density", &num_name(density)])
+        .args(["--minutes", &num_name(minutes)])
+        .args(["--seed", &seed.to_string()]);
+    run_logged(cmd, &ctx.logs.join(format!("{name}.synth.log")))?;
+    std::fs::rename(&tmp, &dir)
+        .with_context(|| format!("cannot rename {} to {}", tmp.display(), dir.display()))?;
+    Ok(dir)
+}
+
+fn inspect(ctx: &Ctx, recording: &Path) -> Result<RecordingInfo> {
+    let mut cmd = Command::new(&ctx.kigan);
+    cmd.arg("inspect").arg(recording).arg("--json");
+    let shown = show_command(&cmd);
+    let out = cmd
+        .stdin(Stdio::null())
+        .output()
+        .with_context(|| format!("cannot start `{shown}`"))?;
+    if !out.status.success() {
+        bail!(
+            "`{shown}` failed ({}):\n{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let v: Value = serde_json::from_slice(&out.stdout)
+        .with_context(|| format!("`{shown}` did not print JSON"))?;
+    let frames = u64_at(&v, &["frames"]).context("inspect: no `frames`")?;
+    let duration_s = f64_at(&v, &["duration_s"]).context("inspect: no `duration_s`")?;
+    let rows = u64_at(&v, &["rows"]).context("inspect: no `rows`")?;
+    Ok(RecordingInfo {
+        frames,
+        duration_s,
+        rows,
+        tracks: u64_at(&v, &["tracks"]).unwrap_or(0),
+        agents_per_frame: if frames > 0 {
+            rows as f64 / frames as f64
+        } else {
+            0.0
+        },
+        frame_hz: if duration_s > 0.0 {
+            frames as f64 / duration_s
+        } else {
+            0.0
+        },
+    })
+}
+
+/// The checkpoint directory the model needs (made here for untrained-*), or None for cv.
+fn prepare_model(
+    args: &E2eArgs,
+    ctx: &Ctx,
+    model: &Model,
+    recording: &Path,
+) -> Result<Option<PathBuf>> {
+    let (small, dir) = match model {
+        Model::Cv => return Ok(None),
+        Model::Checkpoint(p) => {
+            ensure!(p.exists(), "checkpoint {} does not exist", p.display());
+            return Ok(Some(p.clone()));
+        }
+        Model::UntrainedFull => (false, ctx.cache.join("ckpt-full")),
+        Model::UntrainedSmall => (true, ctx.cache.join("ckpt-small")),
+    };
+    if dir.join("latest").is_file() {
+        eprintln!("e2e: reusing checkpoint {}", dir.display());
+        return Ok(Some(dir));
+    }
+    let train = sibling_exe("kigan-train", &args.kigan_train)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    eprintln!(
+        "e2e: making an untrained {} checkpoint in {} (one training step) …",
+        if small { "small" } else { "full-size" },
+        dir.display()
+    );
+    let mut cmd = Command::new(train);
+    cmd.arg("--data")
+        .arg(recording)
+        .arg("--out")
+        .arg(&dir)
+        .args(["--max-steps", "1", "--val-windows", "8", "--no-progress"]);
+    if small {
+        cmd.arg("--small");
+    }
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "ckpt".into());
+    run_logged(cmd, &ctx.logs.join(format!("{name}.train.log")))?;
+    ensure!(
+        dir.join("latest").is_file(),
+        "kigan-train finished but wrote no `latest` pointer in {}",
+        dir.display()
+    );
+    Ok(Some(dir))
+}
+
+/// Whether `kigan run` takes `--checkpoint` (the launcher may not have it yet).
+fn run_has_checkpoint(kigan: &Path) -> bool {
+    Command::new(kigan)
+        .args(["run", "--help"])
+        .stdin(Stdio::null())
+        .stderr(Stdio::null())
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).contains("--checkpoint"))
+        .unwrap_or(false)
+}
+
+fn check_cores_allowed(cores: &Cores) -> Result<()> {
+    // SAFETY: cpu_set_t is plain old data, valid when zeroed.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: pid 0 = this thread; the size and pointer describe `set`.
+    let r = unsafe { libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) };
+    ensure!(
+        r == 0,
+        "sched_getaffinity failed: {}",
+        std::io::Error::last_os_error()
+    );
+    let allowed: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+        .filter(|&c| {
+            // SAFETY: c < CPU_SETSIZE; CPU_ISSET only reads the set.
+            unsafe { libc::CPU_ISSET(c, &set) }
+        })
+        .collect();
+    for c in &cores.0 {
+        ensure!(
+            allowed.contains(c),
+            "--cores {cores}: CPU {c} is not available to this process (allowed: {})",
+            Cores(allowed.clone())
+        );
+    }
+    Ok(())
+}
+
+/// Sets the CPU affinity of the child before exec, so that the launcher and every stage
+/// it starts run on `cores` only.
+fn pin(cmd: &mut Command, cores: &Cores) {
+    // SAFETY: cpu_set_t is plain old data, valid when zeroed.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    for &c in &cores.0 {
+        // SAFETY: c < CPU_SETSIZE (checked when parsed); CPU_SET only writes the set.
+        unsafe { libc::CPU_SET(c, &mut set) };
+    }
+    // SAFETY: the closure runs in the forked child before exec; it only calls
+    // sched_setaffinity(2) (a plain syscall, async-signal-safe) on a set built before the
+    // fork, and builds an io::Error from errno without allocating.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+/// Waits for the child, killing it (SIGTERM, then SIGKILL) past `timeout`.
+fn wait_with_timeout(child: &mut std::process::Child, timeout: Duration) -> Result<ExitStatus> {
+    let start = Instant::now();
+    let mut termed: Option<Instant> = None;
+    loop {
+        if let Some(st) = child.try_wait().context("cannot wait for kigan run")? {
+            if termed.is_some() {
+                bail!(
+                    "kigan run exceeded --timeout-s {:.0} and was stopped ({st})",
+                    timeout.as_secs_f64()
+                );
+            }
+            return Ok(st);
+        }
+        match termed {
+            None if start.elapsed() > timeout => {
+                eprintln!("e2e: run exceeded {timeout:?}; sending SIGTERM");
+                // SAFETY: kill(2) on our own unreaped child (its pid cannot be reused).
+                unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+                termed = Some(Instant::now());
+            }
+            Some(t) if t.elapsed() > KILL_GRACE => {
+                let _ = child.kill();
+            }
+            _ => {}
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn one_run(
+    args: &E2eArgs,
+    ctx: &Ctx,
+    n: usize,
+    plan: &Plan,
+    info: &RecordingInfo,
+    checkpoint: Option<&Path>,
+) -> Result<RunEntry> {
+    let pid = std::process::id();
+    let model = &plan.model;
+    let label = format!(
+        "{}-{}-k{}-{}",
+        match plan.density {
+            Some(d) => format!("d{}", num_name(d)),
+            None => plan
+                .recording
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "data".into()),
+        },
+        match plan.speed {
+            Speed::Max => "max".to_owned(),
+            Speed::Factor(x) => format!("{x}x"),
+        },
+        args.k,
+        model.tag()
+    );
+    let runs = ctx.cache.join("runs");
+    std::fs::create_dir_all(&runs).with_context(|| format!("cannot create {}", runs.display()))?;
+    let report = runs.join(format!("{pid}-{n}-{label}.json"));
+    let log = ctx.logs.join(format!("{pid}-{n}-{label}.run.log"));
+    let _ = std::fs::remove_file(&report);
+
+    let mut cmd = Command::new(&ctx.kigan);
+    cmd.arg("run")
+        .arg("--data")
+        .arg(&plan.recording)
+        .arg("--lossless")
+        .args(["--speed", &plan.speed.to_string()])
+        .args(["--k", &args.k.to_string()])
+        .arg("--report")
+        .arg(&report)
+        .args(["--prefix", &format!("kigan-bench/{pid}/{n}")]);
+    if let Some(b) = args.max_batch {
+        cmd.args(["--max-batch", &b.to_string()]);
+    }
+    if let Some(c) = checkpoint {
+        cmd.arg("--checkpoint").arg(c);
+    }
+    if let Some(cores) = &args.cores {
+        pin(&mut cmd, cores);
+    }
+    let shown = format!(
+        "{}{}",
+        match &args.cores {
+            Some(c) => format!("taskset -c {c} "),
+            None => String::new(),
+        },
+        show_command(&cmd)
+    );
+    eprintln!("e2e: [{n}] {shown}");
+    let out = File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
+    let (u0, s0) = children_cpu();
+    let t = Instant::now();
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(out)
+        .spawn()
+        .with_context(|| format!("cannot start `{shown}`"))?;
+    let status = wait_with_timeout(&mut child, Duration::from_secs_f64(args.timeout_s.max(1.0)))
+        .with_context(|| format!("`{shown}`; log tail:\n{}", tail(&log, 30)))?;
+    let wall_s = t.elapsed().as_secs_f64();
+    let (u1, s1) = children_cpu();
+    if !status.success() {
+        bail!(
+            "`{shown}` failed ({status}); last lines of its stderr ({}):\n{}",
+            log.display(),
+            tail(&log, 30)
+        );
+    }
+    let text = std::fs::read_to_string(&report).with_context(|| {
+        format!(
+            "`{shown}` exited 0 but its report {} cannot be read",
+            report.display()
+        )
+    })?;
+    let rates = rates_from_report(&text).with_context(|| format!("report {}", report.display()))?;
+    let mut warnings = Vec::new();
+    if !rates.complete {
+        warnings.push("the run did not complete (an input did not reach its end)".to_owned());
+    }
+    if rates.dropped > 0 {
+        warnings.push(format!(
+            "{} payloads dropped in a lossless run",
+            rates.dropped
+        ));
+    }
+    let cv_only = !rates.model_versions.is_empty() && rates.model_versions.iter().all(|v| v == "0");
+    if !model.is_cv() && cv_only {
+        warnings.push(
+            "only model version 0 (constant velocity) was served although a checkpoint was asked for"
+                .to_owned(),
+        );
+    }
+    let (user_s, sys_s) = ((u1 - u0).max(0.0), (s1 - s0).max(0.0));
+    Ok(RunEntry {
+        label,
+        recording: plan.recording.display().to_string(),
+        density: plan.density,
+        minutes: plan.minutes,
+        recording_info: info.clone(),
+        agents_per_frame: info.agents_per_frame,
+        speed: plan.speed.to_string(),
+        k: args.k,
+        model: model.name(),
+        checkpoint: checkpoint.map(|c| c.display().to_string()),
+        cores: args.cores.as_ref().map(|c| c.0.clone()),
+        command: shown,
+        realtime_factor: if info.frame_hz > 0.0 {
+            rates.frames_per_s / info.frame_hz
+        } else {
+            0.0
+        },
+        rates,
+        cpu_tree: TreeCpu {
+            user_s,
+            sys_s,
+            cores_busy: if wall_s > 0.0 {
+                (user_s + sys_s) / wall_s
+            } else {
+                0.0
+            },
+        },
+        wall_s,
+        report: report.display().to_string(),
+        log: log.display().to_string(),
+        warnings,
+    })
+}
+
+fn plans(args: &E2eArgs, ctx: &Ctx, models: &[Model]) -> Result<Vec<Plan>> {
+    ensure!(
+        args.minutes > 0.0 && args.paced_minutes > 0.0,
+        "--minutes and --paced-minutes must be positive"
+    );
+    ensure!(args.k >= 1, "--k must be at least 1");
+    let mut v = Vec::new();
+    match &args.data {
+        Some(d) => {
+            ensure!(d.exists(), "--data {} does not exist", d.display());
+            for &speed in &args.speed {
+                for model in models {
+                    v.push(Plan {
+                        recording: d.clone(),
+                        density: None,
+                        minutes: None,
+                        speed,
+                        model: model.clone(),
+                    });
+                }
+            }
+        }
+        None => {
+            let densities = args.density.clone().unwrap_or_else(|| vec![1.0, 3.0, 10.0]);
+            for &density in &densities {
+                for &speed in &args.speed {
+                    let minutes = match speed {
+                        Speed::Max => args.minutes,
+                        Speed::Factor(_) => args.paced_minutes,
+                    };
+                    let recording = synth(ctx, density, minutes, args.seed)?;
+                    for model in models {
+                        v.push(Plan {
+                            recording: recording.clone(),
+                            density: Some(density),
+                            minutes: Some(minutes),
+                            speed,
+                            model: model.clone(),
+                        });
+                    }
+                }
+            }
+        }
+    }
+    Ok(v)
+}
+
+/// The models to run, in order, without duplicates.
+fn models_of(args: &E2eArgs) -> Vec<Model> {
+    let mut v: Vec<Model> = match (&args.model, &args.checkpoint) {
+        (Some(m), _) => m.clone(),
+        (None, Some(_)) => Vec::new(),
+        (None, None) => vec![Model::Cv],
+    };
+    if let Some(c) = &args.checkpoint {
+        v.push(Model::Checkpoint(c.clone()));
+    }
+    let mut out: Vec<Model> = Vec::new();
+    for m in v {
+        if !out.contains(&m) {
+            out.push(m);
+        }
+    }
+    out
+}
+
+/// Entry point of `kigan-bench e2e`.
+pub fn run(args: &E2eArgs) -> Result<()> {
+    let started = Instant::now();
+    let mut machine = MachineInfo::probe();
+    let kigan = sibling_exe("kigan", &args.kigan)?;
+    let cache = args.cache.clone().unwrap_or_else(default_cache);
+    let logs = cache.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("cannot create {}", logs.display()))?;
+    if let Some(c) = &args.cores {
+        check_cores_allowed(c)?;
+    }
+    let models = models_of(args);
+    let has_ckpt = run_has_checkpoint(&kigan);
+    if let Some(m) = models.iter().find(|m| !m.is_cv())
+        && !has_ckpt
+    {
+        bail!(
+            "--model {}: `{} run --help` has no --checkpoint yet, so the pipeline can only serve the \
+             constant-velocity baseline; run with --model cv",
+            m.name(),
+            kigan.display()
+        );
+    }
+    let ctx = Ctx {
+        kigan: kigan.clone(),
+        cache,
+        logs,
+    };
+    let plans = plans(args, &ctx, &models)?;
+    let mut infos: BTreeMap<PathBuf, RecordingInfo> = BTreeMap::new();
+    for p in &plans {
+        if !infos.contains_key(&p.recording) {
+            let i = inspect(&ctx, &p.recording)?;
+            infos.insert(p.recording.clone(), i);
+        }
+    }
+    let first = plans
+        .first()
+        .ok_or_else(|| anyhow!("nothing to run (no --speed?)"))?;
+    let mut checkpoints: Vec<(Model, Option<PathBuf>)> = Vec::new();
+    for m in &models {
+        let c = prepare_model(args, &ctx, m, &first.recording)?;
+        checkpoints.push((m.clone(), c));
+    }
+    let mut runs = Vec::new();
+    for (n, p) in plans.iter().enumerate() {
+        let info = &infos[&p.recording];
+        let checkpoint = checkpoints
+            .iter()
+            .find(|(m, _)| *m == p.model)
+            .and_then(|(_, c)| c.as_deref());
+        let r = one_run(args, &ctx, n, p, info, checkpoint)
+            .with_context(|| format!("run {} of {}", n + 1, plans.len()))?;
+        eprintln!(
+            "e2e: [{n}] {}: {:.1} frames/s ({:.1}× real time), {:.0} agent predictions/s, e2e p50 {:.1} ms p99 {:.1} ms, dropped {}",
+            r.label,
+            r.rates.frames_per_s,
+            r.realtime_factor,
+            r.rates.predictions_per_s,
+            r.rates.latency_ms.p50,
+            r.rates.latency_ms.p99,
+            r.rates.dropped
+        );
+        runs.push(r);
+    }
+    machine.loadavg_end = read_trim("/proc/loadavg");
+    let targets = evaluate(&runs, &machine);
+    let report = Report {
+        bench: "e2e",
+        command: command_line(),
+        launched_by: (std::env::var("CARGO_PKG_NAME").as_deref() == Ok("kigan-bench"))
+            .then(|| "cargo run".to_owned()),
+        commit: git(&["rev-parse", "--short", "HEAD"]),
+        git_worktree_dirty: git(&["status", "--porcelain"]).map(|s| !s.is_empty()),
+        unix_time_s: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0),
+        duration_s: started.elapsed().as_secs_f64(),
+        machine,
+        note: args.note.clone(),
+        kigan: kigan.display().to_string(),
+        run_has_checkpoint: has_ckpt,
+        method: METHOD,
+        runs,
+        targets,
+    };
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("results"));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let json = serde_json::to_string_pretty(&report)?;
+    let jp = out.join("e2e.json");
+    std::fs::write(&jp, format!("{json}\n"))
+        .with_context(|| format!("cannot write {}", jp.display()))?;
+    let mp = out.join("e2e.md");
+    std::fs::write(&mp, markdown(&report))
+        .with_context(|| format!("cannot write {}", mp.display()))?;
+    if args.json {
+        println!("{json}");
+    } else {
+        println!("{}", markdown(&report));
+    }
+    eprintln!("wrote {} and {}", mp.display(), jp.display());
+    Ok(())
+}
+
+/// Whether a run is on the 2 cores of the target: pinned to 2, or unpinned on a
+/// 2-CPU machine.
+fn on_target_cores(r: &RunEntry, m: &MachineInfo) -> bool {
+    match &r.cores {
+        Some(c) => c.len() == TARGET_CORES,
+        None => m.nproc == TARGET_CORES,
+    }
+}
+
+/// SinD density: density 1 of the generator, or a real recording.
+fn at_sind_density(r: &RunEntry) -> bool {
+    r.density.is_none_or(|d| (d - 1.0).abs() < 1e-9)
+}
+
+fn evaluate(runs: &[RunEntry], m: &MachineInfo) -> Vec<Target> {
+    let name = format!(
+        "end to end at SinD density keeps up with 10 Hz real time on {TARGET_CORES} cores with \
+         K = {TARGET_K} (p99 ≤ {TARGET_P99_MS} ms)"
+    );
+    let eligible: Vec<&RunEntry> = runs
+        .iter()
+        .filter(|r| at_sind_density(r) && r.k == TARGET_K && on_target_cores(r, m))
+        .collect();
+    let mut out = Vec::new();
+    if eligible.is_empty() {
+        out.push(Target {
+            target: name.clone(),
+            model: None,
+            verdict: "not evaluated".into(),
+            why: format!("no run at SinD density with K = {TARGET_K} on {TARGET_CORES} cores"),
+        });
+    }
+    let mut models: Vec<&str> = Vec::new();
+    for r in &eligible {
+        if !models.contains(&r.model.as_str()) {
+            models.push(&r.model);
+        }
+    }
+    for model in models {
+        let mine: Vec<&&RunEntry> = eligible.iter().filter(|r| r.model == model).collect();
+        let max: Vec<&&&RunEntry> = mine.iter().filter(|r| r.speed == "max").collect();
+        let paced: Vec<&&&RunEntry> = mine.iter().filter(|r| r.speed == "1").collect();
+        let mut why = Vec::new();
+        let mut verdicts = Vec::new();
+        for r in &max {
+            let ok = r.realtime_factor >= 1.0 && r.rates.dropped == 0;
+            verdicts.push(ok);
+            why.push(format!(
+                "throughput ({}, max speed): {:.1} frames/s against {:.1} Hz = {:.1}× real time{} → {}",
+                r.label,
+                r.rates.frames_per_s,
+                r.recording_info.frame_hz,
+                r.realtime_factor,
+                if r.rates.dropped > 0 {
+                    format!(", {} dropped", r.rates.dropped)
+                } else {
+                    String::new()
+                },
+                if ok { "keeps up" } else { "falls behind" }
+            ));
+        }
+        for r in &paced {
+            let ok = r.rates.latency_ms.p99 <= TARGET_P99_MS && r.rates.dropped == 0;
+            verdicts.push(ok);
+            why.push(format!(
+                "latency ({}, 1× real time): end-to-end p99 {:.1} ms (p50 {:.1}), dropped {} → {}",
+                r.label,
+                r.rates.latency_ms.p99,
+                r.rates.latency_ms.p50,
+                r.rates.dropped,
+                if ok { "within 50 ms" } else { "over 50 ms" }
+            ));
+        }
+        if paced.is_empty() {
+            why.push("latency: no run at 1× real time, p99 under real pacing not measured".into());
+        }
+        if max.is_empty() {
+            why.push("throughput: no run at max speed".into());
+        }
+        let cv = model == "cv";
+        if cv {
+            why.push(
+                "model: constant-velocity baseline, not KI-GAN — this is the pipeline's own cost, \
+                 not the target's K = 20 KI-GAN load"
+                    .into(),
+            );
+        }
+        let all_ok = verdicts.iter().all(|&v| v);
+        let complete = !max.is_empty() && !paced.is_empty();
+        let verdict = match (all_ok, complete, cv) {
+            (false, _, _) => "missed",
+            (true, true, false) => "met",
+            (true, true, true) => "met with the CV baseline only",
+            (true, false, _) => "partly evaluated (no failure seen)",
+        };
+        out.push(Target {
+            target: name.clone(),
+            model: Some(model.to_owned()),
+            verdict: verdict.into(),
+            why: why.join("; "),
+        });
+    }
+    out.push(Target {
+        target: format!("GPU end-to-end p99 ≤ {GPU_TARGET_P99_MS} ms per frame"),
+        model: None,
+        verdict: "not evaluated".into(),
+        why: "this is a CPU run; the GPU run (--features cuda on the device) comes later".into(),
+    });
+    out
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(x) if x.is_finite() => format!("{x:.digits$}"),
+        _ => "n/a".into(),
+    }
+}
+
+const STAGE_ORDER: [&str; 4] = ["replay", "assemble", "infer", "metrics"];
+
+fn cpu_cell(r: &RunEntry) -> String {
+    match &r.rates.processes {
+        None => "n/a".into(),
+        Some(p) => {
+            let mut names: Vec<&String> = p.keys().collect();
+            names.sort_by_key(|n| {
+                STAGE_ORDER
+                    .iter()
+                    .position(|s| s == n)
+                    .unwrap_or(STAGE_ORDER.len())
+            });
+            names
+                .iter()
+                .map(|n| format!("{n} {}", opt(p[*n].cpu_s(), 1)))
+                .collect::<Vec<_>>()
+                .join(" · ")
+        }
+    }
+}
+
+fn markdown(rep: &Report) -> String {
+    let mut s = String::new();
+    let m = &rep.machine;
+    let _ = writeln!(s, "# kigan-bench e2e\n");
+    let _ = writeln!(
+        s,
+        "Command: `{}`{}  ",
+        rep.command,
+        match &rep.launched_by {
+            Some(l) => format!(" (launched by {l})"),
+            None => String::new(),
+        }
+    );
+    let _ = writeln!(
+        s,
+        "Commit: {}{}; took {:.0} s  ",
+        rep.commit.as_deref().unwrap_or("unknown"),
+        if rep.git_worktree_dirty == Some(true) {
+            " (work tree dirty)"
+        } else {
+            ""
+        },
+        rep.duration_s
+    );
+    let _ = writeln!(
+        s,
+        "Machine: {} × {}, kernel {}; load average {} → {}\n",
+        m.nproc, m.cpu_model, m.kernel, m.loadavg_start, m.loadavg_end
+    );
+    if let Some(n) = &rep.note {
+        let _ = writeln!(s, "**Note:** {n}\n");
+    }
+    let load = |l: &str| {
+        l.split_whitespace()
+            .next()
+            .and_then(|v| v.parse::<f64>().ok())
+    };
+    let busiest = load(&m.loadavg_start)
+        .into_iter()
+        .chain(load(&m.loadavg_end))
+        .fold(0.0, f64::max);
+    if busiest > m.nproc as f64 * 0.5 {
+        let _ = writeln!(
+            s,
+            "The 1-minute load average reached {busiest:.1} on {} CPUs around this run: other work \
+             competed for the cores, so rates are lower and tail latencies higher than on an idle box.\n",
+            m.nproc
+        );
+    }
+    let _ = writeln!(s, "Method: {}\n", rep.method);
+    let _ = writeln!(
+        s,
+        "| run | model | K | cores | speed | agents/frame | agents/window | frames/s | × real time | windows/s | agent preds/s | e2e p50 ms | e2e p99 ms | dropped | CPU s per process | CPU s tree (cores busy) | wall s |"
+    );
+    let _ = writeln!(
+        s,
+        "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|"
+    );
+    for r in &rep.runs {
+        let _ = writeln!(
+            s,
+            "| {} | {}{} | {} | {} | {} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} | {} | {} | {:.1} ({:.2}) | {:.1} |",
+            r.label,
+            r.model,
+            if r.rates.model_versions.is_empty() {
+                String::new()
+            } else {
+                format!(" (v{})", r.rates.model_versions.join(","))
+            },
+            r.k,
+            r.cores
+                .as_ref()
+                .map(|c| Cores(c.clone()).to_string())
+                .unwrap_or_else(|| "unpinned".into()),
+            if r.speed == "max" {
+                "max".to_owned()
+            } else {
+                format!("{}×", r.speed)
+            },
+            r.agents_per_frame,
+            opt(r.rates.agents_per_window, 1),
+            r.rates.frames_per_s,
+            r.realtime_factor,
+            r.rates.windows_per_s,
+            r.rates.predictions_per_s,
+            r.rates.latency_ms.p50,
+            r.rates.latency_ms.p99,
+            r.rates.dropped,
+            cpu_cell(r),
+            r.cpu_tree.user_s + r.cpu_tree.sys_s,
+            r.cpu_tree.cores_busy,
+            r.wall_s
+        );
+    }
+    let _ = writeln!(s, "\nPer-stage latency, ms (p50 / p99):\n");
+    let names: Vec<String> = {
+        let mut v: Vec<String> = rep
+            .runs
+            .iter()
+            .flat_map(|r| r.rates.latency_ms.stages.keys().cloned())
+            .filter(|n| n != "end_to_end")
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        let order = [
+            "replay_to_assemble",
+            "assemble_to_infer",
+            "infer",
+            "infer_to_metrics",
+            "frame_transport",
+        ];
+        v.sort_by_key(|n| order.iter().position(|o| o == n).unwrap_or(order.len()));
+        v
+    };
+    let _ = writeln!(s, "| run | {} |", names.join(" | "));
+    let _ = writeln!(s, "|---|{}", "---:|".repeat(names.len()));
+    for r in &rep.runs {
+        let cells: Vec<String> = names
+            .iter()
+            .map(|n| match r.rates.latency_ms.stages.get(n) {
+                Some(l) => format!("{:.2} / {:.2}", l.p50, l.p99),
+                None => "n/a".into(),
+            })
+            .collect();
+        let _ = writeln!(s, "| {} | {} |", r.label, cells.join(" | "));
+    }
+    let _ = writeln!(
+        s,
+        "\nRecordings and accuracy (the model's minADE / minFDE over the scored agent-predictions):\n"
+    );
+    let _ = writeln!(
+        s,
+        "| run | recording | frames | Hz | tracks | scene windows | agent predictions | scored | minADE m | minFDE m | complete |"
+    );
+    let _ = writeln!(s, "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    for r in &rep.runs {
+        let i = &r.recording_info;
+        let _ = writeln!(
+            s,
+            "| {} | `{}` | {} | {:.1} | {} | {} | {} | {} | {} | {} | {} |",
+            r.label,
+            r.recording,
+            i.frames,
+            i.frame_hz,
+            i.tracks,
+            r.rates
+                .scene_windows
+                .map(|w| w.to_string())
+                .unwrap_or_else(|| "n/a".into()),
+            r.rates.agent_predictions,
+            r.rates.scored,
+            opt(r.rates.ade, 3),
+            opt(r.rates.fde, 3),
+            if r.rates.complete { "yes" } else { "**no**" }
+        );
+    }
+    let warned: Vec<&RunEntry> = rep.runs.iter().filter(|r| !r.warnings.is_empty()).collect();
+    if !warned.is_empty() {
+        let _ = writeln!(s, "\nWarnings:\n");
+        for r in warned {
+            let _ = writeln!(s, "- {}: {}", r.label, r.warnings.join("; "));
+        }
+    }
+    if rep.runs.iter().any(|r| r.rates.processes.is_none()) {
+        let _ = writeln!(
+            s,
+            "\nCPU s per process is n/a where the run report has no `processes` key (the launcher's \
+             per-stage rusage); the tree column (launcher + all stages) is measured by this bench."
+        );
+    }
+    let _ = writeln!(s, "\n## Targets\n");
+    for t in &rep.targets {
+        let _ = writeln!(
+            s,
+            "- {}{}: **{}** — {}",
+            t.target,
+            t.model
+                .as_ref()
+                .map(|m| format!(", model {m}"))
+                .unwrap_or_default(),
+            t.verdict,
+            t.why
+        );
+    }
+    let _ = writeln!(s, "\nThe exact command of each run:\n");
+    for r in &rep.runs {
+        let _ = writeln!(s, "- {}: `{}`", r.label, r.command);
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, Parser)]
+    struct T {
+        #[command(flatten)]
+        a: E2eArgs,
+    }
+
+    #[test]
+    fn parses_core_lists() {
+        assert_eq!(parse_cores("0,1").unwrap(), Cores(vec![0, 1]));
+        assert_eq!(parse_cores("3, 0-2,2").unwrap(), Cores(vec![0, 1, 2, 3]));
+        assert_eq!(parse_cores("0-3,6").unwrap().to_string(), "0,1,2,3,6");
+        for bad in ["", "a", "1,", "3-1", "-1", "0,99999"] {
+            assert!(parse_cores(bad).is_err(), "{bad:?} should be rejected");
+        }
+    }
+
+    #[test]
+    fn parses_density_speed_and_model_lists() {
+        let t = T::try_parse_from([
+            "e2e",
+            "--density",
+            "1,3,10",
+            "--speed",
+            "max,1",
+            "--cores",
+            "0,1",
+            "--model",
+            "untrained-full",
+        ])
+        .unwrap();
+        assert_eq!(t.a.density, Some(vec![1.0, 3.0, 10.0]));
+        assert_eq!(t.a.speed, vec![Speed::Max, Speed::Factor(1.0)]);
+        assert_eq!(t.a.cores, Some(Cores(vec![0, 1])));
+        assert_eq!(models_of(&t.a), vec![Model::UntrainedFull]);
+        assert_eq!(Speed::Factor(1.0).to_string(), "1");
+        let t = T::try_parse_from(["e2e", "--data", "x"]).unwrap();
+        assert_eq!(t.a.density, None);
+        assert_eq!(models_of(&t.a), vec![Model::Cv]);
+        let t = T::try_parse_from([
+            "e2e",
+            "--model",
+            "cv,untrained-small,cv",
+            "--checkpoint",
+            "/c",
+        ])
+        .unwrap();
+        assert_eq!(
+            models_of(&t.a),
+            vec![
+                Model::Cv,
+                Model::UntrainedSmall,
+                Model::Checkpoint("/c".into())
+            ]
+        );
+        assert_eq!(t.a.speed, vec![Speed::Max]);
+        assert!(T::try_parse_from(["e2e", "--data", "x", "--density", "1"]).is_err());
+        assert!(T::try_parse_from(["e2e", "--density", "1,0"]).is_err());
+        assert!(T::try_parse_from(["e2e", "--speed", "fast"]).is_err());
+        assert_eq!(parse_model("/ck").unwrap(), Model::Checkpoint("/ck".into()));
+    }
+
+    const SAMPLE: &str = r#"{
+      "complete": true, "prefix": "p", "frames": 1200, "frames_replayed": 1200,
+      "windows": 1190, "predictions": 1190, "windows_scored": 1170, "windows_unscorable": 20,
+      "agent_predictions": 23800, "scored": 23000, "unscorable": 800, "rejected": 0,
+      "dropped": {"total": 0, "frames_at_assemble": 0, "frames_at_metrics": 0,
+                  "windows_at_infer": 0, "predictions_at_metrics": 0},
+      "ade": 0.9, "fde": 2.1, "by_class": {},
+      "model_versions": {"0": {"predictions": 1190}},
+      "latency_ms": {"p50": 3.0, "p90": 5.0, "p99": 9.5, "max": 20.0, "mean": 3.4,
+        "stages": {"infer": {"count": 1190, "p50": 1.0, "p90": 1.5, "p99": 2.0, "max": 4.0, "mean": 1.1},
+                   "end_to_end": {"count": 1190, "p50": 3.0, "p90": 5.0, "p99": 9.5, "max": 20.0, "mean": 3.4}}},
+      "throughput": {"wall_s": 4.0, "frames_per_s": 300.0, "predictions_per_s": 297.5,
+                     "agent_predictions_per_s": 5950.0},
+      "stages": {"assemble": {"pid": 7, "complete": true, "received": 1200, "dropped": 0,
+                 "rejected": 0, "published": 1190, "discarded": 0, "groups": 1190,
+                 "agents": 23800, "extra": 0, "wall_s": 4.2}},
+      "rolling": []
+    }"#;
+
+    #[test]
+    fn rates_from_a_sample_report() {
+        let r = rates_from_report(SAMPLE).unwrap();
+        assert!(r.complete);
+        assert_eq!(
+            (r.frames, r.windows, r.agent_predictions),
+            (1200, 1190, 23800)
+        );
+        assert!((r.frames_per_s - 300.0).abs() < 1e-9);
+        assert!((r.windows_per_s - 297.5).abs() < 1e-9);
+        assert!(
+            (r.predictions_per_s - 5950.0).abs() < 1e-9,
+            "agent predictions / s"
+        );
+        assert_eq!(r.latency_ms.p99, 9.5);
+        assert_eq!(r.latency_ms.stages["infer"].p99, 2.0);
+        assert_eq!(r.agents_per_window, Some(20.0));
+        assert_eq!(r.model_versions, vec!["0".to_string()]);
+        assert_eq!(r.stage_wall_s["assemble"], 4.2);
+        assert_eq!(r.processes, None, "absent before the launcher reports it");
+
+        let with = SAMPLE.replacen(
+            r#""rolling": []"#,
+            r#""rolling": [], "processes": {"infer": {"pid": 9, "user_s": 3.5, "sys_s": 0.5, "max_rss_kib": 90000}}"#,
+            1,
+        );
+        let r = rates_from_report(&with).unwrap();
+        let p = r.processes.unwrap();
+        assert_eq!(p["infer"].cpu_s(), Some(4.0));
+        assert_eq!(p["infer"].max_rss_kib, Some(90000));
+        assert!(rates_from_report("{}").is_err());
+    }
+}

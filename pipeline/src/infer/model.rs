@@ -1,0 +1,307 @@
+//! The KI-GAN generator as a [`Forecaster`] of the infer stage, and the loading of a
+//! checkpoint into one: load, validate against the stage (observation and prediction
+//! lengths, frame period), warm up, and only then hand it over.
+//!
+//! Windows are converted to the model's host layout exactly as offline evaluation
+//! converts its windows (same agent order, same noise key = anchor frame and part), so
+//! the live pipeline's forecasts are `kigan eval`'s forecasts.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::backend::Backend;
+
+use kigan_common::AgentClass;
+use kigan_common::model::{
+    AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, Predictor, load_model,
+    scene_key,
+};
+use kigan_common::msg::{MAX_K, MAX_PRED, Prediction, Window};
+use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST};
+
+use super::{ForecastError, Forecaster};
+
+/// What the stage needs a checkpoint to match.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelSpec {
+    /// A checkpoint root (watched through its `latest` pointer) or one checkpoint folder
+    /// (holding `config.json`; loaded once).
+    pub source: PathBuf,
+    /// `cpu` or `cuda`.
+    pub device: String,
+    /// Noise seed (with each window's key it fixes the samples).
+    pub seed: u64,
+    /// Observed frames of the windows the stage serves.
+    pub obs_len: usize,
+    /// Predicted frames the stage publishes.
+    pub pred_len: usize,
+    /// Seconds per data frame.
+    pub dt_s: f64,
+    /// Samples per agent (for the warm-up call).
+    pub k: usize,
+}
+
+/// Why a checkpoint was not taken into service.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("checkpoint {path}: {source}")]
+    Weights {
+        path: PathBuf,
+        #[source]
+        source: CheckpointError,
+    },
+    #[error("checkpoint folder {0}")]
+    Dir(#[from] CkptDirError),
+    #[error(
+        "checkpoint {path}: the model has {what} {model}, the stage serves {stage} (start the stage with matching settings)"
+    )]
+    Mismatch {
+        path: PathBuf,
+        what: &'static str,
+        model: String,
+        stage: String,
+    },
+    #[error("checkpoint {path}: the warm-up forecast failed: {msg}")]
+    Warmup { path: PathBuf, msg: String },
+    #[error("checkpoint {path}: device {device:?} is not available in this build{hint}")]
+    Device {
+        path: PathBuf,
+        device: String,
+        hint: &'static str,
+    },
+}
+
+/// A checkpoint on disk: its version and folder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Candidate {
+    pub version: u64,
+    pub dir: PathBuf,
+}
+
+/// The checkpoint `source` offers now: a single checkpoint folder (version from its
+/// `meta.json`, else 1), or the target of a root's `latest` pointer (`None` before the
+/// first checkpoint).
+pub fn candidate(source: &Path) -> Result<Option<Candidate>, LoadError> {
+    if source
+        .join(kigan_common::model::checkpoint::CONFIG_FILE)
+        .is_file()
+    {
+        let version = CheckpointDir::meta(source).map(|m| m.version).unwrap_or(1);
+        return Ok(Some(Candidate {
+            version: version.max(1),
+            dir: source.to_path_buf(),
+        }));
+    }
+    if !source.is_dir() {
+        return Ok(None);
+    }
+    let root = CheckpointDir::open(source)?;
+    Ok(root.pointer(LATEST)?.map(|(version, dir)| Candidate {
+        version: version.max(1),
+        dir,
+    }))
+}
+
+/// Whether `source` is one fixed checkpoint (nothing to watch).
+pub fn is_single(source: &Path) -> bool {
+    source
+        .join(kigan_common::model::checkpoint::CONFIG_FILE)
+        .is_file()
+}
+
+/// KI-GAN serving forecasts.
+pub struct ModelForecaster<B: Backend> {
+    predictor: KiGanPredictor<B>,
+    version: u64,
+    dir: PathBuf,
+}
+
+impl<B: Backend> std::fmt::Debug for ModelForecaster<B> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ModelForecaster")
+            .field("version", &self.version)
+            .field("dir", &self.dir)
+            .finish()
+    }
+}
+
+impl<B: Backend> ModelForecaster<B> {
+    /// Loads checkpoint `c`, checks it against `spec` and runs one warm-up forecast.
+    pub fn load(c: &Candidate, spec: &ModelSpec, device: B::Device) -> Result<Self, LoadError> {
+        let path = c.dir.clone();
+        let (model, cfg) = load_model::<B>(&path, &device).map_err(|source| LoadError::Weights {
+            path: path.clone(),
+            source,
+        })?;
+        let mismatch = |what, model: String, stage: String| LoadError::Mismatch {
+            path: path.clone(),
+            what,
+            model,
+            stage,
+        };
+        if cfg.obs_len != spec.obs_len {
+            return Err(mismatch(
+                "obs_len",
+                cfg.obs_len.to_string(),
+                spec.obs_len.to_string(),
+            ));
+        }
+        if cfg.pred_len != spec.pred_len {
+            return Err(mismatch(
+                "pred_len",
+                cfg.pred_len.to_string(),
+                spec.pred_len.to_string(),
+            ));
+        }
+        if (cfg.dt - spec.dt_s).abs() > 1e-6 * spec.dt_s.max(1e-9) {
+            return Err(mismatch(
+                "frame period (s)",
+                cfg.dt.to_string(),
+                spec.dt_s.to_string(),
+            ));
+        }
+        let f = ModelForecaster {
+            predictor: KiGanPredictor {
+                model,
+                device,
+                seed: spec.seed,
+                obs_len: cfg.obs_len,
+            },
+            version: c.version,
+            dir: path.clone(),
+        };
+        // Warm-up: one small forecast off the hot path (on a GPU this compiles the
+        // kernels), which also proves that every tensor loaded into a working model.
+        let mut warm = HostBatch::zeroed(1, 2, spec.obs_len);
+        for t in 0..spec.obs_len {
+            warm.obs_xy[t * 2] = t as f32 * 0.5;
+            warm.obs_motion[t * 4] = 5.0;
+        }
+        warm.mask[0] = 1.0;
+        let out = f
+            .predictor
+            .predict(&warm, spec.k.clamp(1, MAX_K))
+            .map_err(|e| LoadError::Warmup {
+                path: path.clone(),
+                msg: e.to_string(),
+            })?;
+        if out.positions.iter().any(|v| !v.is_finite()) {
+            return Err(LoadError::Warmup {
+                path,
+                msg: "the forecast is not finite".into(),
+            });
+        }
+        Ok(f)
+    }
+}
+
+/// Loads `c` on the device `spec` names.
+pub fn load_boxed(c: &Candidate, spec: &ModelSpec) -> Result<Box<dyn Forecaster>, LoadError> {
+    if spec.device.eq_ignore_ascii_case("cpu") {
+        let f = ModelForecaster::<burn::backend::NdArray>::load(c, spec, Default::default())?;
+        return Ok(Box::new(f));
+    }
+    if spec.device.eq_ignore_ascii_case("cuda") {
+        #[cfg(feature = "cuda")]
+        {
+            let f = ModelForecaster::<burn::backend::Cuda>::load(c, spec, Default::default())?;
+            return Ok(Box::new(f));
+        }
+        #[cfg(not(feature = "cuda"))]
+        return Err(LoadError::Device {
+            path: c.dir.clone(),
+            device: spec.device.clone(),
+            hint: " (build with --features cuda)",
+        });
+    }
+    Err(LoadError::Device {
+        path: c.dir.clone(),
+        device: spec.device.clone(),
+        hint: " (cpu or cuda)",
+    })
+}
+
+/// A window payload in the model's host layout (see the module docs).
+pub fn window_scene(w: &Window) -> Result<HostScene, String> {
+    let agents = w.agents().map_err(|e| e.to_string())?;
+    let obs = w.obs_len as usize;
+    let mut tracks = Vec::with_capacity(agents.len());
+    for a in agents {
+        let class = AgentClass::from_code(a.class)
+            .ok_or_else(|| format!("agent {} has unknown class code {}", a.id, a.class))?;
+        tracks.push(AgentTrack {
+            xy: a.obs[..obs].iter().map(|o| [o[0], o[1]]).collect(),
+            motion: a.obs[..obs].iter().map(|o| [o[2], o[3], o[4], o[5]]).collect(),
+            class,
+            size: [a.length, a.width],
+        });
+    }
+    Ok(HostScene {
+        key: scene_key(w.header.frame, w.part),
+        phase: w.phases[..obs].to_vec(),
+        agents: tracks,
+    })
+}
+
+impl<B: Backend> Forecaster for ModelForecaster<B> {
+    fn version(&self) -> u64 {
+        self.version
+    }
+
+    fn name(&self) -> &'static str {
+        "ki-gan"
+    }
+
+    fn obs_len(&self) -> Option<usize> {
+        Some(self.predictor.obs_len)
+    }
+
+    fn predict(
+        &mut self,
+        windows: &[&Window],
+        k: usize,
+        pred_len: usize,
+        out: &mut [&mut Prediction],
+    ) -> Result<(), ForecastError> {
+        let fail = |msg: String| ForecastError::Failed {
+            name: "ki-gan",
+            msg,
+        };
+        if windows.len() != out.len() {
+            return Err(fail(format!(
+                "{} windows but {} outputs",
+                windows.len(),
+                out.len()
+            )));
+        }
+        if k == 0 || k > MAX_K || pred_len == 0 || pred_len > MAX_PRED {
+            return Err(fail(format!("k {k} / pred_len {pred_len} out of range")));
+        }
+        if pred_len != self.predictor.pred_len() {
+            return Err(fail(format!(
+                "the model forecasts {} steps, the stage asks for {pred_len}",
+                self.predictor.pred_len()
+            )));
+        }
+        let scenes = windows
+            .iter()
+            .map(|w| window_scene(w))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(fail)?;
+        let batch = HostBatch::from_scenes(&scenes, self.predictor.obs_len)
+            .map_err(|e| fail(e.to_string()))?;
+        let pred = self
+            .predictor
+            .predict(&batch, k)
+            .map_err(|e| fail(e.to_string()))?;
+        for (b, (scene, p)) in scenes.iter().zip(out.iter_mut()).enumerate() {
+            for a in 0..scene.agents.len() {
+                for s in 0..k {
+                    for t in 0..pred_len {
+                        p.positions[s][a][t] = pred.at(s, b, a, t);
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
