@@ -645,3 +645,269 @@ fn oversized_window_is_rejected_by_infer() {
     );
     drop(windows);
 }
+
+// ---------------------------------------------------------------------------------
+// KI-GAN checkpoints in the live pipeline: served from the first window, hot-reloaded
+// mid-run, a broken one ignored.
+
+/// A generated SinD-format recording of `minutes` (seed `seed`) in `dir`.
+fn generated_recording(dir: &Path, seed: u64, minutes: f64) -> PathBuf {
+    let out = dir.join(format!("synth-{seed}"));
+    let cfg = kigan_common::synth::SynthConfig {
+        seed,
+        minutes,
+        ..kigan_common::synth::SynthConfig::default()
+    };
+    kigan_common::synth::generate(&cfg, &out).expect("generate a recording");
+    out
+}
+
+/// Writes checkpoint `version` (a freshly initialised small KI-GAN for 12 + 12 frames
+/// at `dt` s) into the checkpoint folder `root` through the trainer's atomic writer and
+/// points `latest` at it. With `truncate`, the weights file is cut in half afterwards
+/// (a broken checkpoint that still has every file).
+fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathBuf {
+    use kigan_common::model::{KiGanConfig, save_model};
+    use kigan_trainer::ckpt::{CheckpointDir, CheckpointMeta, LATEST};
+    let cfg = KiGanConfig::small()
+        .with_obs_len(12)
+        .with_pred_len(12)
+        .with_dt(dt);
+    let device = Default::default();
+    let model = cfg
+        .init::<burn::backend::NdArray>(&device)
+        .expect("init model");
+    let dir = CheckpointDir::open(root).expect("checkpoint folder");
+    let meta = CheckpointMeta {
+        version,
+        epoch: 0,
+        step: version,
+        loss_g: 0.0,
+        loss_d: 0.0,
+        loss_variety: 0.0,
+        val_ade: None,
+        val_fde: None,
+        data_fingerprint: "test".into(),
+        obs_len: 12,
+        pred_len: 12,
+        created_unix_s: 0,
+        has_optimizer: false,
+    };
+    let path = dir
+        .write(&meta, |p| {
+            save_model(p, &model, &cfg).map_err(|e| Box::new(e) as Box<_>)
+        })
+        .expect("write checkpoint");
+    if truncate {
+        let weights = std::fs::read_dir(&path)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .find(|p| p.extension().is_some_and(|x| x == "mpk"))
+            .expect("a weights file");
+        let len = std::fs::metadata(&weights).unwrap().len();
+        let f = std::fs::OpenOptions::new().write(true).open(&weights).unwrap();
+        f.set_len(len / 2).unwrap();
+    }
+    dir.set_pointer(LATEST, version).expect("latest pointer");
+    path
+}
+
+fn report_of(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).expect("report written"))
+        .expect("report JSON")
+}
+
+fn versions(r: &serde_json::Value) -> Vec<String> {
+    r["model_versions"]
+        .as_object()
+        .expect("model_versions")
+        .keys()
+        .cloned()
+        .collect()
+}
+
+/// Every window assembled was predicted and every prediction reached metrics.
+fn assert_nothing_lost(r: &serde_json::Value) {
+    assert_eq!(r["complete"], true, "{r}");
+    assert_eq!(u(r, &["dropped", "total"]), 0, "{}", r["dropped"]);
+    let windows = u(r, &["windows"]);
+    assert!(windows > 100, "{windows} windows");
+    assert_eq!(u(r, &["stages", "infer", "received"]), windows);
+    assert_eq!(u(r, &["stages", "infer", "rejected"]), 0);
+    assert_eq!(u(r, &["stages", "infer", "published"]), windows);
+    assert_eq!(u(r, &["predictions"]), windows);
+    assert_eq!(
+        u(r, &["windows_scored"]) + u(r, &["windows_unscorable"]),
+        windows
+    );
+    assert_eq!(
+        u(r, &["agent_predictions"]),
+        u(r, &["stages", "assemble", "agents"])
+    );
+}
+
+#[test]
+fn checkpoint_served_end_to_end_matches_kigan_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 11, 0.5);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let ckpt = write_checkpoint(&dir.path().join("ckpt"), 1, dt, false);
+    let prefix = Prefix::new("ckpt-e2e");
+    let report = dir.path().join("r.json");
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args(["--lossless", "--speed", "max", "--rolling-s", "0"])
+        .args(["--prefix", &prefix.0, "--seed", "7"])
+        .arg("--data")
+        .arg(&data)
+        .arg("--checkpoint")
+        .arg(&ckpt)
+        .arg("--report")
+        .arg(&report);
+    let out = run_guarded(cmd, "kigan run --checkpoint");
+    assert!(
+        out.status.success(),
+        "kigan run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r = report_of(&report);
+    assert_nothing_lost(&r);
+    // Served by the checkpoint from the first window: the baseline never ran.
+    assert_eq!(versions(&r), vec!["1".to_string()]);
+    assert_eq!(u(&r, &["stages", "infer", "reloads"]), 0);
+    for stage in ["replay", "assemble", "infer", "metrics"] {
+        assert!(
+            r["processes"][stage]["user_s"].as_f64().is_some(),
+            "no CPU time for {stage}: {}",
+            r["processes"]
+        );
+    }
+
+    // `kigan eval` of the same checkpoint on the same recording, with the live
+    // pipeline's scene composition and the same noise seed.
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.args(["eval", "--protocol", "live", "--k", "20", "--seed", "7", "--json"])
+        .arg("--checkpoint")
+        .arg(&ckpt)
+        .arg("--data")
+        .arg(&data);
+    let out = run_guarded(cmd, "kigan eval");
+    assert!(
+        out.status.success(),
+        "kigan eval failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let e: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval JSON");
+    assert_eq!(u(&e, &["agents"]), u(&r, &["scored"]), "scored agent-windows");
+    for key in ["ade", "fde"] {
+        let (live, offline) = (r[key].as_f64().unwrap(), e[key].as_f64().unwrap());
+        assert!(
+            (live - offline).abs() <= 1e-5 * offline.max(1e-3),
+            "live {key} {live} vs kigan eval {offline}"
+        );
+    }
+    // A different seed gives different samples (the comparison above is not vacuous).
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.args(["eval", "--protocol", "live", "--k", "20", "--seed", "8", "--json"])
+        .arg("--checkpoint")
+        .arg(&ckpt)
+        .arg("--data")
+        .arg(&data);
+    let out = run_guarded(cmd, "kigan eval (other seed)");
+    let e8: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval JSON");
+    assert_ne!(e8["ade"].as_f64(), e["ade"].as_f64());
+}
+
+/// Starts a lossless run at 2× real time on a generated recording serving checkpoint
+/// folder `root`; calls `during` once the first rolling metrics line is printed (the
+/// first model is serving); returns the report and the log.
+fn run_with_midway(
+    test: &str,
+    root: &Path,
+    data: &Path,
+    during: impl FnOnce(&str),
+) -> (serde_json::Value, String) {
+    let prefix = Prefix::new(test);
+    let dir = tempfile::tempdir().unwrap();
+    let report = dir.path().join("r.json");
+    let report_s = report.display().to_string();
+    let root_s = root.display().to_string();
+    let mut run = launch(
+        &[
+            "--lossless",
+            "--speed",
+            "2",
+            "--rolling-s",
+            "1",
+            "--prefix",
+            &prefix.0,
+            "--checkpoint",
+            &root_s,
+            "--report",
+            &report_s,
+        ],
+        data,
+    );
+    let guard = watchdog(run.child.id(), format!("kigan run ({test})"));
+    run.wait_for_line("metrics: t=")
+        .expect("metrics printed a rolling line");
+    during(&prefix.0);
+    let (status, log) = run.finish();
+    drop(guard);
+    assert!(status.success(), "kigan run failed ({status}):\n{log}");
+    assert!(
+        prefix.leftovers().is_empty(),
+        "services left: {:?}",
+        prefix.leftovers()
+    );
+    (report_of(&report), log)
+}
+
+#[test]
+fn hot_reload_mid_run_switches_versions_and_answers_every_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 12, 0.5);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let root = dir.path().join("ckpt");
+    write_checkpoint(&root, 1, dt, false);
+    let (r, log) = run_with_midway("hot-reload", &root, &data, |prefix| {
+        // What the trainer does: write atomically, move `latest`, announce.
+        write_checkpoint(&root, 2, dt, false);
+        let a = kigan_common::announce::Announcer::open(prefix).expect("announcer");
+        a.announce().expect("announce");
+    });
+    assert_nothing_lost(&r);
+    assert_eq!(
+        versions(&r),
+        vec!["1".to_string(), "2".to_string()],
+        "{log}"
+    );
+    assert_eq!(u(&r, &["stages", "infer", "reloads"]), 1, "{log}");
+    assert_eq!(u(&r, &["stages", "infer", "reload_failures"]), 0);
+    // Both versions answered windows, and together they answered all of them.
+    let p1 = u(&r, &["model_versions", "1", "predictions"]);
+    let p2 = u(&r, &["model_versions", "2", "predictions"]);
+    assert!(p1 > 0 && p2 > 0, "v1 {p1}, v2 {p2}");
+    assert_eq!(p1 + p2, u(&r, &["predictions"]));
+}
+
+#[test]
+fn truncated_checkpoint_is_ignored_while_the_old_model_keeps_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 13, 0.5);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let root = dir.path().join("ckpt");
+    write_checkpoint(&root, 1, dt, false);
+    let (r, log) = run_with_midway("corrupt", &root, &data, |_| {
+        // No announcement: the folder rescan must find it.
+        write_checkpoint(&root, 2, dt, true);
+    });
+    assert_nothing_lost(&r);
+    assert_eq!(versions(&r), vec!["1".to_string()], "{log}");
+    assert_eq!(u(&r, &["stages", "infer", "reloads"]), 0);
+    assert_eq!(u(&r, &["stages", "infer", "reload_failures"]), 1, "{log}");
+    assert!(
+        log.contains("checkpoint rejected") && log.contains("v000002"),
+        "the rejection is not logged with the checkpoint's path:\n{log}"
+    );
+}
