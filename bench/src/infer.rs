@@ -53,6 +53,10 @@ pub struct InferArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Before timing, check that this backend's forecasts equal ndarray's for the same
+    /// weights, batch and noise (`max_rel` in the output; fails above 1e-4).
+    #[arg(long)]
+    agree: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -126,12 +130,44 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[rank.min(sorted.len() - 1)]
 }
 
+/// ndarray against `B` on the benchmark's own batch: `(max_rel, max_abs, values)`.
+fn agreement<B: Backend>(
+    args: &InferArgs,
+    config: &KiGanConfig,
+    device: &B::Device,
+) -> anyhow::Result<(f32, f32, usize)> {
+    let host = scene(args.scenes, args.agents, config.obs_len, 43);
+    let r = kigan_common::model::backend_agreement::<burn::backend::NdArray, B>(
+        config,
+        &host,
+        args.k,
+        5,
+        &Default::default(),
+        device,
+    )
+    .context("backend agreement")?;
+    if r.max_rel > 1e-4 {
+        bail!(
+            "backends disagree: max relative error {} (max abs {} m) over {} values",
+            r.max_rel,
+            r.max_abs,
+            r.values
+        );
+    }
+    Ok((r.max_rel, r.max_abs, r.values))
+}
+
 fn bench<B: Backend>(
     args: &InferArgs,
     config: &KiGanConfig,
     device: &B::Device,
     device_name: &str,
 ) -> anyhow::Result<()> {
+    let agree = if args.agree {
+        Some(agreement::<B>(args, config, device)?)
+    } else {
+        None
+    };
     let model: KiGan<B> = config.init(device).context("building the model")?;
     let host = scene(args.scenes, args.agents, config.obs_len, 42);
     let mut rng = StdRng::seed_from_u64(7);
@@ -198,6 +234,9 @@ fn bench<B: Backend>(
             "iters": args.iters,
             "config": if args.small { "small" } else { "default" },
             "params": params,
+            "agree_max_rel": agree.map(|a| a.0),
+            "agree_max_abs_m": agree.map(|a| a.1),
+            "agree_values": agree.map(|a| a.2),
         });
         println!("{report}");
     } else {
@@ -214,6 +253,9 @@ fn bench<B: Backend>(
         );
         let cpu = cpu_p50.map_or_else(|| "n/a".to_string(), |c| format!("{c:.3}"));
         println!("p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3} thread_cpu_p50_ms={cpu}");
+        if let Some((rel, abs, n)) = agree {
+            println!("agrees with ndarray: max_rel={rel:.2e} max_abs={abs:.2e} m over {n} values");
+        }
     }
     Ok(())
 }

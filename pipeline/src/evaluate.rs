@@ -21,6 +21,8 @@ use kigan_common::window::SceneWindow;
 /// Why an evaluation command failed.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalCmdError {
+    #[error("kigan eval: --device cuda needs a build with --features cuda")]
+    NoCuda,
     #[error("kigan eval: {0}")]
     Data(#[from] kigan_common::dataset::DatasetError),
     #[error("kigan eval: {0}")]
@@ -156,6 +158,8 @@ pub struct EvalOptions {
     pub batch: usize,
     pub seed: u64,
     pub protocol: Protocol,
+    /// Run checkpoints on the GPU (a build with `--features cuda`).
+    pub cuda: bool,
 }
 
 /// One thing to score.
@@ -163,6 +167,30 @@ pub struct EvalOptions {
 pub enum Subject {
     Baseline(String),
     Checkpoint(PathBuf),
+}
+
+fn eval_checkpoint<B: burn::tensor::backend::Backend>(
+    dir: &Path,
+    seed: u64,
+    windows: &[SceneWindow],
+    cfg: &EvalConfig,
+    name: &str,
+) -> Result<EvalReport, EvalCmdError> {
+    let device = B::Device::default();
+    let (model, mcfg) =
+        load_model::<B>(dir, &device).map_err(|source| EvalCmdError::Checkpoint {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    let predictor = KiGanPredictor::<B> {
+        model,
+        device,
+        seed,
+        obs_len: mcfg.obs_len,
+    };
+    let mut r = evaluate_windows(&predictor as &dyn Predictor, windows, cfg, name)?;
+    r.predictor = format!("{} [{}]", describe(&mcfg), dir.display());
+    Ok(r)
 }
 
 /// Scores every subject on the same windows.
@@ -179,6 +207,7 @@ pub fn run_eval(
         batch,
         seed,
         protocol,
+        ..
     } = *o;
     let (windows, dt, name) = load_windows(data, obs, pred, stride, protocol)?;
     let cfg = EvalConfig {
@@ -211,22 +240,16 @@ pub fn run_eval(
             )?,
             Subject::Checkpoint(p) => {
                 let dir = resolve_checkpoint(p, true)?;
-                let device = Default::default();
-                let (model, mcfg) = load_model::<NdArray>(&dir, &device).map_err(|source| {
-                    EvalCmdError::Checkpoint {
-                        path: dir.clone(),
-                        source,
+                if o.cuda {
+                    #[cfg(feature = "cuda")]
+                    {
+                        eval_checkpoint::<burn::backend::Cuda>(&dir, seed, &windows, &cfg, &name)?
                     }
-                })?;
-                let predictor = KiGanPredictor::<NdArray> {
-                    model,
-                    device,
-                    seed,
-                    obs_len: mcfg.obs_len,
-                };
-                let mut r = evaluate_windows(&predictor as &dyn Predictor, &windows, &cfg, &name)?;
-                r.predictor = format!("{} [{}]", describe(&mcfg), dir.display());
-                r
+                    #[cfg(not(feature = "cuda"))]
+                    return Err(EvalCmdError::NoCuda);
+                } else {
+                    eval_checkpoint::<NdArray>(&dir, seed, &windows, &cfg, &name)?
+                }
             }
         };
         out.push(report);

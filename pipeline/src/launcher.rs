@@ -60,7 +60,8 @@ pub struct RunConfig {
 /// The trainer process of a run (`kigan run --train`).
 #[derive(Debug, Clone, Default)]
 pub struct TrainSpec {
-    /// The `kigan-train` binary (default: next to this executable).
+    /// A `kigan-train` binary to start; default: this executable's `train`
+    /// subcommand (the same trainer, in its own process).
     pub exe: Option<PathBuf>,
     /// Training recordings.
     pub data: Vec<PathBuf>,
@@ -490,11 +491,11 @@ impl Launcher {
             }
             args.extend(lossless.clone());
             if let Some(t) = &cfg.train {
-                let texe = match &t.exe {
-                    Some(p) => p.clone(),
-                    None => exe.with_file_name("kigan-train"),
+                let (texe, mut targs) = match &t.exe {
+                    Some(p) => (p.clone(), vec![]),
+                    None => (exe.clone(), vec!["train".to_string()]),
                 };
-                let mut targs = vec!["--data".to_string()];
+                targs.push("--data".to_string());
                 targs.extend(t.data.iter().map(|d| d.display().to_string()));
                 let out = cfg.checkpoint.clone().unwrap_or_else(|| PathBuf::from("checkpoints"));
                 targs.extend([

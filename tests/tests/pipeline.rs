@@ -911,3 +911,54 @@ fn truncated_checkpoint_is_ignored_while_the_old_model_keeps_serving() {
         "the rejection is not logged with the checkpoint's path:\n{log}"
     );
 }
+
+#[test]
+fn run_with_the_trainer_serves_its_checkpoints_as_they_arrive() {
+    let dir = tempfile::tempdir().unwrap();
+    let serve = generated_recording(dir.path(), 14, 0.5);
+    let train = generated_recording(dir.path(), 15, 1.0);
+    let ckpt = dir.path().join("ckpt");
+    let prefix = Prefix::new("train");
+    let report = dir.path().join("r.json");
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args(["--lossless", "--speed", "2", "--rolling-s", "0"])
+        .args(["--prefix", &prefix.0, "--train"])
+        .arg("--data")
+        .arg(&serve)
+        .arg("--train-data")
+        .arg(&train)
+        .arg("--checkpoint")
+        .arg(&ckpt)
+        // Tiny and quick: a checkpoint every 2 steps, done after 6.
+        .args([
+            "--train-args",
+            "--small --batch 2 --checkpoint-every 2 --max-steps 6 --val-windows 16",
+        ])
+        .arg("--report")
+        .arg(&report);
+    let out = run_guarded(cmd, "kigan run --train");
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "kigan run --train failed:\n{log}");
+    assert!(log.contains("started trainer (pid"), "{log}");
+    let r = report_of(&report);
+    assert_nothing_lost(&r);
+    // The trainer wrote checkpoints into the served folder and infer took at least one
+    // of them into service while the recording played.
+    let written = kigan_trainer::ckpt::CheckpointDir::open(&ckpt)
+        .unwrap()
+        .versions()
+        .unwrap();
+    assert!(!written.is_empty(), "no checkpoint written:\n{log}");
+    let served: Vec<u64> = versions(&r).iter().map(|v| v.parse().unwrap()).collect();
+    assert!(
+        served.iter().any(|&v| v > 0),
+        "no checkpoint served (versions {served:?}):\n{log}"
+    );
+    assert!(u(&r, &["stages", "infer", "reloads"]) >= 1);
+    assert!(
+        r["processes"]["trainer"]["user_s"].as_f64().is_some(),
+        "{}",
+        r["processes"]
+    );
+}

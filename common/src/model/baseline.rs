@@ -331,4 +331,42 @@ mod tests {
             Err(PredictError::ObsLen { .. })
         ));
     }
+
+    /// A scene's samples do not depend on the batch it is served in: alone, next to
+    /// another scene, padded wider; they do depend on its key and the seed.
+    #[test]
+    fn keyed_samples_are_independent_of_the_batch() {
+        let cfg = test_config();
+        let device = Default::default();
+        let predictor = KiGanPredictor::<NdArray> {
+            model: cfg.init::<NdArray>(&device).expect("init"),
+            device,
+            seed: 9,
+            obs_len: cfg.obs_len,
+        };
+        let k = 4;
+        // Scene 0 has 3 real agents; scene 1 has 5 (so scene 0 gets padded to 5).
+        let mut pair = synthetic_batch(&[3, 5], 5, cfg.obs_len, 21);
+        pair.noise_keys = vec![100, 200];
+        let mut alone = synthetic_batch(&[3], 3, cfg.obs_len, 21);
+        alone.noise_keys = vec![100];
+        let both = predictor.predict(&pair, k).expect("pair");
+        let one = predictor.predict(&alone, k).expect("alone");
+        for s in 0..k {
+            for a in 0..3 {
+                for t in 0..cfg.pred_len {
+                    let (x, y) = (both.at(s, 0, a, t), one.at(s, 0, a, t));
+                    assert!(
+                        (x[0] - y[0]).abs() < 1e-5 && (x[1] - y[1]).abs() < 1e-5,
+                        "sample {s} agent {a} step {t}: {x:?} vs {y:?}"
+                    );
+                }
+            }
+        }
+        // The samples differ among themselves, and another key gives other samples.
+        assert_ne!(one.at(0, 0, 0, cfg.pred_len - 1), one.at(1, 0, 0, cfg.pred_len - 1));
+        alone.noise_keys = vec![101];
+        let other = predictor.predict(&alone, k).expect("other key");
+        assert_ne!(other.positions, one.positions);
+    }
 }

@@ -57,6 +57,8 @@ enum Cmd {
     Metrics(stages::MetricsArgs),
     /// Run the whole pipeline (replay, assemble, infer, metrics as separate processes).
     Run(stages::RunArgs),
+    /// Train KI-GAN and write checkpoints (the same as the `kigan-train` binary).
+    Train(kigan_trainer::cli::TrainArgs),
     /// Remove stale iceoryx2 resources of dead processes; list what is left under a prefix.
     Clean(stages::CleanArgs),
 }
@@ -98,6 +100,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Cmd::Infer(a) => return stages::infer(a),
         Cmd::Metrics(a) => return stages::metrics(a),
         Cmd::Run(a) => return stages::run(a),
+        Cmd::Train(a) => return kigan_trainer::cli::train_main(a),
         Cmd::Clean(a) => return stages::clean(a),
     }
     Ok(ExitCode::SUCCESS)

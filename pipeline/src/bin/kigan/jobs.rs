@@ -55,6 +55,9 @@ pub struct EvalArgs {
     /// serves them; only agents with a complete future are scored).
     #[arg(long, value_enum, default_value_t = Protocol::Standard)]
     pub protocol: Protocol,
+    /// Where checkpoints run: cpu (ndarray) or cuda (a build with --features cuda).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -96,6 +99,11 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
             batch: a.batch,
             seed: a.seed,
             protocol: a.protocol,
+            cuda: match a.device.as_str() {
+                "cpu" => false,
+                "cuda" => true,
+                d => bail!("kigan eval: --device {d}: cpu or cuda"),
+            },
         },
     )?;
     if a.json {
