@@ -92,6 +92,13 @@ pub struct E2eArgs {
     /// A KI-GAN checkpoint directory to serve (same as adding DIR to --model).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// Where the model runs, passed to kigan run --device (cpu, cuda) [default: kigan run's].
+    #[arg(long)]
+    device: Option<String>,
+    /// Keep the runs already in <out>/e2e.json and add this invocation's (the markdown then
+    /// shows every invocation's command).
+    #[arg(long)]
+    append: bool,
     /// Most windows per inference batch (kigan run's default when not given).
     #[arg(long)]
     max_batch: Option<usize>,
@@ -108,9 +115,14 @@ pub struct E2eArgs {
     /// Fail a run that takes longer than this (seconds).
     #[arg(long, default_value_t = 1800.0)]
     timeout_s: f64,
-    /// A free-text note on the conditions of the run, written into e2e.md and e2e.json.
+    /// A free-text note on the conditions of the runs, written into e2e.md and e2e.json
+    /// (kept by --append and --render-only).
     #[arg(long)]
     note: Option<String>,
+    /// Run nothing: rewrite e2e.md and e2e.json from the runs already in e2e.json (to add
+    /// a --note, or after a change to the table).
+    #[arg(long, conflicts_with = "append")]
+    render_only: bool,
     /// Print the JSON report on stdout too.
     #[arg(long)]
     json: bool,
@@ -263,7 +275,7 @@ struct Plan {
 }
 
 /// What `kigan inspect --json` says of a recording.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct RecordingInfo {
     frames: u64,
     duration_s: f64,
@@ -292,7 +304,7 @@ struct Lat {
 }
 
 /// End to end plus per stage.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 struct LatencyMs {
     p50: f64,
     p90: f64,
@@ -325,7 +337,7 @@ impl ProcCpu {
 }
 
 /// The numbers this bench takes from one `kigan run` report.
-#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 struct Rates {
     complete: bool,
     /// Data frames metrics received.
@@ -400,7 +412,13 @@ fn rates_from_report(text: &str) -> Result<Rates> {
     let lat = v
         .get("latency_ms")
         .context("the run report has no `latency_ms`")?;
-    let num = |k: &str| lat.get(k).and_then(Value::as_f64).unwrap_or(f64::NAN);
+    let num = |k: &str| lat.get(k).and_then(Value::as_f64).unwrap_or(0.0);
+    for k in ["p50", "p99"] {
+        ensure!(
+            lat.get(k).and_then(Value::as_f64).is_some(),
+            "the run report has no `latency_ms.{k}`"
+        );
+    }
     let stages: BTreeMap<String, Lat> = match lat.get("stages") {
         Some(s) => serde_json::from_value(s.clone())
             .context("the run report's `latency_ms.stages` is malformed")?,
@@ -466,7 +484,7 @@ fn rates_from_report(text: &str) -> Result<Rates> {
 /// CPU of the whole process tree of one run (launcher + stages), from
 /// `getrusage(RUSAGE_CHILDREN)` before and after waiting for the launcher (which reaps
 /// its stages, so their time is folded into its own children's).
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
 struct TreeCpu {
     user_s: f64,
     sys_s: f64,
@@ -487,7 +505,7 @@ fn children_cpu() -> (f64, f64) {
 }
 
 /// One measured run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct RunEntry {
     label: String,
     recording: String,
@@ -503,7 +521,17 @@ struct RunEntry {
     model: String,
     checkpoint: Option<String>,
     cores: Option<Vec<usize>>,
+    /// Where the model ran (kigan run --device; cpu unless given).
+    device: String,
+    /// The `kigan run` command (pinning shown as `taskset -c`; the bench sets the same
+    /// affinity with sched_setaffinity before exec).
     command: String,
+    /// The kigan-bench command line that made this run.
+    invocation: String,
+    commit: Option<String>,
+    /// /proc/loadavg right before and after the run.
+    loadavg_before: String,
+    loadavg_after: String,
     #[serde(flatten)]
     rates: Rates,
     /// frames_per_s / the recording's frame rate (≥ 1: keeps up with real time).
@@ -516,7 +544,7 @@ struct RunEntry {
     warnings: Vec<String>,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct MachineInfo {
     cpu_model: String,
     nproc: usize,
@@ -568,14 +596,18 @@ struct Target {
 #[derive(Debug, Clone, Serialize)]
 struct Report {
     bench: &'static str,
+    /// This invocation's command line.
     command: String,
+    /// Every invocation whose runs are in this file (more than one with --append).
+    commands: Vec<String>,
     launched_by: Option<String>,
     commit: Option<String>,
     git_worktree_dirty: Option<bool>,
     unix_time_s: u64,
     duration_s: f64,
     machine: MachineInfo,
-    note: Option<String>,
+    /// Notes on the conditions (--note; kept across --append).
+    notes: Vec<String>,
     kigan: String,
     /// Whether `kigan run --help` offers `--checkpoint`.
     run_has_checkpoint: bool,
@@ -592,7 +624,8 @@ const METHOD: &str = "each run is `kigan run --lossless` (four processes over ic
     so the latency target is judged at real pacing (--speed 1) and throughput at max speed; CPU per \
     process is the launcher's wait4 rusage (report key `processes`), CPU of the tree is \
     getrusage(RUSAGE_CHILDREN) around the run; agents per frame = track rows / frames of the recording \
-    (kigan inspect --json)";
+    (kigan inspect --json); --cores pins with sched_setaffinity in the child before exec (the stages \
+    inherit it), shown as the equivalent `taskset -c` in the commands";
 
 fn git(args: &[&str]) -> Option<String> {
     let out = Command::new("git")
@@ -960,6 +993,9 @@ fn one_run(
     if let Some(c) = checkpoint {
         cmd.arg("--checkpoint").arg(c);
     }
+    if let Some(d) = &args.device {
+        cmd.args(["--device", d]);
+    }
     if let Some(cores) = &args.cores {
         pin(&mut cmd, cores);
     }
@@ -973,6 +1009,7 @@ fn one_run(
     );
     eprintln!("e2e: [{n}] {shown}");
     let out = File::create(&log).with_context(|| format!("cannot create {}", log.display()))?;
+    let loadavg_before = read_trim("/proc/loadavg");
     let (u0, s0) = children_cpu();
     let t = Instant::now();
     let mut child = cmd
@@ -985,6 +1022,7 @@ fn one_run(
         .with_context(|| format!("`{shown}`; log tail:\n{}", tail(&log, 30)))?;
     let wall_s = t.elapsed().as_secs_f64();
     let (u1, s1) = children_cpu();
+    let loadavg_after = read_trim("/proc/loadavg");
     if !status.success() {
         bail!(
             "`{shown}` failed ({status}); last lines of its stderr ({}):\n{}",
@@ -1029,7 +1067,12 @@ fn one_run(
         model: model.name(),
         checkpoint: checkpoint.map(|c| c.display().to_string()),
         cores: args.cores.as_ref().map(|c| c.0.clone()),
+        device: args.device.clone().unwrap_or_else(|| "cpu".into()),
         command: shown,
+        invocation: command_line(),
+        commit: git(&["rev-parse", "--short", "HEAD"]),
+        loadavg_before,
+        loadavg_after,
         realtime_factor: if info.frame_hz > 0.0 {
             rates.frames_per_s / info.frame_hz
         } else {
@@ -1099,6 +1142,73 @@ fn plans(args: &E2eArgs, ctx: &Ctx, models: &[Model]) -> Result<Vec<Plan>> {
     Ok(v)
 }
 
+/// What an earlier e2e.json holds.
+#[derive(Debug, Default)]
+struct Prev {
+    runs: Vec<RunEntry>,
+    commands: Vec<String>,
+    notes: Vec<String>,
+    machine: Option<MachineInfo>,
+    duration_s: Option<f64>,
+    kigan: Option<String>,
+    run_has_checkpoint: Option<bool>,
+    commit: Option<String>,
+    git_worktree_dirty: Option<bool>,
+}
+
+/// The runs, invocations and notes already in `path` (for --append / --render-only;
+/// nothing when it is missing).
+fn previous(path: &Path) -> Result<Prev> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Prev::default()),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    let runs: Vec<RunEntry> = serde_json::from_value(v.get("runs").cloned().unwrap_or(Value::Null))
+        .with_context(|| {
+            format!(
+                "the runs in {} are not in this version's format (rerun without --append)",
+                path.display()
+            )
+        })?;
+    let strings = |key: &str| -> Vec<String> {
+        v.get(key)
+            .and_then(Value::as_array)
+            .map(|a| {
+                a.iter()
+                    .filter_map(|c| c.as_str().map(str::to_owned))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let mut commands = strings("commands");
+    if commands.is_empty()
+        && let Some(c) = v.get("command").and_then(Value::as_str)
+    {
+        commands.push(c.to_owned());
+    }
+    let mut notes = strings("notes");
+    if let Some(n) = v.get("note").and_then(Value::as_str) {
+        notes.push(n.to_owned());
+    }
+    Ok(Prev {
+        runs,
+        commands,
+        notes,
+        machine: v
+            .get("machine")
+            .cloned()
+            .and_then(|m| serde_json::from_value(m).ok()),
+        duration_s: v.get("duration_s").and_then(Value::as_f64),
+        kigan: v.get("kigan").and_then(Value::as_str).map(str::to_owned),
+        run_has_checkpoint: v.get("run_has_checkpoint").and_then(Value::as_bool),
+        commit: v.get("commit").and_then(Value::as_str).map(str::to_owned),
+        git_worktree_dirty: v.get("git_worktree_dirty").and_then(Value::as_bool),
+    })
+}
+
 /// The models to run, in order, without duplicates.
 fn models_of(args: &E2eArgs) -> Vec<Model> {
     let mut v: Vec<Model> = match (&args.model, &args.checkpoint) {
@@ -1122,6 +1232,35 @@ fn models_of(args: &E2eArgs) -> Vec<Model> {
 pub fn run(args: &E2eArgs) -> Result<()> {
     let started = Instant::now();
     let mut machine = MachineInfo::probe();
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("results"));
+    let jp = out.join("e2e.json");
+    if args.render_only {
+        let prev = previous(&jp)?;
+        ensure!(
+            !prev.runs.is_empty(),
+            "--render-only: no runs in {}",
+            jp.display()
+        );
+        let machine = prev.machine.unwrap_or(machine);
+        let report = Report {
+            command: prev.commands.last().cloned().unwrap_or_default(),
+            commands: prev.commands,
+            duration_s: prev.duration_s.unwrap_or(0.0),
+            notes: with_note(prev.notes, &args.note),
+            kigan: prev.kigan.unwrap_or_default(),
+            run_has_checkpoint: prev.run_has_checkpoint.unwrap_or(false),
+            commit: prev.commit,
+            git_worktree_dirty: prev.git_worktree_dirty,
+            targets: evaluate(&prev.runs, &machine),
+            machine,
+            runs: prev.runs,
+            ..report_base(args)
+        };
+        return write_report(args, &out, &report);
+    }
     let kigan = sibling_exe("kigan", &args.kigan)?;
     let cache = args.cache.clone().unwrap_or_else(default_cache);
     let logs = cache.join("logs");
@@ -1162,7 +1301,13 @@ pub fn run(args: &E2eArgs) -> Result<()> {
         let c = prepare_model(args, &ctx, m, &first.recording)?;
         checkpoints.push((m.clone(), c));
     }
-    let mut runs = Vec::new();
+    let prev = if args.append {
+        previous(&jp)?
+    } else {
+        Prev::default()
+    };
+    let (mut runs, mut commands) = (prev.runs, prev.commands);
+    commands.push(command_line());
     for (n, p) in plans.iter().enumerate() {
         let info = &infos[&p.recording];
         let checkpoint = checkpoints
@@ -1184,10 +1329,35 @@ pub fn run(args: &E2eArgs) -> Result<()> {
         runs.push(r);
     }
     machine.loadavg_end = read_trim("/proc/loadavg");
-    let targets = evaluate(&runs, &machine);
     let report = Report {
+        commands,
+        duration_s: started.elapsed().as_secs_f64(),
+        notes: with_note(prev.notes, &args.note),
+        kigan: kigan.display().to_string(),
+        run_has_checkpoint: has_ckpt,
+        targets: evaluate(&runs, &machine),
+        machine,
+        runs,
+        ..report_base(args)
+    };
+    write_report(args, &out, &report)
+}
+
+fn with_note(mut notes: Vec<String>, note: &Option<String>) -> Vec<String> {
+    if let Some(n) = note
+        && !notes.contains(n)
+    {
+        notes.push(n.clone());
+    }
+    notes
+}
+
+/// The parts of a report that describe this invocation.
+fn report_base(args: &E2eArgs) -> Report {
+    Report {
         bench: "e2e",
         command: command_line(),
+        commands: Vec::new(),
         launched_by: (std::env::var("CARGO_PKG_NAME").as_deref() == Ok("kigan-bench"))
             .then(|| "cargo run".to_owned()),
         commit: git(&["rev-parse", "--short", "HEAD"]),
@@ -1196,31 +1366,34 @@ pub fn run(args: &E2eArgs) -> Result<()> {
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_secs())
             .unwrap_or(0),
-        duration_s: started.elapsed().as_secs_f64(),
-        machine,
-        note: args.note.clone(),
-        kigan: kigan.display().to_string(),
-        run_has_checkpoint: has_ckpt,
+        duration_s: 0.0,
+        machine: MachineInfo::probe(),
+        notes: Vec::new(),
+        kigan: args
+            .kigan
+            .as_ref()
+            .map(|k| k.display().to_string())
+            .unwrap_or_default(),
+        run_has_checkpoint: false,
         method: METHOD,
-        runs,
-        targets,
-    };
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("results"));
-    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let json = serde_json::to_string_pretty(&report)?;
+        runs: Vec::new(),
+        targets: Vec::new(),
+    }
+}
+
+fn write_report(args: &E2eArgs, out: &Path, report: &Report) -> Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let json = serde_json::to_string_pretty(report)?;
     let jp = out.join("e2e.json");
     std::fs::write(&jp, format!("{json}\n"))
         .with_context(|| format!("cannot write {}", jp.display()))?;
+    let md = markdown(report);
     let mp = out.join("e2e.md");
-    std::fs::write(&mp, markdown(&report))
-        .with_context(|| format!("cannot write {}", mp.display()))?;
+    std::fs::write(&mp, &md).with_context(|| format!("cannot write {}", mp.display()))?;
     if args.json {
         println!("{json}");
     } else {
-        println!("{}", markdown(&report));
+        println!("{md}");
     }
     eprintln!("wrote {} and {}", mp.display(), jp.display());
     Ok(())
@@ -1247,7 +1420,9 @@ fn evaluate(runs: &[RunEntry], m: &MachineInfo) -> Vec<Target> {
     );
     let eligible: Vec<&RunEntry> = runs
         .iter()
-        .filter(|r| at_sind_density(r) && r.k == TARGET_K && on_target_cores(r, m))
+        .filter(|r| {
+            r.device == "cpu" && at_sind_density(r) && r.k == TARGET_K && on_target_cores(r, m)
+        })
         .collect();
     let mut out = Vec::new();
     if eligible.is_empty() {
@@ -1328,12 +1503,32 @@ fn evaluate(runs: &[RunEntry], m: &MachineInfo) -> Vec<Target> {
             why: why.join("; "),
         });
     }
-    out.push(Target {
-        target: format!("GPU end-to-end p99 ≤ {GPU_TARGET_P99_MS} ms per frame"),
-        model: None,
-        verdict: "not evaluated".into(),
-        why: "this is a CPU run; the GPU run (--features cuda on the device) comes later".into(),
-    });
+    let gpu_name = format!("GPU end-to-end p99 ≤ {GPU_TARGET_P99_MS} ms per frame");
+    let gpu: Vec<&RunEntry> = runs
+        .iter()
+        .filter(|r| r.device == "cuda" && r.speed == "1" && !r.model.starts_with("cv"))
+        .collect();
+    if gpu.is_empty() {
+        out.push(Target {
+            target: gpu_name.clone(),
+            model: None,
+            verdict: "not evaluated".into(),
+            why: "no KI-GAN run on --device cuda at 1× real time here; the GPU run comes later"
+                .into(),
+        });
+    }
+    for r in gpu {
+        let ok = r.rates.latency_ms.p99 <= GPU_TARGET_P99_MS && r.rates.dropped == 0;
+        out.push(Target {
+            target: gpu_name.clone(),
+            model: Some(r.model.clone()),
+            verdict: if ok { "met" } else { "missed" }.into(),
+            why: format!(
+                "{}: end-to-end p99 {:.2} ms (p50 {:.2}), dropped {}",
+                r.label, r.rates.latency_ms.p99, r.rates.latency_ms.p50, r.rates.dropped
+            ),
+        });
+    }
     out
 }
 
@@ -1370,23 +1565,49 @@ fn markdown(rep: &Report) -> String {
     let mut s = String::new();
     let m = &rep.machine;
     let _ = writeln!(s, "# kigan-bench e2e\n");
-    let _ = writeln!(
-        s,
-        "Command: `{}`{}  ",
-        rep.command,
-        match &rep.launched_by {
-            Some(l) => format!(" (launched by {l})"),
-            None => String::new(),
+    if rep.commands.len() > 1 {
+        let _ = writeln!(
+            s,
+            "Commands (runs of each, in order; `--append` adds to the file):
+"
+        );
+        for c in &rep.commands {
+            let _ = writeln!(s, "- `{c}`");
         }
-    );
+        let _ = writeln!(s);
+    } else {
+        let _ = writeln!(
+            s,
+            "Command: `{}`{}  ",
+            rep.command,
+            match &rep.launched_by {
+                Some(l) => format!(" (launched by {l})"),
+                None => String::new(),
+            }
+        );
+    }
     let _ = writeln!(
         s,
-        "Commit: {}{}; took {:.0} s  ",
+        "Commit: {}{}{}; the last invocation took {:.0} s  ",
         rep.commit.as_deref().unwrap_or("unknown"),
         if rep.git_worktree_dirty == Some(true) {
             " (work tree dirty)"
         } else {
             ""
+        },
+        {
+            let mut c: Vec<&str> = Vec::new();
+            for r in &rep.runs {
+                let x = r.commit.as_deref().unwrap_or("unknown");
+                if !c.contains(&x) {
+                    c.push(x);
+                }
+            }
+            if c.len() > 1 || c.first().copied() != rep.commit.as_deref() {
+                format!(" (the runs: at {})", c.join(", "))
+            } else {
+                String::new()
+            }
         },
         rep.duration_s
     );
@@ -1395,7 +1616,7 @@ fn markdown(rep: &Report) -> String {
         "Machine: {} × {}, kernel {}; load average {} → {}\n",
         m.nproc, m.cpu_model, m.kernel, m.loadavg_start, m.loadavg_end
     );
-    if let Some(n) = &rep.note {
+    for n in &rep.notes {
         let _ = writeln!(s, "**Note:** {n}\n");
     }
     let load = |l: &str| {
@@ -1403,9 +1624,14 @@ fn markdown(rep: &Report) -> String {
             .next()
             .and_then(|v| v.parse::<f64>().ok())
     };
-    let busiest = load(&m.loadavg_start)
+    let busiest = [&m.loadavg_start, &m.loadavg_end]
         .into_iter()
-        .chain(load(&m.loadavg_end))
+        .chain(
+            rep.runs
+                .iter()
+                .flat_map(|r| [&r.loadavg_before, &r.loadavg_after]),
+        )
+        .filter_map(|l| load(l))
         .fold(0.0, f64::max);
     if busiest > m.nproc as f64 * 0.5 {
         let _ = writeln!(
@@ -1418,22 +1644,27 @@ fn markdown(rep: &Report) -> String {
     let _ = writeln!(s, "Method: {}\n", rep.method);
     let _ = writeln!(
         s,
-        "| run | model | K | cores | speed | agents/frame | agents/window | frames/s | × real time | windows/s | agent preds/s | e2e p50 ms | e2e p99 ms | dropped | CPU s per process | CPU s tree (cores busy) | wall s |"
+        "| run | model | K | cores | speed | agents/frame | agents/window | frames/s | × real time | windows/s | agent preds/s | e2e p50 ms | e2e p99 ms | dropped | CPU s per process | CPU s tree (cores busy) | wall s | load 1m |"
     );
     let _ = writeln!(
         s,
-        "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|"
+        "|---|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---|"
     );
     for r in &rep.runs {
         let _ = writeln!(
             s,
-            "| {} | {}{} | {} | {} | {} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} | {} | {} | {:.1} ({:.2}) | {:.1} |",
+            "| {} | {}{}{} | {} | {} | {} | {:.1} | {} | {:.1} | {:.1} | {:.1} | {:.0} | {:.2} | {:.2} | {} | {} | {:.1} ({:.2}) | {:.1} | {} → {} |",
             r.label,
             r.model,
             if r.rates.model_versions.is_empty() {
                 String::new()
             } else {
                 format!(" (v{})", r.rates.model_versions.join(","))
+            },
+            if r.device == "cpu" {
+                String::new()
+            } else {
+                format!(" on {}", r.device)
             },
             r.k,
             r.cores
@@ -1457,7 +1688,13 @@ fn markdown(rep: &Report) -> String {
             cpu_cell(r),
             r.cpu_tree.user_s + r.cpu_tree.sys_s,
             r.cpu_tree.cores_busy,
-            r.wall_s
+            r.wall_s,
+            load(&r.loadavg_before)
+                .map(|l| format!("{l:.1}"))
+                .unwrap_or_else(|| "?".into()),
+            load(&r.loadavg_after)
+                .map(|l| format!("{l:.1}"))
+                .unwrap_or_else(|| "?".into()),
         );
     }
     let _ = writeln!(s, "\nPer-stage latency, ms (p50 / p99):\n");
@@ -1520,6 +1757,13 @@ fn markdown(rep: &Report) -> String {
             opt(r.rates.ade, 3),
             opt(r.rates.fde, 3),
             if r.rates.complete { "yes" } else { "**no**" }
+        );
+    }
+    if rep.runs.iter().any(|r| r.model.starts_with("untrained")) {
+        let _ = writeln!(
+            s,
+            "\nuntrained-* models are KI-GAN checkpoints after one training step: their cost is a \
+             trained model's, their minADE / minFDE mean nothing."
         );
     }
     let warned: Vec<&RunEntry> = rep.runs.iter().filter(|r| !r.warnings.is_empty()).collect();
@@ -1673,5 +1917,70 @@ mod tests {
         assert_eq!(p["infer"].cpu_s(), Some(4.0));
         assert_eq!(p["infer"].max_rss_kib, Some(90000));
         assert!(rates_from_report("{}").is_err());
+    }
+
+    #[test]
+    fn appended_runs_read_back() {
+        let rates = rates_from_report(SAMPLE).unwrap();
+        let info = RecordingInfo {
+            frames: 1200,
+            duration_s: 120.0,
+            rows: 14400,
+            tracks: 80,
+            agents_per_frame: 12.0,
+            frame_hz: 10.0,
+        };
+        let entry = RunEntry {
+            label: "d1-max-k20-cv".into(),
+            recording: "r".into(),
+            density: Some(1.0),
+            minutes: Some(2.0),
+            recording_info: info,
+            agents_per_frame: 12.0,
+            speed: "max".into(),
+            k: 20,
+            model: "cv".into(),
+            checkpoint: None,
+            cores: Some(vec![0, 1]),
+            device: "cpu".into(),
+            command: "kigan run".into(),
+            invocation: "kigan-bench e2e".into(),
+            commit: None,
+            loadavg_before: "1.0".into(),
+            loadavg_after: "2.0".into(),
+            realtime_factor: rates.frames_per_s / 10.0,
+            rates,
+            cpu_tree: TreeCpu::default(),
+            wall_s: 5.0,
+            report: "x.json".into(),
+            log: "x.log".into(),
+            warnings: vec![],
+        };
+        let path =
+            std::env::temp_dir().join(format!("kigan-bench-e2e-{}.json", std::process::id()));
+        let json = serde_json::json!({ "command": "first", "runs": [&entry] });
+        std::fs::write(&path, json.to_string()).unwrap();
+        let Prev { runs, commands, .. } = previous(&path).unwrap();
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(commands, vec!["first".to_string()]);
+        assert_eq!(runs.len(), 1);
+        assert_eq!(runs[0].rates, entry.rates);
+        assert_eq!(runs[0].label, entry.label);
+        let machine = MachineInfo {
+            cpu_model: "x".into(),
+            nproc: 2,
+            kernel: "k".into(),
+            loadavg_start: String::new(),
+            loadavg_end: String::new(),
+        };
+        let t = evaluate(&runs, &machine);
+        assert_eq!(t[0].verdict, "partly evaluated (no failure seen)");
+        assert_eq!(t[0].model.as_deref(), Some("cv"));
+        assert!(
+            previous(Path::new("/nonexistent/e2e.json"))
+                .unwrap()
+                .runs
+                .is_empty()
+        );
     }
 }

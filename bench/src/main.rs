@@ -21,7 +21,7 @@ enum Command {
     /// One-hop IPC latency/throughput: iceoryx2 zero-copy vs copy vs Unix socket.
     Ipc(ipc::IpcArgs),
     /// The whole pipeline (kigan run --lossless): rates, latency, CPU per process.
-    E2e(e2e::E2eArgs),
+    E2e(Box<e2e::E2eArgs>),
 }
 
 fn main() -> anyhow::Result<()> {

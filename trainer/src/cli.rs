@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::ValueEnum;
 
 use kigan_common::model::{KiGanConfig, Pooling};
@@ -248,7 +248,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 run::<crate::CudaBackend>(&opts, Default::default(), stop, &mut announce)?
             }
             #[cfg(not(feature = "cuda"))]
-            bail!("kigan-train: --device cuda needs a build with --features cuda")
+            anyhow::bail!("kigan-train: --device cuda needs a build with --features cuda")
         }
     };
     if a.json {
