@@ -53,6 +53,20 @@ pub struct InferArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Threads per forward call on a CPU backend (`KiGanConfig::cpu_threads`):
+    /// 0 = the CPUs this process may use, 1 = single-threaded.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Tune glibc's allocator for inference first (`kigan_common::model::nn::tune_allocator`).
+    #[arg(long)]
+    malloc_tune: bool,
+    /// Stop timing after this many seconds of timed calls (at least 3 calls).
+    #[arg(long)]
+    budget_s: Option<f64>,
+    /// Also time the stages of one call separately (agent encoder, traffic encoder,
+    /// pooling, context MLP, decoder) and print their thread-CPU p50s.
+    #[arg(long)]
+    breakdown: bool,
     /// Before timing, check that this backend's forecasts equal ndarray's for the same
     /// weights, batch and noise (`max_rel` in the output; fails above 1e-4).
     #[arg(long)]
@@ -122,6 +136,17 @@ fn thread_cpu_ns() -> Option<u64> {
     text.split_whitespace().next()?.parse().ok()
 }
 
+/// CPU time of the whole process, all threads (`CLOCK_PROCESS_CPUTIME_ID`, ns).
+fn process_cpu_ns() -> Option<u64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec for the duration of the call.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    (rc == 0).then(|| ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64)
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -171,8 +196,9 @@ fn bench<B: Backend>(
     let model: KiGan<B> = config.init(device).context("building the model")?;
     let host = scene(args.scenes, args.agents, config.obs_len, 42);
     let mut rng = StdRng::seed_from_u64(7);
-    let mut once = || -> anyhow::Result<(f64, Option<f64>)> {
+    let mut once = || -> anyhow::Result<(f64, Option<f64>, Option<f64>)> {
         let cpu0 = thread_cpu_ns();
+        let pcpu0 = process_cpu_ns();
         let start = Instant::now();
         let batch = SceneBatch::<B>::from_host(&host, device)?;
         let noise = sample_noise(
@@ -190,27 +216,48 @@ fn bench<B: Backend>(
         let cpu = cpu0
             .zip(thread_cpu_ns())
             .map(|(a, b)| b.saturating_sub(a) as f64 / 1e6);
+        let pcpu = pcpu0
+            .zip(process_cpu_ns())
+            .map(|(a, b)| b.saturating_sub(a) as f64 / 1e6);
         if positions.iter().any(|v| !v.is_finite()) {
             bail!("non-finite forecast");
         }
-        Ok((elapsed, cpu))
+        Ok((elapsed, cpu, pcpu))
     };
     for _ in 0..args.warmup {
         once()?;
     }
     let mut times = Vec::with_capacity(args.iters);
     let mut cpu_times = Vec::with_capacity(args.iters);
-    for _ in 0..args.iters {
-        let (wall, cpu) = once()?;
+    let mut pcpu_times = Vec::with_capacity(args.iters);
+    let timed = Instant::now();
+    for i in 0..args.iters {
+        if let Some(budget) = args.budget_s
+            && i >= 3
+            && timed.elapsed().as_secs_f64() > budget
+        {
+            break;
+        }
+        let (wall, cpu, pcpu) = once()?;
         times.push(wall);
         cpu_times.extend(cpu);
+        pcpu_times.extend(pcpu);
     }
+    let iters = times.len();
     times.sort_by(f64::total_cmp);
     cpu_times.sort_by(f64::total_cmp);
+    pcpu_times.sort_by(f64::total_cmp);
     let cpu_p50 = (!cpu_times.is_empty()).then(|| percentile(&cpu_times, 0.5));
+    let pcpu_p50 = (!pcpu_times.is_empty()).then(|| percentile(&pcpu_times, 0.5));
+    let threads = kigan_common::model::nn::cpu_threads::<B>(config.cpu_threads, device);
     let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
     let params = burn::module::Module::num_params(&model);
+    let breakdown = if args.breakdown {
+        Some(stage_breakdown::<B>(args, config, &model, &host, device)?)
+    } else {
+        None
+    };
     let pool = match args.pool {
         PoolWhen::Once => "once",
         PoolWhen::Every => "every",
@@ -221,6 +268,9 @@ fn bench<B: Backend>(
             "p99_ms": p99,
             "mean_ms": mean,
             "thread_cpu_p50_ms": cpu_p50,
+            "process_cpu_p50_ms": pcpu_p50,
+            "threads": threads,
+            "malloc_tune": args.malloc_tune,
             "min_ms": times.first(),
             "max_ms": times.last(),
             "agents": args.agents,
@@ -231,33 +281,129 @@ fn bench<B: Backend>(
             "pairwise": format!("{:?}", config.pairwise),
             "fold_decoder": config.fold_decoder,
             "device": device_name,
-            "iters": args.iters,
+            "iters": iters,
             "config": if args.small { "small" } else { "default" },
             "params": params,
             "agree_max_rel": agree.map(|a| a.0),
             "agree_max_abs_m": agree.map(|a| a.1),
             "agree_values": agree.map(|a| a.2),
+            "breakdown_wall_p50_ms": breakdown.as_ref().map(|b| b.iter().map(|(n, v)| (n.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>()),
         });
         println!("{report}");
     } else {
         println!(
-            "infer device={device_name} config={} pooling={:?} pool={pool} pairwise={:?} fold={} scenes={} agents={} k={} iters={} params={params}",
+            "infer device={device_name} config={} pooling={:?} pool={pool} pairwise={:?} fold={} threads={threads} malloc_tune={} scenes={} agents={} k={} iters={iters} params={params}",
             if args.small { "small" } else { "default" },
             config.pooling,
             config.pairwise,
             config.fold_decoder,
+            args.malloc_tune,
             args.scenes,
             args.agents,
             args.k,
-            args.iters,
         );
         let cpu = cpu_p50.map_or_else(|| "n/a".to_string(), |c| format!("{c:.3}"));
-        println!("p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3} thread_cpu_p50_ms={cpu}");
+        let pcpu = pcpu_p50.map_or_else(|| "n/a".to_string(), |c| format!("{c:.3}"));
+        println!(
+            "p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3} thread_cpu_p50_ms={cpu} process_cpu_p50_ms={pcpu}"
+        );
+        if let Some(b) = &breakdown {
+            let parts: Vec<String> = b.iter().map(|(n, v)| format!("{n}={v:.3}")).collect();
+            println!("breakdown wall_p50_ms: {}", parts.join(" "));
+        }
         if let Some((rel, abs, n)) = agree {
             println!("agrees with ndarray: max_rel={rel:.2e} max_abs={abs:.2e} m over {n} values");
         }
     }
     Ok(())
+}
+
+/// Wall p50 (ms) of each stage of a forward call, each stage timed on its own
+/// with its inputs computed beforehand (so the stages do not sum exactly to a call).
+fn stage_breakdown<B: Backend>(
+    args: &InferArgs,
+    config: &KiGanConfig,
+    model: &KiGan<B>,
+    host: &HostBatch,
+    device: &B::Device,
+) -> anyhow::Result<Vec<(&'static str, f64)>> {
+    use burn::tensor::Tensor;
+    use kigan_common::model::pooling::PoolInput;
+    let batch = SceneBatch::<B>::from_host(host, device)?;
+    let mut rng = StdRng::seed_from_u64(7);
+    let noise = sample_noise(
+        [args.k, args.scenes, args.agents, config.noise_dim],
+        &mut rng,
+        device,
+    );
+    let sync = |t: Tensor<B, 3>| {
+        let _ = t.into_data();
+    };
+    let iters = args.iters.max(5);
+    let time = |f: &mut dyn FnMut()| -> f64 {
+        f();
+        let mut v: Vec<f64> = (0..iters)
+            .map(|_| {
+                let t0 = Instant::now();
+                f();
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect();
+        v.sort_by(f64::total_cmp);
+        percentile(&v, 0.5)
+    };
+    let combined = model.encoder.forward(
+        batch.displacements(),
+        batch.obs_motion.clone(),
+        batch.class.clone(),
+        batch.size.clone(),
+    );
+    let mut out = Vec::new();
+    out.push((
+        "agent_encoder",
+        time(&mut || {
+            sync(model.encoder.forward(
+                batch.displacements(),
+                batch.obs_motion.clone(),
+                batch.class.clone(),
+                batch.size.clone(),
+            ))
+        }),
+    ));
+    if let Some(t) = &model.traffic {
+        out.push((
+            "traffic",
+            time(&mut || {
+                let _ = t.forward(batch.phase.clone()).into_data();
+            }),
+        ));
+    }
+    if let Some(pool) = &model.pool {
+        let input = PoolInput {
+            pos: batch.last_xy(),
+            vel: batch.last_velocity(),
+            hidden: combined.clone(),
+            mask: batch.mask.clone(),
+        };
+        out.push((
+            "pool",
+            time(&mut || sync(pool.forward(input.clone()).pooled)),
+        ));
+    }
+    let encoded = model.encode(&batch);
+    out.push((
+        "encode_total",
+        time(&mut || sync(model.encode(&batch).context)),
+    ));
+    out.push((
+        "decode",
+        time(&mut || {
+            let _ = model
+                .decode(&encoded, noise.clone())
+                .map(|o| o.positions.into_data());
+        }),
+    ));
+    Ok(out)
 }
 
 /// Runs the benchmark.
@@ -283,7 +429,11 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         } else {
             PairwiseMode::Factored
         })
-        .with_fold_decoder(!args.no_fold);
+        .with_fold_decoder(!args.no_fold)
+        .with_cpu_threads(args.threads);
+    if args.malloc_tune && !kigan_common::model::nn::tune_allocator() {
+        bail!("--malloc-tune: mallopt refused a setting (or not glibc)");
+    }
     match args.device {
         DeviceKind::Cpu => {
             bench::<burn::backend::NdArray>(args, &config, &Default::default(), "cpu-ndarray")

@@ -50,8 +50,13 @@ pub enum AnnounceError {
 fn open_service(
     node_name: &str,
     service: &str,
-) -> Result<(Node<Ipc>, iceoryx2::service::port_factory::event::PortFactory<Ipc>), AnnounceError>
-{
+) -> Result<
+    (
+        Node<Ipc>,
+        iceoryx2::service::port_factory::event::PortFactory<Ipc>,
+    ),
+    AnnounceError,
+> {
     let err = |what: &'static str| {
         move |e: String| AnnounceError::Open {
             service: service.to_string(),

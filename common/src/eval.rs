@@ -336,12 +336,8 @@ fn score_batch(
         }
         let scored: Vec<bool> = w.agents.iter().map(|a| a.future.len() >= p).collect();
         let best_scene = |v: &[f64]| -> usize {
-            let sum = |x: usize| -> f64 {
-                (0..n)
-                    .filter(|&a| scored[a])
-                    .map(|a| v[x * n + a])
-                    .sum()
-            };
+            let sum =
+                |x: usize| -> f64 { (0..n).filter(|&a| scored[a]).map(|a| v[x * n + a]).sum() };
             (0..k)
                 .min_by(|&x, &y| sum(x).total_cmp(&sum(y)))
                 .unwrap_or(0)

@@ -9,9 +9,7 @@ use std::path::{Path, PathBuf};
 use burn::backend::NdArray;
 use kigan_common::dataset::Dataset;
 use kigan_common::ethucy;
-use kigan_common::eval::{
-    EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows,
-};
+use kigan_common::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows};
 use kigan_common::model::{
     CheckpointError, ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling,
     Predictor, load_model,

@@ -63,6 +63,25 @@ pub trait Forecaster: Send {
     ) -> Result<(), ForecastError>;
 }
 
+/// The argument checks every [`Forecaster::predict`] makes: one output per window, `k`
+/// and `pred_len` within the payload's capacity.
+pub fn check_args(
+    name: &'static str,
+    windows: usize,
+    outputs: usize,
+    k: usize,
+    pred_len: usize,
+) -> Result<(), ForecastError> {
+    let fail = |msg: String| ForecastError::Failed { name, msg };
+    if windows != outputs {
+        return Err(fail(format!("{windows} windows but {outputs} outputs")));
+    }
+    if k == 0 || k > MAX_K || pred_len == 0 || pred_len > MAX_PRED {
+        return Err(fail(format!("k {k} / pred_len {pred_len} out of range")));
+    }
+    Ok(())
+}
+
 /// The constant-velocity baseline: last observed position + last observed (vx, vy) ×
 /// elapsed time, the same for all K samples.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -103,16 +122,7 @@ impl Forecaster for ConstantVelocity {
             name: "constant-velocity",
             msg,
         };
-        if windows.len() != out.len() {
-            return Err(fail(format!(
-                "{} windows but {} outputs",
-                windows.len(),
-                out.len()
-            )));
-        }
-        if k == 0 || k > MAX_K || pred_len == 0 || pred_len > MAX_PRED {
-            return Err(fail(format!("k {k} / pred_len {pred_len} out of range")));
-        }
+        check_args("constant-velocity", windows.len(), out.len(), k, pred_len)?;
         for (w, p) in windows.iter().zip(out.iter_mut()) {
             let agents = w.agents().map_err(|e| fail(e.to_string()))?;
             let obs = w.obs_len as usize;

@@ -307,7 +307,11 @@ impl Launcher {
         // The child is reaped with wait4 below; std's handle is not needed (dropping it
         // neither waits nor kills).
         drop(child);
-        eprintln!("kigan run: started {} (pid {})", c.name(), c.pid);
+        eprintln!(
+            "kigan run: started {} (pid {})",
+            c.stage.map_or("trainer", |s| s.name()),
+            c.pid
+        );
         Ok(c)
     }
 
@@ -497,7 +501,10 @@ impl Launcher {
                 };
                 targs.push("--data".to_string());
                 targs.extend(t.data.iter().map(|d| d.display().to_string()));
-                let out = cfg.checkpoint.clone().unwrap_or_else(|| PathBuf::from("checkpoints"));
+                let out = cfg
+                    .checkpoint
+                    .clone()
+                    .unwrap_or_else(|| PathBuf::from("checkpoints"));
                 targs.extend([
                     "--out".into(),
                     out.display().to_string(),
@@ -552,7 +559,10 @@ impl Launcher {
             .children
             .iter()
             .filter_map(|c| {
-                let key = c.stage.map(|s| s.name().to_string()).unwrap_or("trainer".into());
+                let key = c
+                    .stage
+                    .map(|s| s.name().to_string())
+                    .unwrap_or("trainer".into());
                 c.usage.map(|u| (key, u))
             })
             .collect();

@@ -705,7 +705,10 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
             .find(|p| p.extension().is_some_and(|x| x == "mpk"))
             .expect("a weights file");
         let len = std::fs::metadata(&weights).unwrap().len();
-        let f = std::fs::OpenOptions::new().write(true).open(&weights).unwrap();
+        let f = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&weights)
+            .unwrap();
         f.set_len(len / 2).unwrap();
     }
     dir.set_pointer(LATEST, version).expect("latest pointer");
@@ -785,20 +788,36 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
 
     // `kigan eval` of the same checkpoint on the same recording, with the live
     // pipeline's scene composition and the same noise seed.
-    let mut cmd = Command::new(bin("kigan"));
-    cmd.args(["eval", "--protocol", "live", "--k", "20", "--seed", "7", "--json"])
+    let eval = |seed: &str| -> serde_json::Value {
+        let mut cmd = Command::new(bin("kigan"));
+        cmd.args([
+            "eval",
+            "--protocol",
+            "live",
+            "--k",
+            "20",
+            "--seed",
+            seed,
+            "--json",
+        ])
         .arg("--checkpoint")
         .arg(&ckpt)
         .arg("--data")
         .arg(&data);
-    let out = run_guarded(cmd, "kigan eval");
-    assert!(
-        out.status.success(),
-        "kigan eval failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
+        let out = run_guarded(cmd, "kigan eval");
+        assert!(
+            out.status.success(),
+            "kigan eval failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).expect("eval JSON")
+    };
+    let e = eval("7");
+    assert_eq!(
+        u(&e, &["agents"]),
+        u(&r, &["scored"]),
+        "scored agent-windows"
     );
-    let e: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval JSON");
-    assert_eq!(u(&e, &["agents"]), u(&r, &["scored"]), "scored agent-windows");
     for key in ["ade", "fde"] {
         let (live, offline) = (r[key].as_f64().unwrap(), e[key].as_f64().unwrap());
         assert!(
@@ -807,14 +826,7 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
         );
     }
     // A different seed gives different samples (the comparison above is not vacuous).
-    let mut cmd = Command::new(bin("kigan"));
-    cmd.args(["eval", "--protocol", "live", "--k", "20", "--seed", "8", "--json"])
-        .arg("--checkpoint")
-        .arg(&ckpt)
-        .arg("--data")
-        .arg(&data);
-    let out = run_guarded(cmd, "kigan eval (other seed)");
-    let e8: serde_json::Value = serde_json::from_slice(&out.stdout).expect("eval JSON");
+    let e8 = eval("8");
     assert_ne!(e8["ade"].as_f64(), e["ade"].as_f64());
 }
 

@@ -10,10 +10,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::Context;
 use clap::ValueEnum;
 
-use kigan_common::model::{KiGanConfig, Pooling};
 use crate::data::DataSpec;
 use crate::gan::TrainConfig;
 use crate::{RunOptions, run};
+use kigan_common::model::{KiGanConfig, Pooling};
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
 enum Device {
@@ -212,10 +212,21 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
+        // A Ctrl-C in a terminal reaches the whole process group, and `kigan run` (or
+        // `timeout`) forwards it too: one keypress can arrive twice within
+        // microseconds. Only a second signal at least a second after the first aborts.
+        let first = std::sync::OnceLock::<std::time::Instant>::new();
         ctrlc::set_handler(move || {
             if stop.swap(true, Ordering::SeqCst) {
-                std::process::exit(130);
+                if first
+                    .get()
+                    .is_some_and(|t| t.elapsed() >= std::time::Duration::from_secs(1))
+                {
+                    std::process::exit(130);
+                }
+                return;
             }
+            let _ = first.set(std::time::Instant::now());
             eprintln!(
                 "kigan-train: interrupted, writing a final checkpoint (Ctrl-C again to abort)"
             );
@@ -224,8 +235,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
     }
     let announcer = match &a.announce {
         Some(prefix) => Some(
-            kigan_common::announce::Announcer::open(prefix)
-                .context("kigan-train: --announce")?,
+            kigan_common::announce::Announcer::open(prefix).context("kigan-train: --announce")?,
         ),
         None => None,
     };
@@ -233,15 +243,20 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         eprintln!("kigan-train: checkpoint v{v} at {}", p.display());
         if let Some(an) = &announcer {
             match an.announce() {
-                Ok(n) => tracing::debug!(version = v, listeners = n, service = an.service(), "announced"),
-                Err(e) => tracing::warn!(error = %e, "kigan-train: announcing checkpoint v{v} failed"),
+                Ok(n) => tracing::debug!(
+                    version = v,
+                    listeners = n,
+                    service = an.service(),
+                    "announced"
+                ),
+                Err(e) => {
+                    tracing::warn!(error = %e, "kigan-train: announcing checkpoint v{v} failed")
+                }
             }
         }
     };
     let summary = match a.device {
-        Device::Cpu => {
-            run::<crate::CpuBackend>(&opts, Default::default(), stop, &mut announce)?
-        }
+        Device::Cpu => run::<crate::CpuBackend>(&opts, Default::default(), stop, &mut announce)?,
         Device::Cuda => {
             #[cfg(feature = "cuda")]
             {

@@ -3,8 +3,8 @@
 //! the checkpoint directory protocol ([`ckpt`]) and the GAN loop ([`gan`]); the
 //! `kigan-train` binary is a thin command line over [`run`].
 
-pub mod cli;
 pub mod ckpt;
+pub mod cli;
 pub mod data;
 pub mod gan;
 

@@ -364,7 +364,10 @@ mod tests {
             }
         }
         // The samples differ among themselves, and another key gives other samples.
-        assert_ne!(one.at(0, 0, 0, cfg.pred_len - 1), one.at(1, 0, 0, cfg.pred_len - 1));
+        assert_ne!(
+            one.at(0, 0, 0, cfg.pred_len - 1),
+            one.at(1, 0, 0, cfg.pred_len - 1)
+        );
         alone.noise_keys = vec![101];
         let other = predictor.predict(&alone, k).expect("other key");
         assert_ne!(other.positions, one.positions);

@@ -124,6 +124,13 @@ pub struct KiGanConfig {
     /// the recurrent matrix (exact algebra; only when not pooling at every step).
     #[config(default = true)]
     pub fold_decoder: bool,
+    /// Threads one forward call may use on a CPU backend (ndarray, flex; never under
+    /// autodiff): 0 = the CPUs the process may run on, 1 = single-threaded (the
+    /// reference). The K samples of the decoder and the query agents of the pooling are
+    /// split into that many row blocks, and the trajectory and motion encoders run side
+    /// by side; every row is computed exactly as on one thread.
+    #[config(default = 0)]
+    pub cpu_threads: usize,
     /// Table 3 ablation: traffic-signal encoder on/off.
     #[config(default = true)]
     pub use_traffic: bool,

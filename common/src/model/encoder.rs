@@ -89,19 +89,52 @@ impl<B: Backend> AgentEncoder<B> {
         class: Tensor<B, 2, Int>,
         size: Tensor<B, 3>,
     ) -> Tensor<B, 3> {
+        self.forward_threaded(displacements, motion, class, size, 1)
+    }
+
+    /// [`AgentEncoder::forward`], with the trajectory LSTM on a thread of its own beside
+    /// the motion LSTM when `threads > 1` (same numbers: the two are independent).
+    ///
+    /// # Shapes
+    /// As [`AgentEncoder::forward`].
+    pub fn forward_threaded(
+        &self,
+        displacements: Tensor<B, 4>,
+        motion: Tensor<B, 4>,
+        class: Tensor<B, 2, Int>,
+        size: Tensor<B, 3>,
+        threads: usize,
+    ) -> Tensor<B, 3> {
         let [b, a, l, _] = displacements.dims();
         let n = b * a;
         let mut parts = Vec::with_capacity(3);
 
         // Trajectory: [N,T-1,2] → [N,T-1,E] → LSTM → [N,H]
-        let emb = self.traj_embed.forward(displacements.reshape([n, l, 2]));
-        parts.push(self.traj_lstm.forward(emb).hidden);
-
+        let trajectory = move || {
+            let emb = self.traj_embed.forward(displacements.reshape([n, l, 2]));
+            self.traj_lstm.forward(emb).hidden
+        };
         // Motion: [N,T,4] → [N,T,E] → LSTM → [N,H]
-        if let (Some(embed), Some(lstm)) = (&self.motion_embed, &self.motion_lstm) {
+        let motion_part = |embed: &Linear<B>, lstm: &FusedLstm<B>| {
             let [_, _, t, _] = motion.dims();
-            let emb = embed.forward(motion.reshape([n, t, 4]));
-            parts.push(lstm.forward(emb).hidden);
+            let emb = embed.forward(motion.clone().reshape([n, t, 4]));
+            lstm.forward(emb).hidden
+        };
+        match (&self.motion_embed, &self.motion_lstm) {
+            (Some(embed), Some(lstm)) if threads > 1 => std::thread::scope(|scope| {
+                let handle = scope.spawn(trajectory);
+                let m = motion_part(embed, lstm);
+                match handle.join() {
+                    Ok(t) => parts.push(t),
+                    Err(panic) => std::panic::resume_unwind(panic),
+                }
+                parts.push(m);
+            }),
+            (Some(embed), Some(lstm)) => {
+                parts.push(trajectory());
+                parts.push(motion_part(embed, lstm));
+            }
+            _ => parts.push(trajectory()),
         }
 
         // Physical: class [N,1] → [N,1,H/2] → [N,H/2]; size [N,2] → [N,H−H/2]

@@ -27,7 +27,10 @@ use super::ModelError;
 use super::batch::{HostBatch, SceneBatch};
 use super::config::KiGanConfig;
 use super::encoder::{AgentEncoder, AgentEncoderConfig, TrafficEncoder, TrafficEncoderConfig};
-use super::nn::{FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine, materialize};
+use super::nn::{
+    FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine, cpu_threads,
+    lstm_cell_scaled, materialize, par_map, split_rows,
+};
 use super::pooling::{PoolInput, PoolingConfig, PoolingNet};
 
 /// The KI-GAN generator. Build it with [`KiGanConfig::init`].
@@ -59,7 +62,12 @@ pub struct KiGan<B: Backend> {
     pub dt: f64,
     /// Fold the linear read-out/embedding chain into the recurrence.
     pub fold_decoder: bool,
+    /// [`KiGanConfig::cpu_threads`]: 0 = as many as the process may use, 1 = one.
+    pub cpu_threads: usize,
 }
+
+/// Fewest decoder rows (samples × agents) worth a thread of their own.
+const MIN_ROWS_PER_THREAD: usize = 32;
 
 /// Everything the decoder needs about a batch of scenes, independent of the noise.
 #[derive(Debug, Clone)]
@@ -127,6 +135,7 @@ impl KiGanConfig {
             noise_dim: self.noise_dim,
             dt: self.dt,
             fold_decoder: self.fold_decoder,
+            cpu_threads: self.cpu_threads,
         }))
     }
 }
@@ -141,6 +150,49 @@ pub fn sample_noise<B: Backend>(
     let n: usize = shape.iter().product();
     let values: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
     Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// The per-call constants of the folded decoder recurrence.
+struct FoldedDecoder<'a, B: Backend> {
+    /// `[1, 4H]` gate activation scale for step 0.
+    scale0: &'a Tensor<B, 2>,
+    /// `[H, 4H]` folded recurrent matrix (scaled).
+    w_rec: &'a Tensor<B, 2>,
+    /// `[1, 4H]` folded bias (scaled).
+    b_rec: &'a Tensor<B, 2>,
+    /// `[H, 2]` read-out.
+    wo: &'a Tensor<B, 2>,
+    /// `[2]` read-out bias.
+    bo: Option<&'a Tensor<B, 1>>,
+    /// `P`.
+    steps: usize,
+    /// `H`.
+    hidden: usize,
+}
+
+/// Runs the folded decoder recurrence on a block of rows.
+///
+/// # Shapes
+/// - `gates0`: `[n, 4H]` unscaled step-0 gate pre-activations, `pos`: `[n, 2]`
+/// - output: `[n, P, 2]` absolute positions
+fn folded_rows<B: Backend>(
+    gates0: Tensor<B, 2>,
+    pos: Tensor<B, 2>,
+    c: FoldedDecoder<'_, B>,
+) -> Tensor<B, 3> {
+    let [n, _] = gates0.dims();
+    let cell0 = Tensor::zeros([n, c.hidden], &gates0.device());
+    let mut state = lstm_cell_scaled(gates0 * c.scale0.clone(), cell0, c.hidden);
+    let mut hiddens = Vec::with_capacity(c.steps);
+    hiddens.push(state.hidden.clone());
+    for _ in 1..c.steps {
+        let scaled = state.hidden.clone().matmul(c.w_rec.clone()) + c.b_rec.clone(); // [n,4H]
+        state = lstm_cell_scaled(scaled, state.cell, c.hidden);
+        hiddens.push(state.hidden.clone());
+    }
+    // One read-out for all steps: [n,P,H]·[H,2] → [n,P,2], then cumulative sum.
+    let steps = affine(Tensor::stack::<3>(hiddens, 1), c.wo.clone(), c.bo.cloned());
+    steps.cumsum(1) + pos.unsqueeze_dim::<3>(1) // [n,P,2]
 }
 
 /// SplitMix64's finaliser: a bijective mix of 64 bits.
@@ -192,15 +244,35 @@ impl<B: Backend> KiGan<B> {
     ///   `attention [B,A,A]`
     pub fn encode(&self, batch: &SceneBatch<B>) -> EncodedScene<B> {
         let (b, a, _) = batch.dims();
+        let threads = cpu_threads::<B>(self.cpu_threads, &batch.mask.device());
         let disp = batch.displacements(); // [B,A,T-1,2]
         let [_, _, l, _] = disp.dims();
         let last_disp = disp.clone().narrow(2, l - 1, 1).reshape([b, a, 2]);
-        let combined = self.encoder.forward(
-            disp,
-            batch.obs_motion.clone(),
-            batch.class.clone(),
-            batch.size.clone(),
-        ); // [B,A,C]
+        let encode_agents = |disp| {
+            self.encoder.forward_threaded(
+                disp,
+                batch.obs_motion.clone(),
+                batch.class.clone(),
+                batch.size.clone(),
+                threads,
+            ) // [B,A,C]
+        };
+        let (combined, traffic) = match &self.traffic {
+            // The scene's signal encoder runs beside the agent encoders.
+            Some(traffic) if threads > 1 => std::thread::scope(|scope| {
+                let phase = batch.phase.clone();
+                let handle = scope.spawn(move || traffic.forward(phase));
+                let combined = encode_agents(disp);
+                match handle.join() {
+                    Ok(t) => (combined, Some(t)),
+                    Err(panic) => std::panic::resume_unwind(panic),
+                }
+            }),
+            traffic => (
+                encode_agents(disp),
+                traffic.as_ref().map(|t| t.forward(batch.phase.clone())),
+            ),
+        };
         let last_pos = batch.last_xy(); // [B,A,2]
 
         let mut parts = Vec::with_capacity(3);
@@ -216,8 +288,8 @@ impl<B: Backend> KiGan<B> {
             attention = out.attention;
         }
         parts.push(combined);
-        if let Some(traffic) = &self.traffic {
-            let t = traffic.forward(batch.phase.clone()); // [B,H]
+        if let Some(t) = traffic {
+            // [B,H]
             let [_, h] = t.dims();
             parts.push(t.unsqueeze_dim::<3>(1).expand([b, a, h])); // [B,A,H]
         }
@@ -263,7 +335,6 @@ impl<B: Backend> KiGan<B> {
         };
         let noise_flat = (z > 0).then(|| noise.reshape([n, z])); // [N,Z]
         let device = encoded.context.device();
-        let cell0 = Tensor::zeros([n, h_dec], &device);
         let pos = rep(&encoded.last_pos); // [N,2]
 
         if self.fold_decoder && self.step_pool.is_none() {
@@ -316,20 +387,41 @@ impl<B: Backend> KiGan<B> {
             if let Some(nf) = &noise_flat {
                 gates0 = gates0 + nf.clone().matmul(wh.narrow(0, hc, z)); // [N,Z]·[Z,4H]
             }
-            let mut state = self.dec_lstm.gate_update(gates0, cell0);
-            let mut hiddens = vec![state.hidden.clone()];
-            for _ in 1..p {
-                let scaled = state.hidden.clone().matmul(w_rec.clone()) + b_rec.clone(); // [N,4H]
-                state = self.dec_lstm.gate_update_scaled(scaled, state.cell);
-                hiddens.push(state.hidden.clone());
-            }
-            // One read-out for all steps: [N,P,H]·[H,2] → [N,P,2], then cumulative sum.
-            let steps = affine(
-                Tensor::stack::<3>(hiddens, 1),
-                wo,
-                bo.map(|b| b.squeeze_dim::<1>(0)),
-            );
-            let abs = steps.cumsum(1) + pos.unsqueeze_dim::<3>(1); // [N,P,2]
+            let scale0 = self.dec_lstm.gate_scale(&device).unsqueeze_dim::<2>(0); // [1,4H]
+            let bo = bo.map(|b| b.squeeze_dim::<1>(0)); // [2]
+            // Rows are independent: on a CPU backend, blocks of rows run on their own
+            // threads, each exactly as the whole batch would on one.
+            let threads = cpu_threads::<B>(self.cpu_threads, &device);
+            let blocks = split_rows(n, threads, MIN_ROWS_PER_THREAD);
+            let run = |(start, len): (usize, usize)| {
+                let (g0, pos) = if blocks.len() == 1 {
+                    (gates0.clone(), pos.clone())
+                } else {
+                    (
+                        gates0.clone().narrow(0, start, len),
+                        pos.clone().narrow(0, start, len),
+                    )
+                };
+                folded_rows(
+                    g0,
+                    pos,
+                    FoldedDecoder {
+                        scale0: &scale0,
+                        w_rec: &w_rec,
+                        b_rec: &b_rec,
+                        wo: &wo,
+                        bo: bo.as_ref(),
+                        steps: p,
+                        hidden: h_dec,
+                    },
+                )
+            };
+            let mut parts = par_map(blocks.clone(), run);
+            let abs = if parts.len() == 1 {
+                parts.pop().expect("one block")
+            } else {
+                Tensor::cat(parts, 0)
+            }; // [N,P,2]
             return Ok(self.finish(abs, encoded, k));
         }
 
@@ -341,7 +433,7 @@ impl<B: Backend> KiGan<B> {
         }; // [N,H_dec]
         let mut state = LstmCellState {
             hidden: h0,
-            cell: cell0,
+            cell: Tensor::zeros([n, h_dec], &device),
         };
         let mut pos = pos;
         let mut disp = rep(&encoded.last_disp); // [N,2]
@@ -724,6 +816,93 @@ pub(crate) mod tests {
         let y = to_vec(unfolded.forward(&batch, noise).expect("fwd").positions);
         for (x, y) in x.iter().zip(&y) {
             assert!((x - y).abs() < 1e-4 * (1.0 + x.abs()), "{x} vs {y}");
+        }
+    }
+
+    /// The multi-threaded CPU path (decoder rows, pooling chunks and encoders on worker
+    /// threads) computes what the single-threaded one does, to 1e-5 relative, and both
+    /// agree with the plain reference path (direct pairwise terms, unfolded decoder, one
+    /// thread) to the tolerance of the other reorganisation tests; with padding, several
+    /// scenes, pooling once and at every step, on random weights and inputs.
+    #[test]
+    fn threaded_path_matches_single_threaded_and_reference() {
+        let dev = Default::default();
+        let mid = KiGanConfig::new()
+            .with_embedding_dim(24)
+            .with_encoder_hidden(24)
+            .with_decoder_hidden(48)
+            .with_mlp_dim(96)
+            .with_bottleneck_dim(80)
+            .with_pool_hidden(40)
+            .with_obs_len(8)
+            .with_pred_len(6);
+        for cfg in [
+            mid.clone(),
+            mid.clone().with_pool_every_step(true),
+            mid.clone().with_pooling(Pooling::SocialGan),
+            mid.clone().with_pool_include_self(false),
+        ] {
+            let threaded = cfg
+                .clone()
+                .with_cpu_threads(3)
+                .init::<B>(&dev)
+                .expect("cfg");
+            assert_eq!(cpu_threads::<B>(3, &dev), 3, "worker threads");
+            let mut single = threaded.clone();
+            single.cpu_threads = 1;
+            for pool in [&mut single.pool, &mut single.step_pool]
+                .into_iter()
+                .flatten()
+            {
+                match pool {
+                    PoolingNet::Vap(v) => v.opts.threads = 1,
+                    PoolingNet::SocialGan(v) => v.opts.threads = 1,
+                    PoolingNet::SocialLstm(_) => {}
+                }
+            }
+            let mut reference = single.clone();
+            reference.fold_decoder = false;
+            for pool in [&mut reference.pool, &mut reference.step_pool]
+                .into_iter()
+                .flatten()
+            {
+                match pool {
+                    PoolingNet::Vap(v) => v.opts.pairwise = crate::model::PairwiseMode::Direct,
+                    PoolingNet::SocialGan(v) => {
+                        v.opts.pairwise = crate::model::PairwiseMode::Direct
+                    }
+                    PoolingNet::SocialLstm(_) => {}
+                }
+            }
+            let (k, a) = (7, 23);
+            let host = synthetic_batch(&[23, 17], a, cfg.obs_len, 21);
+            let batch = SceneBatch::from_host(&host, &dev).expect("b");
+            let shape = [k, 2, a, cfg.noise_dim];
+            let noise = noise_tensor(host_noise(shape, 4), shape);
+            let run = |m: &KiGan<B>| {
+                let out = m.forward(&batch, noise.clone()).expect("fwd");
+                (to_vec(out.positions), out.attention.map(to_vec))
+            };
+            let (x, att_x) = run(&threaded);
+            let (y, att_y) = run(&single);
+            let (r, att_r) = run(&reference);
+            assert_eq!(x.len(), k * 2 * a * cfg.pred_len * 2);
+            for ((x, y), r) in x.iter().zip(&y).zip(&r) {
+                assert!(
+                    (x - y).abs() <= 1e-5 * x.abs().max(1.0),
+                    "{cfg}: {x} vs {y}"
+                );
+                assert!(
+                    (x - r).abs() < 1e-4 * (1.0 + x.abs()),
+                    "{cfg}: {x} vs ref {r}"
+                );
+            }
+            if let (Some(p), Some(q), Some(rr)) = (att_x, att_y, att_r) {
+                for ((p, q), rr) in p.iter().zip(&q).zip(&rr) {
+                    assert!((p - q).abs() <= 1e-6, "{cfg}: attention {p} vs {q}");
+                    assert!((p - rr).abs() <= 1e-5, "{cfg}: attention {p} vs ref {rr}");
+                }
+            }
         }
     }
 

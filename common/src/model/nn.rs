@@ -114,15 +114,7 @@ impl<B: Backend> FusedLstm<B> {
     /// - `scaled`: `[N, 4H]`, `cell`: `[N, H]`
     /// - output: `[N, H]` each
     pub fn gate_update_scaled(&self, scaled: Tensor<B, 2>, cell: Tensor<B, 2>) -> LstmCellState<B> {
-        let h = self.d_hidden;
-        let act = clamp_for_grad(scaled).exp().add_scalar(1.0).recip(); // [N,4H]
-        let i = act.clone().narrow(1, 0, h);
-        let f = act.clone().narrow(1, h, h);
-        let o = act.clone().narrow(1, 2 * h, h);
-        let g = act.narrow(1, 3 * h, h).mul_scalar(2.0).sub_scalar(1.0); // [N,H]
-        let cell = f * cell + i * g;
-        let hidden = o * exp_tanh(cell.clone());
-        LstmCellState { hidden, cell }
+        lstm_cell_scaled(scaled, cell, self.d_hidden)
     }
 
     /// Runs the whole sequence and returns the final state.
@@ -151,6 +143,133 @@ impl<B: Backend> FusedLstm<B> {
                 cell: Tensor::zeros([n, self.d_hidden], &device),
             }
         })
+    }
+}
+
+/// [`FusedLstm::gate_update_scaled`] as a free function of the hidden width `h` (so
+/// that it can run on worker threads without the module).
+///
+/// # Shapes
+/// - `scaled`: `[N, 4H]`, `cell`: `[N, H]`
+/// - output: `[N, H]` each
+pub fn lstm_cell_scaled<B: Backend>(
+    scaled: Tensor<B, 2>,
+    cell: Tensor<B, 2>,
+    h: usize,
+) -> LstmCellState<B> {
+    let act = clamp_for_grad(scaled).exp().add_scalar(1.0).recip(); // [N,4H]
+    let i = act.clone().narrow(1, 0, h);
+    let f = act.clone().narrow(1, h, h);
+    let o = act.clone().narrow(1, 2 * h, h);
+    let g = act.narrow(1, 3 * h, h).mul_scalar(2.0).sub_scalar(1.0); // [N,H]
+    let cell = f * cell + i * g;
+    let hidden = o * exp_tanh(cell.clone());
+    LstmCellState { hidden, cell }
+}
+
+/// Worker threads a forward call may use on this backend and device.
+///
+/// `requested` is [`KiGanConfig::cpu_threads`](super::config::KiGanConfig::cpu_threads):
+/// 0 means the CPUs this process may run on (`available_parallelism`, which follows
+/// the affinity mask, e.g. `taskset -c 0,1` → 2), 1 the single-threaded path. Only the
+/// CPU backends without autodiff (`ndarray`, `flex`) split work over threads: a GPU
+/// backend queues kernels asynchronously anyway, and training keeps one autodiff graph
+/// on one thread.
+pub fn cpu_threads<B: Backend>(requested: usize, device: &B::Device) -> usize {
+    static AUTO: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    if requested == 1 || B::ad_enabled(device) {
+        return 1;
+    }
+    let name = B::name(device);
+    if !(name.starts_with("ndarray") || name.starts_with("flex")) {
+        return 1;
+    }
+    if requested == 0 {
+        *AUTO.get_or_init(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+    } else {
+        requested
+    }
+}
+
+/// Maps `f` over `items`, the first on the calling thread and each other one on its
+/// own scoped thread; results in the order of `items`. With one item, no thread is
+/// started.
+pub fn par_map<T: Send, R: Send, F: Fn(T) -> R + Sync>(items: Vec<T>, f: F) -> Vec<R> {
+    let mut items = items.into_iter();
+    let Some(first) = items.next() else {
+        return Vec::new();
+    };
+    let rest: Vec<T> = items.collect();
+    if rest.is_empty() {
+        return vec![f(first)];
+    }
+    let f = &f;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = rest
+            .into_iter()
+            .map(|item| scope.spawn(move || f(item)))
+            .collect();
+        let mut out = Vec::with_capacity(handles.len() + 1);
+        out.push(f(first));
+        for h in handles {
+            match h.join() {
+                Ok(r) => out.push(r),
+                Err(panic) => std::panic::resume_unwind(panic),
+            }
+        }
+        out
+    })
+}
+
+/// Splits `0..n` into at most `parts` contiguous ranges `(start, len)` of near-equal
+/// length, none shorter than `min_len` (except when `n < min_len`: one range).
+pub fn split_rows(n: usize, parts: usize, min_len: usize) -> Vec<(usize, usize)> {
+    let parts = parts.min(n / min_len.max(1)).max(1);
+    let base = n / parts;
+    let extra = n % parts;
+    let mut out = Vec::with_capacity(parts);
+    let mut start = 0;
+    for p in 0..parts {
+        let len = base + usize::from(p < extra);
+        out.push((start, len));
+        start += len;
+    }
+    out
+}
+
+/// Makes glibc's allocator keep freed memory instead of returning it to the kernel
+/// after every forward call.
+///
+/// A CPU forward call allocates and frees tensors of hundreds of KiB to tens of MiB.
+/// With glibc's defaults the top of the heap is trimmed (and large blocks unmapped)
+/// as soon as they are freed, so the next call faults the same pages in again: on the
+/// 2-core VM that was ~2600 page faults and ~15 % of the call's CPU time in the
+/// kernel at 12 agents, K = 20. This sets `M_TRIM_THRESHOLD` to 1 GiB, `M_TOP_PAD` to
+/// 64 MiB and `M_MMAP_THRESHOLD` to its maximum (32 MiB), so blocks up to 32 MiB
+/// are reused from the heap; the price is that the process keeps its peak heap. It is
+/// process-wide and idempotent; call it once at start-up of an inference process.
+/// Returns whether every setting was accepted (false on non-glibc targets).
+pub fn tune_allocator() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_TOP_PAD: i32 = -2;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        // SAFETY: mallopt only changes allocator tunables; any value is either
+        // accepted or rejected (return 0).
+        unsafe {
+            let a = mallopt(M_MMAP_THRESHOLD, 32 << 20);
+            let b = mallopt(M_TRIM_THRESHOLD, 1 << 30);
+            let c = mallopt(M_TOP_PAD, 64 << 20);
+            a == 1 && b == 1 && c == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
     }
 }
 

@@ -31,7 +31,7 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Tensor, backend::Backend};
 
 use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource};
-use super::nn::{affine, materialize};
+use super::nn::{affine, cpu_threads, materialize, par_map, split_rows};
 
 /// Logit given to invalid pairs before the softmax (finite, so that a row without any
 /// valid neighbour gives uniform weights instead of NaN; those are then zeroed).
@@ -85,6 +85,11 @@ pub struct PoolingConfig {
     /// Element budget of one pairwise intermediate (chunking over query agents).
     #[config(default = 16777216)]
     pub chunk_elems: usize,
+    /// Threads on a CPU backend (see [`KiGanConfig::cpu_threads`]): 0 = all the
+    /// process may use, 1 = one. Chunks of query agents run side by side (factored
+    /// pairwise mode only).
+    #[config(default = 0)]
+    pub threads: usize,
     /// Occupancy grid: cells per side.
     #[config(default = 4)]
     pub grid_size: usize,
@@ -107,6 +112,7 @@ impl PoolingConfig {
         .with_include_self(config.pool_include_self)
         .with_pairwise(config.pairwise)
         .with_chunk_elems(config.pool_chunk_elems)
+        .with_threads(config.cpu_threads)
         .with_grid_size(config.grid_size)
         .with_grid_cell(config.grid_cell)
     }
@@ -127,6 +133,7 @@ impl PoolingConfig {
             include_self: self.include_self,
             pairwise: self.pairwise,
             chunk_elems: self.chunk_elems,
+            threads: self.threads,
         };
         let net = match self.kind {
             Pooling::None => None,
@@ -190,6 +197,34 @@ pub struct PairOptions {
     pub pairwise: PairwiseMode,
     /// Chunk budget (elements).
     pub chunk_elems: usize,
+    /// Threads (0 = all, 1 = one; CPU backends only).
+    pub threads: usize,
+}
+
+impl PairOptions {
+    /// The query-agent chunks `(i0, c)` of a pooling call over `a` agents with at most
+    /// `rows` per chunk, grouped into one contiguous run of chunks per thread.
+    fn chunk_groups<B: Backend>(
+        &self,
+        a: usize,
+        rows: usize,
+        device: &B::Device,
+    ) -> Vec<Vec<(usize, usize)>> {
+        let threads = cpu_threads::<B>(self.threads, device).min(a.max(1));
+        let rows = if threads > 1 {
+            rows.min(a.div_ceil(threads))
+        } else {
+            rows
+        };
+        let chunks: Vec<(usize, usize)> = (0..a)
+            .step_by(rows.max(1))
+            .map(|i0| (i0, rows.min(a - i0)))
+            .collect();
+        split_rows(chunks.len(), threads, 1)
+            .into_iter()
+            .map(|(start, len)| chunks[start..start + len].to_vec())
+            .collect()
+    }
 }
 
 /// The pairwise MLP `[E_ij ; H'_ij] → M → D_b` (ReLU after both layers) shared by
@@ -416,19 +451,32 @@ impl<B: Backend> VapNet<B> {
                 } else {
                     (q_c + u, q)
                 };
+                let device = pos.device();
                 let (a1, s1, g1) = self.pair.factored_terms(&self.spatial, pos, hidden);
                 let w_score = self.att_score.weight.val(); // [E,1]
-                for i0 in (0..a).step_by(rows) {
-                    let c = rows.min(a - i0);
-                    let valid_c = valid.clone().narrow(1, i0, c); // [N,c,A]
-                    let pre = att_j.clone().unsqueeze_dim::<4>(1)
-                        - att_i.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2); // [N,c,A,E]
-                    let logits = affine(relu(pre), w_score.clone(), None).reshape([n, c, a]); // [N,c,A]
-                    let w = masked_softmax(logits, valid_c.clone()); // [N,c,A]
-                    let pre1 = a1.clone().unsqueeze_dim::<4>(1)
-                        - s1.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2)
-                        + w.clone().unsqueeze_dim::<4>(3) * g1.clone().unsqueeze_dim::<4>(1); // [N,c,A,M]
-                    pooled.push(self.pair.finish(pre1, valid_c));
+                let pair = &self.pair;
+                // Chunks of query agents are independent: one run of them per thread.
+                let groups = self.opts.chunk_groups::<B>(a, rows, &device);
+                let results = par_map(groups, |group| {
+                    group
+                        .into_iter()
+                        .map(|(i0, c)| {
+                            let valid_c = valid.clone().narrow(1, i0, c); // [N,c,A]
+                            let pre = att_j.clone().unsqueeze_dim::<4>(1)
+                                - att_i.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2); // [N,c,A,E]
+                            let logits =
+                                affine(relu(pre), w_score.clone(), None).reshape([n, c, a]); // [N,c,A]
+                            let w = masked_softmax(logits, valid_c.clone()); // [N,c,A]
+                            let pre1 = a1.clone().unsqueeze_dim::<4>(1)
+                                - s1.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2)
+                                + w.clone().unsqueeze_dim::<4>(3)
+                                    * g1.clone().unsqueeze_dim::<4>(1); // [N,c,A,M]
+                            (pair.finish(pre1, valid_c), w)
+                        })
+                        .collect::<Vec<_>>()
+                });
+                for (p, w) in results.into_iter().flatten() {
+                    pooled.push(p);
                     attention.push(w);
                 }
             }
@@ -484,13 +532,22 @@ impl<B: Backend> PoolHiddenNet<B> {
         let mut pooled = Vec::new();
         match self.opts.pairwise {
             PairwiseMode::Factored => {
+                let device = pos.device();
                 let (a1, s1, g1) = self.pair.factored_terms(&self.spatial, pos, hidden);
                 let aj = (a1 + g1).unsqueeze_dim::<4>(1); // [N,1,A,M]
-                for i0 in (0..a).step_by(rows) {
-                    let c = rows.min(a - i0);
-                    let pre1 = aj.clone() - s1.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2); // [N,c,A,M]
-                    pooled.push(self.pair.finish(pre1, valid.clone().narrow(1, i0, c)));
-                }
+                let pair = &self.pair;
+                let groups = self.opts.chunk_groups::<B>(a, rows, &device);
+                let results = par_map(groups, |group| {
+                    group
+                        .into_iter()
+                        .map(|(i0, c)| {
+                            let pre1 =
+                                aj.clone() - s1.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2); // [N,c,A,M]
+                            pair.finish(pre1, valid.clone().narrow(1, i0, c))
+                        })
+                        .collect::<Vec<_>>()
+                });
+                pooled.extend(results.into_iter().flatten());
             }
             PairwiseMode::Direct => {
                 for i0 in (0..a).step_by(rows) {

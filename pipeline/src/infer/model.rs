@@ -15,10 +15,10 @@ use kigan_common::model::{
     AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, Predictor, load_model,
     scene_key,
 };
-use kigan_common::msg::{MAX_K, MAX_PRED, Prediction, Window};
+use kigan_common::msg::{MAX_K, Prediction, Window};
 use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST};
 
-use super::{ForecastError, Forecaster};
+use super::{ForecastError, Forecaster, check_args};
 
 /// What the stage needs a checkpoint to match.
 #[derive(Debug, Clone, PartialEq)]
@@ -128,10 +128,11 @@ impl<B: Backend> ModelForecaster<B> {
     /// Loads checkpoint `c`, checks it against `spec` and runs one warm-up forecast.
     pub fn load(c: &Candidate, spec: &ModelSpec, device: B::Device) -> Result<Self, LoadError> {
         let path = c.dir.clone();
-        let (model, cfg) = load_model::<B>(&path, &device).map_err(|source| LoadError::Weights {
-            path: path.clone(),
-            source,
-        })?;
+        let (model, cfg) =
+            load_model::<B>(&path, &device).map_err(|source| LoadError::Weights {
+                path: path.clone(),
+                source,
+            })?;
         let mismatch = |what, model: String, stage: String| LoadError::Mismatch {
             path: path.clone(),
             what,
@@ -230,7 +231,10 @@ pub fn window_scene(w: &Window) -> Result<HostScene, String> {
             .ok_or_else(|| format!("agent {} has unknown class code {}", a.id, a.class))?;
         tracks.push(AgentTrack {
             xy: a.obs[..obs].iter().map(|o| [o[0], o[1]]).collect(),
-            motion: a.obs[..obs].iter().map(|o| [o[2], o[3], o[4], o[5]]).collect(),
+            motion: a.obs[..obs]
+                .iter()
+                .map(|o| [o[2], o[3], o[4], o[5]])
+                .collect(),
             class,
             size: [a.length, a.width],
         });
@@ -266,16 +270,7 @@ impl<B: Backend> Forecaster for ModelForecaster<B> {
             name: "ki-gan",
             msg,
         };
-        if windows.len() != out.len() {
-            return Err(fail(format!(
-                "{} windows but {} outputs",
-                windows.len(),
-                out.len()
-            )));
-        }
-        if k == 0 || k > MAX_K || pred_len == 0 || pred_len > MAX_PRED {
-            return Err(fail(format!("k {k} / pred_len {pred_len} out of range")));
-        }
+        check_args("ki-gan", windows.len(), out.len(), k, pred_len)?;
         if pred_len != self.predictor.pred_len() {
             return Err(fail(format!(
                 "the model forecasts {} steps, the stage asks for {pred_len}",

@@ -26,10 +26,7 @@ pub enum Reload {
     /// A validated, warmed-up model: swap it in.
     Ready(Box<dyn Forecaster>),
     /// A checkpoint that was not taken into service.
-    Failed {
-        version: u64,
-        error: String,
-    },
+    Failed { version: u64, error: String },
 }
 
 impl std::fmt::Debug for Reload {
@@ -153,7 +150,9 @@ fn watch(
                 Err(e) => tracing::warn!(error = %e, "infer: reading the checkpoint folder failed"),
             }
         }
-        let slice = LISTEN_SLICE.min(rescan.saturating_sub(since_scan)).max(Duration::from_millis(1));
+        let slice = LISTEN_SLICE
+            .min(rescan.saturating_sub(since_scan))
+            .max(Duration::from_millis(1));
         announced = match &listener {
             Some(l) => match l.wait(slice) {
                 Ok(a) => a,

@@ -227,6 +227,9 @@ pub fn assemble(a: AssembleArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
+    // A long-running inference process: keep freed memory in the heap instead of
+    // returning (and re-faulting) it on every forward call.
+    kigan_common::model::nn::tune_allocator();
     let cfg = InferConfig {
         k: a.k,
         pred_len: a.pred,
@@ -268,8 +271,8 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
                 minutes: a.minutes,
                 density: 1.0,
             };
-            let (dir, made) = cache::recording(&root, recipe)
-                .context("kigan run: the default recording")?;
+            let (dir, made) =
+                cache::recording(&root, recipe).context("kigan run: the default recording")?;
             eprintln!(
                 "kigan run: serving the generated recording {}{}",
                 dir.display(),
@@ -311,7 +314,10 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         } else {
             a.train_data.clone()
         };
-        let args = a.train_args.clone().unwrap_or_else(|| MAIN_JOB_TRAIN_ARGS.to_string());
+        let args = a
+            .train_args
+            .clone()
+            .unwrap_or_else(|| MAIN_JOB_TRAIN_ARGS.to_string());
         Some(TrainSpec {
             exe: None,
             data: train_data,
