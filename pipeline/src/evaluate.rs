@@ -19,6 +19,8 @@ use kigan_common::window::SceneWindow;
 /// Why an evaluation command failed.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalCmdError {
+    #[error("kigan eval: variants in {path}: {msg}")]
+    Variants { path: PathBuf, msg: String },
     #[error("kigan eval: --device cuda needs a build with --features cuda")]
     NoCuda,
     #[error("kigan eval: {0}")]
@@ -189,6 +191,85 @@ fn eval_checkpoint<B: burn::tensor::backend::Backend>(
     let mut r = evaluate_windows(&predictor as &dyn Predictor, windows, cfg, name)?;
     r.predictor = format!("{} [{}]", describe(&mcfg), dir.display());
     Ok(r)
+}
+
+/// The variants under `root` for `kigan eval --ablation/--pooling ROOT`: every
+/// subfolder that is a checkpoint or a checkpoint directory, sorted by name.
+pub fn variant_subjects(root: &Path) -> Result<Vec<(String, Subject)>, EvalCmdError> {
+    let io = |e: std::io::Error| EvalCmdError::Variants {
+        path: root.to_path_buf(),
+        msg: e.to_string(),
+    };
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(root).map_err(io)? {
+        let p = e.map_err(io)?.path();
+        let is_ckpt = p
+            .join(kigan_common::model::checkpoint::CONFIG_FILE)
+            .is_file()
+            || p.join(kigan_trainer::ckpt::LATEST).is_file()
+            || p.join(kigan_trainer::ckpt::BEST).is_file();
+        if p.is_dir() && is_ckpt {
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            out.push((name, Subject::Checkpoint(p)));
+        }
+    }
+    if out.is_empty() {
+        return Err(EvalCmdError::Variants {
+            path: root.to_path_buf(),
+            msg: "no checkpoint folders inside".into(),
+        });
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(out)
+}
+
+/// A paper Table 3 / Table 4 style comparison: one row per subject (`names[i]` labels
+/// `reports[i]`), with the minADE / minFDE change against the row named `reference`
+/// (or the first KI-GAN row).
+pub fn variants_markdown(
+    title: &str,
+    names: &[String],
+    reports: &[EvalReport],
+    reference: &str,
+) -> String {
+    use std::fmt::Write;
+    let r0 = names
+        .iter()
+        .position(|n| n == reference)
+        .or_else(|| {
+            reports
+                .iter()
+                .position(|r| r.predictor.starts_with("KI-GAN"))
+        })
+        .unwrap_or(0);
+    let (a0, f0) = (reports[r0].ade, reports[r0].fde);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{title} — {} (K = {})\n",
+        reports[r0].dataset, reports[r0].k
+    );
+    let _ = writeln!(
+        s,
+        "| variant | model | minADE (m) | minFDE (m) | ΔADE vs {} | ΔFDE |",
+        names[r0]
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
+    for (n, r) in names.iter().zip(reports) {
+        let model = r.predictor.split(" [").next().unwrap_or(&r.predictor);
+        let _ = writeln!(
+            s,
+            "| {n} | {model} | {:.3} | {:.3} | {:+.1} % | {:+.1} % |",
+            r.ade,
+            r.fde,
+            100.0 * (r.ade - a0) / a0.max(1e-12),
+            100.0 * (r.fde - f0) / f0.max(1e-12)
+        );
+    }
+    s
 }
 
 /// Scores every subject on the same windows.

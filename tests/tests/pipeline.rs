@@ -974,3 +974,39 @@ fn run_with_the_trainer_serves_its_checkpoints_as_they_arrive() {
         r["processes"]
     );
 }
+
+#[test]
+fn eval_ablation_prints_a_table_of_the_variants() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 16, 0.3);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let root = dir.path().join("variants");
+    write_checkpoint(&root.join("full"), 1, dt, false);
+    write_checkpoint(&root.join("no-traffic"), 1, dt, false);
+    std::fs::create_dir_all(root.join("not-a-checkpoint")).unwrap();
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.args(["eval", "--baseline", "cv", "--k", "4", "--ablation"])
+        .arg(&root)
+        .arg("--data")
+        .arg(&data);
+    let out = run_guarded(cmd, "kigan eval --ablation");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "kigan eval --ablation failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("Table 3"), "{text}");
+    let rows: Vec<&str> = text
+        .lines()
+        .filter(|l| l.starts_with("| ") && !l.starts_with("| ---"))
+        .collect();
+    // Header + CV + the two checkpoint folders (the empty folder is skipped).
+    assert_eq!(rows.len(), 4, "{text}");
+    assert!(rows[1].starts_with("| CV | CV |"), "{text}");
+    assert!(
+        rows[2].starts_with("| full | KI-GAN") && rows[2].contains("+0.0 %"),
+        "{text}"
+    );
+    assert!(rows[3].starts_with("| no-traffic | KI-GAN"), "{text}");
+}

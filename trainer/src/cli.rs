@@ -133,8 +133,12 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            toml::from_str::<KiGanConfig>(&text)
-                .with_context(|| format!("parsing {}", p.display()))?
+            let v: toml::Value =
+                toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+            KiGanConfig::from_value_with_defaults(
+                serde_json::to_value(v).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("{}: not a KI-GAN model configuration", p.display()))?
         }
         None if a.small => KiGanConfig::small(),
         None => KiGanConfig::new(),

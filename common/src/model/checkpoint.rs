@@ -352,7 +352,12 @@ pub fn load_model<B: Backend>(
 ) -> Result<(KiGan<B>, KiGanConfig), CheckpointError> {
     let dir = dir.as_ref();
     let config_path = dir.join(CONFIG_FILE);
-    let config: KiGanConfig = read_json(&config_path)?;
+    let value: serde_json::Value = read_json(&config_path)?;
+    let config =
+        KiGanConfig::from_value_with_defaults(value).map_err(|e| CheckpointError::Parse {
+            path: config_path.clone(),
+            message: e.to_string(),
+        })?;
     let fresh = config
         .init::<B>(device)
         .map_err(|source| CheckpointError::InvalidConfig {
@@ -503,6 +508,36 @@ mod tests {
             load_model::<B>(tmp.path(), &dev),
             Err(CheckpointError::Io { .. })
         ));
+    }
+
+    /// A checkpoint written before a configuration field existed still loads (the field
+    /// takes its default); a field the code does not know is an error naming the file.
+    #[test]
+    fn older_config_files_load_and_unknown_fields_are_errors() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let (_, cfg) = saved(tmp.path());
+        let dev = Default::default();
+        let cfg_path = tmp.path().join(CONFIG_FILE);
+        let mut v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&cfg_path).expect("read")).expect("json");
+        let obj = v.as_object_mut().expect("object");
+        assert!(obj.remove("cpu_threads").is_some());
+        std::fs::write(&cfg_path, serde_json::to_string(&v).expect("json")).expect("write");
+        let (_, loaded) = load_model::<B>(tmp.path(), &dev).expect("older config loads");
+        assert_eq!(loaded.cpu_threads, KiGanConfig::new().cpu_threads);
+        assert_eq!(loaded.mlp_dim, cfg.mlp_dim);
+
+        v.as_object_mut()
+            .expect("object")
+            .insert("from_the_future".into(), serde_json::json!(1));
+        std::fs::write(&cfg_path, serde_json::to_string(&v).expect("json")).expect("write");
+        match load_model::<B>(tmp.path(), &dev) {
+            Err(CheckpointError::Parse { path, message }) => {
+                assert_eq!(path, cfg_path);
+                assert!(message.contains("from_the_future"), "{message}");
+            }
+            other => panic!("expected a parse error, got {other:?}"),
+        }
     }
 
     #[test]

@@ -153,6 +153,25 @@ impl Default for KiGanConfig {
 pub const PHASE_COUNT: usize = 6;
 
 impl KiGanConfig {
+    /// Parses a configuration in which any top-level field may be missing: it takes the
+    /// paper default. Checkpoints written before a field existed and partial TOML files
+    /// (`kigan-train --config`) therefore still load. Unknown fields are an error.
+    pub fn from_value_with_defaults(v: serde_json::Value) -> Result<Self, serde_json::Error> {
+        let mut base = serde_json::to_value(KiGanConfig::new())?;
+        match (&mut base, v) {
+            (serde_json::Value::Object(b), serde_json::Value::Object(given)) => {
+                for (k, val) in given {
+                    if !b.contains_key(&k) {
+                        return Err(serde::de::Error::unknown_field(&k, &[]));
+                    }
+                    b.insert(k, val);
+                }
+            }
+            (_, other) => return serde_json::from_value(other),
+        }
+        serde_json::from_value(base)
+    }
+
     /// A small configuration for tests and quick experiments (16/16/32/64, bottleneck 32).
     pub fn small() -> Self {
         Self::new()

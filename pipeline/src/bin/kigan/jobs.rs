@@ -8,7 +8,9 @@ use anyhow::bail;
 use clap::Args;
 
 use kigan_common::eval::EvalReport;
-use kigan_pipeline::evaluate::{EvalData, EvalOptions, Protocol, Subject, run_eval};
+use kigan_pipeline::evaluate::{
+    EvalData, EvalOptions, Protocol, Subject, run_eval, variant_subjects, variants_markdown,
+};
 
 /// `kigan eval`.
 #[derive(Args, Debug)]
@@ -58,6 +60,15 @@ pub struct EvalArgs {
     /// Where checkpoints run: cpu (ndarray) or cuda (a build with --features cuda).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Paper Table 3: every checkpoint folder under ROOT is one ablation variant (e.g.
+    /// full/, no-traffic/, no-motion/, no-physical/); printed with the change against
+    /// `full` (or the first variant).
+    #[arg(long, value_name = "ROOT", conflicts_with = "pooling")]
+    pub ablation: Option<PathBuf>,
+    /// Paper Table 4: every checkpoint folder under ROOT is one pooling variant (e.g.
+    /// vap/, sgan/, slstm/, none/); printed with the change against `vap`.
+    #[arg(long, value_name = "ROOT")]
+    pub pooling: Option<PathBuf>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -84,7 +95,20 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         (12, 12)
     };
     let mut subjects: Vec<Subject> = a.baselines.iter().cloned().map(Subject::Baseline).collect();
+    let mut names: Vec<String> = a.baselines.iter().map(|b| b.to_uppercase()).collect();
     subjects.extend(a.checkpoints.iter().cloned().map(Subject::Checkpoint));
+    names.extend(a.checkpoints.iter().map(|p| p.display().to_string()));
+    let table = match (&a.ablation, &a.pooling) {
+        (Some(root), _) => Some(("Table 3: encoder ablations", root, "full")),
+        (None, Some(root)) => Some(("Table 4: interaction modules", root, "vap")),
+        (None, None) => None,
+    };
+    if let Some((_, root, _)) = table {
+        for (name, subject) in variant_subjects(root)? {
+            names.push(name);
+            subjects.push(subject);
+        }
+    }
     if subjects.is_empty() {
         bail!("kigan eval: give --checkpoint DIR and/or --baseline cv|ca");
     }
@@ -112,6 +136,8 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         } else {
             println!("{}", serde_json::to_string_pretty(&reports)?);
         }
+    } else if let Some((title, _, reference)) = table {
+        print!("{}", variants_markdown(title, &names, &reports, reference));
     } else {
         print!("{}", EvalReport::markdown_table(&reports));
         if a.breakdown {
