@@ -901,9 +901,10 @@ fn pin(cmd: &mut Command, cores: &Cores) {
         // SAFETY: c < CPU_SETSIZE (checked when parsed); CPU_SET only writes the set.
         unsafe { libc::CPU_SET(c, &mut set) };
     }
-    // SAFETY: the closure runs in the forked child before exec; it only calls
+    // The closure runs in the forked child before exec; it only calls
     // sched_setaffinity(2) (a plain syscall, async-signal-safe) on a set built before the
     // fork, and builds an io::Error from errno without allocating.
+    // SAFETY: only async-signal-safe work between fork and exec, as said above.
     unsafe {
         cmd.pre_exec(move || {
             if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) != 0 {

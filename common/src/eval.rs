@@ -166,14 +166,17 @@ pub fn dataset_windows(
     pred_len: usize,
     stride: u32,
 ) -> Result<Vec<SceneWindow>, WindowError> {
-    let cfg = WindowConfig {
+    Ok(Assembler::run_all(window_config(obs_len, pred_len, stride, true), &ds.frames)?.0)
+}
+
+fn window_config(obs_len: usize, pred_len: usize, stride: u32, with_future: bool) -> WindowConfig {
+    WindowConfig {
         obs_len,
         pred_len,
         stride,
-        with_future: true,
+        with_future,
         ..WindowConfig::default()
-    };
-    Ok(Assembler::run_all(cfg, &ds.frames)?.0)
+    }
 }
 
 /// The live pipeline's windows: every agent with `obs_len` observed frames at the
@@ -189,13 +192,7 @@ pub fn live_windows(
     pred_len: usize,
     stride: u32,
 ) -> Result<Vec<SceneWindow>, WindowError> {
-    let cfg = WindowConfig {
-        obs_len,
-        pred_len,
-        stride,
-        with_future: false,
-        ..WindowConfig::default()
-    };
+    let cfg = window_config(obs_len, pred_len, stride, false);
     let (mut windows, _) = Assembler::run_all(cfg, &ds.frames)?;
     let index: std::collections::HashMap<u32, std::collections::HashMap<u32, [f32; 2]>> = ds
         .frames

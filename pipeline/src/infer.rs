@@ -332,19 +332,6 @@ impl Infer {
         })
     }
 
-    /// Replaces the forecaster (between batches); returns the old one. The seam for
-    /// checkpoint hot reload.
-    pub fn swap_forecaster(&mut self, f: Box<dyn Forecaster>) -> Box<dyn Forecaster> {
-        tracing::info!(
-            from = self.forecaster.name(),
-            from_version = self.forecaster.version(),
-            to = f.name(),
-            to_version = f.version(),
-            "infer: forecaster replaced"
-        );
-        std::mem::replace(&mut self.forecaster, f)
-    }
-
     /// Runs until the end of stream (or a stop request).
     pub fn run(mut self) -> Result<InferSummary, InferError> {
         let mut report = StageReport::new(Stage::Infer);

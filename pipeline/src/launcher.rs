@@ -728,16 +728,23 @@ impl Supervisor<'_> {
             if self.live().next().is_none() {
                 return Ok(());
             }
-            let timeout = match self.teardown_since {
-                Some(t) if !killed => {
-                    let left = self.grace.saturating_sub(t.elapsed());
+            // One deadline at a time: the teardown's grace, else the trainer's time to
+            // write its final checkpoint; past it, everything left is killed (once).
+            let deadline = match (self.teardown_since, self.trainer_stop_since) {
+                _ if killed => None,
+                (Some(t), _) => Some((t, self.grace)),
+                (None, Some(t)) => Some((t, self.trainer_grace)),
+                (None, None) => None,
+            };
+            let timeout = match deadline {
+                Some((since, grace)) => {
+                    let left = grace.saturating_sub(since.elapsed());
                     if left.is_zero() {
                         for c in self.live() {
                             eprintln!(
-                                "kigan run: {} (pid {}) did not stop within {:?}; killing it",
+                                "kigan run: {} (pid {}) did not stop within {grace:?}; killing it",
                                 c.name(),
-                                c.pid,
-                                self.grace
+                                c.pid
                             );
                         }
                         self.begin_teardown(libc::SIGKILL);
@@ -746,24 +753,7 @@ impl Supervisor<'_> {
                     }
                     left
                 }
-                _ => match self.trainer_stop_since {
-                    Some(t) => {
-                        let left = self.trainer_grace.saturating_sub(t.elapsed());
-                        if left.is_zero() {
-                            for c in self.live() {
-                                eprintln!(
-                                    "kigan run: the trainer (pid {}) did not stop within {:?}; killing it",
-                                    c.pid, self.trainer_grace
-                                );
-                            }
-                            self.begin_teardown(libc::SIGKILL);
-                            killed = true;
-                            continue;
-                        }
-                        left
-                    }
-                    None => Duration::MAX,
-                },
+                None => Duration::MAX,
             };
             ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
                 .map_err(|e| IpcError::WaitSet(e.to_string()))?;

@@ -28,6 +28,7 @@ pub trait Payload: Copy + Debug + Pod + ZeroCopySend + 'static {
     /// # Safety
     ///
     /// `p` must be valid for writes of one `Self` and aligned.
+    // SAFETY: an unsafe contract, not an unsafe operation: callers uphold `# Safety`.
     unsafe fn fill(p: *mut Self, seq: u64);
     /// Stores the send stamp (ns, [`kigan_common::msg::now_ns`] clock).
     fn set_stamp(&mut self, ns: u64);
@@ -182,6 +183,7 @@ fn header_for(seq: u64) -> Header {
 // u64: iceoryx2's minimal case. The value *is* the send stamp.
 
 impl Payload for u64 {
+    // SAFETY: the contract is `Payload::fill`'s; the body writes only through `p`.
     unsafe fn fill(p: *mut Self, _seq: u64) {
         // SAFETY: the caller guarantees `p` is valid for writes and aligned.
         unsafe { p.write(0) }
@@ -228,6 +230,7 @@ fn frame_agent(seq: u64, i: usize) -> AgentRecord {
 }
 
 impl Payload for Frame {
+    // SAFETY: the contract is `Payload::fill`'s; the body writes only through `p`.
     unsafe fn fill(p: *mut Self, seq: u64) {
         // SAFETY: the caller guarantees `p` is valid for writes and aligned; every field
         // (padding arrays included, and `Frame` has no implicit padding: it is `Pod`) is
@@ -324,6 +327,7 @@ fn window_agent(seq: u64, i: usize) -> WindowAgentRecord {
 }
 
 impl Payload for Window {
+    // SAFETY: the contract is `Payload::fill`'s; the body writes only through `p`.
     unsafe fn fill(p: *mut Self, seq: u64) {
         // SAFETY: as for `Frame::fill`: every field written once through raw places.
         unsafe {
@@ -428,6 +432,7 @@ fn prediction_position(seq: u64, s: usize, a: usize, t: usize) -> [f32; 2] {
 }
 
 impl Payload for Prediction {
+    // SAFETY: the contract is `Payload::fill`'s; the body writes only through `p`.
     unsafe fn fill(p: *mut Self, seq: u64) {
         // SAFETY: as for `Frame::fill`: every field written once through raw places; the
         // positions array is `MAX_K * MAX_AGENTS * MAX_PRED` contiguous `[f32; 2]`, written in
