@@ -11,12 +11,14 @@
 #
 # Steps (each with its own time limit so that one slow step cannot eat the call):
 #   1. ndarray ↔ cuda agreement and model latency (kigan-bench infer --agree),
-#      N ∈ {8, 32, 128} agents, K ∈ {1, 20}, pooling once / every step;
+#      N ∈ {8, 32, 128} agents, K ∈ {1, 20}, pooling once / every step, matmul
+#      exact (the default) and native (TF32); `agree` runs the cuda unit test;
 #   2. generated data: train (seed 1, 20 min), val (seed 3, 5 min), test (seed 2, 5 min);
 #   3. training the paper-size model on the GPU for TRAIN_S seconds (SIGINT → final
 #      checkpoint), samples/s from its JSON summary;
 #   4. kigan eval of that checkpoint against CV and CA on the test recording (GPU);
-#   5. the pipeline on the GPU: lossless at max speed, and real time on a 1-min recording.
+#   5. the pipeline on the GPU: lossless at max speed, and real time on a 1-min
+#      recording at both matmul precisions.
 set -uo pipefail
 BIN=${BIN:-gpu-bin}
 OUT=${OUT:-/tmp/kigan-gpu-out}
@@ -35,16 +37,29 @@ step gpu
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
 step infer sweep
 : > "$OUT/infer-cuda.jsonl"
-for pool in once every; do
-  for n in 8 32 128; do
-    for k in 1 20; do
-      timeout 40 "$BIN/kigan-bench" infer --device cuda --agree --agents $n --k $k \
-        --pool $pool --iters 30 --warmup 5 --json >> "$OUT/infer-cuda.jsonl" \
-        || echo "infer n=$n k=$k pool=$pool failed ($?)"
+# --agree compares with ndarray first and still times; the exit code says >1e-4.
+for mm in ${MATMUL:-exact native}; do
+  for pool in once every; do
+    for n in 8 32 128; do
+      for k in 1 20; do
+        timeout 60 "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
+          --pool $pool --iters 30 --warmup 5 --budget-s 6 --json >> "$OUT/infer-cuda.jsonl" \
+          || echo "infer matmul=$mm n=$n k=$k pool=$pool exit $?"
+      done
     done
   done
 done
 tail -n 3 "$OUT/infer-cuda.jsonl"
+}
+
+# The cfg(feature = "cuda") unit test of kigan-common (ndarray vs CUDA at exact
+# precision, 2 scenes x 40 agents), built here with
+#   CARGO_TARGET_DIR=/work/target-cuda cargo test --release -p kigan-common --features cuda --no-run
+# and carried as $BIN/kigan-common-test.
+do_agree() {
+step agreement test
+timeout 300 "$BIN/kigan-common-test" model::agreement --test-threads 1 2>&1 | tail -n 8
+echo "agreement test exit ${PIPESTATUS[0]}"
 }
 
 do_data() {
@@ -78,10 +93,12 @@ timeout 180 "$BIN/kigan" run --device cuda --data $D/test --checkpoint $D/ckpt -
   --speed max --rolling-s 0 --report "$OUT/e2e-cuda-max.json" > /dev/null
 echo "run exit $?"
 
-step run real time
-timeout 120 "$BIN/kigan" run --device cuda --data $D/live --checkpoint $D/ckpt \
-  --speed 1 --rolling-s 10 --report "$OUT/e2e-cuda-1x.json" > /dev/null
-echo "run exit $?"
+for mm in ${MATMUL:-exact native}; do
+  step "run real time (matmul $mm)"
+  timeout 120 "$BIN/kigan" run --device cuda --gpu-matmul $mm --data $D/live --checkpoint $D/ckpt \
+    --speed 1 --rolling-s 10 --report "$OUT/e2e-cuda-1x-$mm.json" > /dev/null
+  echo "run exit $?"
+done
 }
 
 # Table 3 / 4 style variants on the generated data, each trained for ABL_STEPS steps.

@@ -12,6 +12,7 @@ use kigan_common::model::{
     HostBatch, KiGan, KiGanConfig, PairwiseMode, Pooling, SceneBatch, sample_noise,
 };
 use rand::rngs::StdRng;
+use kigan_common::model::MatmulPrecision;
 use rand::{Rng, SeedableRng};
 
 /// Arguments of `kigan-bench infer`.
@@ -67,10 +68,16 @@ pub struct InferArgs {
     /// pooling, context MLP, decoder) and print their thread-CPU p50s.
     #[arg(long)]
     breakdown: bool,
-    /// Before timing, check that this backend's forecasts equal ndarray's for the same
-    /// weights, batch and noise (`max_rel` in the output; fails above 1e-4).
+    /// Before timing, compare this backend's forecasts with ndarray's for the same
+    /// weights, batch and noise (`agree_max_rel` in the output); the command still
+    /// times the backend and then exits with an error if `max_rel` is above 1e-4.
     #[arg(long)]
     agree: bool,
+    /// Matrix products on the GPU: `exact` (f32-accurate, the TF32 split of
+    /// `kigan_common::model::precision`) or `native` (Burn's own, TF32 tensor cores
+    /// where its autotuner picks them). The CPU backends are exact either way.
+    #[arg(long, default_value = "exact")]
+    matmul: MatmulPrecision,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -171,14 +178,6 @@ fn agreement<B: Backend>(
         device,
     )
     .context("backend agreement")?;
-    if r.max_rel > 1e-4 {
-        bail!(
-            "backends disagree: max relative error {} (max abs {} m) over {} values",
-            r.max_rel,
-            r.max_abs,
-            r.values
-        );
-    }
     Ok((r.max_rel, r.max_abs, r.values))
 }
 
@@ -287,6 +286,7 @@ fn bench<B: Backend>(
             "agree_max_rel": agree.map(|a| a.0),
             "agree_max_abs_m": agree.map(|a| a.1),
             "agree_values": agree.map(|a| a.2),
+            "matmul": kigan_common::model::matmul_precision::<B>().as_str(),
             "breakdown_wall_p50_ms": breakdown.as_ref().map(|b| b.iter().map(|(n, v)| (n.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>()),
         });
         println!("{report}");
@@ -312,8 +312,19 @@ fn bench<B: Backend>(
             println!("breakdown wall_p50_ms: {}", parts.join(" "));
         }
         if let Some((rel, abs, n)) = agree {
-            println!("agrees with ndarray: max_rel={rel:.2e} max_abs={abs:.2e} m over {n} values");
+            println!(
+                "vs ndarray (matmul={}): max_rel={rel:.2e} max_abs={abs:.2e} m over {n} values",
+                kigan_common::model::matmul_precision::<B>()
+            );
         }
+    }
+    if let Some((rel, abs, n)) = agree
+        && rel > 1e-4
+    {
+        bail!(
+            "backends disagree: max relative error {rel} (max abs {abs} m) over {n} values (matmul={})",
+            kigan_common::model::matmul_precision::<B>()
+        );
     }
     Ok(())
 }
@@ -455,6 +466,7 @@ fn run_flex(_: &InferArgs, _: &KiGanConfig) -> anyhow::Result<()> {
 
 #[cfg(feature = "cuda")]
 fn run_cuda(args: &InferArgs, config: &KiGanConfig) -> anyhow::Result<()> {
+    kigan_common::model::set_matmul_precision::<burn::backend::Cuda>(args.matmul);
     bench::<burn::backend::Cuda>(args, config, &Default::default(), "cuda")
 }
 

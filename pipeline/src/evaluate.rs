@@ -160,6 +160,8 @@ pub struct EvalOptions {
     pub protocol: Protocol,
     /// Run checkpoints on the GPU (a build with `--features cuda`).
     pub cuda: bool,
+    /// Matrix-product precision on the GPU.
+    pub gpu_matmul: kigan_common::model::MatmulPrecision,
 }
 
 /// One thing to score.
@@ -322,6 +324,9 @@ pub fn run_eval(
                 if o.cuda {
                     #[cfg(feature = "cuda")]
                     {
+                        kigan_common::model::set_matmul_precision::<burn::backend::Cuda>(
+                            o.gpu_matmul,
+                        );
                         eval_checkpoint::<burn::backend::Cuda>(&dir, seed, &windows, &cfg, &name)?
                     }
                     #[cfg(not(feature = "cuda"))]

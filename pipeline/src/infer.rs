@@ -18,6 +18,7 @@
 pub mod model;
 pub mod reload;
 
+use kigan_common::model::MatmulPrecision;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -164,6 +165,8 @@ pub struct InferConfig {
     pub seed: u64,
     /// How often the checkpoint folder is rescanned without an announcement.
     pub rescan: Duration,
+    /// Matrix-product precision on the GPU (exact f32 by default).
+    pub matmul: MatmulPrecision,
 }
 
 impl Default for InferConfig {
@@ -180,6 +183,7 @@ impl Default for InferConfig {
             obs_len: 12,
             seed: 0,
             rescan: Duration::from_secs(2),
+            matmul: MatmulPrecision::Exact,
         }
     }
 }
@@ -279,6 +283,7 @@ impl Infer {
                 pred_len: cfg.pred_len,
                 dt_s: cfg.dt_s,
                 k: cfg.k,
+                matmul: cfg.matmul,
             };
             let mut failed = None;
             match reload::initial(&spec) {

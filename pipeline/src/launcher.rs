@@ -51,6 +51,8 @@ pub struct RunConfig {
     pub checkpoint: Option<PathBuf>,
     /// Where the model runs: `cpu` or `cuda`.
     pub device: String,
+    /// Matrix-product precision of the infer stage on the GPU.
+    pub gpu_matmul: kigan_common::model::MatmulPrecision,
     /// Noise seed of the model's samples.
     pub seed: u64,
     /// Also run the trainer (writing into `checkpoint`).
@@ -92,6 +94,7 @@ impl Default for RunConfig {
             exe: None,
             checkpoint: None,
             device: "cpu".into(),
+            gpu_matmul: kigan_common::model::MatmulPrecision::Exact,
             seed: 0,
             train: None,
         }
@@ -403,6 +406,8 @@ impl Launcher {
                             obs.to_string(),
                             "--device".into(),
                             cfg.device.clone(),
+                            "--gpu-matmul".into(),
+                            cfg.gpu_matmul.to_string(),
                             "--seed".into(),
                             cfg.seed.to_string(),
                         ],

@@ -132,11 +132,13 @@ mod tests {
     }
 
     /// ndarray vs CUDA within 1e-4 relative, for the default and the small config,
-    /// pooling once and at every step. Needs a CUDA device.
+    /// pooling once and at every step, at exact matmul precision (the default of every
+    /// CUDA inference path). Needs a CUDA device.
     #[cfg(feature = "cuda")]
     #[test]
     fn ndarray_and_cuda_agree() {
         use burn::backend::Cuda;
+        crate::model::set_matmul_precision::<Cuda>(crate::model::MatmulPrecision::Exact);
         for cfg in [
             KiGanConfig::new(),
             KiGanConfig::new().with_pool_every_step(true),
@@ -145,7 +147,8 @@ mod tests {
                 .with_pooling(crate::model::Pooling::SocialLstm)
                 .with_pool_every_step(true),
         ] {
-            let host = synthetic_batch(&[9, 5], 9, cfg.obs_len, 11);
+            // 2 scenes × 40 agents: shapes at which the autotuner picks tensor cores.
+            let host = synthetic_batch(&[40, 23], 40, cfg.obs_len, 11);
             let r = backend_agreement::<NdArray, Cuda>(
                 &cfg,
                 &host,

@@ -182,13 +182,28 @@ impl HostBatch {
 
     /// Packs scenes into one batch padded to the largest scene (at least one slot).
     pub fn from_scenes(scenes: &[HostScene], obs_len: usize) -> Result<Self, BatchError> {
+        Self::from_scenes_padded(scenes, obs_len, 0, 1)
+    }
+
+    /// [`HostBatch::from_scenes`] with at least `min_scenes` scenes and `min_agents`
+    /// agent slots: the extra scenes are empty (no agents, phase 0) and the extra
+    /// slots padding. Forecasts of the real agents do not change (the model is
+    /// padding-invariant and the noise is keyed), so a GPU server can keep to a few
+    /// tensor shapes and compile its kernels for them once.
+    pub fn from_scenes_padded(
+        scenes: &[HostScene],
+        obs_len: usize,
+        min_scenes: usize,
+        min_agents: usize,
+    ) -> Result<Self, BatchError> {
         let agents = scenes
             .iter()
             .map(|s| s.agents.len())
             .max()
             .unwrap_or(0)
+            .max(min_agents)
             .max(1);
-        let mut out = Self::zeroed(scenes.len(), agents, obs_len);
+        let mut out = Self::zeroed(scenes.len().max(min_scenes), agents, obs_len);
         for (b, scene) in scenes.iter().enumerate() {
             if scene.phase.len() != obs_len {
                 return Err(BatchError::TrackLength {

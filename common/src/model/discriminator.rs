@@ -11,6 +11,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Tensor, backend::Backend};
 
 use super::nn::{FusedLstm, FusedLstmConfig, Mlp, MlpConfig, materialize};
+use super::precision::linear;
 
 /// Configuration of a [`Discriminator`] (see [`super::KiGanConfig::discriminator`]).
 #[derive(Config, Debug)]
@@ -60,7 +61,7 @@ impl<B: Backend> Discriminator<B> {
     pub fn forward(&self, trajectory: Tensor<B, 4>) -> Tensor<B, 2> {
         let [m, a, l, _] = trajectory.dims();
         let disp = trajectory.clone().narrow(2, 1, l - 1) - trajectory.narrow(2, 0, l - 1); // [M,A,L-1,2]
-        let emb = self.embed.forward(disp.reshape([m * a, l - 1, 2])); // [M·A,L-1,E]
+        let emb = linear(&self.embed, disp.reshape([m * a, l - 1, 2])); // [M·A,L-1,E]
         let h = self.lstm.forward(emb).hidden; // [M·A,H]
         self.classifier.forward(h).reshape([m, a])
     }

@@ -15,6 +15,7 @@ use crate::AgentClass;
 
 use super::config::PHASE_COUNT;
 use super::nn::{FusedLstm, FusedLstmConfig, materialize};
+use super::precision::linear;
 
 /// Configuration of an [`AgentEncoder`].
 #[derive(Config, Debug)]
@@ -111,13 +112,13 @@ impl<B: Backend> AgentEncoder<B> {
 
         // Trajectory: [N,T-1,2] → [N,T-1,E] → LSTM → [N,H]
         let trajectory = move || {
-            let emb = self.traj_embed.forward(displacements.reshape([n, l, 2]));
+            let emb = linear(&self.traj_embed, displacements.reshape([n, l, 2]));
             self.traj_lstm.forward(emb).hidden
         };
         // Motion: [N,T,4] → [N,T,E] → LSTM → [N,H]
         let motion_part = |embed: &Linear<B>, lstm: &FusedLstm<B>| {
             let [_, _, t, _] = motion.dims();
-            let emb = embed.forward(motion.clone().reshape([n, t, 4]));
+            let emb = linear(embed, motion.clone().reshape([n, t, 4]));
             lstm.forward(emb).hidden
         };
         match (&self.motion_embed, &self.motion_lstm) {
@@ -142,7 +143,7 @@ impl<B: Backend> AgentEncoder<B> {
             let c = class_embed.forward(class.reshape([n, 1]));
             let [_, _, cw] = c.dims();
             parts.push(c.reshape([n, cw]));
-            parts.push(size_embed.forward(size.reshape([n, 2])));
+            parts.push(linear(size_embed, size.reshape([n, 2])));
         }
 
         let combined = Tensor::cat(parts, 1); // [N,C]

@@ -32,6 +32,7 @@ use super::nn::{
     lstm_cell_scaled, materialize, par_map, split_rows,
 };
 use super::pooling::{PoolInput, PoolingConfig, PoolingNet};
+use super::precision::{Rhs, affine_prepared, linear, matmul, matmul_prepared};
 
 /// The KI-GAN generator. Build it with [`KiGanConfig::init`].
 #[derive(Module, Debug)]
@@ -156,12 +157,12 @@ pub fn sample_noise<B: Backend>(
 struct FoldedDecoder<'a, B: Backend> {
     /// `[1, 4H]` gate activation scale for step 0.
     scale0: &'a Tensor<B, 2>,
-    /// `[H, 4H]` folded recurrent matrix (scaled).
-    w_rec: &'a Tensor<B, 2>,
+    /// `[H, 4H]` folded recurrent matrix (scaled), prepared for the matmul precision.
+    w_rec: &'a Rhs<B, 2>,
     /// `[1, 4H]` folded bias (scaled).
     b_rec: &'a Tensor<B, 2>,
-    /// `[H, 2]` read-out.
-    wo: &'a Tensor<B, 2>,
+    /// `[H, 2]` read-out, prepared.
+    wo: &'a Rhs<B, 2>,
     /// `[2]` read-out bias.
     bo: Option<&'a Tensor<B, 1>>,
     /// `P`.
@@ -186,12 +187,12 @@ fn folded_rows<B: Backend>(
     let mut hiddens = Vec::with_capacity(c.steps);
     hiddens.push(state.hidden.clone());
     for _ in 1..c.steps {
-        let scaled = state.hidden.clone().matmul(c.w_rec.clone()) + c.b_rec.clone(); // [n,4H]
+        let scaled = matmul_prepared(state.hidden.clone(), c.w_rec) + c.b_rec.clone(); // [n,4H]
         state = lstm_cell_scaled(scaled, state.cell, c.hidden);
         hiddens.push(state.hidden.clone());
     }
     // One read-out for all steps: [n,P,H]·[H,2] → [n,P,2], then cumulative sum.
-    let steps = affine(Tensor::stack::<3>(hiddens, 1), c.wo.clone(), c.bo.cloned());
+    let steps = affine_prepared(Tensor::stack::<3>(hiddens, 1), c.wo, c.bo.cloned());
     steps.cumsum(1) + pos.unsqueeze_dim::<3>(1) // [n,P,2]
 }
 
@@ -359,14 +360,14 @@ impl<B: Backend> KiGan<B> {
                 .bias
                 .as_ref()
                 .map(|b| b.val().unsqueeze_dim::<2>(0)); // [1,4H]
-            let we_wx = we.matmul(wx.clone()); // [2,4H]
-            let w_rec = self.dec_lstm.hidden.weight.val() + wo.clone().matmul(we_wx.clone()); // [H,4H]
+            let we_wx = matmul(we, wx.clone()); // [2,4H]
+            let w_rec = self.dec_lstm.hidden.weight.val() + matmul(wo.clone(), we_wx.clone()); // [H,4H]
             let mut b_rec: Tensor<B, 2> = Tensor::zeros([1, 4 * h_dec], &device);
             if let Some(bo) = bo.clone() {
-                b_rec = b_rec + bo.matmul(we_wx.clone());
+                b_rec = b_rec + matmul(bo, we_wx.clone());
             }
             if let Some(be) = be {
-                b_rec = b_rec + be.matmul(wx);
+                b_rec = b_rec + matmul(be, wx);
             }
             if let Some(bx) = bx {
                 b_rec = b_rec + bx;
@@ -374,6 +375,8 @@ impl<B: Backend> KiGan<B> {
             // The activation's column scale goes into the matrices too (one pass less per step).
             let scale = self.dec_lstm.gate_scale(&device).unsqueeze_dim::<2>(0); // [1,4H]
             let (w_rec, b_rec) = (w_rec * scale.clone(), b_rec * scale);
+            // Split once per call (not per step) under exact matmul precision.
+            let (w_rec, wo) = (Rhs::new(w_rec), Rhs::new(wo));
             // Step 0 from the last observed displacement. Everything but the noise is the
             // same for the K samples of an agent, so the step-0 gates are computed per
             // agent and only `z·W_h[z rows]` per sample:
@@ -381,11 +384,11 @@ impl<B: Backend> KiGan<B> {
             let wh = self.dec_lstm.hidden.weight.val(); // [H,4H]
             let per_agent = self
                 .dec_lstm
-                .input_gates(self.dec_embed.forward(encoded.last_disp.clone())) // [B,A,4H]
+                .input_gates(linear(&self.dec_embed, encoded.last_disp.clone())) // [B,A,4H]
                 + affine(encoded.context.clone(), wh.clone().narrow(0, 0, hc), None); // [B,A,4H]
             let mut gates0 = rep(&per_agent); // [N,4H]
             if let Some(nf) = &noise_flat {
-                gates0 = gates0 + nf.clone().matmul(wh.narrow(0, hc, z)); // [N,Z]·[Z,4H]
+                gates0 = gates0 + matmul(nf.clone(), wh.narrow(0, hc, z)); // [N,Z]·[Z,4H]
             }
             let scale0 = self.dec_lstm.gate_scale(&device).unsqueeze_dim::<2>(0); // [1,4H]
             let bo = bo.map(|b| b.squeeze_dim::<1>(0)); // [2]
@@ -444,10 +447,17 @@ impl<B: Backend> KiGan<B> {
             .unsqueeze_dim::<3>(0)
             .expand([k, b, a])
             .reshape([k * b, a]); // [K·B,A]
+        // Weights prepared once for all steps (split under exact matmul precision).
+        let bias = |l: &Linear<B>| l.bias.as_ref().map(|b| b.val());
+        let w_embed = Rhs::new(self.dec_embed.weight.val());
+        let w_x = Rhs::new(self.dec_lstm.input.weight.val());
+        let w_h = self.dec_lstm.recurrent_weight();
+        let w_out = Rhs::new(self.dec_out.weight.val());
         for _ in 0..p {
-            let gx = self.dec_lstm.input_gates(self.dec_embed.forward(disp)); // [N,4H]
-            state = self.dec_lstm.step(gx, Some(state));
-            disp = self.dec_out.forward(state.hidden.clone()); // [N,2]
+            let emb = affine_prepared(disp, &w_embed, bias(&self.dec_embed)); // [N,E]
+            let gx = affine_prepared(emb, &w_x, bias(&self.dec_lstm.input)); // [N,4H]
+            state = self.dec_lstm.step_prepared(gx, Some(state), &w_h);
+            disp = affine_prepared(state.hidden.clone(), &w_out, bias(&self.dec_out)); // [N,2]
             pos = pos + disp.clone();
             positions.push(pos.clone());
             if let (Some(pool), Some(mlp)) = (&self.step_pool, &self.step_mlp) {
@@ -587,7 +597,7 @@ pub(crate) mod tests {
     }
 
     /// Variants worth covering in the shape / invariance tests.
-    fn variants() -> Vec<KiGanConfig> {
+    pub(crate) fn variants() -> Vec<KiGanConfig> {
         let base = test_config();
         vec![
             base.clone(),

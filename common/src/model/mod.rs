@@ -15,6 +15,7 @@
 //! * [`loss`]: variety (best-of-K) loss, GAN losses, ADE/FDE;
 //! * [`checkpoint`]: save / load of weights + `config.json`;
 //! * [`agreement`]: same weights, same noise, two backends, same forecasts?
+//! * [`precision`]: f32-accurate matmuls on backends that round to TF32 (CUDA).
 //!
 //! Shapes use `K` samples, `B` scenes, `A` agents (padded), `T` observed frames,
 //! `P` predicted frames.
@@ -30,6 +31,7 @@ pub mod generator;
 pub mod loss;
 pub mod nn;
 pub mod pooling;
+pub mod precision;
 
 pub use agreement::{Agreement, AgreementError, backend_agreement};
 pub use baseline::{
@@ -42,6 +44,7 @@ pub use checkpoint::{
 pub use config::{KiGanConfig, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
 pub use discriminator::{Discriminator, DiscriminatorConfig};
 pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
+pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 pub use loss::{
     DisplacementErrors, discriminator_loss, displacement_errors, generator_adversarial_loss,
     variety_loss,

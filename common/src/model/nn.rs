@@ -13,6 +13,8 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Bool, Int, Tensor, backend::Backend};
 
+use super::precision::{Rhs, affine_prepared, linear, matmul_prepared};
+
 /// Configuration of a [`FusedLstm`].
 #[derive(Config, Debug)]
 pub struct FusedLstmConfig {
@@ -66,7 +68,7 @@ impl<B: Backend> FusedLstm<B> {
     /// - `x`: `[..., d_input]`
     /// - output: `[..., 4H]`
     pub fn input_gates<const D: usize>(&self, x: Tensor<B, D>) -> Tensor<B, D> {
-        self.input.forward(x)
+        linear(&self.input, x)
     }
 
     /// One step from precomputed input gates.
@@ -76,11 +78,33 @@ impl<B: Backend> FusedLstm<B> {
     /// - `state`: `[N, H]` each; `None` means zeros
     /// - output: `[N, H]` each
     pub fn step(&self, gates_x: Tensor<B, 2>, state: Option<LstmCellState<B>>) -> LstmCellState<B> {
+        self.step_prepared(gates_x, state, &self.recurrent_weight())
+    }
+
+    /// The recurrent matrix `W_h` prepared for [`FusedLstm::step_prepared`] (once per
+    /// sequence rather than once per step).
+    ///
+    /// # Shapes
+    /// - output: `[H, 4H]` (`[3H, 4H]` stacked under exact matmul precision)
+    pub fn recurrent_weight(&self) -> Rhs<B, 2> {
+        Rhs::new(self.hidden.weight.val())
+    }
+
+    /// [`FusedLstm::step`] with `W_h` from [`FusedLstm::recurrent_weight`].
+    ///
+    /// # Shapes
+    /// - as [`FusedLstm::step`]
+    pub fn step_prepared(
+        &self,
+        gates_x: Tensor<B, 2>,
+        state: Option<LstmCellState<B>>,
+        w_h: &Rhs<B, 2>,
+    ) -> LstmCellState<B> {
         let [n, _] = gates_x.dims();
         let h = self.d_hidden;
         let (gates, cell) = match state {
             // [N,4H] + [N,H]·[H,4H]
-            Some(s) => (gates_x + self.hidden.forward(s.hidden), s.cell),
+            Some(s) => (gates_x + matmul_prepared(s.hidden, w_h), s.cell),
             None => (gates_x, Tensor::zeros([n, h], &self.input.weight.device())),
         };
         self.gate_update(gates, cell)
@@ -129,12 +153,13 @@ impl<B: Backend> FusedLstm<B> {
             .input_gates(x.swap_dims(0, 1).reshape([l * n, d]))
             .reshape([l, n, 4 * self.d_hidden]);
         let mut state = None;
+        let w_h = self.recurrent_weight();
         for t in 0..l {
             let g_t = gates
                 .clone()
                 .narrow(0, t, 1)
                 .reshape([n, 4 * self.d_hidden]); // [N,4H]
-            state = Some(self.step(g_t, state));
+            state = Some(self.step_prepared(g_t, state, &w_h));
         }
         state.unwrap_or_else(|| {
             let device = self.input.weight.device();
@@ -386,7 +411,7 @@ impl<B: Backend> Mlp<B> {
         let last = self.layers.len().saturating_sub(1);
         let mut x = x;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(x);
+            x = linear(layer, x);
             if i < last || self.final_relu {
                 x = relu(x);
             }
@@ -406,17 +431,7 @@ pub fn affine<B: Backend, const D: usize>(
     weight: Tensor<B, 2>,
     bias: Option<Tensor<B, 1>>,
 ) -> Tensor<B, D> {
-    let dims = x.dims();
-    let d_in = dims[D - 1];
-    let rows = dims.iter().take(D - 1).product::<usize>();
-    let [_, d_out] = weight.dims();
-    let mut y = x.reshape([rows, d_in]).matmul(weight); // [rows, d_out]
-    if let Some(b) = bias {
-        y = y + b.unsqueeze_dim(0);
-    }
-    let mut out = dims;
-    out[D - 1] = d_out;
-    y.reshape(out)
+    affine_prepared(x, &Rhs::new(weight), bias)
 }
 
 #[cfg(test)]

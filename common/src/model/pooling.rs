@@ -32,6 +32,7 @@ use burn::tensor::{Tensor, backend::Backend};
 
 use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource};
 use super::nn::{affine, cpu_threads, materialize, par_map, split_rows};
+use super::precision::{linear, matmul};
 
 /// Logit given to invalid pairs before the softmax (finite, so that a row without any
 /// valid neighbour gives uniform weights instead of NaN; those are then zeroed).
@@ -369,12 +370,9 @@ impl<B: Backend> PairMlp<B> {
         let ws = spatial.weight.val(); // [2,E]
         let [_, e] = ws.dims();
         let (w1e, w1h, b1) = self.split_layer1(e);
-        let pos_w = ws.matmul(w1e.clone()); // [2,M]
+        let pos_w = matmul(ws, w1e.clone()); // [2,M]
         let mut c1 = spatial.bias.as_ref().map(|bs| {
-            bs.val()
-                .unsqueeze_dim::<2>(0)
-                .matmul(w1e)
-                .squeeze_dim::<1>(0)
+            matmul(bs.val().unsqueeze_dim::<2>(0), w1e).squeeze_dim::<1>(0)
         }); // [M]
         if let Some(b1) = b1 {
             c1 = Some(match c1 {
@@ -414,7 +412,7 @@ impl<B: Backend> VapNet<B> {
         let [_, m] = self.pair.layer1.weight.dims();
         let db = self.pair.layer2.weight.dims()[1];
         let rows = chunk_rows(n, a, m.max(db).max(e), self.opts.chunk_elems);
-        let v = self.velocity.forward(vel); // [N,A,E]
+        let v = linear(&self.velocity, vel); // [N,A,E]
 
         let mut pooled = Vec::new();
         let mut attention = Vec::new();
@@ -425,16 +423,12 @@ impl<B: Backend> VapNet<B> {
                 let (wae, wav) = (wa.clone().narrow(0, 0, e), wa.narrow(0, e, e));
                 let q = affine(
                     pos.clone(),
-                    self.spatial.weight.val().matmul(wae.clone()),
+                    matmul(self.spatial.weight.val(), wae.clone()),
                     None,
                 ); // [N,A,E]
                 let mut c_att = self.att_hidden.bias.as_ref().map(|b| b.val());
                 if let Some(bs) = self.spatial.bias.as_ref() {
-                    let t = bs
-                        .val()
-                        .unsqueeze_dim::<2>(0)
-                        .matmul(wae)
-                        .squeeze_dim::<1>(0); // [E]
+                    let t = matmul(bs.val().unsqueeze_dim::<2>(0), wae).squeeze_dim::<1>(0); // [E]
                     c_att = Some(match c_att {
                         Some(c) => c + t,
                         None => t,
@@ -485,7 +479,7 @@ impl<B: Backend> VapNet<B> {
                 for i0 in (0..a).step_by(rows) {
                     let c = rows.min(a - i0);
                     let valid_c = valid.clone().narrow(1, i0, c); // [N,c,A]
-                    let e_ij = self.spatial.forward(relative_positions(&pos, i0, c)); // [N,c,A,E]
+                    let e_ij = linear(&self.spatial, relative_positions(&pos, i0, c)); // [N,c,A,E]
                     let v_x = if self.ego_velocity {
                         v.clone()
                             .narrow(1, i0, c)
@@ -495,14 +489,12 @@ impl<B: Backend> VapNet<B> {
                         v.clone().unsqueeze_dim::<4>(1).expand([n, c, a, e])
                     };
                     let att_in = Tensor::cat(vec![e_ij.clone(), v_x], 3); // [N,c,A,2E]
-                    let logits = self
-                        .att_score
-                        .forward(relu(self.att_hidden.forward(att_in)))
+                    let logits = linear(&self.att_score, relu(linear(&self.att_hidden, att_in)))
                         .reshape([n, c, a]);
                     let w = masked_softmax(logits, valid_c.clone()); // [N,c,A]
                     let h_w = w.clone().unsqueeze_dim::<4>(3)
                         * hidden.clone().unsqueeze_dim::<4>(1).expand([n, c, a, d]); // [N,c,A,D]
-                    let pre1 = self.pair.layer1.forward(Tensor::cat(vec![e_ij, h_w], 3)); // [N,c,A,M]
+                    let pre1 = linear(&self.pair.layer1, Tensor::cat(vec![e_ij, h_w], 3)); // [N,c,A,M]
                     pooled.push(self.pair.finish(pre1, valid_c));
                     attention.push(w);
                 }
@@ -552,9 +544,9 @@ impl<B: Backend> PoolHiddenNet<B> {
             PairwiseMode::Direct => {
                 for i0 in (0..a).step_by(rows) {
                     let c = rows.min(a - i0);
-                    let e_ij = self.spatial.forward(relative_positions(&pos, i0, c)); // [N,c,A,E]
+                    let e_ij = linear(&self.spatial, relative_positions(&pos, i0, c)); // [N,c,A,E]
                     let h_j = hidden.clone().unsqueeze_dim::<4>(1).expand([n, c, a, d]);
-                    let pre1 = self.pair.layer1.forward(Tensor::cat(vec![e_ij, h_j], 3));
+                    let pre1 = linear(&self.pair.layer1, Tensor::cat(vec![e_ij, h_j], 3));
                     pooled.push(self.pair.finish(pre1, valid.clone().narrow(1, i0, c)));
                 }
             }
@@ -599,11 +591,8 @@ impl<B: Backend> GridPool<B> {
             .add_scalar(1.0);
         let onehot = relu(onehot) * keep.unsqueeze_dim(3); // [N,A,A,G²]
         // grid[n,i,k,:] = Σ_j onehot[n,i,j,k] · H[n,j,:]
-        let grid = onehot
-            .swap_dims(2, 3)
-            .reshape([n, a * g * g, a])
-            .matmul(hidden); // [N,A·G²,D]
-        let pooled = relu(self.out.forward(grid.reshape([n, a, g * g * d]))); // [N,A,D_b]
+        let grid = matmul(onehot.swap_dims(2, 3).reshape([n, a * g * g, a]), hidden); // [N,A·G²,D]
+        let pooled = relu(linear(&self.out, grid.reshape([n, a, g * g * d]))); // [N,A,D_b]
         PoolOutput {
             pooled: pooled * mask.unsqueeze_dim(2),
             attention: None,

@@ -38,6 +38,8 @@ pub struct ModelSpec {
     pub dt_s: f64,
     /// Samples per agent (for the warm-up call).
     pub k: usize,
+    /// Matrix-product precision on the GPU (see `kigan_common::model::precision`).
+    pub matmul: kigan_common::model::MatmulPrecision,
 }
 
 /// Why a checkpoint was not taken into service.
@@ -108,11 +110,24 @@ pub fn is_single(source: &Path) -> bool {
         .is_file()
 }
 
+/// Smallest agent width of a padded GPU batch.
+const MIN_AGENT_BUCKET: usize = 8;
+/// Agent widths warmed up at load on a GPU (wider scenes compile on first use).
+const WARM_AGENT_BUCKETS: usize = 64;
+
+/// The padded width for `n`: the next power of two, at least [`MIN_AGENT_BUCKET`].
+pub fn agent_bucket(n: usize) -> usize {
+    n.max(1).next_power_of_two().max(MIN_AGENT_BUCKET)
+}
+
 /// KI-GAN serving forecasts.
 pub struct ModelForecaster<B: Backend> {
     predictor: KiGanPredictor<B>,
     version: u64,
     dir: PathBuf,
+    /// Pad batches to power-of-two scene counts and agent widths (see
+    /// [`ModelForecaster::with_shape_buckets`]).
+    shape_buckets: bool,
 }
 
 impl<B: Backend> std::fmt::Debug for ModelForecaster<B> {
@@ -169,6 +184,7 @@ impl<B: Backend> ModelForecaster<B> {
             },
             version: c.version,
             dir: path.clone(),
+            shape_buckets: false,
         };
         // Warm-up: one small forecast off the hot path (on a GPU this compiles the
         // kernels), which also proves that every tensor loaded into a working model.
@@ -193,6 +209,51 @@ impl<B: Backend> ModelForecaster<B> {
         }
         Ok(f)
     }
+
+    /// The `(scenes, agents)` a batch of `scenes` scenes, the widest with `widest`
+    /// agents, is padded to.
+    pub fn batch_shape(&self, scenes: usize, widest: usize) -> (usize, usize) {
+        if self.shape_buckets {
+            (scenes.max(1).next_power_of_two(), agent_bucket(widest))
+        } else {
+            (scenes, widest.max(1))
+        }
+    }
+
+    /// Pads every batch to a power-of-two number of scenes and of agents (at least
+    /// [`MIN_AGENT_BUCKET`]) and runs one forecast per agent width up to
+    /// [`WARM_AGENT_BUCKETS`] now.
+    ///
+    /// For a GPU backend: Burn/cubecl compile (and autotune) kernels for every new
+    /// tensor shape, which stalled the first batch of each new agent count by up to
+    /// 2.7 s on an H100. With buckets, a scene's agent count only picks one of a few
+    /// shapes, all compiled here, off the hot path. Forecasts do not change (padding
+    /// invariance and keyed noise; tested). On a CPU padding is pure extra work, so
+    /// only the GPU path asks for this.
+    pub fn with_shape_buckets(mut self, spec: &ModelSpec) -> Result<Self, LoadError> {
+        self.shape_buckets = true;
+        let k = spec.k.clamp(1, MAX_K);
+        let mut width = MIN_AGENT_BUCKET;
+        while width <= WARM_AGENT_BUCKETS {
+            let mut warm = HostBatch::zeroed(1, width, spec.obs_len);
+            for a in 0..width {
+                for t in 0..spec.obs_len {
+                    let i = a * spec.obs_len + t;
+                    warm.obs_xy[i * 2] = t as f32 * 0.5 + a as f32 * 3.0;
+                    warm.obs_motion[i * 4] = 5.0;
+                }
+                warm.mask[a] = 1.0;
+            }
+            self.predictor
+                .predict(&warm, k)
+                .map_err(|e| LoadError::Warmup {
+                    path: self.dir.clone(),
+                    msg: format!("{width} agents: {e}"),
+                })?;
+            width *= 2;
+        }
+        Ok(self)
+    }
 }
 
 /// Loads `c` on the device `spec` names.
@@ -204,7 +265,9 @@ pub fn load_boxed(c: &Candidate, spec: &ModelSpec) -> Result<Box<dyn Forecaster>
     if spec.device.eq_ignore_ascii_case("cuda") {
         #[cfg(feature = "cuda")]
         {
-            let f = ModelForecaster::<burn::backend::Cuda>::load(c, spec, Default::default())?;
+            kigan_common::model::set_matmul_precision::<burn::backend::Cuda>(spec.matmul);
+            let f = ModelForecaster::<burn::backend::Cuda>::load(c, spec, Default::default())?
+                .with_shape_buckets(spec)?;
             return Ok(Box::new(f));
         }
         #[cfg(not(feature = "cuda"))]
@@ -282,8 +345,11 @@ impl<B: Backend> Forecaster for ModelForecaster<B> {
             .map(|w| window_scene(w))
             .collect::<Result<Vec<_>, _>>()
             .map_err(fail)?;
-        let batch = HostBatch::from_scenes(&scenes, self.predictor.obs_len)
-            .map_err(|e| fail(e.to_string()))?;
+        let widest = scenes.iter().map(|s| s.agents.len()).max().unwrap_or(1);
+        let (min_scenes, min_agents) = self.batch_shape(scenes.len(), widest);
+        let batch =
+            HostBatch::from_scenes_padded(&scenes, self.predictor.obs_len, min_scenes, min_agents)
+                .map_err(|e| fail(e.to_string()))?;
         let pred = self
             .predictor
             .predict(&batch, k)
@@ -298,5 +364,98 @@ impl<B: Backend> Forecaster for ModelForecaster<B> {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::NdArray;
+    use kigan_common::model::{KiGanConfig, save_model};
+    use kigan_common::msg::{Header, MAX_OBS};
+
+    fn window(frame: u32, agents: usize, obs: usize) -> Box<Window> {
+        let mut w: Box<Window> = bytemuck::zeroed_box();
+        w.header = Header::new(1, u64::from(frame), frame, agents as u32, 0.0);
+        w.obs_len = obs as u16;
+        w.parts = 1;
+        for t in 0..obs.min(MAX_OBS) {
+            w.phases[t] = 1 + (t % 5) as u8;
+        }
+        for a in 0..agents {
+            let r = &mut w.agents[a];
+            r.id = a as u32 + 10;
+            r.class = (a % 3) as u8;
+            r.length = 4.0 + a as f32 * 0.1;
+            r.width = 1.8;
+            let (vx, vy) = (3.0 + a as f32, -1.0 + 0.3 * a as f32);
+            for t in 0..obs {
+                let s = t as f32 * 0.1;
+                r.obs[t] = [a as f32 * 4.0 + vx * s, 2.0 - a as f32 + vy * s, vx, vy, 0.1, 0.0];
+            }
+        }
+        w
+    }
+
+    /// Padding batches to shape buckets changes no forecast of a real agent.
+    #[test]
+    fn shape_buckets_do_not_change_forecasts() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let (obs, pred) = (6, 5);
+        let cfg = KiGanConfig::small().with_obs_len(obs).with_pred_len(pred).with_dt(0.1);
+        let dev = Default::default();
+        let model = cfg.init::<NdArray>(&dev).expect("config");
+        let dir = tmp.path().join("ckpt");
+        save_model(&dir, &model, &cfg).expect("save");
+        let spec = ModelSpec {
+            source: dir.clone(),
+            device: "cpu".into(),
+            seed: 3,
+            obs_len: obs,
+            pred_len: pred,
+            dt_s: 0.1,
+            k: 4,
+            matmul: Default::default(),
+        };
+        let c = candidate(&dir).expect("readable").expect("a checkpoint");
+        let mut plain = ModelForecaster::<NdArray>::load(&c, &spec, dev).expect("loads");
+        let mut padded = ModelForecaster::<NdArray>::load(&c, &spec, dev)
+            .expect("loads")
+            .with_shape_buckets(&spec)
+            .expect("warms up");
+        // 3 scenes (→ 4) of 5, 9 (→ 16) and 1 agents.
+        let windows = [window(100, 5, obs), window(101, 9, obs), window(102, 1, obs)];
+        let refs: Vec<&Window> = windows.iter().map(|w| w.as_ref()).collect();
+        let run = |f: &mut ModelForecaster<NdArray>| {
+            let mut out: Vec<Box<Prediction>> = (0..3).map(|_| bytemuck::zeroed_box()).collect();
+            let mut slots: Vec<&mut Prediction> = out.iter_mut().map(|p| p.as_mut()).collect();
+            f.predict(&refs, 4, pred, &mut slots).expect("predicts");
+            out
+        };
+        assert_eq!(plain.batch_shape(3, 9), (3, 9));
+        assert_eq!(padded.batch_shape(3, 9), (4, 16));
+        let (a, b) = (run(&mut plain), run(&mut padded));
+        let mut compared = 0;
+        for (w, (pa, pb)) in windows.iter().zip(a.iter().zip(&b)) {
+            for ag in 0..w.header.agent_count as usize {
+                for s in 0..4 {
+                    for t in 0..pred {
+                        let (x, y) = (pa.positions[s][ag][t], pb.positions[s][ag][t]);
+                        assert!(x[0].is_finite() && x[0] != 0.0, "a real forecast");
+                        assert!(
+                            (x[0] - y[0]).abs() <= 1e-4 && (x[1] - y[1]).abs() <= 1e-4,
+                            "frame {} agent {ag} sample {s} step {t}: {x:?} vs {y:?}",
+                            w.header.frame
+                        );
+                        compared += 1;
+                    }
+                }
+            }
+        }
+        assert_eq!(compared, (5 + 9 + 1) * 4 * pred);
+        assert_eq!(agent_bucket(0), 8);
+        assert_eq!(agent_bucket(9), 16);
+        assert_eq!(agent_bucket(64), 64);
+        assert_eq!(agent_bucket(65), 128);
     }
 }

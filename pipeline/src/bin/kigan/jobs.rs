@@ -60,6 +60,10 @@ pub struct EvalArgs {
     /// Where checkpoints run: cpu (ndarray) or cuda (a build with --features cuda).
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Matrix products on the GPU: exact (f32-accurate) or native (Burn's TF32
+    /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
+    #[arg(long, default_value = "exact")]
+    pub gpu_matmul: kigan_common::model::MatmulPrecision,
     /// Paper Table 3: every checkpoint folder under ROOT is one ablation variant (e.g.
     /// full/, no-traffic/, no-motion/, no-physical/); printed with the change against
     /// `full` (or the first variant).
@@ -128,6 +132,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
                 "cuda" => true,
                 d => bail!("kigan eval: --device {d}: cpu or cuda"),
             },
+            gpu_matmul: a.gpu_matmul,
         },
     )?;
     if a.json {

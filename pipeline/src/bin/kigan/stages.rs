@@ -95,6 +95,10 @@ pub struct InferArgs {
     /// Seconds between rescans of the checkpoint folder (announcements wake it at once).
     #[arg(long, default_value_t = 2.0)]
     rescan_s: f64,
+    /// Matrix products on the GPU: exact (f32-accurate) or native (Burn's TF32
+    /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
+    #[arg(long, default_value = "exact")]
+    gpu_matmul: kigan_common::model::MatmulPrecision,
     #[command(flatten)]
     common: Common,
 }
@@ -146,6 +150,10 @@ pub struct RunArgs {
     /// Where the model runs (infer and trainer): cpu or cuda.
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Matrix products on the GPU: exact (f32-accurate) or native (Burn's TF32
+    /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
+    #[arg(long, default_value = "exact")]
+    gpu_matmul: kigan_common::model::MatmulPrecision,
     /// Noise seed of the model's samples.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -242,6 +250,7 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
         obs_len: a.obs,
         seed: a.seed,
         rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
+        matmul: a.gpu_matmul,
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
@@ -343,6 +352,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         grace: std::time::Duration::from_secs_f64(a.grace_s.max(0.0)),
         checkpoint,
         device: a.device,
+        gpu_matmul: a.gpu_matmul,
         seed: a.seed,
         train: train_spec,
         ..RunConfig::default()
