@@ -401,6 +401,16 @@ fn stage_breakdown<B: Backend>(
             time(&mut || sync(pool.forward(input.clone()).pooled)),
         ));
     }
+    {
+        // The context MLP over [pool ; combined ; traffic] on its own.
+        let [b, a, c] = combined.dims();
+        let width = model.context.layers.first().map_or(c, |l| l.weight.dims()[0]);
+        let input = Tensor::<B, 3>::ones([b, a, width], device).mul_scalar(0.1);
+        out.push((
+            "context_mlp",
+            time(&mut || sync(model.context.forward(input.clone()))),
+        ));
+    }
     let encoded = model.encode(&batch);
     out.push((
         "encode_total",

@@ -191,14 +191,15 @@ pub fn affine_prepared<B: Backend, const D: usize>(
     y.reshape(out)
 }
 
-/// [`Linear::forward`] at the precision set for `B`.
+/// [`Linear::forward`] at the precision set for `B`, always as one 2-D matmul over the
+/// flattened leading axes: Burn's `Linear` on a rank-3 input broadcasts the weight
+/// into a batched matmul, which burn-ndarray runs about 4× slower (the full-size
+/// context MLP, `[1, 8, 1280]·[1280, 1024]`: 7.4 ms against 1.8 ms flattened, 2-core
+/// box, `kigan-bench infer --agents 8 --k 1 --threads 1 --breakdown`).
 ///
 /// # Shapes
 /// - `x`: `[..., d_in]`; output: `[..., d_out]`
 pub fn linear<B: Backend, const D: usize>(layer: &Linear<B>, x: Tensor<B, D>) -> Tensor<B, D> {
-    if matmul_precision::<B>() == MatmulPrecision::Native {
-        return layer.forward(x);
-    }
     affine_prepared(
         x,
         &Rhs::new(layer.weight.val()),
