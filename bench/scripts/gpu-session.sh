@@ -38,15 +38,16 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT
 step infer sweep
 : > "$OUT/infer-cuda.jsonl"
 # --agree compares with ndarray first and still times; the exit code says >1e-4.
+# CASES / NATIVE_CASES: "pool:agents:k" words (default: the full sweep for both).
+ALL_CASES=$(for p in once every; do for n in 8 32 128; do for k in 1 20; do echo -n "$p:$n:$k "; done; done; done)
 for mm in ${MATMUL:-exact native}; do
-  for pool in once every; do
-    for n in 8 32 128; do
-      for k in 1 20; do
-        timeout 60 "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
-          --pool $pool --iters 30 --warmup 5 --budget-s 6 --json >> "$OUT/infer-cuda.jsonl" \
-          || echo "infer matmul=$mm n=$n k=$k pool=$pool exit $?"
-      done
-    done
+  cases=${CASES:-$ALL_CASES}
+  [ "$mm" = native ] && cases=${NATIVE_CASES:-$cases}
+  for c in $cases; do
+    IFS=: read -r pool n k <<< "$c"
+    timeout 60 "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
+      --pool $pool --iters 30 --warmup 5 --budget-s 6 --json >> "$OUT/infer-cuda.jsonl" \
+      || echo "infer matmul=$mm n=$n k=$k pool=$pool exit $?"
   done
 done
 tail -n 3 "$OUT/infer-cuda.jsonl"
@@ -72,9 +73,10 @@ step data
 }
 
 do_train() {
-step train "${TRAIN_S}s"
+step train "${TRAIN_STEPS:-${TRAIN_S}s}"
+# TRAIN_STEPS: a step budget instead of the wall-clock one.
 timeout -s INT "$TRAIN_S" "$BIN/kigan" train --device cuda --data $D/train --val $D/val \
-  --out $D/ckpt --no-progress --json > "$OUT/train-cuda.json"
+  ${TRAIN_STEPS:+--max-steps $TRAIN_STEPS} --out $D/ckpt --no-progress --json > "$OUT/train-cuda.json"
 echo "train exit $?"; cat "$OUT/train-cuda.json"
 }
 
