@@ -85,7 +85,9 @@ fn tiny_model_overfits_a_small_set_well_below_cv() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 6, 40);
     let out = tmp.path().join("ckpt");
-    let mut o = opts(&rec, &out, 240, 0);
+    // 320 epochs: at 240 the margin to 0.5 × CV was a few mm, so that any change in
+    // float summation order (e.g. 2-D instead of batched matmuls) could flip it.
+    let mut o = opts(&rec, &out, 320, 0);
     o.train.epochs_per_checkpoint = 80;
     o.train.adv_weight = 0.1;
     let summary = run::<CpuBackend>(
