@@ -8,11 +8,11 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use burn::tensor::backend::Backend;
 use clap::{Args, ValueEnum};
+use kigan_common::model::MatmulPrecision;
 use kigan_common::model::{
     HostBatch, KiGan, KiGanConfig, PairwiseMode, Pooling, SceneBatch, sample_noise,
 };
 use rand::rngs::StdRng;
-use kigan_common::model::MatmulPrecision;
 use rand::{Rng, SeedableRng};
 
 /// Arguments of `kigan-bench infer`.
@@ -404,7 +404,11 @@ fn stage_breakdown<B: Backend>(
     {
         // The context MLP over [pool ; combined ; traffic] on its own.
         let [b, a, c] = combined.dims();
-        let width = model.context.layers.first().map_or(c, |l| l.weight.dims()[0]);
+        let width = model
+            .context
+            .layers
+            .first()
+            .map_or(c, |l| l.weight.dims()[0]);
         let input = Tensor::<B, 3>::ones([b, a, width], device).mul_scalar(0.1);
         out.push((
             "context_mlp",

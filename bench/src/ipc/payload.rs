@@ -232,10 +232,10 @@ fn frame_agent(seq: u64, i: usize) -> AgentRecord {
 impl Payload for Frame {
     // SAFETY: the contract is `Payload::fill`'s; the body writes only through `p`.
     unsafe fn fill(p: *mut Self, seq: u64) {
-        // SAFETY: the caller guarantees `p` is valid for writes and aligned; every field
-        // (padding arrays included, and `Frame` has no implicit padding: it is `Pod`) is
-        // written exactly once through raw places, no reference to uninitialised memory is
-        // formed.
+        // Every field (padding arrays included, and `Frame` has no implicit padding: it is
+        // `Pod`) is written exactly once through raw places; no reference to uninitialised
+        // memory is formed.
+        // SAFETY: the caller guarantees `p` is valid for writes and aligned.
         unsafe {
             (&raw mut (*p).header).write(header_for(seq));
             (&raw mut (*p).stamps).write(Stamps::default());
@@ -434,9 +434,10 @@ fn prediction_position(seq: u64, s: usize, a: usize, t: usize) -> [f32; 2] {
 impl Payload for Prediction {
     // SAFETY: the contract is `Payload::fill`'s; the body writes only through `p`.
     unsafe fn fill(p: *mut Self, seq: u64) {
-        // SAFETY: as for `Frame::fill`: every field written once through raw places; the
-        // positions array is `MAX_K * MAX_AGENTS * MAX_PRED` contiguous `[f32; 2]`, written in
-        // memory order.
+        // As for `Frame::fill`: every field written once through raw places; the positions
+        // array is `MAX_K * MAX_AGENTS * MAX_PRED` contiguous `[f32; 2]`, written in memory
+        // order.
+        // SAFETY: the caller guarantees `p` is valid for writes and aligned.
         unsafe {
             (&raw mut (*p).header).write(header_for(seq));
             (&raw mut (*p).stamps).write(Stamps::default());
@@ -552,6 +553,7 @@ impl Payload for Prediction {
 /// # Safety
 ///
 /// `p` must be valid for writes of `len >= MIN_RAW_BYTES` bytes.
+// SAFETY: an unsafe fn only for its `# Safety` contract; the body checks it in debug.
 pub unsafe fn fill_bytes(p: *mut u8, len: usize, seq: u64) {
     debug_assert!(len >= MIN_RAW_BYTES);
     // SAFETY: the caller guarantees `len` writable bytes at `p`.

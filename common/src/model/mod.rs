@@ -44,11 +44,11 @@ pub use checkpoint::{
 pub use config::{KiGanConfig, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
 pub use discriminator::{Discriminator, DiscriminatorConfig};
 pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
-pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 pub use loss::{
     DisplacementErrors, discriminator_loss, displacement_errors, generator_adversarial_loss,
     variety_loss,
 };
+pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 
 /// Errors of model construction and of a forward call's argument checks.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -371,9 +371,10 @@ impl<B: Backend> PairMlp<B> {
         let [_, e] = ws.dims();
         let (w1e, w1h, b1) = self.split_layer1(e);
         let pos_w = matmul(ws, w1e.clone()); // [2,M]
-        let mut c1 = spatial.bias.as_ref().map(|bs| {
-            matmul(bs.val().unsqueeze_dim::<2>(0), w1e).squeeze_dim::<1>(0)
-        }); // [M]
+        let mut c1 = spatial
+            .bias
+            .as_ref()
+            .map(|bs| matmul(bs.val().unsqueeze_dim::<2>(0), w1e).squeeze_dim::<1>(0)); // [M]
         if let Some(b1) = b1 {
             c1 = Some(match c1 {
                 Some(c) => c + b1,

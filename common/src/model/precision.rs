@@ -244,7 +244,9 @@ mod tests {
         let mut out = vec![0.0f64; m * n];
         for i in 0..m {
             for j in 0..n {
-                out[i * n + j] = (0..k).map(|l| a[i * k + l] as f64 * b[l * n + j] as f64).sum();
+                out[i * n + j] = (0..k)
+                    .map(|l| a[i * k + l] as f64 * b[l * n + j] as f64)
+                    .sum();
             }
         }
         out
@@ -275,8 +277,16 @@ mod tests {
         let mut nonzero_lo = 0;
         for i in 0..x.len() {
             assert_eq!(hi[i] + lo[i], x[i], "hi + lo must be x exactly at {i}");
-            assert_eq!(tf32(hi[i]), hi[i], "hi must be TF32-exact at {i}: {}", hi[i]);
-            assert!(lo[i].abs() <= x[i].abs() * 2f32.powi(-9), "lo too large at {i}");
+            assert_eq!(
+                tf32(hi[i]),
+                hi[i],
+                "hi must be TF32-exact at {i}: {}",
+                hi[i]
+            );
+            assert!(
+                lo[i].abs() <= x[i].abs() * 2f32.powi(-9),
+                "lo too large at {i}"
+            );
             nonzero_lo += usize::from(lo[i] != 0.0);
         }
         assert!(nonzero_lo > x.len() / 2, "the split must actually split");
@@ -285,10 +295,18 @@ mod tests {
     /// Values at and around binade edges, signs, zero.
     #[test]
     fn split_handles_binade_edges() {
-        let mut x = vec![0.0f32, -0.0, 1.0, -1.0, 2.0, 1.9999999, -1.9999999, 1.0000001];
+        let mut x = vec![
+            0.0f32, -0.0, 1.0, -1.0, 2.0, 1.9999999, -1.9999999, 1.0000001,
+        ];
         for e in [-30, -7, 0, 5, 20] {
             let p = 2f32.powi(e);
-            for m in [1.0f32, 1.0 + 2f32.powi(-23), 1.5, 2.0 - 2f32.powi(-22), 1.333_333_3] {
+            for m in [
+                1.0f32,
+                1.0 + 2f32.powi(-23),
+                1.5,
+                2.0 - 2f32.powi(-22),
+                1.333_333_3,
+            ] {
                 x.push(p * m);
                 x.push(-p * m);
             }
@@ -300,7 +318,12 @@ mod tests {
         for i in 0..n {
             assert_eq!(hi[i] + lo[i], x[i], "{}", x[i]);
             assert_eq!(tf32(hi[i]), hi[i], "{} → hi {}", x[i], hi[i]);
-            assert!(lo[i].abs() <= x[i].abs() * 2f32.powi(-9), "{} → lo {}", x[i], lo[i]);
+            assert!(
+                lo[i].abs() <= x[i].abs() * 2f32.powi(-9),
+                "{} → lo {}",
+                x[i],
+                lo[i]
+            );
         }
     }
 
@@ -333,8 +356,14 @@ mod tests {
         };
         let plain = err(&tf32_matmul(&a, &b, m, k, n));
         let stacked = err(&tf32_matmul(&a3, &b3, m, 3 * k, n));
-        assert!(plain > 1e-4, "TF32 emulation should be visibly inexact: {plain:e}");
-        assert!(stacked < 1e-6, "split product error {stacked:e} (plain {plain:e})");
+        assert!(
+            plain > 1e-4,
+            "TF32 emulation should be visibly inexact: {plain:e}"
+        );
+        assert!(
+            stacked < 1e-6,
+            "split product error {stacked:e} (plain {plain:e})"
+        );
     }
 
     #[test]
@@ -353,7 +382,9 @@ mod tests {
         assert_eq!(matmul_precision::<Ad>(), MatmulPrecision::Exact);
         let lad = LinearConfig::new(6, 4).init::<Ad>(&dev);
         let xad = Tensor::<Ad, 3>::from_data(x.to_data(), &dev);
-        let read = |t: Tensor<Ad, 3>| -> Vec<f32> { t.into_data().convert::<f32>().to_vec().expect("f32") };
+        let read = |t: Tensor<Ad, 3>| -> Vec<f32> {
+            t.into_data().convert::<f32>().to_vec().expect("f32")
+        };
         let split_out = read(linear(&lad, xad.clone()));
         let plain_out = read(lad.forward(xad));
         set_matmul_precision::<Ad>(MatmulPrecision::Native);

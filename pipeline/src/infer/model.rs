@@ -391,7 +391,14 @@ mod tests {
             let (vx, vy) = (3.0 + a as f32, -1.0 + 0.3 * a as f32);
             for t in 0..obs {
                 let s = t as f32 * 0.1;
-                r.obs[t] = [a as f32 * 4.0 + vx * s, 2.0 - a as f32 + vy * s, vx, vy, 0.1, 0.0];
+                r.obs[t] = [
+                    a as f32 * 4.0 + vx * s,
+                    2.0 - a as f32 + vy * s,
+                    vx,
+                    vy,
+                    0.1,
+                    0.0,
+                ];
             }
         }
         w
@@ -402,7 +409,10 @@ mod tests {
     fn shape_buckets_do_not_change_forecasts() {
         let tmp = tempfile::tempdir().expect("tempdir");
         let (obs, pred) = (6, 5);
-        let cfg = KiGanConfig::small().with_obs_len(obs).with_pred_len(pred).with_dt(0.1);
+        let cfg = KiGanConfig::small()
+            .with_obs_len(obs)
+            .with_pred_len(pred)
+            .with_dt(0.1);
         let dev = Default::default();
         let model = cfg.init::<NdArray>(&dev).expect("config");
         let dir = tmp.path().join("ckpt");
@@ -424,7 +434,11 @@ mod tests {
             .with_shape_buckets(&spec)
             .expect("warms up");
         // 3 scenes (→ 4) of 5, 9 (→ 16) and 1 agents.
-        let windows = [window(100, 5, obs), window(101, 9, obs), window(102, 1, obs)];
+        let windows = [
+            window(100, 5, obs),
+            window(101, 9, obs),
+            window(102, 1, obs),
+        ];
         let refs: Vec<&Window> = windows.iter().map(|w| w.as_ref()).collect();
         let run = |f: &mut ModelForecaster<NdArray>| {
             let mut out: Vec<Box<Prediction>> = (0..3).map(|_| bytemuck::zeroed_box()).collect();
