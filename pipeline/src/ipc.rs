@@ -417,29 +417,23 @@ pub trait Sequenced: Pod + Debug + ZeroCopySend + 'static {
     fn is_eos(&self) -> bool;
 }
 
-impl Sequenced for Frame {
-    fn seq(&self) -> u64 {
-        self.header.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.header.seq = seq;
-    }
-    fn is_eos(&self) -> bool {
-        self.end_of_stream != 0
-    }
+/// Frames and windows carry an explicit end-of-stream flag.
+macro_rules! sequenced_with_eos_flag {
+    ($($ty:ty),*) => {$(
+        impl Sequenced for $ty {
+            fn seq(&self) -> u64 {
+                self.header.seq
+            }
+            fn set_seq(&mut self, seq: u64) {
+                self.header.seq = seq;
+            }
+            fn is_eos(&self) -> bool {
+                self.end_of_stream != 0
+            }
+        }
+    )*};
 }
-
-impl Sequenced for Window {
-    fn seq(&self) -> u64 {
-        self.header.seq
-    }
-    fn set_seq(&mut self, seq: u64) {
-        self.header.seq = seq;
-    }
-    fn is_eos(&self) -> bool {
-        self.end_of_stream != 0
-    }
-}
+sequenced_with_eos_flag!(Frame, Window);
 
 impl Sequenced for Prediction {
     fn seq(&self) -> u64 {

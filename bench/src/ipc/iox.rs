@@ -358,79 +358,104 @@ fn conclude(result: Result<Measured>, peer: Peer, node: &Node<Svc>) -> Result<Me
     }
 }
 
-pub fn parent_typed<P: Payload>(case: &Case, prefix: &str) -> Result<Measured> {
-    let names = Names::new(prefix);
-    let node = node()?;
-    // Remove leftovers of earlier runs that were killed.
-    let _ = node.try_cleanup_dead_nodes();
-    let data = pubsub!(node, &names.data, P, create);
-    let ack = pubsub!(node, &names.ack, Ack, create);
-    let event = case.wake == Wake::Event;
-    let data_event = if event {
-        Some(event!(node, &names.data_event, create))
-    } else {
-        None
+/// The parent's ports: created services, data publisher (`$($publisher)*` adds builder
+/// calls), ack subscriber and, when event-woken, the data notifier and the ack listener
+/// attached to a WaitSet.
+macro_rules! parent_ports {
+    ($node:ident, $names:ident, $case:ident, $ty:ty, publisher { $($publisher:tt)* },
+     $publisher_port:ident, $ack_sub:ident, $notifier:ident, $listener:ident, $ws:ident) => {
+        // Remove leftovers of earlier runs that were killed.
+        let _ = $node.try_cleanup_dead_nodes();
+        let data = pubsub!($node, &$names.data, $ty, create);
+        let ack = pubsub!($node, &$names.ack, Ack, create);
+        let event = $case.wake == Wake::Event;
+        let data_event = if event {
+            Some(event!($node, &$names.data_event, create))
+        } else {
+            None
+        };
+        let ack_event = if event {
+            Some(event!($node, &$names.ack_event, create))
+        } else {
+            None
+        };
+        let $publisher_port = data
+            .publisher_builder()
+            $($publisher)*
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(give_up_when_stuck)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "cannot create a publisher on iceoryx2 service '{}': {e:?}",
+                    $names.data
+                )
+            })?;
+        let $ack_sub = ack
+            .subscriber_builder()
+            .buffer_size(BUFFER)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
+                    $names.ack
+                )
+            })?;
+        let $notifier = match &data_event {
+            Some(s) => Some(s.notifier_builder().create().map_err(|e| {
+                anyhow!(
+                    "cannot create a notifier on iceoryx2 event service '{}': {e:?}",
+                    $names.data_event
+                )
+            })?),
+            None => None,
+        };
+        let $listener = match &ack_event {
+            Some(s) => Some(s.listener_builder().create().map_err(|e| {
+                anyhow!(
+                    "cannot create a listener on iceoryx2 event service '{}': {e:?}",
+                    $names.ack_event
+                )
+            })?),
+            None => None,
+        };
+        let $ws = waitset()?;
+        let _guard = match &$listener {
+            Some(l) => Some(
+                $ws.attach_notification(l)
+                    .map_err(|e| anyhow!("cannot attach to a WaitSet: {e:?}"))?,
+            ),
+            None => None,
+        };
     };
-    let ack_event = if event {
-        Some(event!(node, &names.ack_event, create))
-    } else {
-        None
-    };
+}
 
-    let publisher = data
-        .publisher_builder()
-        .max_loaned_samples(1)
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .set_backpressure_handler(give_up_when_stuck)
-        .create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot create a publisher on iceoryx2 service '{}': {e:?}",
-                names.data
-            )
-        })?;
-    let ack_sub = ack
-        .subscriber_builder()
-        .buffer_size(BUFFER)
-        .create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
-                names.ack
-            )
-        })?;
-    let notifier = match &data_event {
-        Some(s) => Some(s.notifier_builder().create().map_err(|e| {
-            anyhow!(
-                "cannot create a notifier on iceoryx2 event service '{}': {e:?}",
-                names.data_event
-            )
-        })?),
-        None => None,
-    };
-    let listener = match &ack_event {
-        Some(s) => Some(s.listener_builder().create().map_err(|e| {
-            anyhow!(
-                "cannot create a listener on iceoryx2 event service '{}': {e:?}",
-                names.ack_event
-            )
-        })?),
-        None => None,
-    };
-    let ws = waitset()?;
-    let _guard = match &listener {
-        Some(l) => Some(
-            ws.attach_notification(l)
-                .map_err(|e| anyhow!("cannot attach to a WaitSet: {e:?}"))?,
-        ),
-        None => None,
-    };
-
+/// Spawns the peer process for `case`; its errors name the data service.
+fn spawn_peer(case: &Case, prefix: &str, names: &Names) -> Result<Peer> {
     let spec = PeerSpec {
         case: case.clone(),
         endpoint: prefix.to_owned(),
     };
-    let mut peer = Peer::spawn(&spec, format!("iceoryx2 service '{}'", names.data))?;
+    Peer::spawn(&spec, format!("iceoryx2 service '{}'", names.data))
+}
+
+pub fn parent_typed<P: Payload>(case: &Case, prefix: &str) -> Result<Measured> {
+    let names = Names::new(prefix);
+    let node = node()?;
+    parent_ports!(
+        node,
+        names,
+        case,
+        P,
+        publisher {},
+        publisher,
+        ack_sub,
+        notifier,
+        listener,
+        ws
+    );
+    let mut peer = spawn_peer(case, prefix, &names)?;
     let mut link = TypedParent {
         publisher: &publisher,
         notifier: notifier.as_ref(),
@@ -451,76 +476,11 @@ pub fn parent_bytes(case: &Case, prefix: &str) -> Result<Measured> {
     let names = Names::new(prefix);
     let len = case.payload_bytes;
     let node = node()?;
-    let _ = node.try_cleanup_dead_nodes();
-    let data = pubsub!(node, &names.data, [u8], create);
-    let ack = pubsub!(node, &names.ack, Ack, create);
-    let event = case.wake == Wake::Event;
-    let data_event = if event {
-        Some(event!(node, &names.data_event, create))
-    } else {
-        None
-    };
-    let ack_event = if event {
-        Some(event!(node, &names.ack_event, create))
-    } else {
-        None
-    };
-
-    let publisher = data
-        .publisher_builder()
-        .initial_max_slice_len(len)
-        .max_loaned_samples(1)
-        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-        .set_backpressure_handler(give_up_when_stuck)
-        .create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot create a publisher on iceoryx2 service '{}': {e:?}",
-                names.data
-            )
-        })?;
-    let ack_sub = ack
-        .subscriber_builder()
-        .buffer_size(BUFFER)
-        .create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
-                names.ack
-            )
-        })?;
-    let notifier = match &data_event {
-        Some(s) => Some(s.notifier_builder().create().map_err(|e| {
-            anyhow!(
-                "cannot create a notifier on iceoryx2 event service '{}': {e:?}",
-                names.data_event
-            )
-        })?),
-        None => None,
-    };
-    let listener = match &ack_event {
-        Some(s) => Some(s.listener_builder().create().map_err(|e| {
-            anyhow!(
-                "cannot create a listener on iceoryx2 event service '{}': {e:?}",
-                names.ack_event
-            )
-        })?),
-        None => None,
-    };
-    let ws = waitset()?;
-    let _guard = match &listener {
-        Some(l) => Some(
-            ws.attach_notification(l)
-                .map_err(|e| anyhow!("cannot attach to a WaitSet: {e:?}"))?,
-        ),
-        None => None,
-    };
-
-    let spec = PeerSpec {
-        case: case.clone(),
-        endpoint: prefix.to_owned(),
-    };
-    let mut peer = Peer::spawn(&spec, format!("iceoryx2 service '{}'", names.data))?;
+    parent_ports!(
+        node, names, case, [u8], publisher { .initial_max_slice_len(len) },
+        publisher, ack_sub, notifier, listener, ws
+    );
+    let mut peer = spawn_peer(case, prefix, &names)?;
     let mut link = BytesParent {
         publisher: &publisher,
         notifier: notifier.as_ref(),
