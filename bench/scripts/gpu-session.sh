@@ -23,20 +23,22 @@ set -uo pipefail
 BIN=${BIN:-gpu-bin}
 OUT=${OUT:-/tmp/kigan-gpu-out}
 TRAIN_S=${TRAIN_S:-240}
+# JSONL: the infer sweep's output file under $OUT (one JSON object per case).
+JSONL=${JSONL:-infer-cuda.jsonl}
 mkdir -p "$OUT"
 D=/tmp/kigan-data
 mkdir -p $D
 exec > >(tee -a "$OUT/session.log") 2>&1
 step() { echo "== $(date +%T) $*"; }
-if [ -f "$BIN/gpu-bin.tar.xz" ] && [ ! -x "$BIN/kigan" ]; then
+if [ -f "$BIN/gpu-bin.tar.xz" ] && [ ! -x "$BIN/kigan-bench" ]; then
   tar -C "$BIN" -xJf "$BIN/gpu-bin.tar.xz"
 fi
 
 do_infer() {
 step gpu
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-step infer sweep
-: > "$OUT/infer-cuda.jsonl"
+step infer sweep "($BIN → $JSONL)"
+: > "$OUT/$JSONL"
 # --agree compares with ndarray first and still times; the exit code says >1e-4.
 # CASES / NATIVE_CASES: "pool:agents:k" words (default: the full sweep for both).
 ALL_CASES=$(for p in once every; do for n in 8 32 128; do for k in 1 20; do echo -n "$p:$n:$k "; done; done; done)
@@ -46,11 +48,11 @@ for mm in ${MATMUL:-exact native}; do
   for c in $cases; do
     IFS=: read -r pool n k <<< "$c"
     timeout 60 "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
-      --pool $pool --iters 30 --warmup 5 --budget-s 6 --json >> "$OUT/infer-cuda.jsonl" \
+      --pool $pool --iters 30 --warmup 5 --budget-s 6 --json >> "$OUT/$JSONL" \
       || echo "infer matmul=$mm n=$n k=$k pool=$pool exit $?"
   done
 done
-tail -n 3 "$OUT/infer-cuda.jsonl"
+tail -n 3 "$OUT/$JSONL"
 }
 
 # The cfg(feature = "cuda") unit test of kigan-common (ndarray vs CUDA at exact
