@@ -48,7 +48,7 @@ for mm in ${MATMUL:-exact native}; do
   for c in $cases; do
     IFS=: read -r pool n k <<< "$c"
     timeout 60 "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
-      --pool $pool --iters 30 --warmup 5 --budget-s 6 --json >> "$OUT/$JSONL" \
+      --pool $pool --iters ${ITERS:-30} --warmup 5 --budget-s ${BUDGET_S:-6} --json >> "$OUT/$JSONL" \
       || echo "infer matmul=$mm n=$n k=$k pool=$pool exit $?"
   done
 done
