@@ -61,7 +61,7 @@ tail -n 3 "$OUT/$JSONL"
 # and carried as $BIN/kigan-common-test.
 do_agree() {
 step agreement test
-timeout 300 "$BIN/kigan-common-test" model::agreement --test-threads 1 2>&1 | tail -n 8
+timeout ${AGREE_S:-300} "$BIN/kigan-common-test" model::agreement --test-threads 1 2>&1 | tail -n 8
 echo "agreement test exit ${PIPESTATUS[0]}"
 }
 
