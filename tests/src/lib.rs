@@ -42,7 +42,10 @@ pub fn bin(name: &str) -> PathBuf {
         .get_or_init(|| {
             let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
             let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-            let mut args = vec!["build", "--bins", "--workspace"];
+            // `--tests` makes cargo resolve features with the dev-dependencies, as the
+            // `cargo test` that runs us did: without it the bins get another feature set
+            // and a fresh clone rebuilds burn and everything under it (7 min in CI).
+            let mut args = vec!["build", "--bins", "--tests", "--workspace"];
             if exe.components().any(|c| c.as_os_str() == "release") {
                 args.push("--release");
             }
@@ -53,7 +56,7 @@ pub fn bin(name: &str) -> PathBuf {
                 .map_err(|e| format!("cannot run cargo build: {e}"))?;
             if !out.status.success() {
                 return Err(format!(
-                    "cargo build --bins failed:\n{}",
+                    "cargo build --bins --tests failed:\n{}",
                     String::from_utf8_lossy(&out.stderr)
                 ));
             }
