@@ -358,6 +358,57 @@ fn conclude(result: Result<Measured>, peer: Peer, node: &Node<Svc>) -> Result<Me
     }
 }
 
+/// A data publisher on `$factory` that retries a full subscriber until
+/// [`give_up_when_stuck`]; `$($extra)*` adds builder calls.
+macro_rules! publisher {
+    ($factory:expr, $name:expr, { $($extra:tt)* }) => {
+        $factory
+            .publisher_builder()
+            $($extra)*
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(give_up_when_stuck)
+            .create()
+            .map_err(|e| anyhow!("cannot create a publisher on iceoryx2 service '{}': {e:?}", $name))?
+    };
+}
+
+/// A subscriber on `$factory` with a [`BUFFER`]-deep queue.
+macro_rules! subscriber {
+    ($factory:expr, $name:expr) => {
+        $factory
+            .subscriber_builder()
+            .buffer_size(BUFFER)
+            .create()
+            .map_err(|e| {
+                anyhow!(
+                    "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
+                    $name
+                )
+            })?
+    };
+}
+
+/// `$port` (`notifier_builder` or `listener_builder`) on an optional event service.
+macro_rules! event_port {
+    ($event:expr, $port:ident, $what:literal, $name:expr) => {
+        match &$event {
+            Some(s) => Some(s.$port().create().map_err(|e| {
+                anyhow!(
+                    concat!(
+                        "cannot create a ",
+                        $what,
+                        " on iceoryx2 event service '{}': {:?}"
+                    ),
+                    $name,
+                    e
+                )
+            })?),
+            None => None,
+        }
+    };
+}
+
 /// The parent's ports: created services, data publisher (`$($publisher)*` adds builder
 /// calls), ack subscriber and, when event-woken, the data notifier and the ack listener
 /// attached to a WaitSet.
@@ -379,47 +430,10 @@ macro_rules! parent_ports {
         } else {
             None
         };
-        let $publisher_port = data
-            .publisher_builder()
-            $($publisher)*
-            .max_loaned_samples(1)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(give_up_when_stuck)
-            .create()
-            .map_err(|e| {
-                anyhow!(
-                    "cannot create a publisher on iceoryx2 service '{}': {e:?}",
-                    $names.data
-                )
-            })?;
-        let $ack_sub = ack
-            .subscriber_builder()
-            .buffer_size(BUFFER)
-            .create()
-            .map_err(|e| {
-                anyhow!(
-                    "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
-                    $names.ack
-                )
-            })?;
-        let $notifier = match &data_event {
-            Some(s) => Some(s.notifier_builder().create().map_err(|e| {
-                anyhow!(
-                    "cannot create a notifier on iceoryx2 event service '{}': {e:?}",
-                    $names.data_event
-                )
-            })?),
-            None => None,
-        };
-        let $listener = match &ack_event {
-            Some(s) => Some(s.listener_builder().create().map_err(|e| {
-                anyhow!(
-                    "cannot create a listener on iceoryx2 event service '{}': {e:?}",
-                    $names.ack_event
-                )
-            })?),
-            None => None,
-        };
+        let $publisher_port = publisher!(data, $names.data, { $($publisher)* });
+        let $ack_sub = subscriber!(ack, $names.ack);
+        let $notifier = event_port!(data_event, notifier_builder, "notifier", $names.data_event);
+        let $listener = event_port!(ack_event, listener_builder, "listener", $names.ack_event);
         let $ws = waitset()?;
         let _guard = match &$listener {
             Some(l) => Some(
@@ -628,36 +642,9 @@ macro_rules! peer_ports {
         } else {
             None
         };
-        let $ack_pub = $ack
-            .publisher_builder()
-            .max_loaned_samples(1)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(give_up_when_stuck)
-            .create()
-            .map_err(|e| {
-                anyhow!(
-                    "cannot create a publisher on iceoryx2 service '{}': {e:?}",
-                    $names.ack
-                )
-            })?;
-        let $listener = match &$data_event {
-            Some(s) => Some(s.listener_builder().create().map_err(|e| {
-                anyhow!(
-                    "cannot create a listener on iceoryx2 event service '{}': {e:?}",
-                    $names.data_event
-                )
-            })?),
-            None => None,
-        };
-        let $notifier = match &$ack_event {
-            Some(s) => Some(s.notifier_builder().create().map_err(|e| {
-                anyhow!(
-                    "cannot create a notifier on iceoryx2 event service '{}': {e:?}",
-                    $names.ack_event
-                )
-            })?),
-            None => None,
-        };
+        let $ack_pub = publisher!($ack, $names.ack, {});
+        let $listener = event_port!($data_event, listener_builder, "listener", $names.data_event);
+        let $notifier = event_port!($ack_event, notifier_builder, "notifier", $names.ack_event);
     };
 }
 
@@ -667,16 +654,7 @@ pub fn peer_typed<P: Payload>(case: &Case, prefix: &str) -> Result<()> {
     peer_ports!(
         node, names, case, P, data, ack, data_event, ack_event, ack_pub, listener, notifier
     );
-    let sub = data
-        .subscriber_builder()
-        .buffer_size(BUFFER)
-        .create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
-                names.data
-            )
-        })?;
+    let sub = subscriber!(data, names.data);
     let ws = waitset()?;
     let _guard = match &listener {
         Some(l) => Some(
@@ -716,16 +694,7 @@ pub fn peer_bytes(case: &Case, prefix: &str) -> Result<()> {
         listener,
         notifier
     );
-    let sub = data
-        .subscriber_builder()
-        .buffer_size(BUFFER)
-        .create()
-        .map_err(|e| {
-            anyhow!(
-                "cannot create a subscriber on iceoryx2 service '{}': {e:?}",
-                names.data
-            )
-        })?;
+    let sub = subscriber!(data, names.data);
     let ws = waitset()?;
     let _guard = match &listener {
         Some(l) => Some(
