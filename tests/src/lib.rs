@@ -35,7 +35,8 @@ pub fn bad_corpus() -> PathBuf {
 }
 
 /// Path of a workspace binary (`kigan`, `kigan-train`, `kigan-bench`), built on first
-/// use with the same profile as the tests, so a test never runs a stale binary.
+/// use with the same profile and feature set as the tests, so a test never runs a stale
+/// binary.
 pub fn bin(name: &str) -> PathBuf {
     static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     let dir = BUILT

@@ -277,6 +277,8 @@ pub fn split_rows(n: usize, parts: usize, min_len: usize) -> Vec<(usize, usize)>
 pub fn tune_allocator() -> bool {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
+        // SAFETY: the declaration matches glibc's `int mallopt(int param, int value)`
+        // (malloc.h), which this cfg (linux + gnu) guarantees is linked.
         unsafe extern "C" {
             fn mallopt(param: i32, value: i32) -> i32;
         }
