@@ -40,14 +40,15 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT
 step infer sweep "($BIN → $JSONL)"
 : > "$OUT/$JSONL"
 # --agree compares with ndarray first and still times; the exit code says >1e-4.
-# CASES / NATIVE_CASES: "pool:agents:k" words (default: the full sweep for both).
+# CASES / NATIVE_CASES: "pool:agents:k" words (default: the full sweep for both);
+# CASE_S: the time limit of one case (JIT compilation + agreement on the CPU + timing).
 ALL_CASES=$(for p in once every; do for n in 8 32 128; do for k in 1 20; do echo -n "$p:$n:$k "; done; done; done)
 for mm in ${MATMUL:-exact native}; do
   cases=${CASES:-$ALL_CASES}
   [ "$mm" = native ] && cases=${NATIVE_CASES:-$cases}
   for c in $cases; do
     IFS=: read -r pool n k <<< "$c"
-    timeout 60 "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
+    timeout ${CASE_S:-60} "$BIN/kigan-bench" infer --device cuda --matmul $mm --agree --agents $n --k $k \
       --pool $pool --iters ${ITERS:-30} --warmup 5 --budget-s ${BUDGET_S:-6} --json >> "$OUT/$JSONL" \
       || echo "infer matmul=$mm n=$n k=$k pool=$pool exit $?"
   done
