@@ -12,6 +12,12 @@
 //! every prediction as `model_version`. A broken checkpoint is logged and counted and
 //! the old model keeps serving.
 //!
+//! Under live (lossy) delivery a stage that falls behind forecasts only the newest
+//! frame of each recording among the windows waiting and releases the older ones unread
+//! (counted as `superseded`): a forecast that arrives after newer data is of no use to a
+//! live consumer, and forecasting the backlog would make every later one late too.
+//! `InferConfig::serve_stale` turns that off; lossless delivery never skips.
+//!
 //! A window whose header fails [`Window::agents`] (wrong layout version, an agent count
 //! or `obs_len` beyond capacity) is counted as rejected, logged, and never read.
 
@@ -167,6 +173,13 @@ pub struct InferConfig {
     pub rescan: Duration,
     /// Matrix-product precision on the GPU (exact f32 by default).
     pub matmul: MatmulPrecision,
+    /// Live delivery only: also forecast windows that a newer window of the same
+    /// recording has already overtaken. By default (`false`) a stage that falls behind
+    /// forecasts only the newest frame of each recording among the windows waiting and
+    /// releases the older ones unread (counted as `superseded`), so that its latency
+    /// stays about one forward pass instead of growing with the queue. Lossless
+    /// delivery always forecasts every window.
+    pub serve_stale: bool,
 }
 
 impl Default for InferConfig {
@@ -184,8 +197,43 @@ impl Default for InferConfig {
             seed: 0,
             rescan: Duration::from_secs(2),
             matmul: MatmulPrecision::Exact,
+            serve_stale: false,
         }
     }
+}
+
+impl InferConfig {
+    /// Whether windows overtaken by a newer one of their recording are skipped.
+    pub fn skips_stale(&self) -> bool {
+        !self.serve_stale && self.delivery == Delivery::Lossy
+    }
+}
+
+/// Most windows one drain of the input takes while skipping stale ones, so that a
+/// producer faster than the drain cannot keep the stage from forecasting.
+const MAX_DRAIN: usize = 4 * MAX_BATCH;
+
+/// After `batch.push(new)`: removes what the new window makes stale, or the new window
+/// itself when the batch already holds a newer frame of its recording. `key` gives a
+/// window's `(recording, frame)`; the parts of one frame share it and stay together.
+/// Returns how many windows were removed (dropped, which releases a borrowed sample).
+fn supersede<T>(batch: &mut Vec<T>, key: impl Fn(&T) -> (u32, u32)) -> u64 {
+    let Some(new) = batch.last() else {
+        return 0;
+    };
+    let (rec, frame) = key(new);
+    let newest = batch
+        .iter()
+        .filter(|w| key(w).0 == rec)
+        .map(|w| key(w).1)
+        .max()
+        .unwrap_or(frame);
+    let before = batch.len();
+    batch.retain(|w| {
+        let (r, f) = key(w);
+        r != rec || f == newest
+    });
+    (before - batch.len()) as u64
 }
 
 /// Why infer failed.
@@ -220,6 +268,8 @@ pub struct InferSummary {
     /// Checkpoints taken into service while running / rejected.
     pub reloads: u64,
     pub reload_failures: u64,
+    /// Windows skipped because a newer one of the same recording was waiting.
+    pub windows_superseded: u64,
     #[serde(skip)]
     pub ending: Option<Ending>,
 }
@@ -362,6 +412,7 @@ impl Infer {
         let mut eos: Option<u32> = None;
         let mut stopped = None;
         let mut batch = Vec::with_capacity(self.cfg.max_batch);
+        let skip_stale = self.cfg.skips_stale();
         'outer: while eos.is_none() {
             if let Wake::Stop(s) = ipc::wait_once(&ws, None, |_| CallbackProgression::Continue)? {
                 stopped = Some(s);
@@ -370,7 +421,9 @@ impl Infer {
             self.windows.clear_wakeups()?;
             loop {
                 batch.clear();
-                while batch.len() < self.cfg.max_batch {
+                let mut drained = 0;
+                while batch.len() < self.cfg.max_batch && drained < MAX_DRAIN {
+                    drained += 1;
                     let Some(sample) = self.windows.receive()? else {
                         break;
                     };
@@ -392,7 +445,15 @@ impl Infer {
                                 "infer: rejected a window whose observation length the model does not take"
                             );
                         }
-                        Ok(_) if w.obs_len >= 2 => batch.push(sample),
+                        Ok(_) if w.obs_len >= 2 => {
+                            batch.push(sample);
+                            if skip_stale {
+                                report.superseded += supersede(&mut batch, |s| {
+                                    let h = &s.payload().header;
+                                    (h.recording, h.frame)
+                                });
+                            }
+                        }
                         Ok(_) => {
                             report.rejected += 1;
                             tracing::warn!(
@@ -475,6 +536,7 @@ impl Infer {
             model_version: self.forecaster.version(),
             reloads: report.reloads,
             reload_failures: report.reload_failures,
+            windows_superseded: report.superseded,
             ending: Some(match stopped {
                 None if eos.is_some() => Ending::Complete,
                 None => Ending::Stopped(0),
@@ -574,4 +636,62 @@ fn serve(
         .sum::<u64>();
     report.extra = report.extra.max(batch.len() as u64);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Pushes `(recording, frame)` windows one by one as the drain does; returns what is
+    /// left and how many were superseded.
+    fn drain(windows: &[(u32, u32)]) -> (Vec<(u32, u32)>, u64) {
+        let mut batch = Vec::new();
+        let mut superseded = 0;
+        for w in windows {
+            batch.push(*w);
+            superseded += supersede(&mut batch, |w| *w);
+        }
+        (batch, superseded)
+    }
+
+    #[test]
+    fn only_the_newest_frame_of_each_recording_is_kept() {
+        let (kept, n) = drain(&[(1, 10), (1, 11), (2, 5), (1, 12), (2, 6)]);
+        assert_eq!(kept, vec![(1, 12), (2, 6)]);
+        assert_eq!(n, 3);
+    }
+
+    #[test]
+    fn parts_of_the_newest_frame_stay_together() {
+        // Frame 11 of recording 1 was split into two parts; both are kept.
+        let (kept, n) = drain(&[(1, 10), (1, 10), (1, 11), (1, 11)]);
+        assert_eq!(kept, vec![(1, 11), (1, 11)]);
+        assert_eq!(n, 2);
+    }
+
+    #[test]
+    fn a_late_older_window_is_the_one_dropped() {
+        let (kept, n) = drain(&[(1, 12), (1, 11)]);
+        assert_eq!(kept, vec![(1, 12)]);
+        assert_eq!(n, 1);
+    }
+
+    #[test]
+    fn a_stage_that_keeps_up_skips_nothing() {
+        // One window per drain: nothing to supersede.
+        for f in 0..5 {
+            assert_eq!(drain(&[(1, f)]), (vec![(1, f)], 0));
+        }
+    }
+
+    #[test]
+    fn lossless_delivery_never_skips() {
+        let mut cfg = InferConfig::default();
+        assert!(cfg.skips_stale());
+        cfg.serve_stale = true;
+        assert!(!cfg.skips_stale());
+        cfg.serve_stale = false;
+        cfg.delivery = Delivery::Lossless;
+        assert!(!cfg.skips_stale());
+    }
 }

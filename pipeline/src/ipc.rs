@@ -62,7 +62,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 2;
+pub const REPORT_VERSION: u32 = 3;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -489,6 +489,9 @@ pub struct StageReport {
     /// Infer: checkpoints taken into service while running / rejected.
     pub reloads: u64,
     pub reload_failures: u64,
+    /// Infer: windows received but not forecast because a newer window of the same
+    /// recording was waiting (live delivery only; see `InferConfig::serve_stale`).
+    pub superseded: u64,
 }
 
 impl StageReport {

@@ -28,6 +28,9 @@ use crate::replay::{self, ReplayError, Speed};
 pub struct RunConfig {
     pub data: PathBuf,
     pub lossless: bool,
+    /// Live delivery: infer also forecasts windows overtaken by a newer one
+    /// (`kigan infer --serve-stale`).
+    pub serve_stale: bool,
     pub speed: Speed,
     pub looped: bool,
     pub report: Option<PathBuf>,
@@ -79,6 +82,7 @@ impl Default for RunConfig {
         RunConfig {
             data: PathBuf::new(),
             lossless: false,
+            serve_stale: false,
             speed: Speed::Factor(1.0),
             looped: false,
             report: None,
@@ -413,6 +417,11 @@ impl Launcher {
                         ],
                         checkpoint.clone(),
                         lossless.clone(),
+                        if cfg.serve_stale {
+                            vec!["--serve-stale".into()]
+                        } else {
+                            Vec::new()
+                        },
                     ]
                     .concat(),
                 ),

@@ -161,6 +161,9 @@ pub struct Drops {
     pub frames_at_metrics: u64,
     pub windows_at_infer: Option<u64>,
     pub predictions_at_metrics: u64,
+    /// Windows infer skipped on purpose because a newer one of the same recording was
+    /// waiting (live delivery under overload). Not a loss, so not in `total`.
+    pub windows_superseded_at_infer: Option<u64>,
 }
 
 /// Rates over the time metrics saw data.
@@ -202,6 +205,8 @@ pub struct StageAccount {
     /// Infer: checkpoints swapped in / rejected while running.
     pub reloads: u64,
     pub reload_failures: u64,
+    /// Infer: windows skipped for a newer one of the same recording.
+    pub superseded: u64,
     pub wall_s: f64,
 }
 
@@ -220,6 +225,7 @@ impl From<&StageReport> for StageAccount {
             extra: r.extra,
             reloads: r.reloads,
             reload_failures: r.reload_failures,
+            superseded: r.superseded,
             wall_s: r.ended_ns.saturating_sub(r.started_ns) as f64 * 1e-9,
         }
     }
@@ -598,6 +604,7 @@ impl Scorer {
             frames_at_metrics: drops_at_metrics.0,
             windows_at_infer: get(Stage::Infer).map(|r| r.dropped),
             predictions_at_metrics: drops_at_metrics.1,
+            windows_superseded_at_infer: get(Stage::Infer).map(|r| r.superseded),
         };
         drops.total = drops.frames_at_assemble.unwrap_or(0)
             + drops.frames_at_metrics

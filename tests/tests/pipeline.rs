@@ -339,11 +339,28 @@ fn lossy_run_counts_every_drop() {
         u(&r, &["predictions"]) + u(&r, &["dropped", "predictions_at_metrics"]),
         u(&r, &["stages", "infer", "published"])
     );
+    assert_infer_accounts(&r);
     assert_eq!(
         u(&r, &["windows_scored"]) + u(&r, &["windows_unscorable"]),
         u(&r, &["predictions"])
     );
     eprintln!("lossy: dropped {}", r["dropped"]);
+}
+
+/// Every window infer received was forecast, rejected or superseded, and the run's
+/// drop table shows the superseded ones.
+fn assert_infer_accounts(r: &serde_json::Value) {
+    let infer = |k: &str| u(r, &["stages", "infer", k]);
+    assert_eq!(
+        infer("received"),
+        infer("published") + infer("rejected") + infer("superseded"),
+        "{}",
+        r["stages"]["infer"]
+    );
+    assert_eq!(
+        u(r, &["dropped", "windows_superseded_at_infer"]),
+        infer("superseded")
+    );
 }
 
 /// Stage pids as the launcher reports them on stderr, plus the full stderr text once
@@ -737,6 +754,7 @@ fn assert_nothing_lost(r: &serde_json::Value) {
     assert!(windows > 100, "{windows} windows");
     assert_eq!(u(r, &["stages", "infer", "received"]), windows);
     assert_eq!(u(r, &["stages", "infer", "rejected"]), 0);
+    assert_eq!(u(r, &["stages", "infer", "superseded"]), 0);
     assert_eq!(u(r, &["stages", "infer", "published"]), windows);
     assert_eq!(u(r, &["predictions"]), windows);
     assert_eq!(
@@ -747,6 +765,58 @@ fn assert_nothing_lost(r: &serde_json::Value) {
         u(r, &["agent_predictions"]),
         u(r, &["stages", "assemble", "agents"])
     );
+}
+
+/// Live delivery with a model far slower than a max-speed replay: by default infer
+/// forecasts only the newest frame of what is waiting and counts the rest as
+/// superseded; with `--serve-stale` it forecasts every window it receives. Either way
+/// every received window is accounted for.
+#[test]
+fn overloaded_live_infer_forecasts_the_newest_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 12, 0.5);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let ckpt = write_checkpoint(&dir.path().join("ckpt"), 1, dt, false);
+    for serve_stale in [false, true] {
+        let prefix = Prefix::new(if serve_stale {
+            "serve-stale"
+        } else {
+            "skip-stale"
+        });
+        let report = dir.path().join(format!("r-{serve_stale}.json"));
+        let mut cmd = Command::new(bin("kigan"));
+        cmd.arg("run")
+            .args(["--speed", "max", "--rolling-s", "0", "--prefix", &prefix.0])
+            .arg("--checkpoint")
+            .arg(&ckpt)
+            .arg("--data")
+            .arg(&data)
+            .arg("--report")
+            .arg(&report);
+        if serve_stale {
+            cmd.arg("--serve-stale");
+        }
+        let out = run_guarded(cmd, "kigan run (overloaded, live)");
+        assert!(
+            out.status.success(),
+            "run failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let r = report_of(&report);
+        assert_eq!(r["complete"], true, "{r}");
+        assert_infer_accounts(&r);
+        let superseded = u(&r, &["stages", "infer", "superseded"]);
+        if serve_stale {
+            assert_eq!(superseded, 0, "{}", r["stages"]["infer"]);
+        } else {
+            assert!(superseded > 0, "{}", r["stages"]["infer"]);
+        }
+        assert!(u(&r, &["predictions"]) > 0, "{r}");
+        eprintln!(
+            "serve_stale={serve_stale}: infer {} dropped {}",
+            r["stages"]["infer"], r["dropped"]
+        );
+    }
 }
 
 #[test]

@@ -81,6 +81,11 @@ pub struct InferArgs {
     /// Block on full subscriber buffers instead of dropping predictions.
     #[arg(long)]
     lossless: bool,
+    /// Live delivery: forecast every window received, also those a newer window of the
+    /// same recording has overtaken (default: a stage that falls behind forecasts the
+    /// newest frame only and counts the others as superseded).
+    #[arg(long)]
+    serve_stale: bool,
     /// A checkpoint folder (its `latest` is served and newer ones are hot-reloaded as
     /// the trainer writes them) or one checkpoint. Without: the constant-velocity
     /// baseline (model version 0).
@@ -160,6 +165,11 @@ pub struct RunArgs {
     /// Lossless delivery: backpressure reaches replay, nothing is dropped.
     #[arg(long)]
     lossless: bool,
+    /// Live delivery: infer forecasts every window, also those a newer window of the
+    /// same recording has overtaken (default: when it falls behind it forecasts the
+    /// newest frame only, so latency stays about one forward pass).
+    #[arg(long)]
+    serve_stale: bool,
     /// N× real time (1 = real time) or "max".
     #[arg(long, default_value = "1")]
     speed: Speed,
@@ -251,6 +261,7 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
         seed: a.seed,
         rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
         matmul: a.gpu_matmul,
+        serve_stale: a.serve_stale,
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
@@ -339,6 +350,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     let cfg = RunConfig {
         data,
         lossless: a.lossless,
+        serve_stale: a.serve_stale,
         speed: a.speed,
         looped: a.looped,
         report: a.report,
