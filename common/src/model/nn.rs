@@ -192,6 +192,17 @@ pub fn lstm_cell_scaled<B: Backend>(
     LstmCellState { hidden, cell }
 }
 
+/// Whether `B` is a CPU backend without autodiff (`ndarray`, `flex`): where the model
+/// takes its CPU-only paths (worker threads, the pooling's tree max). GPU backends and
+/// training keep the plain tensor program.
+pub fn cpu_inference<B: Backend>(device: &B::Device) -> bool {
+    if B::ad_enabled(device) {
+        return false;
+    }
+    let name = B::name(device);
+    name.starts_with("ndarray") || name.starts_with("flex")
+}
+
 /// Worker threads a forward call may use on this backend and device.
 ///
 /// `requested` is [`KiGanConfig::cpu_threads`](super::config::KiGanConfig::cpu_threads):
@@ -202,11 +213,7 @@ pub fn lstm_cell_scaled<B: Backend>(
 /// on one thread.
 pub fn cpu_threads<B: Backend>(requested: usize, device: &B::Device) -> usize {
     static AUTO: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
-    if requested == 1 || B::ad_enabled(device) {
-        return 1;
-    }
-    let name = B::name(device);
-    if !(name.starts_with("ndarray") || name.starts_with("flex")) {
+    if requested == 1 || !cpu_inference::<B>(device) {
         return 1;
     }
     if requested == 0 {

@@ -31,7 +31,7 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Tensor, backend::Backend};
 
 use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource};
-use super::nn::{affine, cpu_threads, materialize, par_map, split_rows};
+use super::nn::{affine, cpu_inference, cpu_threads, materialize, par_map, split_rows};
 use super::precision::{linear, matmul};
 
 /// Logit given to invalid pairs before the softmax (finite, so that a row without any
@@ -330,14 +330,20 @@ impl<B: Backend> PairMlp<B> {
         let [n, c, _, _] = pre1.dims();
         let x = affine(relu(pre1), self.layer2.weight.val(), None); // [N,c,A,D_b]
         let [_, _, a, db] = x.dims();
-        let x = x.mask_fill(
-            valid
-                .lower_elem(0.5)
-                .unsqueeze_dim::<4>(3)
-                .expand([n, c, a, db]),
-            MASKED_LOGIT,
-        );
-        let mut best = x.max_dim(2).reshape([n, c, db]); // [N,c,D_b]
+        let mut best = if cpu_inference::<B>(&x.device()) {
+            // 0 for valid pairs (x + 0 = x exactly), −10⁹ for the others.
+            let off = valid.sub_scalar(1.0).mul_scalar(-MASKED_LOGIT); // [N,c,A]
+            tree_max_dim2(x + off.unsqueeze_dim::<4>(3)) // [N,c,D_b]
+        } else {
+            let x = x.mask_fill(
+                valid
+                    .lower_elem(0.5)
+                    .unsqueeze_dim::<4>(3)
+                    .expand([n, c, a, db]),
+                MASKED_LOGIT,
+            );
+            x.max_dim(2).reshape([n, c, db]) // [N,c,D_b]
+        };
         if let Some(b) = self.layer2.bias.as_ref() {
             best = best + b.val().unsqueeze_dim::<2>(0).unsqueeze_dim(0);
         }
@@ -389,6 +395,43 @@ impl<B: Backend> PairMlp<B> {
         let g = affine(hidden, w1h, None); // [N,A,M]
         (a, s, g)
     }
+}
+
+/// `max` over axis 2 as a halving tree of element-wise maxima (exact: the maximum does
+/// not depend on the order). burn-ndarray's `max_dim` over an inner axis walks one
+/// strided lane per output element: at 80 agents × 1024 features it takes 30–50 ms for a
+/// 40-agent chunk, the tree ~8 ms (`cargo run --release -p kigan-bench --example
+/// poolops`). CPU backends only: on a GPU the tree would be log₂ A launches instead of one.
+///
+/// # Shapes
+/// - `x`: `[N, c, A, D]` (A ≥ 1); output: `[N, c, D]`
+fn tree_max_dim2<B: Backend>(x: Tensor<B, 4>) -> Tensor<B, 3> {
+    let [n, c, a, d] = x.dims();
+    if a == 0 {
+        return Tensor::full([n, c, d], MASKED_LOGIT, &x.device());
+    }
+    let mut x = x;
+    let mut len = a;
+    let mut odd: Option<Tensor<B, 4>> = None; // max of the elements left over at odd lengths
+    while len > 1 {
+        let half = len / 2;
+        if len % 2 == 1 {
+            let last = x.clone().narrow(2, len - 1, 1);
+            odd = Some(match odd {
+                Some(o) => o.max_pair(last),
+                None => last,
+            });
+        }
+        x = x
+            .clone()
+            .narrow(2, 0, half)
+            .max_pair(x.narrow(2, half, half));
+        len = half;
+    }
+    if let Some(o) = odd {
+        x = x.max_pair(o);
+    }
+    x.reshape([n, c, d])
 }
 
 /// `[N, c, A, 2]` relative positions `p_j − p_i` for query rows `i ∈ [i0, i0+c)`.
@@ -609,8 +652,60 @@ mod tests {
 
     type B = NdArray;
 
+    #[test]
+    fn tree_max_is_max_dim_bit_for_bit() {
+        let dev = Default::default();
+        for a in [1usize, 2, 3, 5, 7, 8, 13, 80, 129] {
+            let x = Tensor::<B, 4>::random([2, 3, a, 5], Distribution::Normal(0.0, 10.0), &dev);
+            let tree = tree_max_dim2(x.clone()).into_data();
+            let reference = x.max_dim(2).reshape([2, 3, 5]).into_data();
+            assert_eq!(tree, reference, "a = {a}");
+        }
+        let empty = tree_max_dim2(Tensor::<B, 4>::zeros([1, 2, 0, 3], &dev));
+        assert_eq!(empty.dims(), [1, 2, 3]);
+    }
+
     fn cfg(kind: Pooling) -> PoolingConfig {
         PoolingConfig::new(kind, 6, 8, 12, 10)
+    }
+
+    /// The CPU-only reduction (mask offset + tree max) gives what the plain tensor
+    /// program (mask fill + `max_dim`, which GPUs and training run) gives, padding and
+    /// agents without neighbours included.
+    #[test]
+    fn cpu_reduction_equals_the_tensor_program() {
+        use burn::module::AutodiffModule;
+        type AB = burn::backend::Autodiff<B>;
+        let dev = Default::default();
+        for kind in [Pooling::Vap, Pooling::SocialGan] {
+            for pairwise in [PairwiseMode::Factored, PairwiseMode::Direct] {
+                let plain = cfg(kind)
+                    .with_pairwise(pairwise)
+                    .with_include_self(false)
+                    .init::<AB>(&dev)
+                    .expect("pooling");
+                let cpu = plain.valid();
+                let mut input = scene(&dev, 2, 5, 6);
+                // Scene 2 has one real agent: no neighbour at all.
+                input.mask = Tensor::from_data(
+                    TensorData::new(
+                        vec![1.0f32, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+                        [2, 5],
+                    ),
+                    &dev,
+                );
+                let to_ab = |x: &Tensor<B, 3>| Tensor::<AB, 3>::from_data(x.to_data(), &dev);
+                let ab_input = PoolInput {
+                    pos: to_ab(&input.pos),
+                    vel: to_ab(&input.vel),
+                    hidden: to_ab(&input.hidden),
+                    mask: Tensor::<AB, 2>::from_data(input.mask.to_data(), &dev),
+                };
+                let x = cpu.forward(input).pooled.into_data();
+                let y = plain.forward(ab_input).pooled.into_data();
+                x.assert_approx_eq::<f32>(&y, burn::tensor::Tolerance::absolute(1e-6));
+            }
+        }
     }
 
     fn scene(dev: &burn::tensor::Device<B>, n: usize, a: usize, d: usize) -> PoolInput<B> {
