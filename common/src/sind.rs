@@ -752,7 +752,7 @@ pub fn read_recording_meta(path: &Path) -> Result<RecordingMeta, SindError> {
         });
         Ok(())
     })?;
-    meta.ok_or_else(|| SindError::Table(TableError::Empty { path: path_buf }))
+    meta.ok_or(SindError::Table(TableError::Empty { path: path_buf }))
 }
 
 #[cfg(test)]

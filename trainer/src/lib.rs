@@ -190,12 +190,12 @@ pub fn run<B: AutodiffBackend>(
                 "D {:.3} G {:.3} L2 {:.3}",
                 last.d, last.g, last.variety
             ));
-            if t.cfg.checkpoint_every > 0 && t.step % t.cfg.checkpoint_every == 0 {
+            if t.cfg.checkpoint_every > 0 && t.step.is_multiple_of(t.cfg.checkpoint_every) {
                 save(&mut t, &last, (None, None), &mut checkpoints, &mut best_ade)?;
             }
         }
         t.epoch += 1;
-        if t.epoch % t.cfg.epochs_per_checkpoint.max(1) != 0 && t.epoch < t.cfg.epochs {
+        if !t.epoch.is_multiple_of(t.cfg.epochs_per_checkpoint.max(1)) && t.epoch < t.cfg.epochs {
             continue;
         }
         val = match t.validate(&data.val) {

@@ -12,7 +12,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, Sender, TryRecvError, channel};
+use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -87,10 +87,8 @@ impl Reloader {
 
     /// The next hand-over, if any (never blocks).
     pub fn take(&self) -> Option<Reload> {
-        match self.rx.try_recv() {
-            Ok(r) => Some(r),
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => None,
-        }
+        // Empty or disconnected (the loader thread ended): nothing to hand over.
+        self.rx.try_recv().ok()
     }
 
     /// Waits up to `timeout` for the next hand-over (tests and tools).
