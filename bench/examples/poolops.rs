@@ -1,12 +1,14 @@
 //! Times, on burn-ndarray, the element-wise steps of one VAP-Net pair-MLP chunk at the
 //! size of a 3×-density SinD scene (40 query agents × 80 neighbours, M = 512, D_b =
 //! 1024): what is left around the second layer's matmul, and why the pooling's CPU path
-//! reduces over the neighbours with a halving tree of `max_pair` instead of `max_dim`.
+//! reduces over the neighbours with a halving tree of `max_pair`
+//! ([`tree_max_dim2`]) instead of `max_dim`.
 //!
 //! `cargo run --release -p kigan-bench --example poolops` (best of 5, ms).
 
 use burn::backend::NdArray;
 use burn::tensor::{Distribution, Tensor, activation::relu};
+use kigan_common::model::pooling::tree_max_dim2;
 use std::time::Instant;
 
 type B = NdArray;
@@ -20,31 +22,6 @@ fn time<F: FnMut()>(name: &str, mut f: F) {
         best = best.min(s.elapsed().as_secs_f64());
     }
     println!("{name:32} {:8.2} ms", best * 1e3);
-}
-
-/// Max over axis 2 by halving (the model's `tree_max_dim2`, restated).
-fn tree_max(x: Tensor<B, 4>) -> Tensor<B, 4> {
-    let [_, _, a, _] = x.dims();
-    let (mut x, mut len, mut odd) = (x, a, None::<Tensor<B, 4>>);
-    while len > 1 {
-        let half = len / 2;
-        if len % 2 == 1 {
-            let last = x.clone().narrow(2, len - 1, 1);
-            odd = Some(match odd {
-                Some(o) => o.max_pair(last),
-                None => last,
-            });
-        }
-        x = x
-            .clone()
-            .narrow(2, 0, half)
-            .max_pair(x.narrow(2, half, half));
-        len = half;
-    }
-    match odd {
-        Some(o) => x.max_pair(o),
-        None => x,
-    }
 }
 
 fn main() {
@@ -88,7 +65,9 @@ fn main() {
     };
     time("add mask offset [N,c,A,1]", || drop(x.clone() + off()));
     time("max_dim(2)", || drop(x.clone().max_dim(2)));
-    time("tree of max_pair over axis 2", || drop(tree_max(x.clone())));
-    let same = tree_max(x.clone()).into_data() == x.max_dim(2).into_data();
+    time("tree of max_pair over axis 2", || {
+        drop(tree_max_dim2(x.clone()))
+    });
+    let same = tree_max_dim2(x.clone()).into_data() == x.max_dim(2).reshape([n, c, db]).into_data();
     println!("tree max equals max_dim bit for bit: {same}");
 }

@@ -638,9 +638,8 @@ impl<T: Sequenced> Outlet<T> {
             service: self.name.clone(),
             cause: e.to_string(),
         })?;
-        // SAFETY: `T: Pod`, so the all-zero bit pattern is a valid `T`; `write_bytes`
-        // with count 1 initialises every byte of the payload, which makes
-        // `assume_init` sound.
+        // SAFETY: `T: Pod`, so all-zero bytes are a valid `T`, and `write_bytes` (count 1)
+        // initialises every byte of the payload: `assume_init` is sound.
         let mut s = unsafe {
             std::ptr::write_bytes(s.payload_mut().as_mut_ptr(), 0, 1);
             s.assume_init()

@@ -113,6 +113,18 @@ fn run_guarded(mut cmd: Command, what: &str) -> Output {
     out
 }
 
+/// [`run_guarded`], then fails the test with the command's stderr unless it succeeded.
+fn run_ok(cmd: Command, what: &str) -> Output {
+    let out = run_guarded(cmd, what);
+    assert!(
+        out.status.success(),
+        "{what} failed ({}):\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 fn real_recording(test: &str, name: &str) -> Option<PathBuf> {
     let root = data_or_skip(test)?;
     let p = root.join("sind").join(name);
@@ -192,8 +204,7 @@ fn lossless_run_matches_offline(name: &str) {
     );
     let printed: serde_json::Value =
         serde_json::from_slice(&out.stdout).expect("the launcher prints the report");
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    let r = report_of(&report_path);
     assert_eq!(printed, r, "printed and written reports differ");
     for k in [
         "frames",
@@ -310,14 +321,8 @@ fn lossy_run_counts_every_drop() {
         .arg(&data)
         .arg("--report")
         .arg(&report_path);
-    let out = run_guarded(cmd, "kigan run (lossy)");
-    assert!(
-        out.status.success(),
-        "lossy run failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report_path).unwrap()).unwrap();
+    run_ok(cmd, "kigan run (lossy)");
+    let r = report_of(&report_path);
     assert_eq!(
         r["complete"], true,
         "end of stream must survive a lossy run"
@@ -502,14 +507,8 @@ fn killed_stage_is_named_and_rerun_starts_clean() {
         .arg(&data)
         .arg("--report")
         .arg(&report);
-    let out = run_guarded(cmd, "kigan run (re-run)");
-    assert!(
-        out.status.success(),
-        "re-run with the same prefix failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    run_ok(cmd, "kigan run (re-run)");
+    let r = report_of(&report);
     assert_eq!(r["complete"], true);
     assert_eq!(u(&r, &["dropped", "total"]), 0);
     assert_eq!(u(&r, &["predictions"]), u(&r, &["windows"]));
@@ -796,12 +795,7 @@ fn overloaded_live_infer_forecasts_the_newest_window() {
         if serve_stale {
             cmd.arg("--serve-stale");
         }
-        let out = run_guarded(cmd, "kigan run (overloaded, live)");
-        assert!(
-            out.status.success(),
-            "run failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        run_ok(cmd, "kigan run (overloaded, live)");
         let r = report_of(&report);
         assert_eq!(r["complete"], true, "{r}");
         assert_infer_accounts(&r);
@@ -837,12 +831,7 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
         .arg(&ckpt)
         .arg("--report")
         .arg(&report);
-    let out = run_guarded(cmd, "kigan run --checkpoint");
-    assert!(
-        out.status.success(),
-        "kigan run failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    run_ok(cmd, "kigan run --checkpoint");
     let r = report_of(&report);
     assert_nothing_lost(&r);
     // Served by the checkpoint from the first window: the baseline never ran.
@@ -874,12 +863,7 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
         .arg(&ckpt)
         .arg("--data")
         .arg(&data);
-        let out = run_guarded(cmd, "kigan eval");
-        assert!(
-            out.status.success(),
-            "kigan eval failed:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let out = run_ok(cmd, "kigan eval");
         serde_json::from_slice(&out.stdout).expect("eval JSON")
     };
     let e = eval("7");

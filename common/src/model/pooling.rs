@@ -405,7 +405,7 @@ impl<B: Backend> PairMlp<B> {
 ///
 /// # Shapes
 /// - `x`: `[N, c, A, D]` (A ≥ 1); output: `[N, c, D]`
-fn tree_max_dim2<B: Backend>(x: Tensor<B, 4>) -> Tensor<B, 3> {
+pub fn tree_max_dim2<B: Backend>(x: Tensor<B, 4>) -> Tensor<B, 3> {
     let [n, c, a, d] = x.dims();
     if a == 0 {
         return Tensor::full([n, c, d], MASKED_LOGIT, &x.device());
@@ -687,13 +687,7 @@ mod tests {
                 let cpu = plain.valid();
                 let mut input = scene(&dev, 2, 5, 6);
                 // Scene 2 has one real agent: no neighbour at all.
-                input.mask = Tensor::from_data(
-                    TensorData::new(
-                        vec![1.0f32, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
-                        [2, 5],
-                    ),
-                    &dev,
-                );
+                input.mask = mask_2x5(&dev, [1., 1., 0., 1., 1., 0., 0., 1., 0., 0.]);
                 let to_ab = |x: &Tensor<B, 3>| Tensor::<AB, 3>::from_data(x.to_data(), &dev);
                 let ab_input = PoolInput {
                     pos: to_ab(&input.pos),
@@ -715,6 +709,11 @@ mod tests {
             hidden: Tensor::random([n, a, d], Distribution::Normal(0.0, 1.0), dev),
             mask: Tensor::ones([n, a], dev),
         }
+    }
+
+    /// A `[2, 5]` agent mask (two scenes of five slots).
+    fn mask_2x5(dev: &burn::tensor::Device<B>, v: [f32; 10]) -> Tensor<B, 2> {
+        Tensor::from_data(TensorData::new(v.to_vec(), [2, 5]), dev)
     }
 
     fn max_abs_diff<const D: usize>(x: Tensor<B, D>, y: Tensor<B, D>) -> f32 {
@@ -747,13 +746,7 @@ mod tests {
                     let factored = set(factored, PairwiseMode::Factored);
                     let direct = set(direct, PairwiseMode::Direct);
                     let mut input = scene(&dev, 2, 5, 6);
-                    input.mask = Tensor::from_data(
-                        TensorData::new(
-                            vec![1.0f32, 1.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
-                            [2, 5],
-                        ),
-                        &dev,
-                    );
+                    input.mask = mask_2x5(&dev, [1., 1., 0., 1., 1., 1., 1., 1., 1., 0.]);
                     let x = factored.forward(input.clone());
                     let y = direct.forward(input);
                     let diff = max_abs_diff(x.pooled, y.pooled);

@@ -355,7 +355,7 @@ pub fn generate(cfg: &SynthConfig, out_dir: &Path) -> Result<SynthSummary, Synth
     tracing::debug!(
         red_chances = c.red_chances,
         red_wanted = c.red_wanted,
-        red_unsafe = c.red_unsafe,
+        red_not_safe = c.red_not_safe,
         yellow_chances = c.yellow_chances,
         eligible = c.eligible,
         "violation controller"

@@ -98,10 +98,10 @@ pub(crate) struct Violations {
     pub yellow: u64,
     pub red_pending: i64,
     pub yellow_pending: i64,
-    /// Diagnostics: red opportunities, how many were wanted, how many were unsafe.
+    /// Diagnostics: red opportunities, how many were wanted, how many were not safe.
     pub red_chances: u64,
     pub red_wanted: u64,
-    pub red_unsafe: u64,
+    pub red_not_safe: u64,
     pub yellow_chances: u64,
 }
 
@@ -545,7 +545,7 @@ fn signal_stop(
                         ctrl.red_chances += 1;
                         ctrl.red_wanted += u64::from(want);
                         let safe = want && safe_to_run(me, r, ctx);
-                        ctrl.red_unsafe += u64::from(want && !safe);
+                        ctrl.red_not_safe += u64::from(want && !safe);
                         if want && !safe {
                             // Wants to go: watches for a gap.
                             me.next_red_try = ctx.t + 0.5;
