@@ -1,14 +1,20 @@
-//! The embedded default data: SinD-format recordings generated on first use into a cache
-//! folder (never committed), so that `kigan run` with no arguments has vehicles at a
-//! signalized intersection to serve and to train on.
+//! The embedded defaults of the main job: SinD-format recordings generated on first use
+//! into a cache folder (never committed), so that `kigan run` with no arguments has
+//! vehicles at a signalized intersection to serve and to train on; and the shipped
+//! models, committed under `models/<name>/` (each one checkpoint version folder as the
+//! trainer writes it: `config.json`, weights, `meta.json`, …), of which
+//! [`DEFAULT_MODEL`] is what the main job serves from the start and fine-tunes.
 //!
 //! A recording is generated into a temporary sibling folder and renamed into place, so
 //! a folder under the cache is always complete; an interrupted generation leaves only a
-//! temporary folder, which the next call removes.
+//! temporary folder, which the next call removes. A model is installed into a
+//! checkpoint root the same way ([`install_model`]).
 
 use std::path::{Path, PathBuf};
 
+use kigan_common::model::checkpoint::CONFIG_FILE;
 use kigan_common::synth::{SynthConfig, SynthError, generate};
+use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST, META, version_name};
 
 /// Environment variable naming the cache folder (default `./cache`).
 pub const CACHE_ENV: &str = "KIGAN_CACHE";
@@ -21,7 +27,31 @@ pub fn cache_root() -> PathBuf {
     }
 }
 
-/// Why the default data could not be made.
+/// Environment variable naming the folder of shipped models (default: `models/` of
+/// the workspace this binary was built from).
+pub const MODELS_ENV: &str = "KIGAN_MODELS";
+
+/// The model the main job serves and fine-tunes: `<models>/synth-vehicles`.
+pub const DEFAULT_MODEL: &str = "synth-vehicles";
+
+/// The folder of shipped models: `$KIGAN_MODELS`, else `models` in the workspace
+/// (located at compile time, the parent of the pipeline crate).
+pub fn models_root() -> PathBuf {
+    match std::env::var_os(MODELS_ENV) {
+        Some(p) if !p.is_empty() => PathBuf::from(p),
+        _ => {
+            let krate = Path::new(env!("CARGO_MANIFEST_DIR"));
+            krate.parent().unwrap_or(krate).join("models")
+        }
+    }
+}
+
+/// The main job's default model folder, `<models>/`[`DEFAULT_MODEL`].
+pub fn default_model() -> PathBuf {
+    models_root().join(DEFAULT_MODEL)
+}
+
+/// Why the default data could not be made or a model not installed.
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
     #[error("cache {path}: {source}")]
@@ -36,6 +66,94 @@ pub enum CacheError {
         #[source]
         source: SynthError,
     },
+    #[error("model {path} is missing")]
+    ModelMissing { path: PathBuf },
+    #[error("model {path} is not a checkpoint folder: it has no {file}")]
+    NotAModel { path: PathBuf, file: &'static str },
+    #[error("model {path}: {source}")]
+    Ckpt {
+        path: PathBuf,
+        #[source]
+        source: CkptDirError,
+    },
+}
+
+/// Checks that `dir` is one checkpoint version folder (it has `config.json` and
+/// `meta.json`); the weights themselves are checked when infer loads it.
+pub fn check_model(dir: &Path) -> Result<(), CacheError> {
+    if !dir.is_dir() {
+        return Err(CacheError::ModelMissing {
+            path: dir.to_path_buf(),
+        });
+    }
+    for file in [CONFIG_FILE, META] {
+        if !dir.join(file).is_file() {
+            return Err(CacheError::NotAModel {
+                path: dir.to_path_buf(),
+                file,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The version a checkpoint folder's `meta.json` records (read leniently; 1 when it
+/// has none).
+fn model_version(dir: &Path) -> u64 {
+    std::fs::read_to_string(dir.join(META))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("version").and_then(|v| v.as_u64()))
+        .unwrap_or(1)
+        .max(1)
+}
+
+/// Installs the checkpoint folder `model` into the checkpoint root `root` as its own
+/// version (from its `meta.json`), byte for byte, and points `latest` at it, so that
+/// infer serves it from the start and a trainer writing into `root` numbers its own
+/// checkpoints after it. Copied into a temporary folder, fsynced and renamed into place
+/// (the trainer's protocol). Returns the version.
+pub fn install_model(root: &Path, model: &Path) -> Result<u64, CacheError> {
+    check_model(model)?;
+    let ckpt = |source| CacheError::Ckpt {
+        path: model.to_path_buf(),
+        source,
+    };
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| CacheError::Io { path, source }
+    };
+    let dir = CheckpointDir::open(root).map_err(ckpt)?;
+    let version = model_version(model);
+    let name = version_name(version);
+    let tmp = root.join(format!(".tmp-{name}-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    for e in std::fs::read_dir(model).map_err(io(model))? {
+        let e = e.map_err(io(model))?;
+        let src = e.path();
+        if !src.is_file() {
+            continue;
+        }
+        let dst = tmp.join(e.file_name());
+        std::fs::copy(&src, &dst).map_err(io(&dst))?;
+        std::fs::File::open(&dst)
+            .and_then(|f| f.sync_all())
+            .map_err(io(&dst))?;
+    }
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .map_err(io(&tmp))?;
+    let dst = dir.path_of(version);
+    if dst.exists() {
+        std::fs::remove_dir_all(&dst).map_err(io(&dst))?;
+    }
+    std::fs::rename(&tmp, &dst).map_err(io(&dst))?;
+    dir.set_pointer(LATEST, version).map_err(ckpt)?;
+    tracing::info!(model = %model.display(), root = %root.display(), name, "model installed");
+    Ok(version)
 }
 
 /// A generated recording's settings.
@@ -103,6 +221,44 @@ pub fn recording(root: &Path, recipe: Recipe) -> Result<(PathBuf, bool), CacheEr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_model_is_installed_as_its_own_version() {
+        let tmp = tempfile::tempdir().unwrap();
+        let model = tmp.path().join("models").join("m");
+        std::fs::create_dir_all(&model).unwrap();
+        std::fs::write(model.join(CONFIG_FILE), b"{}").unwrap();
+        std::fs::write(model.join("model.mpk"), b"weights").unwrap();
+        std::fs::write(model.join(META), br#"{"version": 7, "val_ade": 0.25}"#).unwrap();
+        let root = tmp.path().join("ckpt");
+        assert_eq!(install_model(&root, &model).unwrap(), 7);
+        let c = CheckpointDir::open(&root).unwrap();
+        let (v, dir) = c.pointer(LATEST).unwrap().expect("latest");
+        assert_eq!((v, dir.clone()), (7, root.join("v000007")));
+        assert_eq!(std::fs::read(dir.join("model.mpk")).unwrap(), b"weights");
+        assert_eq!(c.next_version().unwrap(), 8, "a trainer numbers after it");
+        // No temporary folder is left behind.
+        let names: Vec<_> = std::fs::read_dir(&root)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        assert!(names.iter().all(|n| !n.starts_with('.')), "{names:?}");
+    }
+
+    #[test]
+    fn a_missing_or_incomplete_model_is_named() {
+        let tmp = tempfile::tempdir().unwrap();
+        let missing = tmp.path().join("nope");
+        assert!(matches!(
+            check_model(&missing),
+            Err(CacheError::ModelMissing { .. })
+        ));
+        std::fs::create_dir_all(&missing).unwrap();
+        std::fs::write(missing.join(CONFIG_FILE), b"{}").unwrap();
+        let e = install_model(&tmp.path().join("ckpt"), &missing).unwrap_err();
+        assert!(e.to_string().contains("meta.json"), "{e}");
+        assert!(!tmp.path().join("ckpt").join(LATEST).exists());
+    }
 
     #[test]
     fn generated_once_then_reused() {

@@ -10,7 +10,9 @@
 //! ([`reload::Reloader`]) takes newer ones into service while the stage runs: loaded,
 //! validated and warmed up off the hot path, swapped in between two batches, stamped on
 //! every prediction as `model_version`. A broken checkpoint is logged and counted and
-//! the old model keeps serving.
+//! the old model keeps serving. By default a newer checkpoint is promoted only when
+//! its validation minADE is no worse than the serving model's; one that is not is
+//! logged and counted as `reload_skipped` ([`reload::promotes`], `--promote`).
 //!
 //! Under live (lossy) delivery a stage that falls behind forecasts only the newest
 //! frame of each recording among the windows waiting and releases the older ones unread
@@ -25,6 +27,7 @@ pub mod model;
 pub mod reload;
 
 use kigan_common::model::MatmulPrecision;
+use kigan_common::model::baseline::constant_velocity_step;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -99,13 +102,10 @@ pub struct ConstantVelocity {
 
 impl ConstantVelocity {
     /// The forecast of one agent at step `t` (0-based) from its last observed state
-    /// `[x, y, vx, vy, ..]`, computed in f64 and stored as f32.
+    /// `[x, y, vx, vy, ..]`: [`constant_velocity_step`], the formula of `kigan eval
+    /// --baseline cv` and of the metrics stage's shadow score.
     pub fn at(last: &[f32; 6], t: usize, dt_s: f64) -> [f32; 2] {
-        let h = (t + 1) as f64 * dt_s;
-        [
-            (last[0] as f64 + last[2] as f64 * h) as f32,
-            (last[1] as f64 + last[3] as f64 * h) as f32,
-        ]
+        constant_velocity_step([last[0], last[1]], [last[2], last[3]], t, dt_s as f32)
     }
 }
 
@@ -180,6 +180,8 @@ pub struct InferConfig {
     /// stays about one forward pass instead of growing with the queue. Lossless
     /// delivery always forecasts every window.
     pub serve_stale: bool,
+    /// Which newer checkpoints replace the serving model.
+    pub promote: reload::Promote,
 }
 
 impl Default for InferConfig {
@@ -198,6 +200,7 @@ impl Default for InferConfig {
             rescan: Duration::from_secs(2),
             matmul: MatmulPrecision::Exact,
             serve_stale: false,
+            promote: reload::Promote::BestVal,
         }
     }
 }
@@ -268,6 +271,8 @@ pub struct InferSummary {
     /// Checkpoints taken into service while running / rejected.
     pub reloads: u64,
     pub reload_failures: u64,
+    /// Checkpoints found but not promoted (a worse validation score).
+    pub reload_skipped: u64,
     /// Windows skipped because a newer one of the same recording was waiting.
     pub windows_superseded: u64,
     #[serde(skip)]
@@ -336,14 +341,20 @@ impl Infer {
                 matmul: cfg.matmul,
             };
             let mut failed = None;
+            let mut serving = reload::Serving::BASELINE;
             match reload::initial(&spec) {
-                Ok(Some(m)) => {
+                Ok(Some((m, val_ade))) => {
                     tracing::info!(
                         version = m.version(),
                         dir = %source.display(),
                         device = cfg.device,
+                        val_ade = ?val_ade,
                         "infer: serving a checkpoint from the start"
                     );
+                    serving = reload::Serving {
+                        version: m.version(),
+                        val_ade,
+                    };
                     forecaster = m;
                 }
                 Ok(None) => tracing::info!(
@@ -360,10 +371,13 @@ impl Infer {
             }
             reloader = Some(reload::Reloader::spawn(
                 spec,
-                Some(cfg.prefix.clone()),
-                forecaster.version(),
-                failed,
-                cfg.rescan,
+                reload::Watch {
+                    prefix: Some(cfg.prefix.clone()),
+                    serving,
+                    failed,
+                    rescan: cfg.rescan,
+                    promote: cfg.promote,
+                },
             ));
         }
         ipc::stop::install().map_err(IpcError::from)?;
@@ -477,7 +491,12 @@ impl Infer {
                 if batch.is_empty() {
                     break;
                 }
-                take_reloads(self.reloader.as_ref(), &mut self.forecaster, &mut report);
+                take_reloads(
+                    self.reloader.as_ref(),
+                    &mut self.forecaster,
+                    &mut report,
+                    false,
+                );
                 match serve(
                     self.forecaster.as_mut(),
                     &mut self.predictions,
@@ -498,6 +517,13 @@ impl Infer {
             }
         }
         drop(batch);
+        // Checkpoints judged after the last batch still count (none is swapped in now).
+        take_reloads(
+            self.reloader.as_ref(),
+            &mut self.forecaster,
+            &mut report,
+            true,
+        );
         report.dropped = self.windows.dropped();
         report.discarded = self.predictions.discarded();
         report.complete = u32::from(eos.is_some());
@@ -536,6 +562,7 @@ impl Infer {
             model_version: self.forecaster.version(),
             reloads: report.reloads,
             reload_failures: report.reload_failures,
+            reload_skipped: report.reload_skipped,
             windows_superseded: report.superseded,
             ending: Some(match stopped {
                 None if eos.is_some() => Ending::Complete,
@@ -548,15 +575,24 @@ impl Infer {
     }
 }
 
-/// Swaps in what the loader thread has ready (called between batches).
+/// Swaps in what the loader thread has ready (called between batches) and counts what
+/// it rejected or skipped. `at_end`: after the last batch; a model ready now served
+/// nothing and is neither swapped in nor counted.
 fn take_reloads(
     reloader: Option<&reload::Reloader>,
     forecaster: &mut Box<dyn Forecaster>,
     report: &mut StageReport,
+    at_end: bool,
 ) {
     let Some(r) = reloader else { return };
     while let Some(ev) = r.take() {
         match ev {
+            reload::Reload::Ready(m) if at_end => {
+                tracing::info!(
+                    version = m.version(),
+                    "infer: a checkpoint loaded after the last window is not swapped in"
+                );
+            }
             reload::Reload::Ready(m) => {
                 report.reloads += 1;
                 tracing::info!(
@@ -575,6 +611,20 @@ fn take_reloads(
                     error,
                     serving = forecaster.version(),
                     "infer: checkpoint ignored, the serving model stays"
+                );
+            }
+            reload::Reload::Skipped {
+                version,
+                val_ade,
+                serving,
+            } => {
+                report.reload_skipped += 1;
+                let show = |v: Option<f64>| v.map_or("unknown".to_string(), |v| format!("{v:.4}"));
+                tracing::warn!(
+                    "infer: checkpoint v{version} not promoted: validation minADE {} against {} of the serving v{} (--promote latest takes every checkpoint)",
+                    show(val_ade),
+                    show(serving.val_ade),
+                    serving.version
                 );
             }
         }

@@ -62,7 +62,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 3;
+pub const REPORT_VERSION: u32 = 4;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -492,6 +492,9 @@ pub struct StageReport {
     /// Infer: windows received but not forecast because a newer window of the same
     /// recording was waiting (live delivery only; see `InferConfig::serve_stale`).
     pub superseded: u64,
+    /// Infer: checkpoints found but not promoted (a worse validation score than the
+    /// serving one's; see `infer::reload::Promote`).
+    pub reload_skipped: u64,
 }
 
 impl StageReport {

@@ -12,6 +12,10 @@
 //! metrics still writes its partial report, which is printed. Children get
 //! `PR_SET_PDEATHSIG` so that they do not outlive a killed launcher. Stale shared
 //! memory of dead nodes is removed before and after the run.
+//!
+//! With a trainer, how it starts is the caller's choice ([`TrainStart`]): continue a
+//! checkpoint folder that already holds a model (`--resume`), fine-tune a given model
+//! (`--init-from`), or train from scratch; [`train_start`] picks the first that applies.
 
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -58,8 +62,49 @@ pub struct RunConfig {
     pub gpu_matmul: kigan_common::model::MatmulPrecision,
     /// Noise seed of the model's samples.
     pub seed: u64,
+    /// Which newer checkpoints the infer stage takes into service.
+    pub promote: crate::infer::reload::Promote,
     /// Also run the trainer (writing into `checkpoint`).
     pub train: Option<TrainSpec>,
+}
+
+/// How the trainer of a run starts.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum TrainStart {
+    /// A fresh model (the trainer's configuration arguments apply).
+    #[default]
+    Fresh,
+    /// Continue the checkpoint folder's `latest` (`--resume`).
+    Resume,
+    /// Fine-tune this checkpoint folder's weights with fresh optimizers
+    /// (`--init-from DIR`).
+    InitFrom(PathBuf),
+}
+
+/// How a trainer writing into the checkpoint root `root` starts. A root that already
+/// has a `latest` checkpoint is continued, never replaced: [`TrainStart::Resume`] when
+/// that checkpoint holds optimizer state, else [`TrainStart::InitFrom`] it (its weights,
+/// fresh optimizers; e.g. an installed model shipped without them). Otherwise
+/// [`TrainStart::InitFrom`] `model` when one is given, else [`TrainStart::Fresh`].
+pub fn train_start(root: &Path, model: Option<&Path>) -> TrainStart {
+    use kigan_trainer::ckpt::{CheckpointDir, LATEST};
+    if root.join(LATEST).is_file() {
+        return match CheckpointDir::open(root).and_then(|d| d.pointer(LATEST)) {
+            Ok(Some((_, dir)))
+                if !["optim_g.mpk", "optim_d.mpk"]
+                    .iter()
+                    .all(|f| dir.join(f).is_file()) =>
+            {
+                TrainStart::InitFrom(dir)
+            }
+            // With optimizer state, or a broken pointer the trainer will name.
+            _ => TrainStart::Resume,
+        };
+    }
+    match model {
+        Some(m) => TrainStart::InitFrom(m.to_path_buf()),
+        None => TrainStart::Fresh,
+    }
 }
 
 /// The trainer process of a run (`kigan run --train`).
@@ -70,8 +115,12 @@ pub struct TrainSpec {
     pub exe: Option<PathBuf>,
     /// Training recordings.
     pub data: Vec<PathBuf>,
+    /// Validation recordings (`--val`; none: the trainer's own split of `data`).
+    pub val: Vec<PathBuf>,
     /// Extra arguments, appended last (e.g. `--small --checkpoint-every 20`).
     pub args: Vec<String>,
+    /// Resume, fine-tune or start fresh.
+    pub start: TrainStart,
     /// How long the trainer may take to write its final checkpoint after the
     /// pipeline ended (SIGINT), before it is killed.
     pub grace: Duration,
@@ -100,6 +149,7 @@ impl Default for RunConfig {
             device: "cpu".into(),
             gpu_matmul: kigan_common::model::MatmulPrecision::Exact,
             seed: 0,
+            promote: crate::infer::reload::Promote::BestVal,
             train: None,
         }
     }
@@ -391,6 +441,8 @@ impl Launcher {
                     report_path.display().to_string(),
                     "--rolling-s".into(),
                     cfg.rolling_s.to_string(),
+                    "--dt-s".into(),
+                    dt_s.to_string(),
                 ]),
             ),
             (
@@ -414,6 +466,8 @@ impl Launcher {
                             cfg.gpu_matmul.to_string(),
                             "--seed".into(),
                             cfg.seed.to_string(),
+                            "--promote".into(),
+                            cfg.promote.to_string(),
                         ],
                         checkpoint.clone(),
                         lossless.clone(),
@@ -515,6 +569,10 @@ impl Launcher {
                 };
                 targs.push("--data".to_string());
                 targs.extend(t.data.iter().map(|d| d.display().to_string()));
+                if !t.val.is_empty() {
+                    targs.push("--val".to_string());
+                    targs.extend(t.val.iter().map(|d| d.display().to_string()));
+                }
                 let out = cfg
                     .checkpoint
                     .clone()
@@ -532,6 +590,14 @@ impl Launcher {
                     cfg.device.clone(),
                     "--no-progress".into(),
                 ]);
+                match &t.start {
+                    TrainStart::Fresh => {}
+                    TrainStart::Resume if t.args.iter().any(|a| a == "--resume") => {}
+                    TrainStart::Resume => targs.push("--resume".into()),
+                    TrainStart::InitFrom(m) => {
+                        targs.extend(["--init-from".into(), m.display().to_string()])
+                    }
+                }
                 targs.extend(t.args.iter().cloned());
                 let c = self.spawn(&texe, None, &targs)?;
                 sup.children.push(c);
@@ -793,4 +859,37 @@ fn with_processes(report: &str, usages: &[(String, Usage)]) -> String {
             s
         })
         .unwrap_or_else(|_| report.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_trained_folder_is_continued_never_replaced() {
+        use kigan_trainer::ckpt::LATEST;
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path().join("ckpt");
+        let model = tmp.path().join("model");
+        // Nothing there yet: fresh, or the model given.
+        assert_eq!(train_start(&root, None), TrainStart::Fresh);
+        assert_eq!(
+            train_start(&root, Some(&model)),
+            TrainStart::InitFrom(model.clone())
+        );
+        // A trained folder: continued, whatever model is offered.
+        let v = root.join("v000003");
+        std::fs::create_dir_all(&v).unwrap();
+        std::fs::write(v.join("meta.json"), b"{}").unwrap();
+        std::fs::write(root.join(LATEST), b"v000003\n").unwrap();
+        assert_eq!(
+            train_start(&root, Some(&model)),
+            TrainStart::InitFrom(v.clone())
+        );
+        for f in ["optim_g.mpk", "optim_d.mpk"] {
+            std::fs::write(v.join(f), b"state").unwrap();
+        }
+        assert_eq!(train_start(&root, Some(&model)), TrainStart::Resume);
+        assert_eq!(train_start(&root, None), TrainStart::Resume);
+    }
 }

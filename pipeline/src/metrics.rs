@@ -11,6 +11,16 @@
 //! the agent-prediction is `unscorable`. Ground truth is kept in a bounded buffer of the
 //! most recent frames (`--frame-buffer`).
 //!
+//! Shadow constant velocity: every scored agent-prediction is also scored as the
+//! constant-velocity baseline would have forecast it, from the agent's state in the
+//! anchor frame of the ground truth (position and velocity: the last observed step of
+//! its window), with the very function model version 0 of the infer stage serves
+//! ([`constant_velocity_step`]). Every model version is thus compared with CV on the
+//! same agent-windows (`cv_ade`, `cv_fde`; the rolling lines and the closing summary
+//! print the difference), and version 0 matches its shadow exactly. An agent-prediction
+//! whose anchor frame metrics did not receive has no shadow (counted apart as
+//! `scored - cv_scored`), and the printed comparison leaves it out on both sides.
+//!
 //! Latency: the stages stamp wall-clock nanoseconds (`msg::now_ns`, one clock for every
 //! process on the box); metrics adds its receive time. With `--lossless` at `--speed
 //! max` these include queueing behind backpressure, by design.
@@ -23,6 +33,8 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::CallbackProgression;
 
 use kigan_common::AgentClass;
+use kigan_common::dataset::SIND_DT_S;
+use kigan_common::model::baseline::constant_velocity_step;
 use kigan_common::msg::{Frame, Prediction, now_ns};
 
 use crate::ipc::{
@@ -39,6 +51,9 @@ pub struct MetricsConfig {
     pub frame_buffer: usize,
     /// Seconds between rolling lines on stderr (0 = none).
     pub rolling_s: f64,
+    /// Seconds per data frame (the shadow constant-velocity forecast's step; the same
+    /// value the infer stage gets).
+    pub dt_s: f64,
 }
 
 impl Default for MetricsConfig {
@@ -48,6 +63,7 @@ impl Default for MetricsConfig {
             report: None,
             frame_buffer: 4096,
             rolling_s: 5.0,
+            dt_s: SIND_DT_S,
         }
     }
 }
@@ -57,6 +73,8 @@ impl Default for MetricsConfig {
 pub enum MetricsError {
     #[error("metrics: --frame-buffer must be at least 1")]
     FrameBuffer,
+    #[error("metrics: --dt-s {0} must be positive")]
+    Dt(f64),
     #[error("metrics: cannot write the report {path}: {source}")]
     Write {
         path: PathBuf,
@@ -91,6 +109,50 @@ impl Acc {
     }
 }
 
+/// A model's errors next to its shadow constant-velocity forecast's, over the
+/// agent-predictions that have a shadow.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Paired {
+    model: Acc,
+    cv: Acc,
+}
+
+impl Paired {
+    fn add(&mut self, model: (f64, f64), cv: (f64, f64)) {
+        self.model.add(model.0, model.1);
+        self.cv.add(cv.0, cv.1);
+    }
+
+    /// `0.061 vs CV 0.112 (−45 %)` for minADE (`fde`: minFDE); `None` before the first.
+    fn line(&self, fde: bool) -> Option<String> {
+        let (m, c) = if fde {
+            (self.model.fde()?, self.cv.fde()?)
+        } else {
+            (self.model.ade()?, self.cv.ade()?)
+        };
+        Some(format!("{m:.3} vs CV {c:.3} ({})", vs_cv(m, c)))
+    }
+}
+
+/// The change of `model` against `cv` in percent, `−45 %`, `+12 %`, `±0 %`.
+pub fn vs_cv(model: f64, cv: f64) -> String {
+    if !(cv > 0.0 && model.is_finite() && cv.is_finite()) {
+        return if model == cv {
+            "±0 %".into()
+        } else {
+            "n/a".into()
+        };
+    }
+    let pct = ((model / cv - 1.0) * 100.0).round();
+    if pct == 0.0 {
+        "±0 %".into()
+    } else if pct < 0.0 {
+        format!("\u{2212}{:.0} %", -pct)
+    } else {
+        format!("+{pct:.0} %")
+    }
+}
+
 /// Accuracy of one group (all, one class).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Accuracy {
@@ -115,6 +177,7 @@ struct VersionAcc {
     agent_predictions: u64,
     unscorable: u64,
     all: Acc,
+    paired: Paired,
     by_class: BTreeMap<u8, Acc>,
 }
 
@@ -127,6 +190,12 @@ pub struct VersionReport {
     pub unscorable: u64,
     pub ade: Option<f64>,
     pub fde: Option<f64>,
+    /// The shadow constant-velocity forecast of the same agent-predictions: how many
+    /// had one (the anchor frame was received; normally all `scored`) and its
+    /// minADE / minFDE over them.
+    pub cv_scored: u64,
+    pub cv_ade: Option<f64>,
+    pub cv_fde: Option<f64>,
     pub by_class: BTreeMap<String, Accuracy>,
 }
 
@@ -185,6 +254,9 @@ pub struct Rolling {
     pub scored: u64,
     pub ade: Option<f64>,
     pub fde: Option<f64>,
+    /// The shadow constant-velocity forecast over the interval's agent-predictions.
+    pub cv_ade: Option<f64>,
+    pub cv_fde: Option<f64>,
     pub e2e_p50_ms: Option<f64>,
     pub e2e_p99_ms: Option<f64>,
 }
@@ -205,6 +277,8 @@ pub struct StageAccount {
     /// Infer: checkpoints swapped in / rejected while running.
     pub reloads: u64,
     pub reload_failures: u64,
+    /// Infer: checkpoints found but not promoted (validation score).
+    pub reload_skipped: u64,
     /// Infer: windows skipped for a newer one of the same recording.
     pub superseded: u64,
     pub wall_s: f64,
@@ -225,6 +299,7 @@ impl From<&StageReport> for StageAccount {
             extra: r.extra,
             reloads: r.reloads,
             reload_failures: r.reload_failures,
+            reload_skipped: r.reload_skipped,
             superseded: r.superseded,
             wall_s: r.ended_ns.saturating_sub(r.started_ns) as f64 * 1e-9,
         }
@@ -257,6 +332,11 @@ pub struct MetricsReport {
     pub dropped: Drops,
     pub ade: Option<f64>,
     pub fde: Option<f64>,
+    /// The shadow constant-velocity forecast of every scored agent-prediction that has
+    /// one (`cv_scored` of them).
+    pub cv_scored: u64,
+    pub cv_ade: Option<f64>,
+    pub cv_fde: Option<f64>,
     pub by_class: BTreeMap<String, Accuracy>,
     pub model_versions: BTreeMap<String, VersionReport>,
     pub latency_ms: LatencyReport,
@@ -314,13 +394,18 @@ fn class_name(code: u8) -> String {
 /// The accumulating state of metrics, independent of iceoryx2 (unit-testable).
 pub struct Scorer {
     frame_cap: usize,
-    frames: BTreeMap<(u32, u32), HashMap<u32, [f32; 2]>>,
+    /// Seconds per frame of the shadow constant-velocity forecast.
+    dt_s: f64,
+    /// Per frame: every agent's `[x, y, vx, vy]`.
+    frames: BTreeMap<(u32, u32), HashMap<u32, [f32; 4]>>,
     newest: HashMap<u32, u32>,
     pending: Vec<Pending>,
     versions: BTreeMap<u64, VersionAcc>,
     all: Acc,
+    paired: Paired,
     by_class: BTreeMap<u8, Acc>,
     roll: Acc,
+    roll_paired: Paired,
     roll_version: Option<u64>,
     roll_predictions: u64,
     roll_e2e: Histogram<u64>,
@@ -357,17 +442,21 @@ pub const LATENCIES: [&str; 6] = [
 ];
 
 impl Scorer {
-    /// A scorer keeping at most `frame_cap` ground-truth frames.
-    pub fn new(frame_cap: usize) -> Scorer {
+    /// A scorer keeping at most `frame_cap` ground-truth frames, for data of `dt_s`
+    /// seconds per frame.
+    pub fn new(frame_cap: usize, dt_s: f64) -> Scorer {
         Scorer {
             frame_cap: frame_cap.max(1),
+            dt_s,
             frames: BTreeMap::new(),
             newest: HashMap::new(),
             pending: Vec::new(),
             versions: BTreeMap::new(),
             all: Acc::default(),
+            paired: Paired::default(),
             by_class: BTreeMap::new(),
             roll: Acc::default(),
+            roll_paired: Paired::default(),
             roll_version: None,
             roll_predictions: 0,
             roll_e2e: hist(),
@@ -405,7 +494,10 @@ impl Scorer {
             record(h, recv_ns.saturating_sub(f.stamps.replay_ns));
         }
         let key = (f.header.recording, f.header.frame);
-        let map: HashMap<u32, [f32; 2]> = agents.iter().map(|a| (a.id, [a.x, a.y])).collect();
+        let map: HashMap<u32, [f32; 4]> = agents
+            .iter()
+            .map(|a| (a.id, [a.x, a.y, a.vx, a.vy]))
+            .collect();
         self.frames.insert(key, map);
         let n = self.newest.entry(key.0).or_insert(key.1);
         *n = (*n).max(key.1);
@@ -476,7 +568,7 @@ impl Scorer {
         let pending = std::mem::take(&mut self.pending);
         for p in pending {
             let newest = self.newest.get(&p.recording).copied();
-            let mut future: Vec<Option<&HashMap<u32, [f32; 2]>>> = Vec::with_capacity(p.pred_len);
+            let mut future: Vec<Option<&HashMap<u32, [f32; 4]>>> = Vec::with_capacity(p.pred_len);
             let mut ready = true;
             for t in 1..=p.pred_len as u32 {
                 let f = p.anchor.saturating_add(t);
@@ -496,10 +588,13 @@ impl Scorer {
             let mut scored_any = false;
             self.roll_version = self.roll_version.max(Some(p.version));
             let v = self.versions.entry(p.version).or_default();
+            let anchor = self.frames.get(&(p.recording, p.anchor));
+            let dt = self.dt_s as f32;
+            let mut cv = Vec::with_capacity(p.pred_len);
             for a in &p.agents {
                 let gt: Option<Vec<[f32; 2]>> = future
                     .iter()
-                    .map(|m| m.and_then(|m| m.get(&a.id).copied()))
+                    .map(|m| m.and_then(|m| m.get(&a.id).map(|s| [s[0], s[1]])))
                     .collect();
                 let Some(gt) = gt else {
                     v.unscorable += 1;
@@ -513,6 +608,17 @@ impl Scorer {
                 self.all.add(ade, fde);
                 self.by_class.entry(a.class).or_default().add(ade, fde);
                 self.roll.add(ade, fde);
+                // The shadow: what version 0 would have forecast for this agent-window.
+                if let Some(&[x, y, vx, vy]) = anchor.and_then(|m| m.get(&a.id)) {
+                    cv.clear();
+                    cv.extend(
+                        (0..p.pred_len).map(|t| constant_velocity_step([x, y], [vx, vy], t, dt)),
+                    );
+                    let shadow = min_ade_fde(&cv, &gt, 1, p.pred_len);
+                    v.paired.add((ade, fde), shadow);
+                    self.paired.add((ade, fde), shadow);
+                    self.roll_paired.add((ade, fde), shadow);
+                }
             }
             if scored_any {
                 self.windows_scored += 1;
@@ -527,16 +633,44 @@ impl Scorer {
         self.pending.len()
     }
 
-    /// The rolling line since the last call (and resets it).
-    /// Cumulative minADE of every model version scored so far, `v0 0.412 · v3 0.287`.
+    /// Cumulative minADE of every model version scored so far next to the shadow
+    /// constant-velocity forecast's on the same agent-windows,
+    /// `v0 0.092 vs CV 0.092 (±0 %) · v3 0.061 vs CV 0.112 (−45 %)`.
     pub fn versions_line(&self) -> String {
         self.versions
             .iter()
-            .filter_map(|(v, a)| a.all.ade().map(|ade| format!("v{v} {ade:.3}")))
+            .filter_map(|(v, a)| match a.paired.line(false) {
+                Some(l) => Some(format!("v{v} {l}")),
+                None => a.all.ade().map(|ade| format!("v{v} {ade:.3}")),
+            })
             .collect::<Vec<_>>()
             .join(" · ")
     }
 
+    /// The closing summary: per model version and over all, minADE and minFDE next to
+    /// the shadow constant-velocity forecast's on the same agent-windows.
+    pub fn summary_lines(&self) -> Vec<String> {
+        let row = |name: String, scored: u64, p: &Paired| {
+            let ade = p.line(false).unwrap_or_else(|| "-".into());
+            let fde = p.line(true).unwrap_or_else(|| "-".into());
+            format!("  {name:<5} scored {scored:>8}  minADE {ade}  minFDE {fde}")
+        };
+        let mut lines =
+            vec!["metrics: accuracy by model version against constant velocity (CV) on the same agent-windows:".to_string()];
+        for (v, a) in &self.versions {
+            lines.push(row(format!("v{v}"), a.all.n, &a.paired));
+        }
+        lines.push(row("all".into(), self.all.n, &self.paired));
+        let missing = self.all.n - self.paired.model.n;
+        if missing > 0 {
+            lines.push(format!(
+                "  ({missing} scored agent-predictions have no CV shadow: their anchor frame was not received)"
+            ));
+        }
+        lines
+    }
+
+    /// The rolling line since the last call (and resets it).
     pub fn roll(&mut self, t_s: f64) -> Rolling {
         let e2e = &self.roll_e2e;
         let has = !e2e.is_empty();
@@ -547,10 +681,13 @@ impl Scorer {
             scored: self.roll.n,
             ade: self.roll.ade(),
             fde: self.roll.fde(),
+            cv_ade: self.roll_paired.cv.ade(),
+            cv_fde: self.roll_paired.cv.fde(),
             e2e_p50_ms: has.then(|| e2e.value_at_quantile(0.5) as f64 / 1000.0),
             e2e_p99_ms: has.then(|| e2e.value_at_quantile(0.99) as f64 / 1000.0),
         };
         self.roll = Acc::default();
+        self.roll_paired = Paired::default();
         self.roll_version = None;
         self.roll_predictions = 0;
         self.roll_e2e.reset();
@@ -584,6 +721,9 @@ impl Scorer {
                         unscorable: a.unscorable,
                         ade: a.all.ade(),
                         fde: a.all.fde(),
+                        cv_scored: a.paired.cv.n,
+                        cv_ade: a.paired.cv.ade(),
+                        cv_fde: a.paired.cv.fde(),
                         by_class: classes(&a.by_class),
                     },
                 )
@@ -626,6 +766,9 @@ impl Scorer {
             dropped: drops,
             ade: self.all.ade(),
             fde: self.all.fde(),
+            cv_scored: self.paired.cv.n,
+            cv_ade: self.paired.cv.ade(),
+            cv_fde: self.paired.cv.fde(),
             by_class: classes(&self.by_class),
             model_versions,
             latency_ms: LatencyReport {
@@ -694,6 +837,9 @@ impl Metrics {
         if cfg.frame_buffer == 0 {
             return Err(MetricsError::FrameBuffer);
         }
+        if !(cfg.dt_s.is_finite() && cfg.dt_s > 0.0) {
+            return Err(MetricsError::Dt(cfg.dt_s));
+        }
         ipc::stop::install().map_err(IpcError::from)?;
         let names = Names::new(&cfg.prefix);
         let node = ipc::node("kigan-metrics")?;
@@ -735,7 +881,7 @@ impl Metrics {
             None
         };
         let start = Instant::now();
-        let mut scorer = Scorer::new(self.cfg.frame_buffer);
+        let mut scorer = Scorer::new(self.cfg.frame_buffer, self.cfg.dt_s);
         let mut stages: BTreeMap<Stage, StageReport> = BTreeMap::new();
         let mut rolling: Vec<Rolling> = Vec::new();
         let (mut frames_eos, mut preds_eos) = (false, false);
@@ -794,13 +940,15 @@ impl Metrics {
             if ticked {
                 let r = scorer.roll(start.elapsed().as_secs_f64());
                 eprintln!(
-                    "metrics: t={:.1}s model=v{} predictions={} scored={} minADE={} minFDE={} e2e_p50={}ms e2e_p99={}ms pending={} | minADE by version: {}",
+                    "metrics: t={:.1}s model=v{} predictions={} scored={} minADE={} (CV {}) minFDE={} (CV {}) e2e_p50={}ms e2e_p99={}ms pending={} | minADE by version: {}",
                     r.t_s,
                     r.model_version.map_or("-".to_string(), |v| v.to_string()),
                     r.predictions,
                     r.scored,
                     fmt_opt(r.ade),
+                    fmt_opt(r.cv_ade),
                     fmt_opt(r.fde),
+                    fmt_opt(r.cv_fde),
                     fmt_opt(r.e2e_p50_ms),
                     fmt_opt(r.e2e_p99_ms),
                     scorer.pending(),
@@ -822,6 +970,9 @@ impl Metrics {
         self.drain_stats(&mut stages)?;
         let complete = frames_eos && preds_eos;
         scorer.resolve(true);
+        for l in scorer.summary_lines() {
+            eprintln!("{l}");
+        }
         let report = scorer.report(
             complete,
             &self.cfg.prefix,
@@ -899,7 +1050,7 @@ mod tests {
 
     #[test]
     fn joins_predictions_with_the_future() {
-        let mut s = Scorer::new(100);
+        let mut s = Scorer::new(100, 0.1);
         let mut p: Box<Prediction> = bytemuck::zeroed_box();
         p.header = Header::new(0, 0, 10, 2, 1000.0);
         p.k = 2;
@@ -931,7 +1082,7 @@ mod tests {
 
     #[test]
     fn end_of_stream_resolves_the_rest() {
-        let mut s = Scorer::new(100);
+        let mut s = Scorer::new(100, 0.1);
         let mut p: Box<Prediction> = bytemuck::zeroed_box();
         p.header = Header::new(0, 0, 10, 1, 1000.0);
         p.k = 1;
@@ -946,6 +1097,132 @@ mod tests {
         let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
         assert_eq!((r.scored, r.unscorable, r.windows_unscorable), (0, 1, 1));
         assert_eq!(r.ade, None);
+    }
+
+    /// A frame whose agents move at constant velocity `(vx, vy)` from `(x0, y0)` at
+    /// frame 0 (positions exact, as the shadow's input).
+    fn moving(f: u32, agents: &[(u32, f32, f32, f32, f32)]) -> Box<Frame> {
+        let mut fr = frame(f, &[]);
+        fr.header.agent_count = agents.len() as u32;
+        for (slot, &(id, x0, y0, vx, vy)) in fr.agents.iter_mut().zip(agents) {
+            let h = f as f32 * 0.1;
+            *slot = AgentRecord {
+                id,
+                x: x0 + vx * h,
+                y: y0 + vy * h,
+                vx,
+                vy,
+                class: 6,
+                ..Default::default()
+            };
+        }
+        fr
+    }
+
+    /// Every scored agent-prediction is also scored as version 0 would have served it:
+    /// a prediction that is the CV forecast matches its shadow exactly, another one is
+    /// compared on the same agent-windows.
+    #[test]
+    fn shadow_cv_scores_the_same_agent_windows() {
+        let dt = 0.1;
+        let mut s = Scorer::new(100, dt);
+        // Agent 1 turns at frame 10: from then on it moves at (0, 1) instead of (1, 0).
+        for f in 0..=10 {
+            s.frame(&moving(f, &[(1, 0.0, 0.0, 1.0, 0.0)]), 1);
+        }
+        let pred = |version: u64, off: f32| {
+            let mut p: Box<Prediction> = bytemuck::zeroed_box();
+            p.header = Header::new(0, version, 10, 1, 1000.0);
+            p.k = 1;
+            p.pred_len = 3;
+            p.parts = 1;
+            p.ids[0] = 1;
+            p.classes[0] = 6;
+            p.model_version = version;
+            let last = [1.0, 0.0, 1.0, 0.0, 0.0, 0.0];
+            for t in 0..3 {
+                let [x, y] = crate::infer::ConstantVelocity::at(&last, t, dt);
+                p.positions[0][0][t] = [x, y + off];
+            }
+            p
+        };
+        s.prediction(&pred(0, 0.0), 2);
+        s.prediction(&pred(3, 0.05), 2);
+        for f in 11..=13 {
+            let h = (f - 10) as f32 * dt as f32;
+            let mut fr = moving(f, &[]);
+            fr.header.agent_count = 1;
+            fr.agents[0] = AgentRecord {
+                id: 1,
+                x: 1.0,
+                y: h,
+                vx: 0.0,
+                vy: 1.0,
+                class: 6,
+                ..Default::default()
+            };
+            s.frame(&fr, 3);
+        }
+        s.resolve(false);
+        assert_eq!(s.pending(), 0);
+        let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
+        let (v0, v3) = (&r.model_versions["0"], &r.model_versions["3"]);
+        assert_eq!(
+            (v0.scored, v0.cv_scored, v3.cv_scored, r.cv_scored),
+            (1, 1, 1, 2)
+        );
+        assert_eq!(v0.ade, v0.cv_ade, "version 0 is its own shadow");
+        assert_eq!(v0.fde, v0.cv_fde);
+        assert_eq!(
+            v3.cv_ade, v0.cv_ade,
+            "the same agent-window, the same shadow"
+        );
+        // CV keeps going along x: errors |(0.1t, -0.1t)| = 0.1·√2·t, t = 1..3.
+        let cv_ade = 0.2 * 2f64.sqrt();
+        assert!((v0.cv_ade.unwrap() - cv_ade).abs() < 1e-5, "{v0:?}");
+        assert!((v0.cv_fde.unwrap() - 0.3 * 2f64.sqrt()).abs() < 1e-5);
+        // Version 3 is 5 cm closer in y at every step.
+        assert!(v3.ade.unwrap() < v3.cv_ade.unwrap());
+        assert!((r.cv_ade.unwrap() - cv_ade).abs() < 1e-5);
+        let line = s.versions_line();
+        assert!(
+            line.starts_with("v0 0.283 vs CV 0.283 (±0 %) · v3 "),
+            "{line}"
+        );
+        assert!(line.contains('\u{2212}'), "version 3 beats CV: {line}");
+        let summary = s.summary_lines().join("\n");
+        assert!(
+            summary.contains("minFDE 0.424 vs CV 0.424 (±0 %)"),
+            "{summary}"
+        );
+        let roll = s.roll(1.0);
+        assert_eq!(roll.cv_ade, r.cv_ade);
+    }
+
+    #[test]
+    fn a_missing_anchor_frame_leaves_no_shadow() {
+        let mut s = Scorer::new(100, 0.1);
+        let mut p: Box<Prediction> = bytemuck::zeroed_box();
+        p.header = Header::new(0, 0, 10, 1, 1000.0);
+        p.k = 1;
+        p.pred_len = 1;
+        p.parts = 1;
+        s.prediction(&p, 1);
+        s.frame(&frame(11, &[(0, 0.0, 0.0)]), 2);
+        s.resolve(false);
+        let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
+        assert_eq!((r.scored, r.cv_scored, r.cv_ade), (1, 0, None));
+        assert!(s.summary_lines().iter().any(|l| l.contains("no CV shadow")));
+    }
+
+    #[test]
+    fn percent_against_cv() {
+        assert_eq!(vs_cv(0.061, 0.112), "\u{2212}46 %");
+        assert_eq!(vs_cv(0.112, 0.112), "±0 %");
+        assert_eq!(vs_cv(0.1121, 0.112), "±0 %");
+        assert_eq!(vs_cv(0.224, 0.112), "+100 %");
+        assert_eq!(vs_cv(0.0, 0.0), "±0 %");
+        assert_eq!(vs_cv(0.1, 0.0), "n/a");
     }
 
     #[test]

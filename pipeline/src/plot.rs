@@ -277,3 +277,199 @@ pub fn is_png(p: &Path) -> bool {
         .map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n"))
         .unwrap_or(false)
 }
+
+/// Loss curves of one or more training runs (`kigan plot --losses DIR…`): for each
+/// run's `losses.jsonl`, against training minutes, (top) the training variety loss and
+/// the validation minADE, (middle) the discriminator loss with the chance level 2·ln 2,
+/// (bottom) the discriminator's accuracy on real and on generated trajectories.
+/// Returns the number of epochs drawn.
+pub fn plot_losses(
+    runs: &[PathBuf],
+    out: &Path,
+    width: u32,
+    height: u32,
+) -> Result<usize, PlotError> {
+    let draw_err = |e: &dyn std::fmt::Display| PlotError::Draw {
+        out: out.to_path_buf(),
+        message: e.to_string(),
+    };
+    let mut series = Vec::new();
+    for r in runs {
+        let file = if r.is_dir() {
+            r.join(kigan_trainer::LOSSES_FILE)
+        } else {
+            r.clone()
+        };
+        let logs = kigan_trainer::read_losses(&file).map_err(|e| PlotError::Model {
+            path: file.clone(),
+            message: e.to_string(),
+        })?;
+        if logs.is_empty() {
+            return Err(PlotError::Model {
+                path: file,
+                message: "no epoch lines".into(),
+            });
+        }
+        let name = r
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| r.display().to_string());
+        series.push((name, logs));
+    }
+    let fonts = register_font();
+    let root = BitMapBackend::new(out, (width, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| draw_err(&e))?;
+    let panels = root.split_evenly((3, 1));
+    let t_max = series
+        .iter()
+        .flat_map(|(_, l)| l.iter().map(|e| e.train_s / 60.0))
+        .fold(1e-3, f64::max);
+    let panel_specs: [(&str, Vec<(&str, Pick)>, bool); 3] = [
+        (
+            "variety loss (train) · minADE m (validation, dashed)",
+            vec![
+                ("variety", |e| Some(e.mean.variety)),
+                ("val minADE", |e| e.val_ade),
+            ],
+            true,
+        ),
+        (
+            "discriminator loss (chance 2 ln 2 = 1.386)",
+            vec![("D loss", |e| Some(e.mean.d))],
+            false,
+        ),
+        (
+            "discriminator accuracy: real (solid), generated (dashed)",
+            vec![
+                ("acc real", |e| Some(e.mean.d_acc_real)),
+                ("acc fake", |e| Some(e.mean.d_acc_fake)),
+            ],
+            false,
+        ),
+    ];
+    let mut epochs = 0;
+    for (area, (title, picks, log_y)) in panels.iter().zip(panel_specs) {
+        let values: Vec<f64> = series
+            .iter()
+            .flat_map(|(_, l)| {
+                l.iter()
+                    .flat_map(|e| picks.iter().filter_map(move |(_, p)| p(e)))
+            })
+            .filter(|v| v.is_finite())
+            .collect();
+        let (lo, hi) = values
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        let (lo, hi) = if lo.is_finite() { (lo, hi) } else { (0.0, 1.0) };
+        let mut builder = ChartBuilder::on(area);
+        builder
+            .margin(12)
+            .x_label_area_size(30)
+            .y_label_area_size(50);
+        if fonts {
+            builder.caption(title, ("sans-serif", 16));
+        }
+        let x = 0.0..t_max;
+        if log_y {
+            let mut chart = builder
+                .build_cartesian_2d(x, (lo.max(1e-4) * 0.8..hi * 1.2).log_scale())
+                .map_err(|e| draw_err(&e))?;
+            chart
+                .configure_mesh()
+                .x_desc("training minutes")
+                .draw()
+                .map_err(|e| draw_err(&e))?;
+            draw_runs(&mut chart, &series, &picks, log_y, fonts, out)?;
+            if fonts {
+                chart
+                    .configure_series_labels()
+                    .background_style(WHITE.mix(0.8))
+                    .border_style(BLACK)
+                    .draw()
+                    .map_err(|e| draw_err(&e))?;
+            }
+        } else {
+            let (lo, hi) = if title.starts_with("discriminator accuracy") {
+                (0.0, 1.0)
+            } else {
+                (lo.min(1.386) * 0.95, hi.max(1.386) * 1.05)
+            };
+            let mut chart = builder
+                .build_cartesian_2d(x, lo..hi)
+                .map_err(|e| draw_err(&e))?;
+            chart
+                .configure_mesh()
+                .x_desc("training minutes")
+                .draw()
+                .map_err(|e| draw_err(&e))?;
+            let chance = if title.starts_with("discriminator loss") {
+                2.0 * std::f64::consts::LN_2
+            } else {
+                0.5
+            };
+            chart
+                .draw_series(DashedLineSeries::new(
+                    vec![(0.0, chance), (t_max, chance)],
+                    4,
+                    4,
+                    ShapeStyle::from(BLACK.mix(0.5)),
+                ))
+                .map_err(|e| draw_err(&e))?;
+            draw_runs(&mut chart, &series, &picks, log_y, fonts, out)?;
+        }
+    }
+    for (_, l) in &series {
+        epochs += l.len();
+    }
+    root.present().map_err(|e| draw_err(&e))?;
+    Ok(epochs)
+}
+
+/// Picks one value of an epoch line for a loss curve.
+type Pick = fn(&kigan_trainer::EpochLog) -> Option<f64>;
+
+/// One line per run and value (the first solid, the others dashed).
+fn draw_runs<'a, Y>(
+    chart: &mut ChartContext<
+        'a,
+        BitMapBackend<'a>,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, Y>,
+    >,
+    series: &[(String, Vec<kigan_trainer::EpochLog>)],
+    picks: &[(&str, Pick)],
+    log_y: bool,
+    fonts: bool,
+    out: &Path,
+) -> Result<(), PlotError>
+where
+    Y: Ranged<ValueType = f64>,
+{
+    let draw_err = |e: &dyn std::fmt::Display| PlotError::Draw {
+        out: out.to_path_buf(),
+        message: e.to_string(),
+    };
+    for (i, (name, logs)) in series.iter().enumerate() {
+        let c = Palette99::pick(i).to_rgba();
+        for (j, (what, pick)) in picks.iter().enumerate() {
+            let pts: Vec<(f64, f64)> = logs
+                .iter()
+                .filter_map(|e| pick(e).map(|v| (e.train_s / 60.0, v)))
+                .filter(|(_, v)| v.is_finite() && (!log_y || *v > 0.0))
+                .collect();
+            let style = ShapeStyle::from(c).stroke_width(2);
+            let s = if j == 0 {
+                chart.draw_series(LineSeries::new(pts, style))
+            } else {
+                chart.draw_series(DashedLineSeries::new(pts, 6, 4, style))
+            }
+            .map_err(|e| draw_err(&e))?;
+            if fonts && j == 0 {
+                s.label(format!("{name} ({what})"))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c));
+            }
+        }
+    }
+    Ok(())
+}

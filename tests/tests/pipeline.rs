@@ -267,6 +267,7 @@ fn lossless_run_matches_offline(name: &str) {
     let v0 = &r["model_versions"]["0"];
     assert_eq!(u(v0, &["scored"]), n);
     assert!((v0["ade"].as_f64().unwrap() - ade).abs() < 1e-4);
+    assert_cv_is_its_own_shadow(&r);
     assert_eq!(u(&r, &["by_class", "pedestrian", "scored"]), n);
     let lat = &r["latency_ms"];
     let (p50, p99) = (lat["p50"].as_f64().unwrap(), lat["p99"].as_f64().unwrap());
@@ -708,6 +709,8 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
         pred_len: 12,
         created_unix_s: 0,
         has_optimizer: false,
+        progress: Default::default(),
+        command: None,
     };
     let path = dir
         .write(&meta, |p| {
@@ -1027,6 +1030,9 @@ fn run_with_the_trainer_serves_its_checkpoints_as_they_arrive() {
         "{}",
         r["processes"]
     );
+    if r["model_versions"].get("0").is_some() {
+        assert_cv_is_its_own_shadow(&r);
+    }
 }
 
 #[test]
@@ -1063,4 +1069,308 @@ fn eval_ablation_prints_a_table_of_the_variants() {
         "{text}"
     );
     assert!(rows[3].starts_with("| no-traffic | KI-GAN"), "{text}");
+}
+
+// ---------------------------------------------------------------------------------
+// Shadow constant velocity, promotion by validation score, the shipped default model.
+
+/// Version 0 (the constant-velocity baseline) scores exactly what its shadow scores,
+/// on every agent-window; the overall shadow covers every scored agent-prediction.
+fn assert_cv_is_its_own_shadow(r: &serde_json::Value) {
+    let v0 = &r["model_versions"]["0"];
+    assert_eq!(u(v0, &["cv_scored"]), u(v0, &["scored"]), "{v0}");
+    for (m, c) in [("ade", "cv_ade"), ("fde", "cv_fde")] {
+        let (model, cv) = (v0[m].as_f64().unwrap(), v0[c].as_f64().unwrap());
+        assert!(
+            (model - cv).abs() <= 1e-12,
+            "v0 {m} {model} vs its shadow {cv}"
+        );
+    }
+    assert_eq!(
+        u(r, &["cv_scored"]),
+        u(r, &["scored"]),
+        "nothing lost, every shadow"
+    );
+    assert!(r["cv_ade"].as_f64().is_some() && r["cv_fde"].as_f64().is_some());
+}
+
+/// Checkpoint `version` with validation minADE `val_ade` in `root`, written through the
+/// trainer's atomic writer, `latest` moved last.
+fn write_scored_checkpoint(root: &Path, version: u64, dt: f64, val_ade: f64) {
+    use kigan_trainer::ckpt::{CheckpointDir, LATEST};
+    let scratch = tempfile::tempdir().unwrap();
+    let made = write_checkpoint(scratch.path(), version, dt, false);
+    let mut meta = CheckpointDir::meta(&made).expect("meta");
+    meta.val_ade = Some(val_ade);
+    meta.val_fde = Some(2.0 * val_ade);
+    let dir = CheckpointDir::open(root).expect("checkpoint folder");
+    dir.write(&meta, |p| {
+        for e in std::fs::read_dir(&made)? {
+            let e = e?;
+            if e.file_name() != "meta.json" {
+                std::fs::copy(e.path(), p.join(e.file_name()))?;
+            }
+        }
+        Ok(())
+    })
+    .expect("write checkpoint");
+    dir.set_pointer(LATEST, version).expect("latest pointer");
+}
+
+/// By default a newer checkpoint with a worse validation minADE than the serving one's
+/// is skipped (logged, counted) and a better one later is taken; `--promote latest`
+/// takes the worse one too.
+#[test]
+fn a_checkpoint_with_a_worse_validation_score_is_not_promoted() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 17, 0.5);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    for policy in ["best-val", "latest"] {
+        let root = dir.path().join(format!("ckpt-{policy}"));
+        write_scored_checkpoint(&root, 1, dt, 0.5);
+        let prefix = Prefix::new(&format!("promote-{policy}"));
+        let report = dir.path().join(format!("r-{policy}.json"));
+        let (root_s, report_s) = (root.display().to_string(), report.display().to_string());
+        let mut run = launch(
+            &[
+                "--lossless",
+                "--speed",
+                "2",
+                "--rolling-s",
+                "1",
+                "--prefix",
+                &prefix.0,
+                "--checkpoint",
+                &root_s,
+                "--promote",
+                policy,
+                "--report",
+                &report_s,
+            ],
+            &data,
+        );
+        let guard = watchdog(run.child.id(), format!("kigan run (--promote {policy})"));
+        run.wait_for_line("metrics: t=")
+            .expect("metrics printed a rolling line");
+        let announce = || {
+            kigan_common::announce::Announcer::open(&prefix.0)
+                .expect("announcer")
+                .announce()
+                .expect("announce");
+        };
+        // Worse than the serving v1.
+        write_scored_checkpoint(&root, 2, dt, 0.9);
+        announce();
+        // Skipped, or serving (the rolling line names the newest version scored).
+        let seen = if policy == "best-val" {
+            "checkpoint v2 not promoted"
+        } else {
+            "model=v2 "
+        };
+        assert!(run.wait_for_line(seen).is_some(), "no {seen:?} line");
+        // Better than both.
+        write_scored_checkpoint(&root, 3, dt, 0.4);
+        announce();
+        let (status, log) = run.finish();
+        drop(guard);
+        assert!(status.success(), "kigan run failed ({status}):\n{log}");
+        let r = report_of(&report);
+        assert_nothing_lost(&r);
+        let infer = |k: &str| u(&r, &["stages", "infer", k]);
+        assert_eq!(infer("reload_failures"), 0, "{log}");
+        if policy == "best-val" {
+            assert_eq!(
+                versions(&r),
+                vec!["1".to_string(), "3".to_string()],
+                "{log}"
+            );
+            assert_eq!((infer("reloads"), infer("reload_skipped")), (1, 1), "{log}");
+            assert!(
+                log.contains("validation minADE 0.9000 against 0.5000 of the serving v1"),
+                "the skip does not say why:\n{log}"
+            );
+        } else {
+            assert_eq!(
+                versions(&r),
+                vec!["1".to_string(), "2".to_string(), "3".to_string()],
+                "{log}"
+            );
+            assert_eq!((infer("reloads"), infer("reload_skipped")), (2, 0), "{log}");
+        }
+        // Every version is compared with constant velocity on its own agent-windows.
+        for v in versions(&r) {
+            let m = &r["model_versions"][v.as_str()];
+            assert_eq!(u(m, &["cv_scored"]), u(m, &["scored"]), "{m}");
+            assert!(m["cv_ade"].as_f64().is_some() && m["cv_fde"].as_f64().is_some());
+        }
+        assert!(log.contains("vs CV"), "{log}");
+    }
+}
+
+/// A throwaway trained model as the shipped default: `<models>/synth-vehicles`, one
+/// checkpoint folder exactly as the trainer writes it. Returns the models folder.
+fn throwaway_models(dir: &Path) -> PathBuf {
+    let rec = generated_recording(dir, 21, 1.0);
+    let out = dir.join("shipped-train");
+    let mut cmd = Command::new(bin("kigan-train"));
+    cmd.args([
+        "--small",
+        "--max-steps",
+        "5",
+        "--val-windows",
+        "16",
+        "--no-progress",
+    ])
+    .arg("--data")
+    .arg(&rec)
+    .arg("--out")
+    .arg(&out);
+    run_ok(cmd, "kigan-train (the throwaway model)");
+    let models = dir.join("models");
+    let model = models.join("synth-vehicles");
+    std::fs::create_dir_all(&model).unwrap();
+    for e in std::fs::read_dir(out.join("v000001")).expect("v000001 written") {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), model.join(e.file_name())).unwrap();
+    }
+    models
+}
+
+fn meta_of(dir: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).expect("meta.json"))
+        .expect("meta JSON")
+}
+
+/// `kigan run` with no data and no checkpoint (the main job) serves the shipped model
+/// from the first window (no version 0), lets the trainer fine-tune it into the job's
+/// checkpoint folder, numbered after it; `kigan run --train --checkpoint DIR` on that
+/// trained folder continues it (`--resume`) instead of starting afresh. Without the
+/// model folder the main job says so and serves constant velocity first.
+#[test]
+fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let models = throwaway_models(dir.path());
+    let shipped_val = meta_of(&models.join("synth-vehicles"))["val_ade"]
+        .as_f64()
+        .expect("the throwaway model was validated");
+    let cache = dir.path().join("cache");
+    let root = cache.join("main").join("checkpoints");
+    let train_args = "--batch 2 --checkpoint-every 2 --max-steps 6 --val-windows 16";
+    let main_job = |test: &str, models: &Path, train_args: &str, extra: &[&str]| {
+        let prefix = Prefix::new(test);
+        let report = dir.path().join(format!("{test}.json"));
+        let mut cmd = Command::new(bin("kigan"));
+        cmd.env("KIGAN_MODELS", models)
+            .env("KIGAN_CACHE", &cache)
+            .arg("run")
+            .args(["--minutes", "0.3", "--lossless", "--rolling-s", "0"])
+            .args(["--prefix", &prefix.0, "--train-args", train_args])
+            .args(extra)
+            .arg("--report")
+            .arg(&report);
+        let out = run_guarded(cmd, "kigan run (main job)");
+        let log = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "{test} failed:\n{log}");
+        (report_of(&report), log)
+    };
+
+    // The main job: the shipped model from the start, fine-tuned by the trainer.
+    let (r, log) = main_job("main-job", &models, train_args, &[]);
+    assert!(
+        log.contains("serving the model") && log.contains("(--init-from)"),
+        "{log}"
+    );
+    assert_nothing_lost(&r);
+    let served = versions(&r);
+    assert_eq!(
+        served[0], "1",
+        "the shipped model serves first: {served:?}\n{log}"
+    );
+    assert!(
+        !served.contains(&"0".to_string()),
+        "constant velocity served: {log}"
+    );
+    let written = kigan_trainer::ckpt::CheckpointDir::open(&root)
+        .unwrap()
+        .versions()
+        .unwrap();
+    assert!(
+        written.iter().any(|&v| v > 1),
+        "the trainer wrote no checkpoint after the shipped one: {written:?}\n{log}"
+    );
+    let infer = |r: &serde_json::Value, k: &str| u(r, &["stages", "infer", k]);
+    assert_eq!(infer(&r, "reload_failures"), 0, "{log}");
+    // Only checkpoints no worse on validation than the shipped model were promoted.
+    for v in served.iter().skip(1) {
+        let m = meta_of(&root.join(format!("v{:06}", v.parse::<u64>().unwrap())));
+        assert!(
+            m["val_ade"].as_f64().is_some_and(|a| a <= shipped_val),
+            "{m}"
+        );
+    }
+    assert!(r["model_versions"]["1"]["cv_ade"].as_f64().is_some(), "{r}");
+    assert!(log.contains("vs CV"), "{log}");
+    let latest = kigan_trainer::ckpt::CheckpointDir::open(&root)
+        .unwrap()
+        .pointer(kigan_trainer::ckpt::LATEST)
+        .unwrap()
+        .expect("latest");
+    let (before_version, before_step) = (latest.0, meta_of(&latest.1)["step"].as_u64().unwrap());
+
+    // The same folder, trained: continued, never replaced.
+    let root_s = root.display().to_string();
+    let more = format!(
+        "--batch 2 --checkpoint-every 1 --max-steps {}",
+        before_step + 2
+    );
+    let (r, log) = main_job(
+        "continue",
+        &models,
+        &more,
+        &["--train", "--checkpoint", &root_s],
+    );
+    assert!(log.contains("(--resume)"), "{log}");
+    // Its latest serves first (or a newer one the trainer wrote before the first window).
+    let served: Vec<u64> = versions(&r).iter().map(|v| v.parse().unwrap()).collect();
+    assert!(
+        served.iter().all(|&v| v >= before_version),
+        "served {served:?}, the folder's latest was v{before_version}:\n{log}"
+    );
+    let after = kigan_trainer::ckpt::CheckpointDir::open(&root)
+        .unwrap()
+        .versions()
+        .unwrap();
+    let new: Vec<u64> = after.into_iter().filter(|&v| v > before_version).collect();
+    assert!(!new.is_empty(), "no checkpoint written:\n{log}");
+    for v in new {
+        let step = meta_of(&root.join(format!("v{v:06}")))["step"]
+            .as_u64()
+            .unwrap();
+        assert!(
+            step > before_step,
+            "v{v} at step {step}: not continued from {before_step}"
+        );
+    }
+
+    // No model folder: said plainly, trained from scratch (constant velocity serves
+    // until its first checkpoint, if the run gets to a window before that).
+    let fresh = format!("--small {train_args}");
+    let (r, log) = main_job("no-model", &dir.path().join("no-models"), &fresh, &[]);
+    assert!(
+        log.contains("no default model") && !log.contains("--init-from"),
+        "{log}"
+    );
+    let written = kigan_trainer::ckpt::CheckpointDir::open(&root)
+        .unwrap()
+        .versions()
+        .unwrap();
+    assert_eq!(
+        written.first(),
+        Some(&1),
+        "a fresh folder: {written:?}\n{log}"
+    );
+    if r["model_versions"].get("0").is_some() {
+        assert_cv_is_its_own_shadow(&r);
+    }
+    assert!(r["cv_ade"].as_f64().is_some(), "{r}");
 }

@@ -43,6 +43,7 @@ fn plot_writes_a_png_for_a_checkpoint_and_for_cv() {
         resume: false,
         max_steps: 2,
         progress: false,
+        ..RunOptions::default()
     };
     run::<CpuBackend>(
         &opts,
@@ -84,4 +85,65 @@ fn plot_writes_a_png_for_a_checkpoint_and_for_cv() {
         .unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no 12+12 window"));
+}
+
+/// `kigan plot --losses` draws a run's loss curves from its `losses.jsonl`, and says
+/// which file is wrong when a run has none.
+#[test]
+fn plot_losses_draws_the_curves_of_a_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 40);
+    let out = tmp.path().join("ckpt");
+    let opts = RunOptions {
+        data: DataSpec {
+            train: vec![rec.clone()],
+            val: vec![rec.clone()],
+            eth: None,
+            obs_len: 8,
+            pred_len: 8,
+            stride: 4,
+            val_fraction: 0.2,
+        },
+        model: KiGanConfig::small(),
+        train: TrainConfig {
+            epochs: 3,
+            batch: 4,
+            k_train: 2,
+            k_val: 2,
+            ..TrainConfig::default()
+        },
+        out: out.clone(),
+        ..RunOptions::default()
+    };
+    run::<CpuBackend>(
+        &opts,
+        Default::default(),
+        Arc::new(AtomicBool::new(false)),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let logs = kigan_trainer::read_losses(&out.join(kigan_trainer::LOSSES_FILE)).unwrap();
+    assert_eq!(logs.len(), 3);
+    assert!(logs.iter().all(|l| l.val_ade.is_some() && l.mean.d > 0.0));
+    let png = tmp.path().join("losses.png");
+    let o = Command::new(bin("kigan"))
+        .arg("plot")
+        .arg("--losses")
+        .arg(&out)
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(png_ok(&png));
+    let o = Command::new(bin("kigan"))
+        .arg("plot")
+        .arg("--losses")
+        .arg(tmp.path().join("nowhere"))
+        .arg("--out")
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nowhere"));
 }

@@ -46,6 +46,7 @@ fn opts(rec: &std::path::Path, out: &std::path::Path, epochs: usize, steps: u64)
         resume: false,
         max_steps: steps,
         progress: false,
+        ..RunOptions::default()
     }
 }
 
@@ -160,6 +161,114 @@ fn resume_equals_an_uninterrupted_run() {
         ma.loss_g,
         mb.loss_g
     );
+}
+
+/// A run stopped in the middle of an epoch (as Ctrl-C stops it) and resumed ends with
+/// the same weights, losses and loss log as the run that never stopped.
+#[test]
+fn resume_mid_epoch_equals_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 30);
+    let stop = || Arc::new(AtomicBool::new(false));
+    // Small batches, so that an epoch has several steps to stop between.
+    let small = |out: &std::path::Path, epochs, steps| {
+        let mut o = opts(&rec, out, epochs, steps);
+        o.train.batch = 2;
+        o
+    };
+    let a = tmp.path().join("a");
+    let sa =
+        run::<CpuBackend>(&small(&a, 2, 0), Default::default(), stop(), &mut |_, _| {}).unwrap();
+    let per_epoch = sa.steps / 2;
+    assert!(
+        per_epoch >= 3,
+        "{per_epoch} steps an epoch: too few to stop inside one"
+    );
+    let mid = per_epoch + per_epoch / 2; // inside the second epoch
+    let b = tmp.path().join("b");
+    let sb1 = run::<CpuBackend>(
+        &small(&b, 2, mid),
+        Default::default(),
+        stop(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    assert_eq!((sb1.steps, sb1.epochs), (mid, 1));
+    let mut ob = small(&b, 2, 0);
+    ob.resume = true;
+    let sb = run::<CpuBackend>(&ob, Default::default(), stop(), &mut |_, _| {}).unwrap();
+    assert_eq!((sb.steps, sb.epochs), (sa.steps, 2));
+    let latest = |d: &std::path::Path| {
+        CheckpointDir::open(d)
+            .unwrap()
+            .pointer(LATEST)
+            .unwrap()
+            .unwrap()
+            .1
+    };
+    let (ma, mb) = (
+        CheckpointDir::meta(&latest(&a)).unwrap(),
+        CheckpointDir::meta(&latest(&b)).unwrap(),
+    );
+    assert_eq!(ma.step, mb.step);
+    assert_eq!(mb.progress.batch_in_epoch, 0);
+    assert_eq!(ma.loss_g, mb.loss_g, "final generator loss");
+    assert_eq!(ma.val_ade, mb.val_ade, "validation minADE");
+    let (ea, _) = ade_of(&latest(&a), &rec, 3);
+    let (eb, _) = ade_of(&latest(&b), &rec, 3);
+    assert_eq!(ea, eb, "uninterrupted {ea} vs resumed {eb}");
+    // The loss log: the same epochs with the same means (wall-clock time aside).
+    let la = kigan_trainer::read_losses(&a.join(kigan_trainer::LOSSES_FILE)).unwrap();
+    let lb = kigan_trainer::read_losses(&b.join(kigan_trainer::LOSSES_FILE)).unwrap();
+    assert_eq!(la.len(), 2);
+    assert_eq!(la.len(), lb.len());
+    for (x, y) in la.iter().zip(&lb) {
+        assert_eq!((x.epoch, x.step), (y.epoch, y.step));
+        assert!((x.mean.variety - y.mean.variety).abs() < 1e-9 * x.mean.variety.abs().max(1.0));
+        assert!((x.mean.d - y.mean.d).abs() < 1e-9);
+    }
+}
+
+/// `--init-from` starts from a checkpoint's weights and refuses one whose window
+/// lengths differ from the data's.
+#[test]
+fn init_from_fine_tunes_and_checks_window_lengths() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 30);
+    let stop = || Arc::new(AtomicBool::new(false));
+    let src = tmp.path().join("src");
+    run::<CpuBackend>(
+        &opts(&rec, &src, 1, 0),
+        Default::default(),
+        stop(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    let src_ckpt = CheckpointDir::open(&src)
+        .unwrap()
+        .pointer(LATEST)
+        .unwrap()
+        .unwrap()
+        .1;
+    let mut o = opts(&rec, &tmp.path().join("ft"), 1, 1);
+    o.init_from = Some(src_ckpt.clone());
+    o.train.lr_g = 0.0;
+    o.train.lr_d = 0.0;
+    let s = run::<CpuBackend>(&o, Default::default(), stop(), &mut |_, _| {}).unwrap();
+    assert_eq!(s.steps, 1);
+    let ft = CheckpointDir::open(tmp.path().join("ft"))
+        .unwrap()
+        .pointer(LATEST)
+        .unwrap()
+        .unwrap()
+        .1;
+    // With zero learning rates the fine-tuned weights are the source's.
+    assert_eq!(ade_of(&ft, &rec, 2).0, ade_of(&src_ckpt, &rec, 2).0);
+    let mut bad = opts(&rec, &tmp.path().join("bad"), 1, 1);
+    bad.data.pred_len = 6;
+    bad.init_from = Some(src_ckpt);
+    let e = run::<CpuBackend>(&bad, Default::default(), stop(), &mut |_, _| {}).unwrap_err();
+    assert!(e.to_string().contains("--init-from"), "{e}");
 }
 
 #[test]

@@ -76,6 +76,46 @@ pub struct CheckpointMeta {
     pub created_unix_s: u64,
     /// Whether optimizer state (for `--resume`) is stored.
     pub has_optimizer: bool,
+    /// Where inside its run the checkpoint was taken (for an exact `--resume`).
+    #[serde(default)]
+    pub progress: TrainProgress,
+    /// The command line that trained it (the last run, when resumed).
+    #[serde(default)]
+    pub command: Option<String>,
+}
+
+/// The training loop's state beyond weights and optimizers.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct TrainProgress {
+    /// Batches of `epoch` already trained (0 at an epoch boundary).
+    pub batch_in_epoch: usize,
+    /// Learning-rate multiplier.
+    pub lr_scale: f64,
+    /// Validations in a row without a new best.
+    pub since_best: usize,
+    /// Best validation minADE so far in this run.
+    pub best_val_ade: Option<f64>,
+    /// Loss sums of the steps of `epoch` trained so far.
+    pub epoch_losses: crate::gan::LossSums,
+    /// Training wall-clock seconds, over every resumed run.
+    pub train_s: f64,
+    /// Agent windows trained on, over every resumed run.
+    pub samples: u64,
+}
+
+impl Default for TrainProgress {
+    fn default() -> Self {
+        TrainProgress {
+            batch_in_epoch: 0,
+            lr_scale: 1.0,
+            since_best: 0,
+            best_val_ade: None,
+            epoch_losses: Default::default(),
+            train_s: 0.0,
+            samples: 0,
+        }
+    }
 }
 
 /// A checkpoint directory.
@@ -279,6 +319,8 @@ mod tests {
             pred_len: 12,
             created_unix_s: 0,
             has_optimizer: false,
+            progress: TrainProgress::default(),
+            command: None,
         }
     }
 

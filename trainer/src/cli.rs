@@ -11,14 +11,63 @@ use anyhow::Context;
 use clap::ValueEnum;
 
 use crate::data::DataSpec;
-use crate::gan::TrainConfig;
+use crate::gan::{Augment, ClipMode, DiscInput, TrainConfig};
 use crate::{RunOptions, run};
-use kigan_common::model::{KiGanConfig, Pooling};
+use kigan_common::model::{KiGanConfig, LossSpace, Pooling, VarietyReduction};
+
+/// The process's command line with the program reduced to its file name (recorded in
+/// checkpoint metas, so that a shipped model says how it was trained).
+fn command_line() -> String {
+    let mut args = std::env::args();
+    let prog = args
+        .next()
+        .map(|p| {
+            std::path::Path::new(&p)
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or(p)
+        })
+        .unwrap_or_default();
+    std::iter::once(prog)
+        .chain(args)
+        .collect::<Vec<_>>()
+        .join(" ")
+}
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
 enum Device {
     Cpu,
     Cuda,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum VarietyArg {
+    Agent,
+    Scene,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum SpaceArg {
+    Position,
+    Displacement,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum ClipArg {
+    Global,
+    PerTensor,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum DiscArg {
+    Scaled,
+    Raw,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum AugmentArg {
+    None,
+    Rotate,
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -79,6 +128,38 @@ pub struct TrainArgs {
     out: PathBuf,
     #[arg(long)]
     resume: bool,
+    /// Start from the weights of this checkpoint folder (fine-tuning, fresh optimizers;
+    /// its model configuration is used). Ignored with --resume when OUT has a checkpoint.
+    #[arg(long, value_name = "CKPT")]
+    init_from: Option<PathBuf>,
+    /// Stop after this many minutes of training (0 = no limit), with a final checkpoint.
+    #[arg(long, default_value_t = 0.0)]
+    max_minutes: f64,
+    /// Best-of-K minimum of the variety loss: per agent or per scene (Social-GAN).
+    #[arg(long, value_enum, default_value_t = VarietyArg::Agent)]
+    variety: VarietyArg,
+    /// Variety loss on positions or displacements (Social-GAN).
+    #[arg(long, value_enum, default_value_t = SpaceArg::Position)]
+    loss_space: SpaceArg,
+    /// Gradient clipping by the global norm of each network or per tensor.
+    #[arg(long, value_enum, default_value_t = ClipArg::Global)]
+    clip_mode: ClipArg,
+    /// Training-scene augmentation (rotate: each scene by a random angle).
+    #[arg(long, value_enum, default_value_t = AugmentArg::None)]
+    augment: AugmentArg,
+    /// The discriminator's input: displacements and their changes scaled by the
+    /// data's means, or raw displacements in metres.
+    #[arg(long, value_enum, default_value_t = DiscArg::Scaled)]
+    disc_input: DiscArg,
+    /// Weight of the adversarial term in the generator loss.
+    #[arg(long, default_value_t = 1.0)]
+    adv_weight: f32,
+    /// Halve the learning rates after N validations without a new best (0 = off).
+    #[arg(long, default_value_t = 0)]
+    lr_patience: usize,
+    /// Stop after N validations without a new best (0 = off).
+    #[arg(long, default_value_t = 0)]
+    early_stop: usize,
     #[arg(long, default_value_t = 50)]
     epochs: usize,
     /// Scenes per batch.
@@ -106,6 +187,9 @@ pub struct TrainArgs {
     /// Also checkpoint every N steps.
     #[arg(long, default_value_t = 0)]
     checkpoint_every: u64,
+    /// Validate the --checkpoint-every checkpoints too (each then carries a score).
+    #[arg(long)]
+    validate_checkpoints: bool,
     /// Checkpoints kept.
     #[arg(long, default_value_t = 5)]
     keep: usize,
@@ -206,12 +290,39 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
             checkpoint_every: a.checkpoint_every,
             keep: a.keep,
             epochs_per_checkpoint: a.epochs_per_checkpoint,
+            adv_weight: a.adv_weight,
+            variety: match a.variety {
+                VarietyArg::Agent => VarietyReduction::Agent,
+                VarietyArg::Scene => VarietyReduction::Scene,
+            },
+            loss_space: match a.loss_space {
+                SpaceArg::Position => LossSpace::Position,
+                SpaceArg::Displacement => LossSpace::Displacement,
+            },
+            clip_mode: match a.clip_mode {
+                ClipArg::Global => ClipMode::Global,
+                ClipArg::PerTensor => ClipMode::PerTensor,
+            },
+            augment: match a.augment {
+                AugmentArg::None => Augment::None,
+                AugmentArg::Rotate => Augment::Rotate,
+            },
+            disc_input: match a.disc_input {
+                DiscArg::Scaled => DiscInput::Scaled,
+                DiscArg::Raw => DiscInput::Raw,
+            },
+            validate_step_checkpoints: a.validate_checkpoints,
+            lr_patience: a.lr_patience,
+            early_stop: a.early_stop,
             ..TrainConfig::default()
         },
         out: a.out.clone(),
         resume: a.resume,
+        init_from: a.init_from.clone(),
         max_steps: a.max_steps,
+        max_seconds: a.max_minutes * 60.0,
         progress: !a.no_progress && !a.json,
+        command: Some(command_line()),
     };
     let stop = Arc::new(AtomicBool::new(false));
     {
@@ -274,12 +385,17 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
         eprintln!(
-            "kigan-train: {} steps, {} epochs, {:.0} samples/s, val minADE {:?} minFDE {:?}, checkpoints {:?}",
+            "kigan-train: {} steps, {} epochs in {:.0} s, {:.0} samples/s, D {:.3} (acc real {:.2}, fake {:.2}), val minADE {:?} minFDE {:?}, best {:?}, checkpoints {:?}",
             summary.steps,
             summary.epochs,
+            summary.wall_s,
             summary.samples_per_s,
+            summary.last.d,
+            summary.last.d_acc_real,
+            summary.last.d_acc_fake,
             summary.val_ade,
             summary.val_fde,
+            summary.best_val_ade,
             summary.checkpoints
         );
     }

@@ -2,10 +2,16 @@
 //! with Adam (generator lr 1e-3, discriminator lr 5e-4), the best-of-K variety L2 loss
 //! plus the adversarial loss for the generator, gradient clipping, and checkpoints with
 //! optimizer state so that `--resume` continues exactly where it stopped.
+//!
+//! Every step reports the discriminator's loss on real and on generated trajectories
+//! and its accuracy on each, so that a run shows whether the adversary learns at all
+//! (a loss stuck at 2·ln 2 with 50 % accuracy means the generator was trained on the
+//! variety loss alone). The sampling noise of a step is seeded by the step number, so
+//! a run resumed at any step draws what the uninterrupted run drew.
 
 use std::path::Path;
 
-use burn::module::AutodiffModule;
+use burn::module::{AutodiffModule, ModuleVisitor, Param};
 use burn::optim::adaptor::OptimizerAdaptor;
 use burn::optim::grad_clipping::GradientClippingConfig;
 use burn::optim::{Adam, AdamConfig, GradientsParams, Optimizer};
@@ -19,15 +25,56 @@ use rand::seq::SliceRandom;
 use kigan_common::eval::{EvalConfig, evaluate_windows, window_to_scene, windows_truth};
 use kigan_common::model::{
     Discriminator, DiscriminatorConfig, HostBatch, HostScene, KiGan, KiGanConfig, KiGanPredictor,
-    SceneBatch, discriminator_loss, generator_adversarial_loss, load_discriminator, load_model,
-    save_discriminator, save_model, variety_loss,
+    LossSpace, SceneBatch, VarietyReduction, bce_masked, discriminator_accuracy,
+    generator_adversarial_loss, load_discriminator, load_model, save_discriminator, save_model,
+    variety_loss_with,
 };
 use kigan_common::window::SceneWindow;
 
 use crate::ckpt::{CheckpointDir, CheckpointMeta};
 
+/// How gradients are clipped before the optimizer step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClipMode {
+    /// By the norm of all of a network's gradients together (PyTorch's
+    /// `clip_grad_norm_`, what Social-GAN uses): the direction of the update is kept.
+    #[default]
+    Global,
+    /// Each parameter tensor by its own norm (Burn's `GradientClipping::Norm`).
+    PerTensor,
+}
+
+/// Data augmentation of training scenes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Augment {
+    /// Scenes as recorded.
+    #[default]
+    None,
+    /// Every training scene rotated by its own random angle about its centre
+    /// (positions, velocities, accelerations and the future alike). The model is
+    /// translation-invariant but not rotation-invariant; scenes whose walkers keep
+    /// to one heading (ETH/UCY's HOTEL) are then no longer out of distribution. Not
+    /// for one fixed site whose signal phases mean north–south / east–west.
+    Rotate,
+}
+
+/// What the discriminator reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DiscInput {
+    /// Displacements and their changes, each divided by the training data's mean
+    /// (see [`data_scales`]).
+    #[default]
+    Scaled,
+    /// Raw displacements in metres (Social-GAN's input; stays at chance here).
+    Raw,
+}
+
 /// Hyper-parameters of the loop (the paper's defaults).
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct TrainConfig {
     pub epochs: usize,
     /// Scenes per batch.
@@ -53,6 +100,24 @@ pub struct TrainConfig {
     pub keep: usize,
     /// Checkpoint (and validate) at the end of every this many epochs.
     pub epochs_per_checkpoint: usize,
+    /// Best-of-K minimum per agent or per scene.
+    pub variety: VarietyReduction,
+    /// Variety loss on positions or displacements.
+    pub loss_space: LossSpace,
+    /// Gradient clipping by the global norm or per tensor.
+    pub clip_mode: ClipMode,
+    /// Training-scene augmentation.
+    pub augment: Augment,
+    /// Halve both learning rates after this many validations in a row without a new
+    /// best validation minADE (0 = constant rates).
+    pub lr_patience: usize,
+    /// Stop after this many validations in a row without a new best (0 = never).
+    pub early_stop: usize,
+    /// The discriminator's input.
+    pub disc_input: DiscInput,
+    /// Validate the step checkpoints (`checkpoint_every`) too, so that each carries a
+    /// validation score (hot reload promotes only scored checkpoints).
+    pub validate_step_checkpoints: bool,
 }
 
 impl Default for TrainConfig {
@@ -73,6 +138,14 @@ impl Default for TrainConfig {
             checkpoint_every: 0,
             keep: 5,
             epochs_per_checkpoint: 1,
+            variety: VarietyReduction::Agent,
+            loss_space: LossSpace::Position,
+            clip_mode: ClipMode::Global,
+            augment: Augment::None,
+            lr_patience: 0,
+            early_stop: 0,
+            disc_input: DiscInput::Scaled,
+            validate_step_checkpoints: false,
         }
     }
 }
@@ -82,6 +155,14 @@ impl Default for TrainConfig {
 pub enum TrainError {
     #[error("trainer: {0}")]
     Model(String),
+    #[error("trainer: step {step}: the generator failed: {source}")]
+    Generator {
+        step: u64,
+        #[source]
+        source: kigan_common::model::ModelError,
+    },
+    #[error("trainer: --init-from {path}: {message}")]
+    InitFrom { path: String, message: String },
     #[error("trainer: checkpoint: {0}")]
     Checkpoint(#[from] kigan_common::model::CheckpointError),
     #[error("trainer: checkpoint dir: {0}")]
@@ -92,12 +173,107 @@ pub enum TrainError {
     Resume { path: String, message: String },
 }
 
-/// Losses of one step.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+/// Losses of one step (of the last discriminator and generator step in it).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct StepLosses {
+    /// Discriminator loss, `d_real + d_fake` (2·ln 2 ≈ 1.386 at chance).
     pub d: f64,
+    /// BCE of the discriminator on real trajectories.
+    pub d_real: f64,
+    /// BCE of the discriminator on generated trajectories.
+    pub d_fake: f64,
+    /// Share of real agents the discriminator calls real.
+    pub d_acc_real: f64,
+    /// Share of generated agents the discriminator calls fake.
+    pub d_acc_fake: f64,
+    /// Generator loss, `variety + adv_weight · adv`.
     pub g: f64,
+    /// The generator's adversarial term (ln 2 ≈ 0.693 at chance).
+    pub adv: f64,
     pub variety: f64,
+    /// Global gradient norms before clipping.
+    pub grad_norm_g: f64,
+    pub grad_norm_d: f64,
+}
+
+impl StepLosses {
+    const FIELDS: usize = 10;
+
+    fn to_array(self) -> [f64; Self::FIELDS] {
+        [
+            self.d,
+            self.d_real,
+            self.d_fake,
+            self.d_acc_real,
+            self.d_acc_fake,
+            self.g,
+            self.adv,
+            self.variety,
+            self.grad_norm_g,
+            self.grad_norm_d,
+        ]
+    }
+
+    fn from_array(a: [f64; Self::FIELDS]) -> Self {
+        let [
+            d,
+            d_real,
+            d_fake,
+            d_acc_real,
+            d_acc_fake,
+            g,
+            adv,
+            variety,
+            gn_g,
+            gn_d,
+        ] = a;
+        StepLosses {
+            d,
+            d_real,
+            d_fake,
+            d_acc_real,
+            d_acc_fake,
+            g,
+            adv,
+            variety,
+            grad_norm_g: gn_g,
+            grad_norm_d: gn_d,
+        }
+    }
+}
+
+/// Running sums of [`StepLosses`] over the steps of an epoch.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct LossSums {
+    pub steps: u64,
+    pub sums: Vec<f64>,
+}
+
+impl LossSums {
+    /// Adds one step.
+    pub fn add(&mut self, l: &StepLosses) {
+        let a = l.to_array();
+        if self.sums.len() != a.len() {
+            self.sums = vec![0.0; a.len()];
+        }
+        for (s, v) in self.sums.iter_mut().zip(a) {
+            *s += v;
+        }
+        self.steps += 1;
+    }
+
+    /// The mean of the steps added (zeros when none).
+    pub fn mean(&self) -> StepLosses {
+        let mut a = [0.0; StepLosses::FIELDS];
+        if self.steps > 0 && self.sums.len() == a.len() {
+            for (o, s) in a.iter_mut().zip(&self.sums) {
+                *o = s / self.steps as f64;
+            }
+        }
+        StepLosses::from_array(a)
+    }
 }
 
 type OptG<B> = OptimizerAdaptor<Adam, KiGan<B>, B>;
@@ -116,15 +292,77 @@ pub struct GanTrainer<B: AutodiffBackend> {
     rng: StdRng,
     pub step: u64,
     pub epoch: usize,
+    /// Learning-rate multiplier (halved on validation plateaus).
+    pub lr_scale: f64,
 }
 
-fn adam(clip: f32) -> AdamConfig {
+fn adam(cfg: &TrainConfig) -> AdamConfig {
     let c = AdamConfig::new();
-    if clip > 0.0 {
-        c.with_grad_clipping(Some(GradientClippingConfig::Norm(clip)))
+    if cfg.clip > 0.0 && cfg.clip_mode == ClipMode::PerTensor {
+        c.with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.clip)))
     } else {
         c
     }
+}
+
+/// Sums the squares of every gradient of a module's float parameters.
+struct SquaredNorm<'a, B: AutodiffBackend> {
+    grads: &'a GradientsParams,
+    sum: Option<Tensor<B::InnerBackend, 1>>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for SquaredNorm<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        if let Some(g) = self.grads.get::<B::InnerBackend, D>(param.id) {
+            let s = g.square().sum();
+            self.sum = Some(match self.sum.take() {
+                Some(acc) => acc + s,
+                None => s,
+            });
+        }
+    }
+}
+
+/// Multiplies every gradient of a module's float parameters by one factor.
+struct ScaleGrads<'a, B: AutodiffBackend> {
+    grads: &'a mut GradientsParams,
+    factor: Tensor<B::InnerBackend, 1>,
+}
+
+impl<B: AutodiffBackend> ModuleVisitor<B> for ScaleGrads<'_, B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        if let Some(g) = self.grads.remove::<B::InnerBackend, D>(param.id) {
+            let f = self.factor.clone().reshape([1; D]);
+            self.grads.register::<B::InnerBackend, D>(param.id, g * f);
+        }
+    }
+}
+
+/// Clips `grads` of `module` to a global L2 norm of at most `max_norm` (no clipping
+/// when `max_norm <= 0`) and returns the norm before clipping, as a device scalar (no
+/// host synchronisation here).
+///
+/// # Shapes
+/// - output: `[1]`
+pub fn clip_global_norm<B: AutodiffBackend, M: AutodiffModule<B>>(
+    module: &M,
+    grads: &mut GradientsParams,
+    max_norm: f32,
+    device: &B::Device,
+) -> Tensor<B::InnerBackend, 1> {
+    let mut v = SquaredNorm::<B> { grads, sum: None };
+    module.visit(&mut v);
+    let inner_device = Tensor::<B, 1>::zeros([1], device).inner().device();
+    let norm = v
+        .sum
+        .unwrap_or_else(|| Tensor::zeros([1], &inner_device))
+        .sqrt();
+    if max_norm > 0.0 {
+        // min(1, max / (norm + ε)), computed on the device.
+        let factor = (norm.clone().add_scalar(1e-6).recip() * max_norm).clamp_max(1.0);
+        module.visit(&mut ScaleGrads::<B> { grads, factor });
+    }
+    norm
 }
 
 /// A batch on the device: inputs, ground truth `[B,A,P,2]`.
@@ -133,17 +371,70 @@ pub struct DeviceBatch<B: AutodiffBackend> {
     pub truth: Tensor<B, 4>,
 }
 
-/// Packs windows into a device batch.
+/// Rotates every scene of a host batch and its ground truth by its own angle (radians)
+/// about the mean last observed position of its real agents: positions, velocities,
+/// accelerations and future positions alike.
+pub fn rotate_scenes(host: &mut HostBatch, truth: &mut [f32], pred_len: usize, angles: &[f32]) {
+    let (a, t) = (host.agents, host.obs_len);
+    for (b, &theta) in angles.iter().enumerate().take(host.scenes) {
+        let (sin, cos) = theta.sin_cos();
+        let rot = |x: f32, y: f32| (cos * x - sin * y, sin * x + cos * y);
+        let (mut cx, mut cy, mut n) = (0.0f32, 0.0f32, 0.0f32);
+        for ai in 0..a {
+            if host.mask[b * a + ai] > 0.0 {
+                let i = ((b * a + ai) * t + t - 1) * 2;
+                cx += host.obs_xy[i];
+                cy += host.obs_xy[i + 1];
+                n += 1.0;
+            }
+        }
+        let (cx, cy) = if n > 0.0 {
+            (cx / n, cy / n)
+        } else {
+            (0.0, 0.0)
+        };
+        for ai in 0..a {
+            if host.mask[b * a + ai] == 0.0 {
+                continue;
+            }
+            for ti in 0..t {
+                let i = ((b * a + ai) * t + ti) * 2;
+                let (x, y) = rot(host.obs_xy[i] - cx, host.obs_xy[i + 1] - cy);
+                host.obs_xy[i] = x + cx;
+                host.obs_xy[i + 1] = y + cy;
+                let m = ((b * a + ai) * t + ti) * 4;
+                for off in [0, 2] {
+                    let (x, y) = rot(host.obs_motion[m + off], host.obs_motion[m + off + 1]);
+                    host.obs_motion[m + off] = x;
+                    host.obs_motion[m + off + 1] = y;
+                }
+            }
+            for s in 0..pred_len {
+                let i = ((b * a + ai) * pred_len + s) * 2;
+                let (x, y) = rot(truth[i] - cx, truth[i + 1] - cy);
+                truth[i] = x + cx;
+                truth[i + 1] = y + cy;
+            }
+        }
+    }
+}
+
+/// Packs windows into a device batch; `angles` (one per window) rotates each scene
+/// (see [`rotate_scenes`]).
 pub fn make_batch<B: AutodiffBackend>(
     windows: &[&SceneWindow],
     obs_len: usize,
     pred_len: usize,
+    angles: Option<&[f32]>,
     device: &B::Device,
 ) -> Result<DeviceBatch<B>, TrainError> {
     let scenes: Vec<HostScene> = windows.iter().map(|w| window_to_scene(w)).collect();
-    let host =
+    let mut host =
         HostBatch::from_scenes(&scenes, obs_len).map_err(|e| TrainError::Model(e.to_string()))?;
-    let truth = windows_truth(windows, host.agents, pred_len);
+    let mut truth = windows_truth(windows, host.agents, pred_len);
+    if let Some(angles) = angles {
+        rotate_scenes(&mut host, &mut truth, pred_len, angles);
+    }
     let scene =
         SceneBatch::from_host(&host, device).map_err(|e| TrainError::Model(e.to_string()))?;
     let truth = Tensor::from_data(
@@ -153,82 +444,267 @@ pub fn make_batch<B: AutodiffBackend>(
     Ok(DeviceBatch { scene, truth })
 }
 
+/// Mean displacement per frame and mean change of displacement per frame of the
+/// observed tracks of `windows` (m; each floored at 1 mm), the discriminator's input
+/// scales. `None` without any moving agent.
+pub fn data_scales(windows: &[SceneWindow]) -> Option<(f64, f64)> {
+    let (mut d_sum, mut d_n, mut c_sum, mut c_n) = (0.0f64, 0u64, 0.0f64, 0u64);
+    for w in windows {
+        for ag in &w.agents {
+            let disp: Vec<[f64; 2]> = ag
+                .obs
+                .windows(2)
+                .map(|p| [f64::from(p[1][0] - p[0][0]), f64::from(p[1][1] - p[0][1])])
+                .collect();
+            for d in &disp {
+                d_sum += d[0].hypot(d[1]);
+                d_n += 1;
+            }
+            for p in disp.windows(2) {
+                c_sum += (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]);
+                c_n += 1;
+            }
+        }
+    }
+    (d_n > 0 && c_n > 0).then(|| {
+        (
+            (d_sum / d_n as f64).max(1e-3),
+            (c_sum / c_n as f64).max(1e-3),
+        )
+    })
+}
+
+/// Batches per group sorted by scene size in [`GanTrainer::epoch_batches`].
+pub const BUCKET_BATCHES: usize = 16;
+
+/// Seed of the sampling noise of step `step` (one stream per step, so that a run
+/// resumed at any step draws what the uninterrupted run drew).
+fn step_seed(seed: u64, step: u64) -> u64 {
+    seed ^ step.wrapping_add(1).wrapping_mul(0x2545_f491_4f6c_dd1d)
+}
+
 impl<B: AutodiffBackend> GanTrainer<B> {
-    /// Fresh networks and optimizers.
+    /// Fresh networks and optimizers; the discriminator reads its inputs at the
+    /// scales of `data_scales` (see [`data_scales`]) when given.
     pub fn new(
         model_cfg: KiGanConfig,
         cfg: TrainConfig,
+        data_scales: Option<(f64, f64)>,
         device: B::Device,
     ) -> Result<Self, TrainError> {
         B::seed(&device, cfg.seed);
         let generator = model_cfg
             .init::<B>(&device)
             .map_err(|e| TrainError::Model(e.to_string()))?;
-        let disc_cfg = model_cfg.discriminator();
+        let mut disc_cfg = model_cfg.discriminator();
+        if let Some((disp, change)) = data_scales {
+            disc_cfg.disp_scale = disp;
+            disc_cfg.second_differences = true;
+            disc_cfg.accel_scale = change;
+        }
         let discriminator = disc_cfg.init::<B>(&device);
-        Ok(GanTrainer {
+        Ok(Self::assemble(
             generator,
             discriminator,
-            opt_g: adam(cfg.clip).init(),
-            opt_d: adam(cfg.clip).init(),
             model_cfg,
             disc_cfg,
-            rng: StdRng::seed_from_u64(cfg.seed),
+            cfg,
+            device,
+        ))
+    }
+
+    fn assemble(
+        generator: KiGan<B>,
+        discriminator: Discriminator<B>,
+        model_cfg: KiGanConfig,
+        disc_cfg: DiscriminatorConfig,
+        cfg: TrainConfig,
+        device: B::Device,
+    ) -> Self {
+        GanTrainer {
+            generator,
+            discriminator,
+            opt_g: adam(&cfg).init(),
+            opt_d: adam(&cfg).init(),
+            model_cfg,
+            disc_cfg,
+            rng: StdRng::seed_from_u64(step_seed(cfg.seed, 0)),
             cfg,
             device,
             step: 0,
             epoch: 0,
-        })
+            lr_scale: 1.0,
+        }
+    }
+
+    /// Networks initialised from the weights of a checkpoint folder (fine-tuning): the
+    /// generator and, when the folder has one, the discriminator; fresh optimizers,
+    /// step and epoch 0. The checkpoint's window lengths must be `obs_len`/`pred_len`.
+    pub fn init_from(
+        ckpt: &Path,
+        cfg: TrainConfig,
+        obs_len: usize,
+        pred_len: usize,
+        device: B::Device,
+    ) -> Result<Self, TrainError> {
+        let err = |message: String| TrainError::InitFrom {
+            path: ckpt.display().to_string(),
+            message,
+        };
+        B::seed(&device, cfg.seed);
+        let (generator, model_cfg) =
+            load_model::<B>(ckpt, &device).map_err(|e| err(e.to_string()))?;
+        if (model_cfg.obs_len, model_cfg.pred_len) != (obs_len, pred_len) {
+            return Err(err(format!(
+                "the model forecasts {} from {} frames, the data asks for {pred_len} from {obs_len}",
+                model_cfg.pred_len, model_cfg.obs_len
+            )));
+        }
+        let (discriminator, disc_cfg) = match load_discriminator::<B>(ckpt, &device) {
+            Ok(d) => d,
+            Err(e) => {
+                tracing::info!(error = %e, "--init-from: no discriminator, starting a fresh one");
+                let dc = model_cfg.discriminator();
+                (dc.init::<B>(&device), dc)
+            }
+        };
+        Ok(Self::assemble(
+            generator,
+            discriminator,
+            model_cfg,
+            disc_cfg,
+            cfg,
+            device,
+        ))
+    }
+
+    /// Random rotation angles for a batch of `n` scenes (the configured augmentation).
+    pub fn augment_angles(&mut self, n: usize) -> Option<Vec<f32>> {
+        use rand::Rng;
+        match self.cfg.augment {
+            Augment::None => None,
+            Augment::Rotate => Some(
+                (0..n)
+                    .map(|_| self.rng.random_range(0.0..std::f32::consts::TAU))
+                    .collect(),
+            ),
+        }
+    }
+
+    /// Re-seeds the step's sampling stream. [`crate::run`] calls it before building
+    /// each batch (augmentation angles come from the same stream as the noise).
+    pub fn begin_step(&mut self) {
+        self.rng = StdRng::seed_from_u64(step_seed(self.cfg.seed, self.step));
     }
 
     /// One discriminator step and one generator step (as many as configured).
-    pub fn train_step(&mut self, batch: &DeviceBatch<B>) -> StepLosses {
-        let mut out = StepLosses::default();
+    pub fn train_step(&mut self, batch: &DeviceBatch<B>) -> Result<StepLosses, TrainError> {
         let mask = batch.scene.mask.clone();
+        let last = batch.scene.last_xy();
         let real_traj = Discriminator::join(
             batch.scene.obs_xy.clone(),
             batch.truth.clone().unsqueeze_dim::<5>(0),
         );
+        let gen_err = |step, source| TrainError::Generator { step, source };
+        let lr_d = self.cfg.lr_d * self.lr_scale;
+        let lr_g = self.cfg.lr_g * self.lr_scale;
+        // Every reported number stays on the device until one read at the end.
+        let mut d_stats: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
         for _ in 0..self.cfg.d_steps {
-            let fake = match self.generator.sample(&batch.scene, 1, &mut self.rng) {
-                Ok(o) => o.positions.detach(),
-                Err(_) => continue,
-            };
+            let fake = self
+                .generator
+                .sample(&batch.scene, 1, &mut self.rng)
+                .map_err(|e| gen_err(self.step, e))?
+                .positions
+                .detach();
             let fake_traj = Discriminator::join(batch.scene.obs_xy.clone(), fake);
-            let loss = discriminator_loss(
-                self.discriminator.forward(real_traj.clone()),
-                self.discriminator.forward(fake_traj),
-                mask.clone(),
-            );
-            out.d = loss.clone().into_scalar().elem::<f64>();
-            let grads = GradientsParams::from_grads(loss.backward(), &self.discriminator);
-            self.discriminator = self
-                .opt_d
-                .step(self.cfg.lr_d, self.discriminator.clone(), grads);
+            let real_logits = self.discriminator.forward(real_traj.clone());
+            let fake_logits = self.discriminator.forward(fake_traj);
+            let real_loss = bce_masked(real_logits.clone(), mask.clone(), 1.0);
+            let fake_loss = bce_masked(fake_logits.clone(), mask.clone(), 0.0);
+            let loss = real_loss.clone() + fake_loss.clone();
+            let mut grads = GradientsParams::from_grads(loss.backward(), &self.discriminator);
+            let norm = self.clip(&self.discriminator.clone(), &mut grads);
+            d_stats = Some(vec![
+                loss.inner(),
+                real_loss.inner(),
+                fake_loss.inner(),
+                discriminator_accuracy(real_logits.inner(), mask.clone().inner(), true),
+                discriminator_accuracy(fake_logits.inner(), mask.clone().inner(), false),
+                norm,
+            ]);
+            self.discriminator = self.opt_d.step(lr_d, self.discriminator.clone(), grads);
         }
+        let mut g_stats: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
         for _ in 0..self.cfg.g_steps {
-            let Ok(o) = self
+            let o = self
                 .generator
                 .sample(&batch.scene, self.cfg.k_train.max(1), &mut self.rng)
-            else {
-                continue;
-            };
-            let variety = variety_loss(o.positions.clone(), batch.truth.clone(), mask.clone());
+                .map_err(|e| gen_err(self.step, e))?;
+            let variety = variety_loss_with(
+                o.positions.clone(),
+                batch.truth.clone(),
+                mask.clone(),
+                last.clone(),
+                self.cfg.variety,
+                self.cfg.loss_space,
+            );
             let first = o.positions.narrow(0, 0, 1);
             let logits = self
                 .discriminator
                 .forward(Discriminator::join(batch.scene.obs_xy.clone(), first));
             let adv = generator_adversarial_loss(logits, mask.clone());
-            let loss = variety.clone() + adv.mul_scalar(self.cfg.adv_weight);
-            out.variety = variety.into_scalar().elem::<f64>();
-            out.g = loss.clone().into_scalar().elem::<f64>();
-            let grads = GradientsParams::from_grads(loss.backward(), &self.generator);
-            self.generator = self
-                .opt_g
-                .step(self.cfg.lr_g, self.generator.clone(), grads);
+            let loss = variety.clone() + adv.clone().mul_scalar(self.cfg.adv_weight);
+            let mut grads = GradientsParams::from_grads(loss.backward(), &self.generator);
+            let norm = self.clip(&self.generator.clone(), &mut grads);
+            g_stats = Some(vec![loss.inner(), adv.inner(), variety.inner(), norm]);
+            self.generator = self.opt_g.step(lr_g, self.generator.clone(), grads);
         }
         self.step += 1;
-        out
+        let zeros = |n| -> Vec<Tensor<B::InnerBackend, 1>> {
+            let dev = mask.clone().inner().device();
+            (0..n).map(|_| Tensor::zeros([1], &dev)).collect()
+        };
+        let all: Vec<Tensor<B::InnerBackend, 1>> = d_stats
+            .unwrap_or_else(|| zeros(6))
+            .into_iter()
+            .chain(g_stats.unwrap_or_else(|| zeros(4)))
+            .map(|t| t.reshape([1]))
+            .collect();
+        let v: Vec<f64> = Tensor::cat(all, 0)
+            .into_data()
+            .convert::<f64>()
+            .into_vec::<f64>()
+            .map_err(|e| TrainError::Model(format!("reading the step's losses: {e:?}")))?;
+        let [d, d_real, d_fake, acc_r, acc_f, gn_d, g, adv, variety, gn_g] =
+            <[f64; 10]>::try_from(v)
+                .map_err(|v| TrainError::Model(format!("{} loss values, expected 10", v.len())))?;
+        Ok(StepLosses {
+            d,
+            d_real,
+            d_fake,
+            d_acc_real: acc_r,
+            d_acc_fake: acc_f,
+            g,
+            adv,
+            variety,
+            grad_norm_g: gn_g,
+            grad_norm_d: gn_d,
+        })
+    }
+
+    /// Global-norm clipping when configured; returns the norm before clipping.
+    fn clip<M: AutodiffModule<B>>(
+        &self,
+        module: &M,
+        grads: &mut GradientsParams,
+    ) -> Tensor<B::InnerBackend, 1> {
+        let max = if self.cfg.clip_mode == ClipMode::Global {
+            self.cfg.clip
+        } else {
+            0.0
+        };
+        clip_global_norm::<B, M>(module, grads, max, &self.device)
     }
 
     /// Shuffled batches of one epoch (deterministic for the seed and epoch).
@@ -238,6 +714,29 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             self.cfg.seed ^ (self.epoch as u64).wrapping_mul(0x9e37_79b9),
         ));
         idx
+    }
+
+    /// The epoch's batches of window indices, deterministic for the seed and epoch.
+    ///
+    /// A batch is padded to its largest scene, so mixing a 3-agent scene with a
+    /// 50-agent one (ETH/UCY's UNIV) costs the work of two 50-agent scenes. The shuffled
+    /// windows are therefore taken in groups of [`BUCKET_BATCHES`] batches, each group
+    /// sorted by agent count and cut into batches, and the batches shuffled again:
+    /// every window is still seen once an epoch in a random context, with little
+    /// padding.
+    pub fn epoch_batches(&self, agents: &[usize]) -> Vec<Vec<usize>> {
+        let batch = self.cfg.batch.max(1);
+        let order = self.epoch_order(agents.len());
+        let mut batches: Vec<Vec<usize>> = Vec::with_capacity(order.len().div_ceil(batch));
+        for group in order.chunks(batch * BUCKET_BATCHES) {
+            let mut g = group.to_vec();
+            g.sort_by_key(|&i| agents[i]);
+            batches.extend(g.chunks(batch).map(<[usize]>::to_vec));
+        }
+        batches.shuffle(&mut StdRng::seed_from_u64(
+            self.cfg.seed ^ (self.epoch as u64).wrapping_mul(0x51_7cc1_b727_220a) ^ 1,
+        ));
+        batches
     }
 
     /// minADE / minFDE on validation windows (inference on the inner backend).
@@ -304,7 +803,8 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         Ok(path)
     }
 
-    /// Restores networks, optimizers, step and epoch from a checkpoint.
+    /// Restores networks, optimizers, step, epoch and learning-rate scale from a
+    /// checkpoint.
     pub fn resume(ckpt: &Path, cfg: TrainConfig, device: B::Device) -> Result<Self, TrainError> {
         let meta = CheckpointDir::meta(ckpt)?;
         let (generator, model_cfg) = load_model::<B>(ckpt, &device)?;
@@ -322,29 +822,233 @@ impl<B: AutodiffBackend> GanTrainer<B> {
                 path: ckpt.join("optim_d.mpk").display().to_string(),
                 message: e.to_string(),
             })?;
-        let opt_g: OptG<B> = adam(cfg.clip).init();
-        let opt_d: OptD<B> = adam(cfg.clip).init();
-        Ok(GanTrainer {
-            generator,
-            discriminator,
-            opt_g: opt_g.load_record(og),
-            opt_d: opt_d.load_record(od),
-            model_cfg,
-            disc_cfg,
-            rng: StdRng::seed_from_u64(cfg.seed ^ meta.step.wrapping_mul(0x2545_f491_4f6c_dd1d)),
-            cfg,
-            device,
-            step: meta.step,
-            epoch: meta.epoch,
-        })
-    }
-
-    /// Re-seeds the sampling RNG from the current step (called at checkpoints, so a
-    /// resumed run draws the same noise as an uninterrupted one).
-    pub fn reseed_from_step(&mut self) {
-        self.rng =
-            StdRng::seed_from_u64(self.cfg.seed ^ self.step.wrapping_mul(0x2545_f491_4f6c_dd1d));
+        let mut t = Self::assemble(generator, discriminator, model_cfg, disc_cfg, cfg, device);
+        t.opt_g = t.opt_g.load_record(og);
+        t.opt_d = t.opt_d.load_record(od);
+        t.step = meta.step;
+        t.epoch = meta.epoch;
+        t.lr_scale = meta.progress.lr_scale;
+        Ok(t)
     }
 }
 
-use burn::tensor::ElementConversion as _;
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::backend::{Autodiff, NdArray};
+    use burn::tensor::Distribution;
+    use burn::tensor::ElementConversion as _;
+    use kigan_common::model::discriminator_loss;
+    use rand::Rng;
+
+    type AB = Autodiff<NdArray>;
+
+    /// `n` tracks of `len` points: smooth arcs, or the same arcs with jitter.
+    fn toy_tracks(n: usize, len: usize, jitter: f32, rng: &mut StdRng) -> Vec<f32> {
+        let mut v = Vec::with_capacity(n * len * 2);
+        for _ in 0..n {
+            let (mut x, mut y) = (
+                rng.random_range(-20.0..20.0f32),
+                rng.random_range(-20.0..20.0f32),
+            );
+            let speed = rng.random_range(0.3..1.5f32);
+            let mut heading = rng.random_range(0.0..std::f32::consts::TAU);
+            let turn = rng.random_range(-0.05..0.05f32);
+            for _ in 0..len {
+                let (jx, jy) = if jitter > 0.0 {
+                    (
+                        rng.random_range(-jitter..jitter),
+                        rng.random_range(-jitter..jitter),
+                    )
+                } else {
+                    (0.0, 0.0)
+                };
+                v.push(x + jx);
+                v.push(y + jy);
+                x += speed * heading.cos();
+                y += speed * heading.sin();
+                heading += turn;
+            }
+        }
+        v
+    }
+
+    /// The discriminator alone, trained as the loop trains it (Adam at the paper's
+    /// rate, global-norm clipping), separates smooth tracks from jittered ones: its
+    /// loss falls well below chance (2·ln 2) and its accuracy rises on both sides.
+    #[test]
+    fn discriminator_learns_a_separable_toy() {
+        let dev = Default::default();
+        <AB as burn::tensor::backend::Backend>::seed(&dev, 3);
+        let mut rng = StdRng::seed_from_u64(5);
+        let (m, a, l) = (4, 8, 24);
+        // The input scales as the trainer measures them, on real (smooth) tracks.
+        let sample = toy_tracks(256, l, 0.0, &mut rng);
+        let (mut dsum, mut csum, mut dn, mut cn) = (0.0f64, 0.0f64, 0.0, 0.0);
+        for tr in sample.chunks(2 * l) {
+            let d: Vec<(f64, f64)> = (1..l)
+                .map(|i| {
+                    (
+                        f64::from(tr[2 * i] - tr[2 * i - 2]),
+                        f64::from(tr[2 * i + 1] - tr[2 * i - 1]),
+                    )
+                })
+                .collect();
+            for (x, y) in &d {
+                dsum += x.hypot(*y);
+                dn += 1.0;
+            }
+            for w in d.windows(2) {
+                csum += (w[1].0 - w[0].0).hypot(w[1].1 - w[0].1);
+                cn += 1.0;
+            }
+        }
+        let mut d = DiscriminatorConfig::new()
+            .with_embedding_dim(16)
+            .with_encoder_hidden(16)
+            .with_mlp_dim(32)
+            .with_disp_scale(dsum / dn)
+            .with_second_differences(true)
+            .with_accel_scale(csum / cn)
+            .init::<AB>(&dev);
+        let cfg = TrainConfig::default();
+        let mut opt: OptD<AB> = adam(&cfg).init();
+        let mask = Tensor::<AB, 2>::ones([m, a], &dev);
+        let mut first = None;
+        let mut last = (0.0, 0.0, 0.0);
+        let steps: usize = std::env::var("TOY_STEPS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(150);
+        let lr: f64 = std::env::var("TOY_LR")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(cfg.lr_d);
+        let jit: f32 = std::env::var("TOY_JIT")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.15);
+        for step in 0..steps {
+            let real = Tensor::<AB, 4>::from_data(
+                TensorData::new(toy_tracks(m * a, l, 0.0, &mut rng), [m, a, l, 2]),
+                &dev,
+            );
+            let fake = Tensor::<AB, 4>::from_data(
+                TensorData::new(toy_tracks(m * a, l, jit, &mut rng), [m, a, l, 2]),
+                &dev,
+            );
+            let (rl, fl) = (d.forward(real), d.forward(fake));
+            let loss = discriminator_loss(rl.clone(), fl.clone(), mask.clone());
+            let value: f64 = loss.clone().into_scalar().elem();
+            first.get_or_insert(value);
+            last = (
+                value,
+                discriminator_accuracy(rl, mask.clone(), true)
+                    .into_scalar()
+                    .elem::<f64>(),
+                discriminator_accuracy(fl, mask.clone(), false)
+                    .into_scalar()
+                    .elem::<f64>(),
+            );
+            let mut grads = GradientsParams::from_grads(loss.backward(), &d);
+            clip_global_norm::<AB, _>(&d, &mut grads, cfg.clip, &dev);
+            d = opt.step(lr, d, grads);
+            if step % 100 == 0 {
+                eprintln!("toy step {step}: {last:?}");
+            }
+        }
+        let chance = 2.0 * std::f64::consts::LN_2;
+        eprintln!("toy D: first loss {first:?}, last (loss, acc real, acc fake) {last:?}");
+        assert!(
+            last.0 < 0.5 * chance,
+            "loss {} not well below 2 ln 2",
+            last.0
+        );
+        assert!(last.1 > 0.8 && last.2 > 0.8, "accuracy {last:?}");
+    }
+
+    /// Global clipping scales all gradients by one factor so that their joint norm is
+    /// the limit, and reports the norm before clipping.
+    #[test]
+    fn global_norm_clipping_by_hand() {
+        let dev = Default::default();
+        let d = DiscriminatorConfig::new()
+            .with_embedding_dim(4)
+            .with_encoder_hidden(4)
+            .with_mlp_dim(8)
+            .init::<AB>(&dev);
+        let traj = Tensor::<AB, 4>::random([2, 3, 6, 2], Distribution::Normal(0.0, 3.0), &dev);
+        let loss = d.forward(traj).square().sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &d);
+        let norm_of = |g: &mut GradientsParams| -> f64 {
+            clip_global_norm::<AB, _>(&d, g, 0.0, &dev)
+                .into_scalar()
+                .elem()
+        };
+        let mut unclipped = grads;
+        let before = norm_of(&mut unclipped);
+        assert!(before > 0.0);
+        let limit = (before / 4.0) as f32;
+        let reported: f64 = clip_global_norm::<AB, _>(&d, &mut unclipped, limit, &dev)
+            .into_scalar()
+            .elem();
+        assert!((reported - before).abs() < 1e-4 * before);
+        let after = norm_of(&mut unclipped);
+        assert!(
+            (after - f64::from(limit)).abs() < 1e-3 * f64::from(limit),
+            "{after} vs {limit}"
+        );
+        // A limit above the norm leaves the gradients alone.
+        let again: f64 = clip_global_norm::<AB, _>(&d, &mut unclipped, limit * 10.0, &dev)
+            .into_scalar()
+            .elem();
+        assert!((again - after).abs() < 1e-6 * after.max(1.0));
+        assert!((norm_of(&mut unclipped) - after).abs() < 1e-6 * after.max(1.0));
+    }
+
+    /// Rotating a scene keeps its shape: pairwise distances, speeds and the distance
+    /// of every future point to the last observed position are unchanged.
+    #[test]
+    fn rotation_is_rigid() {
+        let mut host = HostBatch {
+            scenes: 1,
+            agents: 2,
+            obs_len: 2,
+            obs_xy: vec![0.0, 0.0, 1.0, 0.0, 5.0, 5.0, 5.0, 6.0],
+            obs_motion: vec![
+                10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 2.0,
+            ],
+            class: vec![0, 0],
+            size: vec![1.0; 4],
+            phase: vec![0, 0],
+            mask: vec![1.0, 1.0],
+            noise_keys: vec![0],
+        };
+        let mut truth = vec![2.0, 0.0, 5.0, 7.0];
+        let before = (host.clone(), truth.clone());
+        rotate_scenes(&mut host, &mut truth, 1, &[1.0]);
+        let d = |p: &[f32], i: usize, j: usize| {
+            ((p[2 * i] - p[2 * j]).powi(2) + (p[2 * i + 1] - p[2 * j + 1]).powi(2)).sqrt()
+        };
+        assert!((d(&host.obs_xy, 1, 3) - d(&before.0.obs_xy, 1, 3)).abs() < 1e-5);
+        let speed = |m: &[f32], r: usize| (m[4 * r].powi(2) + m[4 * r + 1].powi(2)).sqrt();
+        for r in 0..4 {
+            assert!((speed(&host.obs_motion, r) - speed(&before.0.obs_motion, r)).abs() < 1e-5);
+        }
+        let to_future = |xy: &[f32], f: &[f32], ag: usize| {
+            let i = (ag * 2 + 1) * 2;
+            ((xy[i] - f[2 * ag]).powi(2) + (xy[i + 1] - f[2 * ag + 1]).powi(2)).sqrt()
+        };
+        for ag in 0..2 {
+            let (a, b) = (
+                to_future(&host.obs_xy, &truth, ag),
+                to_future(&before.0.obs_xy, &before.1, ag),
+            );
+            assert!((a - b).abs() < 1e-5);
+        }
+        assert!(
+            (host.obs_xy[2] - before.0.obs_xy[2]).abs() > 0.1,
+            "it did rotate"
+        );
+    }
+}

@@ -17,24 +17,33 @@ use burn::tensor::backend::AutodiffBackend;
 use kigan_common::model::KiGanConfig;
 use kigan_common::window::SceneWindow;
 
-use crate::ckpt::{BEST, CheckpointDir, CheckpointMeta, LATEST};
+use crate::ckpt::{BEST, CheckpointDir, CheckpointMeta, LATEST, TrainProgress};
 use crate::data::{DataSpec, TrainData};
 use crate::gan::{GanTrainer, StepLosses, TrainConfig, TrainError, make_batch};
 
 /// Everything one training run needs.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     pub data: DataSpec,
     pub model: KiGanConfig,
     pub train: TrainConfig,
     /// Checkpoint directory.
     pub out: PathBuf,
-    /// Continue from `out/latest` (networks, optimizers, step, epoch).
+    /// Continue from `out/latest` (networks, optimizers, step, epoch, the position
+    /// inside the epoch).
     pub resume: bool,
+    /// Start from the weights of this checkpoint folder (fine-tuning; fresh optimizers).
+    /// Ignored when resuming from an existing `out/latest`.
+    pub init_from: Option<PathBuf>,
     /// Stop after this many steps in all (0 = no limit); for tests and demos.
     pub max_steps: u64,
+    /// Stop after this many seconds of training in this run (0 = no limit), with a
+    /// final checkpoint.
+    pub max_seconds: f64,
     /// Show an indicatif progress bar.
     pub progress: bool,
+    /// The command line, recorded in every checkpoint's meta.
+    pub command: Option<String>,
 }
 
 /// What a run did.
@@ -47,10 +56,56 @@ pub struct RunSummary {
     pub last: StepLosses,
     pub val_ade: Option<f64>,
     pub val_fde: Option<f64>,
+    /// Best validation minADE of the run and the checkpoint version that has it.
+    pub best_val_ade: Option<f64>,
     /// Agent-windows per second of training (samples/s).
     pub samples_per_s: f64,
+    /// Wall-clock seconds of this run.
+    pub wall_s: f64,
     pub checkpoints: Vec<u64>,
     pub interrupted: bool,
+    /// Stopped by `early_stop` (no new best validation minADE for that many
+    /// validations).
+    pub early_stopped: bool,
+}
+
+/// One line of `losses.jsonl`: the means of an epoch's steps and its validation.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpochLog {
+    /// Epochs completed (1 = the first).
+    pub epoch: usize,
+    pub step: u64,
+    /// Training seconds so far, over every resumed run.
+    pub train_s: f64,
+    pub lr_scale: f64,
+    #[serde(flatten)]
+    pub mean: StepLosses,
+    pub val_ade: Option<f64>,
+    pub val_fde: Option<f64>,
+}
+
+/// File of [`EpochLog`] lines in the checkpoint directory.
+pub const LOSSES_FILE: &str = "losses.jsonl";
+
+/// Reads `losses.jsonl`, skipping lines that do not parse (a line cut by a crash).
+pub fn read_losses(path: &std::path::Path) -> std::io::Result<Vec<EpochLog>> {
+    let text = std::fs::read_to_string(path)?;
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect())
+}
+
+fn write_losses(path: &std::path::Path, logs: &[EpochLog]) -> Result<(), TrainError> {
+    let mut text = String::new();
+    for l in logs {
+        text.push_str(&serde_json::to_string(l).map_err(|e| TrainError::Model(e.to_string()))?);
+        text.push('\n');
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, text)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| TrainError::Model(format!("{}: {e}", path.display())))
 }
 
 /// Called after every checkpoint with its version and path (e.g. to announce it).
@@ -63,9 +118,11 @@ fn unix_now() -> u64 {
         .unwrap_or(0)
 }
 
-/// Trains until the configured epochs are done, `max_steps` is reached or `stop` is
-/// set (Ctrl-C), writing a checkpoint at the end of every epoch and a final one when
-/// stopped early.
+/// Trains until the configured epochs are done, `max_steps` or `max_seconds` is
+/// reached, early stopping fires or `stop` is set (Ctrl-C), writing a checkpoint at
+/// the end of every `epochs_per_checkpoint` epochs and a final one when stopped
+/// mid-epoch. Every checkpoint records the position inside the epoch, so that
+/// `--resume` continues exactly where the run stopped.
 pub fn run<B: AutodiffBackend>(
     opts: &RunOptions,
     device: B::Device,
@@ -85,25 +142,58 @@ pub fn run<B: AutodiffBackend>(
     model_cfg.obs_len = opts.data.obs_len;
     model_cfg.pred_len = opts.data.pred_len;
     model_cfg.dt = data.dt_s;
-    let mut t: GanTrainer<B> = match (opts.resume, dir.pointer(LATEST)?) {
+    let fresh = |model_cfg: KiGanConfig| -> Result<GanTrainer<B>, TrainError> {
+        match &opts.init_from {
+            Some(p) => GanTrainer::init_from(
+                p,
+                opts.train.clone(),
+                opts.data.obs_len,
+                opts.data.pred_len,
+                device.clone(),
+            ),
+            None => GanTrainer::new(
+                model_cfg,
+                opts.train.clone(),
+                match opts.train.disc_input {
+                    gan::DiscInput::Scaled => gan::data_scales(&data.train),
+                    gan::DiscInput::Raw => None,
+                },
+                device.clone(),
+            ),
+        }
+    };
+    let latest = dir.pointer(LATEST)?;
+    let (mut t, mut progress): (GanTrainer<B>, TrainProgress) = match (opts.resume, latest) {
         (true, Some((v, path))) => {
             tracing::info!(version = v, path = %path.display(), "resuming");
-            GanTrainer::resume(&path, opts.train.clone(), device)?
+            let meta = CheckpointDir::meta(&path)?;
+            (
+                GanTrainer::resume(&path, opts.train.clone(), device.clone())?,
+                meta.progress,
+            )
         }
         (true, None) => {
             tracing::warn!(dir = %opts.out.display(), "--resume: no checkpoint yet, starting fresh");
-            GanTrainer::new(model_cfg, opts.train.clone(), device)?
+            (fresh(model_cfg)?, TrainProgress::default())
         }
-        (false, _) => GanTrainer::new(model_cfg, opts.train.clone(), device)?,
+        (false, _) => (fresh(model_cfg)?, TrainProgress::default()),
     };
-    let mut best_ade = dir
-        .pointer(BEST)?
-        .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
-        .and_then(|m| m.val_ade)
-        .unwrap_or(f64::INFINITY);
+    let losses_path = opts.out.join(LOSSES_FILE);
+    // The log keeps the epochs the checkpoint we continue from has seen.
+    let mut logs: Vec<EpochLog> = if opts.resume {
+        read_losses(&losses_path)
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|l| l.epoch <= t.epoch)
+            .collect()
+    } else {
+        Vec::new()
+    };
+    write_losses(&losses_path, &logs)?;
 
     let batch = t.cfg.batch.max(1);
     let n = data.train.len();
+    let agents: Vec<usize> = data.train.iter().map(|w| w.agents.len()).collect();
     let steps_per_epoch = n.div_ceil(batch) as u64;
     let total = if opts.max_steps > 0 {
         opts.max_steps.min(steps_per_epoch * t.cfg.epochs as u64)
@@ -125,20 +215,24 @@ pub fn run<B: AutodiffBackend>(
         indicatif::ProgressBar::hidden()
     };
     let started = Instant::now();
-    let mut samples = 0u64;
+    let train_s0 = progress.train_s;
+    let samples0 = progress.samples;
     let mut last = StepLosses::default();
     let mut checkpoints = Vec::new();
     let mut val = (None, None);
     let mut interrupted = false;
+    let mut early_stopped = false;
     let start_step = t.step;
 
     let mut save = |t: &mut GanTrainer<B>,
                     last: &StepLosses,
                     val: (Option<f64>, Option<f64>),
-                    checkpoints: &mut Vec<u64>,
-                    best_ade: &mut f64|
+                    progress: &TrainProgress,
+                    checkpoints: &mut Vec<u64>|
      -> Result<(), TrainError> {
         let version = dir.next_version()?;
+        let mut progress = progress.clone();
+        progress.lr_scale = t.lr_scale;
         let meta = CheckpointMeta {
             version,
             epoch: t.epoch,
@@ -153,58 +247,140 @@ pub fn run<B: AutodiffBackend>(
             pred_len: t.model_cfg.pred_len,
             created_unix_s: unix_now(),
             has_optimizer: true,
+            progress,
+            command: opts.command.clone(),
         };
         let path = t.save(&dir, meta)?;
         dir.set_pointer(LATEST, version)?;
+        let best_so_far = dir
+            .pointer(BEST)?
+            .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
+            .and_then(|m| m.val_ade)
+            .unwrap_or(f64::INFINITY);
         if let Some(a) = val.0
-            && a < *best_ade
+            && a < best_so_far
         {
-            *best_ade = a;
             dir.set_pointer(BEST, version)?;
         }
         dir.prune(t.cfg.keep.max(1))?;
-        t.reseed_from_step();
         checkpoints.push(version);
         tracing::info!(version, step = t.step, epoch = t.epoch, val_ade = ?val.0, "checkpoint {}", path.display());
         on_checkpoint(version, &path);
         Ok(())
     };
+    let out_of_time = |started: &Instant| {
+        opts.max_seconds > 0.0 && started.elapsed().as_secs_f64() >= opts.max_seconds
+    };
 
     'epochs: while t.epoch < t.cfg.epochs {
         bar.set_prefix(format!("{}/{}", t.epoch + 1, t.cfg.epochs));
-        let order = t.epoch_order(n);
-        for chunk in order.chunks(batch) {
+        for chunk in t
+            .epoch_batches(&agents)
+            .iter()
+            .skip(progress.batch_in_epoch)
+        {
             if stop.load(Ordering::Relaxed) {
                 interrupted = true;
                 break 'epochs;
             }
-            if opts.max_steps > 0 && t.step >= opts.max_steps {
+            if (opts.max_steps > 0 && t.step >= opts.max_steps) || out_of_time(&started) {
                 break 'epochs;
             }
             let ws: Vec<&SceneWindow> = chunk.iter().map(|&i| &data.train[i]).collect();
-            let b = make_batch::<B>(&ws, t.model_cfg.obs_len, t.model_cfg.pred_len, &t.device)?;
-            last = t.train_step(&b);
-            samples += ws.iter().map(|w| w.agents.len() as u64).sum::<u64>();
+            t.begin_step();
+            let angles = t.augment_angles(ws.len());
+            let b = make_batch::<B>(
+                &ws,
+                t.model_cfg.obs_len,
+                t.model_cfg.pred_len,
+                angles.as_deref(),
+                &t.device,
+            )?;
+            last = t.train_step(&b)?;
+            progress.epoch_losses.add(&last);
+            progress.batch_in_epoch += 1;
+            progress.samples += ws.iter().map(|w| w.agents.len() as u64).sum::<u64>();
+            progress.train_s = train_s0 + started.elapsed().as_secs_f64();
             bar.inc(1);
             bar.set_message(format!(
-                "D {:.3} G {:.3} L2 {:.3}",
-                last.d, last.g, last.variety
+                "D {:.3} (acc {:.2}/{:.2}) G {:.3} L2 {:.3}",
+                last.d, last.d_acc_real, last.d_acc_fake, last.g, last.variety
             ));
             if t.cfg.checkpoint_every > 0 && t.step.is_multiple_of(t.cfg.checkpoint_every) {
-                save(&mut t, &last, (None, None), &mut checkpoints, &mut best_ade)?;
+                let v = if t.cfg.validate_step_checkpoints {
+                    t.validate(&data.val)
+                        .map_or((None, None), |(a, f)| (Some(a), Some(f)))
+                } else {
+                    (None, None)
+                };
+                save(&mut t, &last, v, &progress, &mut checkpoints)?;
             }
         }
         t.epoch += 1;
-        if !t.epoch.is_multiple_of(t.cfg.epochs_per_checkpoint.max(1)) && t.epoch < t.cfg.epochs {
+        let mean = progress.epoch_losses.mean();
+        progress.batch_in_epoch = 0;
+        progress.epoch_losses = Default::default();
+        let validate_now =
+            t.epoch.is_multiple_of(t.cfg.epochs_per_checkpoint.max(1)) || t.epoch >= t.cfg.epochs;
+        val = if validate_now {
+            match t.validate(&data.val) {
+                Some((a, f)) => (Some(a), Some(f)),
+                None => (None, None),
+            }
+        } else {
+            (None, None)
+        };
+        tracing::info!(
+            epoch = t.epoch,
+            d = mean.d,
+            d_acc_real = mean.d_acc_real,
+            d_acc_fake = mean.d_acc_fake,
+            g = mean.g,
+            adv = mean.adv,
+            variety = mean.variety,
+            val_ade = ?val.0,
+            val_fde = ?val.1,
+            "epoch"
+        );
+        logs.push(EpochLog {
+            epoch: t.epoch,
+            step: t.step,
+            train_s: progress.train_s,
+            lr_scale: t.lr_scale,
+            mean,
+            val_ade: val.0,
+            val_fde: val.1,
+        });
+        write_losses(&losses_path, &logs)?;
+        if !validate_now {
             continue;
         }
-        val = match t.validate(&data.val) {
-            Some((a, f)) => (Some(a), Some(f)),
-            None => (None, None),
-        };
-        save(&mut t, &last, val, &mut checkpoints, &mut best_ade)?;
+        if let Some(a) = val.0 {
+            if progress.best_val_ade.is_none_or(|b| a < b) {
+                progress.best_val_ade = Some(a);
+                progress.since_best = 0;
+            } else {
+                progress.since_best += 1;
+                if t.cfg.lr_patience > 0 && progress.since_best.is_multiple_of(t.cfg.lr_patience) {
+                    t.lr_scale *= 0.5;
+                    tracing::info!(
+                        lr_scale = t.lr_scale,
+                        "validation plateau: learning rates halved"
+                    );
+                }
+                if t.cfg.early_stop > 0 && progress.since_best >= t.cfg.early_stop {
+                    early_stopped = true;
+                }
+            }
+        }
+        save(&mut t, &last, val, &progress, &mut checkpoints)?;
+        if early_stopped {
+            tracing::info!(epoch = t.epoch, "early stop: no new best validation minADE");
+            break;
+        }
     }
-    // A final checkpoint for Ctrl-C and for step-limited runs that stopped mid-epoch.
+    // A final checkpoint for Ctrl-C and for step- or time-limited runs that stopped
+    // mid-epoch.
     let latest_step = dir
         .pointer(LATEST)?
         .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
@@ -214,10 +390,14 @@ pub fn run<B: AutodiffBackend>(
             Some((a, f)) => (Some(a), Some(f)),
             None => (None, None),
         };
-        save(&mut t, &last, val, &mut checkpoints, &mut best_ade)?;
+        save(&mut t, &last, val, &progress, &mut checkpoints)?;
     }
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64().max(1e-9);
+    let best_val_ade = dir
+        .pointer(BEST)?
+        .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
+        .and_then(|m| m.val_ade);
     Ok(RunSummary {
         steps: t.step,
         epochs: t.epoch,
@@ -226,9 +406,12 @@ pub fn run<B: AutodiffBackend>(
         last,
         val_ade: val.0,
         val_fde: val.1,
-        samples_per_s: samples as f64 / secs,
+        best_val_ade,
+        samples_per_s: (progress.samples - samples0) as f64 / secs,
+        wall_s: secs,
         checkpoints,
         interrupted,
+        early_stopped,
     })
 }
 

@@ -75,6 +75,29 @@ pub trait Predictor {
     fn predict(&self, batch: &HostBatch, k: usize) -> Result<HostPrediction, PredictError>;
 }
 
+/// Step `t` (0-based: `t + 1` periods of `dt` s ahead) of the CV (`accel` 0) or CA
+/// (`accel` 1) extrapolation from the last observed position `xy` and motion
+/// `[vx, vy, ax, ay]`: `p_T + v_T·τ + ½·accel·a_T·τ²` with `τ = (t + 1)·dt`, in f32.
+///
+/// The one formula behind [`ConstantVelocity`], [`ConstantAcceleration`], the live
+/// pipeline's model version 0 and the metrics stage's shadow constant-velocity score,
+/// so that all of them produce the same bits for the same state.
+pub fn extrapolate_step(xy: [f32; 2], motion: [f32; 4], t: usize, dt: f32, accel: f32) -> [f32; 2] {
+    let [x, y] = xy;
+    let [vx, vy, ax, ay] = motion;
+    let tau = (t + 1) as f32 * dt;
+    [
+        x + vx * tau + 0.5 * accel * ax * tau * tau,
+        y + vy * tau + 0.5 * accel * ay * tau * tau,
+    ]
+}
+
+/// [`extrapolate_step`] of the constant-velocity baseline from the last observed
+/// position `xy` and velocity `v` (the acceleration does not enter).
+pub fn constant_velocity_step(xy: [f32; 2], v: [f32; 2], t: usize, dt: f32) -> [f32; 2] {
+    extrapolate_step(xy, [v[0], v[1], 0.0, 0.0], t, dt, 0.0)
+}
+
 /// Shared body of the CV and CA extrapolations:
 /// `p(τ) = p_T + v_T·τ + ½·accel·a_T·τ²` with `τ = t·dt`, `t = 1..=P`.
 fn extrapolate(
@@ -95,13 +118,11 @@ fn extrapolate(
             if batch.mask[bi * a + ai] == 0.0 {
                 continue;
             }
-            let [x, y] = batch.last_xy(bi, ai);
-            let [vx, vy, ax, ay] = batch.last_motion(bi, ai);
+            let xy = batch.last_xy(bi, ai);
+            let motion = batch.last_motion(bi, ai);
             for t in 0..p {
-                let tau = (t + 1) as f32 * dt;
                 let i = ((bi * a + ai) * p + t) * 2;
-                one[i] = x + vx * tau + 0.5 * accel * ax * tau * tau;
-                one[i + 1] = y + vy * tau + 0.5 * accel * ay * tau * tau;
+                [one[i], one[i + 1]] = extrapolate_step(xy, motion, t, dt, accel);
             }
         }
     }
@@ -298,6 +319,28 @@ mod tests {
             .predict(&bad, 1),
             Err(PredictError::Batch(_))
         ));
+    }
+
+    /// The per-step function is the batch baseline, bit for bit, whatever the
+    /// acceleration (which CV ignores).
+    #[test]
+    fn the_step_function_is_the_batch_baseline() {
+        let mut h = HostBatch::zeroed(1, 1, 2);
+        h.obs_xy[2..4].copy_from_slice(&[3.25, -7.5]);
+        h.obs_motion[4..8].copy_from_slice(&[1.3, -0.7, -2.0, 0.9]);
+        h.mask[0] = 1.0;
+        let cv = ConstantVelocity {
+            pred_len: 12,
+            dt: 0.1001,
+        }
+        .predict(&h, 1)
+        .expect("valid");
+        for t in 0..12 {
+            assert_eq!(
+                cv.at(0, 0, 0, t),
+                constant_velocity_step([3.25, -7.5], [1.3, -0.7], t, 0.1001)
+            );
+        }
     }
 
     #[test]

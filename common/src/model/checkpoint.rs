@@ -392,7 +392,13 @@ pub fn load_discriminator<B: Backend>(
 ) -> Result<(Discriminator<B>, DiscriminatorConfig), CheckpointError> {
     let dir = dir.as_ref();
     let config_path = dir.join(DISC_CONFIG_FILE);
-    let config: DiscriminatorConfig = read_json(&config_path)?;
+    let value: serde_json::Value = read_json(&config_path)?;
+    let config = DiscriminatorConfig::from_value_with_defaults(value).map_err(|e| {
+        CheckpointError::Parse {
+            path: config_path.clone(),
+            message: e.to_string(),
+        }
+    })?;
     if config.embedding_dim == 0 || config.encoder_hidden == 0 || config.mlp_dim == 0 {
         return Err(CheckpointError::InvalidConfig {
             path: config_path,

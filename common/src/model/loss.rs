@@ -30,6 +30,97 @@ pub fn variety_loss<B: Backend>(
     masked_mean(best, mask)
 }
 
+/// How the best-of-K minimum of the variety loss is taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VarietyReduction {
+    /// The best sample of every agent on its own (min over K per agent).
+    #[default]
+    Agent,
+    /// The best sample of a whole scene (Social-GAN and the public KI-GAN code): the
+    /// errors of a scene's agents are summed per sample, the minimum is over K per
+    /// scene, and the sum over scenes is divided by the number of real agents.
+    Scene,
+}
+
+/// What the variety loss compares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossSpace {
+    /// Absolute future positions (what minADE scores).
+    #[default]
+    Position,
+    /// Per-step displacements, the first from the last observed position (Social-GAN's
+    /// `pred_traj_rel` loss).
+    Displacement,
+}
+
+/// Per-step displacements of a future, the first from `last`.
+///
+/// # Shapes
+/// - `future`: `[K, B, A, P, 2]`, `last`: `[B, A, 2]`
+/// - output: `[K, B, A, P, 2]`
+fn future_displacements<B: Backend>(future: Tensor<B, 5>, last: Tensor<B, 3>) -> Tensor<B, 5> {
+    let [k, b, a, p, _] = future.dims();
+    let last = last.reshape([1, b, a, 1, 2]).expand([k, b, a, 1, 2]);
+    let prev = Tensor::cat(vec![last, future.clone().narrow(3, 0, p - 1)], 3);
+    future - prev
+}
+
+/// The variety loss in any of its forms: [`variety_loss`] is `Agent` + `Position`.
+///
+/// # Shapes
+/// - `pred`: `[K, B, A, P, 2]`, `truth`: `[B, A, P, 2]`, `mask`: `[B, A]`,
+///   `last`: `[B, A, 2]` last observed positions (used by `Displacement`)
+/// - output: `[1]`
+pub fn variety_loss_with<B: Backend>(
+    pred: Tensor<B, 5>,
+    truth: Tensor<B, 4>,
+    mask: Tensor<B, 2>,
+    last: Tensor<B, 3>,
+    reduction: VarietyReduction,
+    space: LossSpace,
+) -> Tensor<B, 1> {
+    let [_, b, a, _, _] = pred.dims();
+    let (pred, truth) = match space {
+        LossSpace::Position => (pred, truth),
+        LossSpace::Displacement => (
+            future_displacements(pred, last.clone()),
+            future_displacements(truth.unsqueeze_dim::<5>(0), last).squeeze_dim::<4>(0),
+        ),
+    };
+    let err = (pred - truth.unsqueeze_dim::<5>(0))
+        .square()
+        .sum_dims_squeeze::<3, usize>(&[3, 4]); // [K,B,A]
+    match reduction {
+        VarietyReduction::Agent => masked_mean(err.min_dim(0).reshape([b, a]), mask),
+        VarietyReduction::Scene => {
+            let per_scene = (err * mask.clone().unsqueeze_dim::<3>(0)).sum_dim(2); // [K,B,1]
+            let best = per_scene.min_dim(0).reshape([b]); // [B]
+            best.sum() / mask.sum().clamp_min(1.0)
+        }
+    }
+}
+
+/// Discriminator accuracy on one side: the share of real agents whose logit is on the
+/// side of `label` (`> 0` for real, `< 0` for fake).
+///
+/// # Shapes
+/// - `logits`, `mask`: `[M, A]`
+/// - output: `[1]`
+pub fn discriminator_accuracy<B: Backend>(
+    logits: Tensor<B, 2>,
+    mask: Tensor<B, 2>,
+    real: bool,
+) -> Tensor<B, 1> {
+    let hit = if real {
+        logits.greater_elem(0.0)
+    } else {
+        logits.lower_elem(0.0)
+    };
+    masked_mean(hit.float(), mask)
+}
+
 /// `Σ x·m / max(Σ m, 1)` over all elements.
 ///
 /// # Shapes
@@ -44,6 +135,19 @@ fn masked_mean<B: Backend>(x: Tensor<B, 2>, mask: Tensor<B, 2>) -> Tensor<B, 1> 
 /// `max(x, 0) − x·y + log(1 + e^{−|x|})`.
 fn bce_with_logits<B: Backend>(logits: Tensor<B, 2>, label: f32) -> Tensor<B, 2> {
     relu(logits.clone()) - logits.clone().mul_scalar(label) + logits.abs().neg().exp().log1p()
+}
+
+/// Masked mean BCE of logits against a constant label (1 = real, 0 = fake).
+///
+/// # Shapes
+/// - `logits`, `mask`: `[M, A]`
+/// - output: `[1]`
+pub fn bce_masked<B: Backend>(
+    logits: Tensor<B, 2>,
+    mask: Tensor<B, 2>,
+    label: f32,
+) -> Tensor<B, 1> {
+    masked_mean(bce_with_logits(logits, label), mask)
 }
 
 /// Generator's adversarial loss: BCE of the discriminator's logits on generated
@@ -194,6 +298,57 @@ mod tests {
         let mask = t(vec![1.0, 0.0], [1, 2]);
         let loss = variety_loss(pred, truth, mask).into_scalar();
         assert!((loss - 1.0).abs() < 1e-6, "{loss}");
+    }
+
+    #[test]
+    fn variety_forms_by_hand() {
+        // K=2, B=1, A=2, P=2, last positions (0,0) and (10,0); truth stands still.
+        // Sample 0: agent 0 exact, agent 1 off by (1,0) at both steps → errors 0, 2.
+        // Sample 1: agent 0 off by (0,1) at step 1 only → 1; agent 1 exact → 0.
+        let pred = t(
+            vec![
+                0.0, 0.0, 0.0, 0.0, 11.0, 0.0, 11.0, 0.0, // k=0
+                0.0, 0.0, 0.0, 1.0, 10.0, 0.0, 10.0, 0.0, // k=1
+            ],
+            [2, 1, 2, 2, 2],
+        );
+        let truth = t(vec![0.0, 0.0, 0.0, 0.0, 10.0, 0.0, 10.0, 0.0], [1, 2, 2, 2]);
+        let last = t(vec![0.0, 0.0, 10.0, 0.0], [1, 2, 2]);
+        let mask = t(vec![1.0, 1.0], [1, 2]);
+        let run = |r, s| {
+            variety_loss_with(
+                pred.clone(),
+                truth.clone(),
+                mask.clone(),
+                last.clone(),
+                r,
+                s,
+            )
+            .into_scalar()
+        };
+        use LossSpace::*;
+        use VarietyReduction::*;
+        // Per agent: min(0,1) + min(2,0) = 0 → 0 / 2 agents.
+        assert!((run(Agent, Position) - 0.0).abs() < 1e-6);
+        // Per scene: sample totals 2 and 1 → min 1, / 2 agents = 0.5.
+        assert!((run(Scene, Position) - 0.5).abs() < 1e-6);
+        // Displacements: sample 0 agent 1: (1,0) then (0,0) → 1; sample 1 agent 0:
+        // (0,0) then (0,1) → 1. Per agent: min(0,1) + min(1,0) = 0; per scene: min(1,1)/2.
+        assert!((run(Agent, Displacement) - 0.0).abs() < 1e-6);
+        assert!((run(Scene, Displacement) - 0.5).abs() < 1e-6);
+        // Padding is ignored in the scene sum and the count.
+        let pad = t(vec![1.0, 0.0], [1, 2]);
+        let v = variety_loss_with(pred, truth, pad, last, Scene, Position).into_scalar();
+        assert!((v - 0.0).abs() < 1e-6, "{v}");
+    }
+
+    #[test]
+    fn accuracy_counts_the_right_side() {
+        let logits = t(vec![2.0, -1.0, 0.5, 9.0], [2, 2]);
+        let mask = t(vec![1.0, 1.0, 1.0, 0.0], [2, 2]);
+        let real = discriminator_accuracy(logits.clone(), mask.clone(), true).into_scalar();
+        let fake = discriminator_accuracy(logits, mask, false).into_scalar();
+        assert!((real - 2.0 / 3.0).abs() < 1e-6 && (fake - 1.0 / 3.0).abs() < 1e-6);
     }
 
     #[test]

@@ -45,8 +45,9 @@ pub use config::{KiGanConfig, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource
 pub use discriminator::{Discriminator, DiscriminatorConfig};
 pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
 pub use loss::{
-    DisplacementErrors, discriminator_loss, displacement_errors, generator_adversarial_loss,
-    variety_loss,
+    DisplacementErrors, LossSpace, VarietyReduction, bce_masked, discriminator_accuracy,
+    discriminator_loss, displacement_errors, generator_adversarial_loss, variety_loss,
+    variety_loss_with,
 };
 pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 

@@ -16,7 +16,7 @@ use kigan_common::model::{
     scene_key,
 };
 use kigan_common::msg::{MAX_K, Prediction, Window};
-use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST};
+use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST, META};
 
 use super::{ForecastError, Forecaster, check_args};
 
@@ -72,11 +72,22 @@ pub enum LoadError {
     },
 }
 
-/// A checkpoint on disk: its version and folder.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// A checkpoint on disk: its version, folder and validation minADE.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Candidate {
     pub version: u64,
     pub dir: PathBuf,
+    /// `val_ade` of its `meta.json` (`None`: not recorded, or unreadable).
+    pub val_ade: Option<f64>,
+}
+
+/// The validation minADE a checkpoint folder's `meta.json` records. Read leniently
+/// (only that field), so that metadata written by another trainer version still
+/// gives its score; `None` when absent, null, not finite or unreadable.
+pub fn val_ade(dir: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(dir.join(META)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v.get("val_ade")?.as_f64().filter(|x| x.is_finite())
 }
 
 /// The checkpoint `source` offers now: a single checkpoint folder (version from its
@@ -91,6 +102,7 @@ pub fn candidate(source: &Path) -> Result<Option<Candidate>, LoadError> {
         return Ok(Some(Candidate {
             version: version.max(1),
             dir: source.to_path_buf(),
+            val_ade: val_ade(source),
         }));
     }
     if !source.is_dir() {
@@ -99,6 +111,7 @@ pub fn candidate(source: &Path) -> Result<Option<Candidate>, LoadError> {
     let root = CheckpointDir::open(source)?;
     Ok(root.pointer(LATEST)?.map(|(version, dir)| Candidate {
         version: version.max(1),
+        val_ade: val_ade(&dir),
         dir,
     }))
 }

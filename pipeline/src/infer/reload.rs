@@ -9,6 +9,12 @@
 //! batches ([`Reloader::take`]), so no window is ever served half by one model and
 //! half by another and none waits for a load. A checkpoint that fails is reported once
 //! (the old model keeps serving) and not retried; a later version is.
+//!
+//! Promotion: by default ([`Promote::BestVal`]) a newer checkpoint replaces the serving
+//! model only when its validation minADE (`val_ade` in its `meta.json`) is no worse
+//! than the serving model's ([`promotes`] has the whole rule); one that is not promoted
+//! is reported as skipped, never loaded, and not looked at again. [`Promote::Latest`]
+//! takes every newer checkpoint.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -21,12 +27,91 @@ use kigan_common::announce::ModelListener;
 use super::Forecaster;
 use super::model::{Candidate, LoadError, ModelSpec, candidate, is_single, load_boxed};
 
+/// Which newer checkpoints replace the serving model (`kigan infer --promote`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Promote {
+    /// Only one whose validation minADE is no worse than the serving model's
+    /// (`best-val`, the default; see [`promotes`]).
+    #[default]
+    BestVal,
+    /// Every newer checkpoint (`latest`).
+    Latest,
+}
+
+/// An unknown `--promote` value.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown promotion policy {0:?} (best-val or latest)")]
+pub struct PromoteParseError(pub String);
+
+impl std::str::FromStr for Promote {
+    type Err = PromoteParseError;
+    fn from_str(s: &str) -> Result<Promote, PromoteParseError> {
+        match s.to_ascii_lowercase().as_str() {
+            "best-val" | "best_val" | "bestval" => Ok(Promote::BestVal),
+            "latest" => Ok(Promote::Latest),
+            _ => Err(PromoteParseError(s.to_string())),
+        }
+    }
+}
+
+impl std::fmt::Display for Promote {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Promote::BestVal => "best-val",
+            Promote::Latest => "latest",
+        })
+    }
+}
+
+/// The model serving now, as far as promotion is concerned.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Serving {
+    /// Model version (0: the constant-velocity baseline).
+    pub version: u64,
+    /// Its validation minADE, when its checkpoint records one.
+    pub val_ade: Option<f64>,
+}
+
+impl Serving {
+    /// The constant-velocity baseline (version 0).
+    pub const BASELINE: Serving = Serving {
+        version: 0,
+        val_ade: None,
+    };
+}
+
+/// Whether a newer checkpoint with validation minADE `candidate` replaces `serving`.
+///
+/// With [`Promote::Latest`]: always. With [`Promote::BestVal`]: always while the
+/// baseline (version 0) serves; else a known score must be no worse than the serving
+/// one's (`candidate ≤ serving`), a known score beats an unknown one, and an unknown
+/// score (no `val_ade`, or not finite) replaces only an unknown one.
+pub fn promotes(policy: Promote, serving: Serving, candidate: Option<f64>) -> bool {
+    let known = |v: Option<f64>| v.filter(|x| x.is_finite());
+    if policy == Promote::Latest || serving.version == 0 {
+        return true;
+    }
+    match (known(candidate), known(serving.val_ade)) {
+        (Some(c), Some(s)) => c <= s,
+        (Some(_), None) => true,
+        (None, Some(_)) => false,
+        (None, None) => true,
+    }
+}
+
 /// What the loader thread hands over.
 pub enum Reload {
     /// A validated, warmed-up model: swap it in.
     Ready(Box<dyn Forecaster>),
     /// A checkpoint that was not taken into service.
     Failed { version: u64, error: String },
+    /// A checkpoint that was not promoted ([`promotes`]): its validation minADE and the
+    /// serving model's.
+    Skipped {
+        version: u64,
+        val_ade: Option<f64>,
+        serving: Serving,
+    },
 }
 
 impl std::fmt::Debug for Reload {
@@ -34,18 +119,33 @@ impl std::fmt::Debug for Reload {
         match self {
             Reload::Ready(m) => write!(f, "Ready({} v{})", m.name(), m.version()),
             Reload::Failed { version, error } => write!(f, "Failed(v{version}: {error})"),
+            Reload::Skipped {
+                version,
+                val_ade,
+                serving,
+            } => write!(
+                f,
+                "Skipped(v{version} val_ade {val_ade:?}; v{} val_ade {:?} serves)",
+                serving.version, serving.val_ade
+            ),
         }
     }
 }
 
+/// A model loaded by [`initial`] and its checkpoint's validation minADE.
+pub type Loaded = (Box<dyn Forecaster>, Option<f64>);
+
 /// The first model of a run, loaded synchronously before the stage announces itself
-/// ready, so that a run with a trained checkpoint serves it from the first window.
-/// `Ok(None)`: no checkpoint yet. An error: the candidate is broken (the caller logs it
-/// and starts with the baseline; the loader will not retry that version).
-pub fn initial(spec: &ModelSpec) -> Result<Option<Box<dyn Forecaster>>, (u64, LoadError)> {
+/// ready, so that a run with a trained checkpoint serves it from the first window; with
+/// its validation minADE. `Ok(None)`: no checkpoint yet. An error: the candidate is
+/// broken (the caller logs it and starts with the baseline; the loader will not retry
+/// that version).
+pub fn initial(spec: &ModelSpec) -> Result<Option<Loaded>, (u64, LoadError)> {
     match candidate(&spec.source) {
         Ok(None) => Ok(None),
-        Ok(Some(c)) => load_boxed(&c, spec).map(Some).map_err(|e| (c.version, e)),
+        Ok(Some(c)) => load_boxed(&c, spec)
+            .map(|m| Some((m, c.val_ade)))
+            .map_err(|e| (c.version, e)),
         Err(e) => Err((0, e)),
     }
 }
@@ -63,23 +163,32 @@ impl std::fmt::Debug for Reloader {
     }
 }
 
+/// How the loader thread watches.
+#[derive(Debug, Clone)]
+pub struct Watch {
+    /// The announcement service's prefix; without it (or when it cannot be opened)
+    /// only the rescan runs.
+    pub prefix: Option<String>,
+    /// The model serving when the watch starts.
+    pub serving: Serving,
+    /// A version already reported as broken (not retried).
+    pub failed: Option<u64>,
+    /// Rescan period of the folder.
+    pub rescan: Duration,
+    /// Which newer checkpoints are taken into service.
+    pub promote: Promote,
+}
+
 impl Reloader {
-    /// Starts watching `spec.source` for versions above `serving` (and above
-    /// `failed`, which was already reported). `prefix`: the announcement service's
-    /// prefix; without it (or when it cannot be opened) only the rescan runs.
-    pub fn spawn(
-        spec: ModelSpec,
-        prefix: Option<String>,
-        serving: u64,
-        failed: Option<u64>,
-        rescan: Duration,
-    ) -> Reloader {
+    /// Starts watching `spec.source` for versions above the serving one (and above
+    /// `failed`, which was already reported).
+    pub fn spawn(spec: ModelSpec, watch_cfg: Watch) -> Reloader {
         let (tx, rx) = channel();
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         let handle = std::thread::Builder::new()
             .name("kigan-infer-loader".into())
-            .spawn(move || watch(spec, prefix, serving, failed, rescan, tx, flag))
+            .spawn(move || watch(spec, watch_cfg, tx, flag))
             .map_err(|e| tracing::error!(error = %e, "infer: cannot start the checkpoint loader"))
             .ok();
         Reloader { rx, stop, handle }
@@ -110,19 +219,20 @@ impl Drop for Reloader {
 /// Longest single wait of the loader thread, so that a stop is seen promptly.
 const LISTEN_SLICE: Duration = Duration::from_millis(250);
 
-fn watch(
-    spec: ModelSpec,
-    prefix: Option<String>,
-    mut serving: u64,
-    mut failed: Option<u64>,
-    rescan: Duration,
-    tx: Sender<Reload>,
-    stop: Arc<AtomicBool>,
-) {
+fn watch(spec: ModelSpec, cfg: Watch, tx: Sender<Reload>, stop: Arc<AtomicBool>) {
     if is_single(&spec.source) {
         // One fixed checkpoint: loaded by `initial`, nothing to watch.
         return;
     }
+    let Watch {
+        prefix,
+        mut serving,
+        failed,
+        rescan,
+        promote,
+    } = cfg;
+    // Every version up to this one was served, reported broken or skipped.
+    let mut seen = serving.version.max(failed.unwrap_or(0));
     let listener = prefix.and_then(|p| match ModelListener::open(&p) {
         Ok(l) => {
             tracing::info!(service = l.service(), "infer: listening for checkpoint announcements");
@@ -139,8 +249,9 @@ fn watch(
         if announced || since_scan >= rescan {
             since_scan = Duration::ZERO;
             match candidate(&spec.source) {
-                Ok(Some(c)) if c.version > serving && Some(c.version) != failed => {
-                    if !offer(&spec, &c, &tx, &mut serving, &mut failed) {
+                Ok(Some(c)) if c.version > seen => {
+                    seen = c.version;
+                    if !offer(&spec, &c, promote, &tx, &mut serving) {
                         return;
                     }
                 }
@@ -169,14 +280,31 @@ fn watch(
     }
 }
 
-/// Loads `c` and hands the result over; false when the receiver is gone.
+/// Decides on `c`, loads it if promoted and hands the result over; false when the
+/// receiver is gone.
 fn offer(
     spec: &ModelSpec,
     c: &Candidate,
+    promote: Promote,
     tx: &Sender<Reload>,
-    serving: &mut u64,
-    failed: &mut Option<u64>,
+    serving: &mut Serving,
 ) -> bool {
+    if !promotes(promote, *serving, c.val_ade) {
+        tracing::info!(
+            version = c.version,
+            val_ade = ?c.val_ade,
+            serving = serving.version,
+            serving_val_ade = ?serving.val_ade,
+            "infer: checkpoint not promoted (validation minADE not better than the serving model's)"
+        );
+        return tx
+            .send(Reload::Skipped {
+                version: c.version,
+                val_ade: c.val_ade,
+                serving: *serving,
+            })
+            .is_ok();
+    }
     let started = std::time::Instant::now();
     match load_boxed(c, spec) {
         Ok(m) => {
@@ -186,17 +314,68 @@ fn offer(
                 load_ms = started.elapsed().as_secs_f64() * 1e3,
                 "infer: checkpoint loaded, swapping it in between batches"
             );
-            *serving = c.version;
+            *serving = Serving {
+                version: c.version,
+                val_ade: c.val_ade,
+            };
             tx.send(Reload::Ready(m)).is_ok()
         }
         Err(e) => {
             tracing::warn!(version = c.version, error = %e, "infer: checkpoint rejected; the serving model stays");
-            *failed = Some(c.version);
             tx.send(Reload::Failed {
                 version: c.version,
                 error: e.to_string(),
             })
             .is_ok()
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn serving(version: u64, val_ade: Option<f64>) -> Serving {
+        Serving { version, val_ade }
+    }
+
+    #[test]
+    fn best_val_promotes_only_what_is_no_worse() {
+        let p = Promote::BestVal;
+        // Known against known: no worse is enough.
+        assert!(promotes(p, serving(3, Some(0.20)), Some(0.19)));
+        assert!(promotes(p, serving(3, Some(0.20)), Some(0.20)));
+        assert!(!promotes(p, serving(3, Some(0.20)), Some(0.21)));
+        // Unknown against known: kept out; known against unknown: taken.
+        assert!(!promotes(p, serving(3, Some(0.20)), None));
+        assert!(promotes(p, serving(3, None), Some(0.50)));
+        // Unknown against unknown: taken (as before scores existed).
+        assert!(promotes(p, serving(3, None), None));
+        // A score that is not finite counts as unknown.
+        assert!(!promotes(p, serving(3, Some(0.20)), Some(f64::NAN)));
+        assert!(promotes(p, serving(3, Some(f64::NAN)), None));
+        // The baseline gives way to anything.
+        assert!(promotes(p, Serving::BASELINE, None));
+        assert!(promotes(p, Serving::BASELINE, Some(9.0)));
+    }
+
+    #[test]
+    fn latest_promotes_everything() {
+        for (s, c) in [
+            (serving(3, Some(0.2)), Some(0.9)),
+            (serving(3, Some(0.2)), None),
+            (serving(3, None), None),
+        ] {
+            assert!(promotes(Promote::Latest, s, c));
+        }
+    }
+
+    #[test]
+    fn promote_parses_and_prints() {
+        for p in [Promote::BestVal, Promote::Latest] {
+            assert_eq!(p.to_string().parse::<Promote>(), Ok(p));
+        }
+        assert_eq!(Promote::default(), Promote::BestVal);
+        assert!("newest".parse::<Promote>().is_err());
     }
 }

@@ -266,9 +266,13 @@ pub struct PlotArgs {
     /// Checkpoint folder or directory; without it the constant-velocity baseline is drawn.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// The recording.
-    #[arg(long)]
-    pub data: PathBuf,
+    /// The recording (for a scene plot).
+    #[arg(long, required_unless_present = "losses")]
+    pub data: Option<PathBuf>,
+    /// Draw the loss curves of these training runs (checkpoint directories or
+    /// `losses.jsonl` files) instead of a scene.
+    #[arg(long, num_args = 1.., conflicts_with_all = ["data", "checkpoint"])]
+    pub losses: Vec<PathBuf>,
     /// Anchor frame: the first window at or after it is drawn.
     #[arg(long, default_value_t = 0)]
     pub frame: u32,
@@ -292,9 +296,17 @@ pub struct PlotArgs {
 }
 
 pub fn plot(a: PlotArgs) -> anyhow::Result<ExitCode> {
+    if !a.losses.is_empty() {
+        let n = kigan_pipeline::plot::plot_losses(&a.losses, &a.out, a.width, a.height)?;
+        eprintln!("kigan plot: {n} epoch lines → {}", a.out.display());
+        return Ok(ExitCode::SUCCESS);
+    }
+    let Some(data) = a.data else {
+        anyhow::bail!("kigan plot: --data is needed for a scene plot");
+    };
     let args = kigan_pipeline::plot::PlotArgs {
         checkpoint: a.checkpoint,
-        data: a.data,
+        data,
         frame: a.frame,
         out: a.out.clone(),
         k: a.k,

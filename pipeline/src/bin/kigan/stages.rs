@@ -8,11 +8,16 @@ use anyhow::Context;
 use clap::Args;
 
 use kigan_pipeline::assemble::{Assemble, AssembleConfig};
+use kigan_pipeline::infer::model::val_ade;
+use kigan_pipeline::infer::reload::Promote;
 use kigan_pipeline::infer::{ConstantVelocity, Infer, InferConfig};
 use kigan_pipeline::ipc::{self, Delivery};
-use kigan_pipeline::launcher::{Launcher, RunConfig, RunStatus, TrainSpec};
+use kigan_pipeline::launcher::{
+    Launcher, RunConfig, RunStatus, TrainSpec, TrainStart, train_start,
+};
 use kigan_pipeline::metrics::{Metrics, MetricsConfig};
 use kigan_pipeline::replay::{Replay, ReplayConfig, Speed};
+use kigan_trainer::ckpt::{CheckpointDir, LATEST};
 
 /// Options every stage shares.
 #[derive(Args, Debug, Clone)]
@@ -104,6 +109,11 @@ pub struct InferArgs {
     /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
     #[arg(long, default_value = "exact")]
     gpu_matmul: kigan_common::model::MatmulPrecision,
+    /// Which newer checkpoints replace the serving model: best-val (only one whose
+    /// validation minADE in meta.json is no worse than the serving one's) or latest
+    /// (every one).
+    #[arg(long, default_value = "best-val")]
+    promote: Promote,
     #[command(flatten)]
     common: Common,
 }
@@ -119,6 +129,10 @@ pub struct MetricsArgs {
     /// Seconds between rolling accuracy lines on stderr (0 = none).
     #[arg(long, default_value_t = 5.0)]
     rolling_s: f64,
+    /// Seconds per data frame, for the shadow constant-velocity score (default: SinD's
+    /// 0.1001 s; give infer's value).
+    #[arg(long, default_value_t = kigan_common::dataset::SIND_DT_S)]
+    dt_s: f64,
     #[command(flatten)]
     common: Common,
 }
@@ -127,22 +141,41 @@ pub struct MetricsArgs {
 pub struct RunArgs {
     /// A SinD recording folder or an ETH/UCY file/folder. Without: a generated
     /// SinD-format recording (made once into the cache), and unless --checkpoint is
-    /// given the trainer runs too (the main job).
+    /// given the shipped default model serves and the trainer fine-tunes it (the main
+    /// job).
     #[arg(long)]
     data: Option<PathBuf>,
     /// Serve this checkpoint folder (hot-reloading newer checkpoints) or checkpoint.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
+    /// A trained model (one checkpoint folder, e.g. models/NAME) served from the start;
+    /// with --train the trainer fine-tunes it (--init-from), unless --checkpoint already
+    /// holds a trained model, which is continued instead. Default for the main job:
+    /// $KIGAN_MODELS/synth-vehicles, else models/synth-vehicles of the workspace.
+    #[arg(long, conflicts_with = "no_model")]
+    model: Option<PathBuf>,
+    /// The main job without the shipped model: constant velocity until the first
+    /// checkpoint of a model trained from scratch.
+    #[arg(long)]
+    no_model: bool,
+    /// Which newer checkpoints replace the serving model: best-val (only one whose
+    /// validation minADE is no worse than the serving one's) or latest (every one).
+    #[arg(long, default_value = "best-val")]
+    promote: Promote,
     /// Also run kigan-train, writing into --checkpoint (default: <cache>/main/checkpoints,
-    /// emptied first) and announcing each checkpoint to the infer stage.
+    /// emptied first) and announcing each checkpoint to the infer stage. A --checkpoint
+    /// folder that already holds a trained model (a `latest` pointer) is continued
+    /// (--resume), never replaced.
     #[arg(long)]
     train: bool,
     /// Training recordings for --train (default: a generated recording of another seed
-    /// than the one served).
+    /// than the one served, validated on a third).
     #[arg(long, num_args = 1..)]
     train_data: Vec<PathBuf>,
-    /// Extra kigan-train arguments (default for the main job: a small model that
-    /// checkpoints every 25 steps).
+    /// kigan-train arguments instead of the default: batch 16, validation on 512
+    /// windows, a checkpoint every 25 steps unless a scored model serves under
+    /// `--promote best-val` (then only validated ones), the small model when training
+    /// from scratch.
     #[arg(long, allow_hyphen_values = true)]
     train_args: Option<String>,
     /// Minutes of the generated recording that is served when --data is not given.
@@ -205,10 +238,29 @@ pub struct RunArgs {
     prefix: Option<String>,
 }
 
-/// The main job's trainer settings: a small model that checkpoints often, so that a
-/// new user sees versions arrive within a minute on a laptop CPU.
-const MAIN_JOB_TRAIN_ARGS: &str =
-    "--small --batch 16 --checkpoint-every 25 --epochs 1000 --keep 5 --val-windows 256";
+/// The main job's trainer settings; validation as the shipped vehicle model was
+/// validated (512 windows of [`VAL_RECIPE`]), so that the scores promotion compares
+/// are of the same windows.
+const MAIN_JOB_TRAIN_ARGS: &str = "--batch 16 --epochs 1000 --keep 5 --val-windows 512";
+/// Step checkpoints, each validated, so that a new user sees scored versions arrive
+/// within minutes on a laptop CPU (an epoch of the main job's recording is ~370 steps).
+const MAIN_JOB_STEP_ARGS: &str = "--checkpoint-every 60 --validate-checkpoints";
+/// The main job's training recording (generated into the cache).
+const TRAIN_RECIPE: kigan_pipeline::cache::Recipe = kigan_pipeline::cache::Recipe {
+    seed: 1,
+    minutes: 10.0,
+    density: 1.0,
+};
+/// The main job's validation recording: `kigan synth --seed 3 --minutes 5`, the one the
+/// shipped `synth-vehicles` was validated on (seed 2 is served).
+const VAL_RECIPE: kigan_pipeline::cache::Recipe = kigan_pipeline::cache::Recipe {
+    seed: 3,
+    minutes: 5.0,
+    density: 1.0,
+};
+/// Added when training from scratch: the small model (a fine-tuned or resumed model
+/// keeps its checkpoint's configuration).
+const MAIN_JOB_FRESH_ARGS: &str = "--small";
 
 #[derive(Args, Debug)]
 pub struct CleanArgs {
@@ -262,6 +314,7 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
         rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
         matmul: a.gpu_matmul,
         serve_stale: a.serve_stale,
+        promote: a.promote,
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
@@ -274,6 +327,7 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
         report: a.report,
         frame_buffer: a.frame_buffer,
         rolling_s: a.rolling_s,
+        dt_s: a.dt_s,
     };
     let (_, ending) = Metrics::new(cfg)?.run()?;
     Ok(code(ending))
@@ -302,7 +356,42 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         }
     };
     let train = a.train || main_job;
-    let mut checkpoint = a.checkpoint.clone();
+    // The model served from the start: --model, else the shipped default for the main
+    // job. A missing default is said plainly and the job goes on without it.
+    let model = match (&a.model, main_job && !a.no_model) {
+        (Some(m), _) => {
+            cache::check_model(m).context("kigan run --model")?;
+            Some(m.clone())
+        }
+        (None, true) => {
+            let m = cache::default_model();
+            match cache::check_model(&m) {
+                Ok(()) => Some(m),
+                Err(e) => {
+                    eprintln!(
+                        "kigan run: no default model: {e} (set {} to the folder holding {}/, or give --model DIR); \
+                         serving constant velocity (v0) until the first checkpoint of a model trained from scratch",
+                        cache::MODELS_ENV,
+                        cache::DEFAULT_MODEL
+                    );
+                    None
+                }
+            }
+        }
+        (None, false) => None,
+    };
+    if !train && let Some(m) = &model {
+        if a.checkpoint.is_some() {
+            anyhow::bail!(
+                "kigan run: --model and --checkpoint without --train: give one of them (the folder to serve)"
+            );
+        }
+        eprintln!("kigan run: serving the model {}", m.display());
+    }
+    let mut checkpoint = a
+        .checkpoint
+        .clone()
+        .or_else(|| model.clone().filter(|_| !train));
     let train_spec = if train {
         let dir = match &checkpoint {
             Some(d) => d.clone(),
@@ -315,33 +404,92 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
                 d
             }
         };
-        checkpoint = Some(dir.clone());
-        let train_data = if a.train_data.is_empty() {
-            let recipe = Recipe {
-                seed: 1,
-                minutes: 10.0,
-                density: 1.0,
-            };
-            let (d, made) = cache::recording(&root, recipe)
-                .context("kigan run: the default training recording")?;
+        let start = train_start(&dir, model.as_deref());
+        match &start {
+            TrainStart::Resume => eprintln!(
+                "kigan run: {} already holds a trained model: serving its latest checkpoint and continuing its training (--resume){}",
+                dir.display(),
+                if model.is_some() {
+                    "; --model is not used"
+                } else {
+                    ""
+                }
+            ),
+            TrainStart::InitFrom(m) if m.starts_with(&dir) => eprintln!(
+                "kigan run: {} already holds a trained model ({}, no optimizer state): serving it and fine-tuning it (--init-from){}",
+                dir.display(),
+                m.display(),
+                if model.is_some() {
+                    "; --model is not used"
+                } else {
+                    ""
+                }
+            ),
+            TrainStart::InitFrom(m) => {
+                let v = cache::install_model(&dir, m)
+                    .with_context(|| format!("kigan run: installing {}", m.display()))?;
+                eprintln!(
+                    "kigan run: serving the model {} (as v{v}) from the start; the trainer fine-tunes it (--init-from) into {}",
+                    m.display(),
+                    dir.display()
+                );
+            }
+            TrainStart::Fresh => {}
+        }
+        let fresh = start == TrainStart::Fresh;
+        // The validation score of the model that serves from the start.
+        let serving_val = match &start {
+            TrainStart::InitFrom(m) => val_ade(m),
+            TrainStart::Resume => CheckpointDir::open(&dir)
+                .ok()
+                .and_then(|d| d.pointer(LATEST).ok().flatten())
+                .and_then(|(_, p)| val_ade(&p)),
+            TrainStart::Fresh => None,
+        };
+        if let Some(v) = serving_val {
             eprintln!(
-                "kigan run: training on the generated recording {}{}; checkpoints in {}",
+                "kigan run: the serving model's validation minADE is {v:.4} m; a new checkpoint is promoted only if it scores no worse (--promote latest takes every one)"
+            );
+        }
+        checkpoint = Some(dir.clone());
+        let (train_data, val_data) = if a.train_data.is_empty() {
+            let (d, made) = cache::recording(&root, TRAIN_RECIPE)
+                .context("kigan run: the default training recording")?;
+            let (v, made_v) = cache::recording(&root, VAL_RECIPE)
+                .context("kigan run: the default validation recording")?;
+            eprintln!(
+                "kigan run: training on the generated recording {}{}, validating on {}{}; checkpoints in {}",
                 d.display(),
                 if made { " (generated now)" } else { "" },
+                v.display(),
+                if made_v { " (generated now)" } else { "" },
                 dir.display()
             );
-            vec![d]
+            (vec![d], vec![v])
         } else {
-            a.train_data.clone()
+            (a.train_data.clone(), Vec::new())
         };
-        let args = a
-            .train_args
-            .clone()
-            .unwrap_or_else(|| MAIN_JOB_TRAIN_ARGS.to_string());
+        let args = a.train_args.clone().unwrap_or_else(|| {
+            let mut args = MAIN_JOB_TRAIN_ARGS.to_string();
+            args = format!("{args} {MAIN_JOB_STEP_ARGS}");
+            if fresh {
+                args = format!("{MAIN_JOB_FRESH_ARGS} {args}");
+            }
+            args
+        });
+        let args: Vec<String> = args.split_whitespace().map(str::to_string).collect();
+        // Validation recordings named in --train-args win.
+        let val_data = if args.iter().any(|a| a == "--val") {
+            Vec::new()
+        } else {
+            val_data
+        };
         Some(TrainSpec {
             exe: None,
             data: train_data,
-            args: args.split_whitespace().map(str::to_string).collect(),
+            val: val_data,
+            args,
+            start,
             grace: std::time::Duration::from_secs(120),
         })
     } else {
@@ -366,6 +514,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         device: a.device,
         gpu_matmul: a.gpu_matmul,
         seed: a.seed,
+        promote: a.promote,
         train: train_spec,
         ..RunConfig::default()
     };

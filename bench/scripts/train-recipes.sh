@@ -1,0 +1,101 @@
+#!/usr/bin/env bash
+# Trains the shipped models (and the A/B runs that chose the trainer's defaults) on
+# one GPU, all at once: the model is launch-bound, so concurrent processes share the
+# card (each run's samples/s is in its summary). Run on the device machine:
+#
+#   BIN=gpu-train DATA=cache/devdata MINUTES=8 bash bench/scripts/train-recipes.sh all
+#
+# BIN holds `kigan-train` (built with --features cuda) and `kigan` (any build; used for
+# `kigan synth`); DATA holds a copy of ../shared/data's eth_ucy/ and the two SinD
+# pedestrian recordings under sind/. Words: recipe names, `ship` (the shipped
+# models), `ab` (the A/B runs) or `all`. RESUME=1 continues runs found under $RUNS.
+# Each run writes $RUNS/<name>/ (checkpoints, losses.jsonl), <name>.log and
+# <name>.json (the run summary); the packed results land under $OUT.
+set -uo pipefail
+BIN=${BIN:-gpu-train}
+DATA=${DATA:-cache/devdata}
+OUT=${OUT:-/tmp/kigan-train-out}
+RUNS=${RUNS:-/tmp/kigan-runs}
+MINUTES=${MINUTES:-8}
+DEVICE=${DEVICE:-cuda}
+CFG=${CFG:-trainer/configs/medium.toml}
+mkdir -p "$OUT" "$RUNS" "$DATA"
+for f in "$BIN"/*.tar.xz; do [ -f "$f" ] && tar -C "$BIN" -xJf "$f"; done
+KT="$BIN/kigan-train"
+K="$BIN/kigan"
+S="$DATA/synth"
+# The generated vehicles: train on seed 1, validate on seed 3; seed 2 is the test
+# (and the main job's serving) recording.
+if [ ! -d "$S/s1" ]; then
+  "$K" synth --out "$S/s1" --seed 1 --minutes 20 && "$K" synth --out "$S/s3" --seed 3 --minutes 5
+fi
+CQ="$DATA/sind/chongqing_6_22_NR_1"
+CC="$DATA/sind/changchun_pudong_507_009"
+COMMON="--config $CFG --device $DEVICE --epochs 10000 --max-minutes $MINUTES --k 20 --batch 64 --no-progress --json --keep 2 --lr-patience 4 --early-stop 12"
+VEH="--data $S/s1 --val $S/s3 --val-windows 512"
+PED="--augment rotate"
+
+recipe() {
+  case "$1" in
+    synth-vehicles)      echo "$VEH" ;;
+    synth-vehicles-p18)  echo "$VEH --pred 18" ;;
+    sind-pedestrians)    echo "--data $CQ $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 4" ;;
+    sind-ped-from-cq)    echo "--data $CQ --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 8" ;;
+    sind-ped-from-cc)    echo "--data $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 8" ;;
+    eth-ucy-eth|eth-ucy-hotel|eth-ucy-univ|eth-ucy-zara1|eth-ucy-zara2)
+      echo "--eth-scene ${1#eth-ucy-} --eth-root $DATA/eth_ucy $PED --val-windows 1024 --epochs-per-checkpoint 2" ;;
+    # A/B of the defaults, each against synth-vehicles with one switch flipped.
+    ab-variety-scene)    echo "$VEH --variety scene" ;;
+    ab-displacement)     echo "$VEH --loss-space displacement" ;;
+    ab-clip-per-tensor)  echo "$VEH --clip-mode per-tensor" ;;
+    ab-no-adversary)     echo "$VEH --adv-weight 0" ;;
+    *) return 1 ;;
+  esac
+}
+SHIP="synth-vehicles sind-pedestrians eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2"
+EXTRA="synth-vehicles-p18 sind-ped-from-cq sind-ped-from-cc"
+AB="ab-variety-scene ab-displacement ab-clip-per-tensor ab-no-adversary"
+names=()
+for w in "$@"; do
+  case "$w" in
+    ship) names+=($SHIP) ;;
+    ab) names+=($AB) ;;
+    all) names+=($SHIP $EXTRA $AB) ;;
+    *) names+=("$w") ;;
+  esac
+done
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
+echo "$(date +%T) starting ${#names[@]} runs: ${names[*]}"
+for n in "${names[@]}"; do
+  args=$(recipe "$n") || { echo "unknown recipe $n"; continue; }
+  extra=""
+  [ "${RESUME:-0}" = 1 ] && [ -f "$RUNS/$n/latest" ] && extra="--resume"
+  # shellcheck disable=SC2086
+  ( RUST_LOG=info "$KT" $args $COMMON --out "$RUNS/$n" $extra > "$RUNS/$n.json" 2> "$RUNS/$n.log"; \
+    echo "$(date +%T) $n exit $?" ) &
+  sleep 1
+done
+while [ "$(jobs -r | wc -l)" -gt 0 ]; do
+  sleep 30
+  nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader >> "$OUT/gpu-util.txt" 2>/dev/null
+done
+wait
+# Pack (the device returns at most 8 files of 16 MiB): summaries, logs, loss curves
+# and GPU facts; the best checkpoint of each run without its optimizer state; the
+# latest of each shipped model with it (for RESUME=1), in two halves.
+cp "$OUT"/gpu*.txt "$RUNS"/ 2>/dev/null; rm -f "$OUT"/gpu*.txt
+cd "$RUNS" || exit 1
+tar -cJf "$OUT/summaries.tar.xz" ./*.json ./*.log ./*.txt ./*/losses.jsonl 2>/dev/null
+best=(); latest=()
+for n in "${names[@]}"; do
+  [ -f "$n/best" ] && best+=("$n/$(cat "$n/best")" "$n/best")
+  case " $SHIP " in *" $n "*) [ -f "$n/latest" ] && latest+=("$n/$(cat "$n/latest")" "$n/latest") ;; esac
+done
+[ "${#best[@]}" -gt 0 ] && [ "${PACK:-1}" = 1 ] && tar -cJf "$OUT/best.tar.xz" --exclude='optim_*' "${best[@]}"
+half=$(( (${#latest[@]} / 4) * 2 ))
+[ "$half" -gt 0 ] && [ "${PACK:-1}" = 1 ] && tar -cJf "$OUT/latest-1.tar.xz" "${latest[@]:0:$half}"
+[ "${#latest[@]}" -gt "$half" ] && [ "${PACK:-1}" = 1 ] && tar -cJf "$OUT/latest-2.tar.xz" "${latest[@]:$half}"
+ls -la "$OUT"
+for n in "${names[@]}"; do
+  python3 -c "import json,sys; s=json.load(open('$n.json')); print('$n', s['steps'], 'steps', s['epochs'], 'epochs', round(s['samples_per_s']), 'samples/s', 'best', s['best_val_ade'], 'D', round(s['last']['d'],3), 'acc', round(s['last']['d_acc_real'],2), round(s['last']['d_acc_fake'],2))" 2>/dev/null || { echo "$n: no summary"; tail -3 "$n.log"; }
+done

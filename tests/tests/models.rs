@@ -1,0 +1,184 @@
+//! The shipped pretrained models under `models/`: every one is there, loads on the
+//! CPU, stays within the size budget, says how it was trained, and beats constant
+//! velocity in minADE and minFDE on a slice of data it never trained on (the generated
+//! validation seed for the vehicles, the last fifth of each SinD pedestrian
+//! recording, the held-out scene of each ETH/UCY leave-one-out model).
+
+use std::path::{Path, PathBuf};
+
+use burn::backend::NdArray;
+use kigan_common::dataset::Dataset;
+use kigan_common::eval::{EvalConfig, dataset_windows, evaluate_windows};
+use kigan_common::model::{ConstantVelocity, KiGanPredictor, load_model};
+use kigan_common::window::SceneWindow;
+use kigan_tests::{data_or_skip, workspace_root};
+use kigan_trainer::ckpt::CheckpointDir;
+use kigan_trainer::data::{DataSpec, TrainData};
+
+/// Every model the repository ships, with its window lengths.
+const SHIPPED: [(&str, usize, usize); 7] = [
+    ("synth-vehicles", 12, 12),
+    ("sind-pedestrians", 12, 12),
+    ("eth-ucy-eth", 8, 12),
+    ("eth-ucy-hotel", 8, 12),
+    ("eth-ucy-univ", 8, 12),
+    ("eth-ucy-zara1", 8, 12),
+    ("eth-ucy-zara2", 8, 12),
+];
+
+fn models_dir() -> PathBuf {
+    workspace_root().join("models")
+}
+
+fn dir_size(p: &Path) -> u64 {
+    std::fs::read_dir(p)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| {
+            let m = e.metadata().unwrap();
+            if m.is_dir() {
+                dir_size(&e.path())
+            } else {
+                m.len()
+            }
+        })
+        .sum()
+}
+
+#[test]
+fn every_shipped_model_loads_and_says_how_it_was_trained() {
+    let mut total = 0;
+    for (name, obs, pred) in SHIPPED {
+        let dir = models_dir().join(name);
+        let (_, cfg) = load_model::<NdArray>(&dir, &Default::default())
+            .unwrap_or_else(|e| panic!("models/{name}: {e}"));
+        assert_eq!((cfg.obs_len, cfg.pred_len), (obs, pred), "models/{name}");
+        let meta = CheckpointDir::meta(&dir).unwrap();
+        assert!(
+            meta.val_ade.is_some() && meta.val_fde.is_some(),
+            "models/{name}: no validation scores"
+        );
+        assert!(meta.epoch > 0, "models/{name}: not trained a whole epoch");
+        let command = meta.command.unwrap_or_default();
+        assert!(
+            command.contains("kigan-train"),
+            "models/{name}: command {command:?}"
+        );
+        assert!(
+            dir.join("losses.jsonl").is_file(),
+            "models/{name}: no loss curve"
+        );
+        total += dir_size(&dir);
+    }
+    assert!(
+        total <= 40 << 20,
+        "models/ holds {total} bytes, over 40 MiB"
+    );
+}
+
+/// minADE/minFDE (K = 20) of a shipped model and of CV on `windows`.
+fn model_vs_cv(name: &str, windows: &[SceneWindow], dt: f64) -> ((f64, f64), (f64, f64)) {
+    let (model, cfg) = load_model::<NdArray>(models_dir().join(name), &Default::default()).unwrap();
+    let ecfg = EvalConfig {
+        obs_len: cfg.obs_len,
+        pred_len: cfg.pred_len,
+        stride: 1,
+        k: 20,
+        batch: 32,
+    };
+    let p = KiGanPredictor::<NdArray> {
+        model,
+        device: Default::default(),
+        seed: 0,
+        obs_len: cfg.obs_len,
+    };
+    let m = evaluate_windows(&p, windows, &ecfg, name).unwrap();
+    let cv = ConstantVelocity {
+        pred_len: cfg.pred_len,
+        dt: dt as f32,
+    };
+    let c = evaluate_windows(&cv, windows, &ecfg, name).unwrap();
+    eprintln!(
+        "{name}: {} agent windows, minADE/minFDE {:.3}/{:.3} vs CV {:.3}/{:.3}",
+        m.agents, m.ade, m.fde, c.ade, c.fde
+    );
+    ((m.ade, m.fde), (c.ade, c.fde))
+}
+
+fn assert_beats_cv(name: &str, windows: &[SceneWindow], dt: f64) {
+    assert!(!windows.is_empty(), "{name}: no windows");
+    let ((ade, fde), (cv_ade, cv_fde)) = model_vs_cv(name, windows, dt);
+    assert!(
+        ade < cv_ade,
+        "{name}: minADE {ade:.3} not below CV {cv_ade:.3}"
+    );
+    assert!(
+        fde < cv_fde,
+        "{name}: minFDE {fde:.3} not below CV {cv_fde:.3}"
+    );
+}
+
+/// Every `n`-th window, at most `max` of them.
+fn slice(ws: Vec<SceneWindow>, every: usize, max: usize) -> Vec<SceneWindow> {
+    ws.into_iter().step_by(every.max(1)).take(max).collect()
+}
+
+#[test]
+fn synth_vehicles_beats_cv_on_the_validation_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("s3");
+    kigan_common::synth::generate(
+        &kigan_common::synth::SynthConfig {
+            seed: 3,
+            minutes: 1.5,
+            ..Default::default()
+        },
+        &rec,
+    )
+    .unwrap();
+    let ds = Dataset::load(&rec).unwrap();
+    let ws = dataset_windows(&ds, 12, 12, 1).unwrap();
+    assert_beats_cv("synth-vehicles", &slice(ws, 5, 150), ds.dt_s);
+}
+
+#[test]
+fn sind_pedestrians_beats_cv_on_the_held_out_fifth() {
+    let Some(root) = data_or_skip("sind_pedestrians_beats_cv_on_the_held_out_fifth") else {
+        return;
+    };
+    let sind = root.join("sind");
+    let data = TrainData::load(&DataSpec {
+        train: vec![
+            sind.join("chongqing_6_22_NR_1"),
+            sind.join("changchun_pudong_507_009"),
+        ],
+        val: vec![],
+        eth: None,
+        obs_len: 12,
+        pred_len: 12,
+        stride: 1,
+        val_fraction: 0.2,
+    })
+    .unwrap();
+    assert_beats_cv("sind-pedestrians", &slice(data.val, 3, 300), data.dt_s);
+}
+
+#[test]
+fn eth_ucy_models_beat_cv_on_their_held_out_scene() {
+    let Some(root) = data_or_skip("eth_ucy_models_beat_cv_on_their_held_out_scene") else {
+        return;
+    };
+    for scene in ["eth", "hotel", "univ", "zara1", "zara2"] {
+        let split = kigan_common::ethucy::loo_split(&root.join("eth_ucy"), scene).unwrap();
+        let mut ws = Vec::new();
+        for f in &split.test {
+            let ds = Dataset::load(f).unwrap();
+            ws.extend(dataset_windows(&ds, 8, 12, 1).unwrap());
+        }
+        assert_beats_cv(
+            &format!("eth-ucy-{scene}"),
+            &slice(ws, 2, 300),
+            kigan_common::ethucy::STEP_S,
+        );
+    }
+}
