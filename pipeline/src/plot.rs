@@ -324,7 +324,7 @@ pub fn plot_losses(
         .iter()
         .flat_map(|(_, l)| l.iter().map(|e| e.train_s / 60.0))
         .fold(1e-3, f64::max);
-    let panel_specs: [(&str, Vec<(&str, Pick)>, bool); 3] = [
+    let panel_specs: [Panel; 3] = [
         (
             "variety loss (train) · minADE m (validation, dashed)",
             vec![
@@ -429,6 +429,9 @@ pub fn plot_losses(
 
 /// Picks one value of an epoch line for a loss curve.
 type Pick = fn(&kigan_trainer::EpochLog) -> Option<f64>;
+
+/// One panel of the loss plot: title, the named values drawn, logarithmic y.
+type Panel = (&'static str, Vec<(&'static str, Pick)>, bool);
 
 /// One line per run and value (the first solid, the others dashed).
 fn draw_runs<'a, Y>(

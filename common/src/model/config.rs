@@ -148,6 +148,28 @@ impl Default for KiGanConfig {
     }
 }
 
+/// Parses `v` as a `T` in which any top-level field may be missing (it takes its value
+/// in `defaults`); unknown fields are an error. What older checkpoints and partial
+/// TOML files need.
+pub fn merge_with_defaults<T>(defaults: &T, v: serde_json::Value) -> Result<T, serde_json::Error>
+where
+    T: serde::Serialize + serde::de::DeserializeOwned,
+{
+    let mut base = serde_json::to_value(defaults)?;
+    match (&mut base, v) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(given)) => {
+            for (k, val) in given {
+                if !b.contains_key(&k) {
+                    return Err(serde::de::Error::unknown_field(&k, &[]));
+                }
+                b.insert(k, val);
+            }
+        }
+        (_, other) => return serde_json::from_value(other),
+    }
+    serde_json::from_value(base)
+}
+
 /// Number of signal-phase codes (0 unknown, 1 NS green, 2 NS yellow, 3 all red,
 /// 4 EW green, 5 EW yellow).
 pub const PHASE_COUNT: usize = 6;
@@ -157,19 +179,7 @@ impl KiGanConfig {
     /// paper default. Checkpoints written before a field existed and partial TOML files
     /// (`kigan-train --config`) therefore still load. Unknown fields are an error.
     pub fn from_value_with_defaults(v: serde_json::Value) -> Result<Self, serde_json::Error> {
-        let mut base = serde_json::to_value(KiGanConfig::new())?;
-        match (&mut base, v) {
-            (serde_json::Value::Object(b), serde_json::Value::Object(given)) => {
-                for (k, val) in given {
-                    if !b.contains_key(&k) {
-                        return Err(serde::de::Error::unknown_field(&k, &[]));
-                    }
-                    b.insert(k, val);
-                }
-            }
-            (_, other) => return serde_json::from_value(other),
-        }
-        serde_json::from_value(base)
+        merge_with_defaults(&KiGanConfig::new(), v)
     }
 
     /// A small configuration for tests and quick experiments (16/16/32/64, bottleneck 32).

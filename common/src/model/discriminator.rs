@@ -54,19 +54,7 @@ impl DiscriminatorConfig {
     /// which is what checkpoints written before the field existed mean). Unknown
     /// fields are an error.
     pub fn from_value_with_defaults(v: serde_json::Value) -> Result<Self, serde_json::Error> {
-        let mut base = serde_json::to_value(DiscriminatorConfig::new())?;
-        match (&mut base, v) {
-            (serde_json::Value::Object(b), serde_json::Value::Object(given)) => {
-                for (k, val) in given {
-                    if !b.contains_key(&k) {
-                        return Err(serde::de::Error::unknown_field(&k, &[]));
-                    }
-                    b.insert(k, val);
-                }
-            }
-            (_, other) => return serde_json::from_value(other),
-        }
-        serde_json::from_value(base)
+        super::config::merge_with_defaults(&DiscriminatorConfig::new(), v)
     }
 
     /// Input features per step: the displacement, and its change when enabled.
