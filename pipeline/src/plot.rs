@@ -324,31 +324,45 @@ pub fn plot_losses(
         .iter()
         .flat_map(|(_, l)| l.iter().map(|e| e.train_s / 60.0))
         .fold(1e-3, f64::max);
+    let chance_loss = 2.0 * std::f64::consts::LN_2;
     let panel_specs: [Panel; 3] = [
-        (
-            "variety loss (train) · minADE m (validation, dashed)",
-            vec![
+        Panel {
+            title: "variety loss (train) · minADE m (validation, dashed)",
+            picks: vec![
                 ("variety", |e| Some(e.mean.variety)),
                 ("val minADE", |e| e.val_ade),
             ],
-            true,
-        ),
-        (
-            "discriminator loss (chance 2 ln 2 = 1.386)",
-            vec![("D loss", |e| Some(e.mean.d))],
-            false,
-        ),
-        (
-            "discriminator accuracy: real (solid), generated (dashed)",
-            vec![
+            log_y: true,
+            fixed: None,
+            chance: None,
+        },
+        Panel {
+            title: "discriminator loss (chance 2 ln 2 = 1.386)",
+            picks: vec![("D loss", |e| Some(e.mean.d))],
+            log_y: false,
+            fixed: None,
+            chance: Some(chance_loss),
+        },
+        Panel {
+            title: "discriminator accuracy: real (solid), generated (dashed)",
+            picks: vec![
                 ("acc real", |e| Some(e.mean.d_acc_real)),
                 ("acc fake", |e| Some(e.mean.d_acc_fake)),
             ],
-            false,
-        ),
+            log_y: false,
+            fixed: Some((0.0, 1.0)),
+            chance: Some(0.5),
+        },
     ];
     let mut epochs = 0;
-    for (area, (title, picks, log_y)) in panels.iter().zip(panel_specs) {
+    for (area, panel) in panels.iter().zip(panel_specs) {
+        let Panel {
+            title,
+            picks,
+            log_y,
+            fixed,
+            chance,
+        } = panel;
         let values: Vec<f64> = series
             .iter()
             .flat_map(|(_, l)| {
@@ -391,11 +405,11 @@ pub fn plot_losses(
                     .map_err(|e| draw_err(&e))?;
             }
         } else {
-            let (lo, hi) = if title.starts_with("discriminator accuracy") {
-                (0.0, 1.0)
-            } else {
-                (lo.min(1.386) * 0.95, hi.max(1.386) * 1.05)
-            };
+            // The chance line stays in view.
+            let (lo, hi) = fixed.unwrap_or_else(|| match chance {
+                Some(c) => (lo.min(c) * 0.95, hi.max(c) * 1.05),
+                None => (lo * 0.95, hi * 1.05),
+            });
             let mut chart = builder
                 .build_cartesian_2d(x, lo..hi)
                 .map_err(|e| draw_err(&e))?;
@@ -404,19 +418,16 @@ pub fn plot_losses(
                 .x_desc("training minutes")
                 .draw()
                 .map_err(|e| draw_err(&e))?;
-            let chance = if title.starts_with("discriminator loss") {
-                2.0 * std::f64::consts::LN_2
-            } else {
-                0.5
-            };
-            chart
-                .draw_series(DashedLineSeries::new(
-                    vec![(0.0, chance), (t_max, chance)],
-                    4,
-                    4,
-                    ShapeStyle::from(BLACK.mix(0.5)),
-                ))
-                .map_err(|e| draw_err(&e))?;
+            if let Some(c) = chance {
+                chart
+                    .draw_series(DashedLineSeries::new(
+                        vec![(0.0, c), (t_max, c)],
+                        4,
+                        4,
+                        ShapeStyle::from(BLACK.mix(0.5)),
+                    ))
+                    .map_err(|e| draw_err(&e))?;
+            }
             draw_runs(&mut chart, &series, &picks, log_y, fonts, out)?;
         }
     }
@@ -430,8 +441,18 @@ pub fn plot_losses(
 /// Picks one value of an epoch line for a loss curve.
 type Pick = fn(&kigan_trainer::EpochLog) -> Option<f64>;
 
-/// One panel of the loss plot: title, the named values drawn, logarithmic y.
-type Panel = (&'static str, Vec<(&'static str, Pick)>, bool);
+/// One panel of the loss plot.
+struct Panel {
+    title: &'static str,
+    /// The named values drawn (the first solid, the others dashed).
+    picks: Vec<(&'static str, Pick)>,
+    /// Logarithmic y axis.
+    log_y: bool,
+    /// A fixed y range instead of the data's.
+    fixed: Option<(f64, f64)>,
+    /// A dashed horizontal line at chance level.
+    chance: Option<f64>,
+}
 
 /// One line per run and value (the first solid, the others dashed).
 fn draw_runs<'a, Y>(

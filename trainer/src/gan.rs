@@ -609,7 +609,10 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         let lr_d = self.cfg.lr_d * self.lr_scale;
         let lr_g = self.cfg.lr_g * self.lr_scale;
         // Every reported number stays on the device until one read at the end.
+        // Every reported number stays on the device until one read at the end, in the
+        // order of `StepLosses::from_array`.
         let mut d_stats: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
+        let mut d_norm: Option<Tensor<B::InnerBackend, 1>> = None;
         for _ in 0..self.cfg.d_steps {
             let fake = self
                 .generator
@@ -631,8 +634,8 @@ impl<B: AutodiffBackend> GanTrainer<B> {
                 fake_loss.inner(),
                 discriminator_accuracy(real_logits.inner(), mask.clone().inner(), true),
                 discriminator_accuracy(fake_logits.inner(), mask.clone().inner(), false),
-                norm,
             ]);
+            d_norm = Some(norm);
             self.discriminator = self.opt_d.step(lr_d, self.discriminator.clone(), grads);
         }
         let mut g_stats: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
@@ -661,14 +664,16 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             self.generator = self.opt_g.step(lr_g, self.generator.clone(), grads);
         }
         self.step += 1;
+        let dev = mask.clone().inner().device();
         let zeros = |n| -> Vec<Tensor<B::InnerBackend, 1>> {
-            let dev = mask.clone().inner().device();
             (0..n).map(|_| Tensor::zeros([1], &dev)).collect()
         };
+        // [d, d_real, d_fake, acc_real, acc_fake] ++ [g, adv, variety, ‖∇G‖] ++ [‖∇D‖]
         let all: Vec<Tensor<B::InnerBackend, 1>> = d_stats
-            .unwrap_or_else(|| zeros(6))
+            .unwrap_or_else(|| zeros(5))
             .into_iter()
             .chain(g_stats.unwrap_or_else(|| zeros(4)))
+            .chain(d_norm.map_or_else(|| zeros(1), |n| vec![n]))
             .map(|t| t.reshape([1]))
             .collect();
         let v: Vec<f64> = Tensor::cat(all, 0)
@@ -676,21 +681,14 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             .convert::<f64>()
             .into_vec::<f64>()
             .map_err(|e| TrainError::Model(format!("reading the step's losses: {e:?}")))?;
-        let [d, d_real, d_fake, acc_r, acc_f, gn_d, g, adv, variety, gn_g] =
-            <[f64; 10]>::try_from(v)
-                .map_err(|v| TrainError::Model(format!("{} loss values, expected 10", v.len())))?;
-        Ok(StepLosses {
-            d,
-            d_real,
-            d_fake,
-            d_acc_real: acc_r,
-            d_acc_fake: acc_f,
-            g,
-            adv,
-            variety,
-            grad_norm_g: gn_g,
-            grad_norm_d: gn_d,
-        })
+        let a = <[f64; StepLosses::FIELDS]>::try_from(v).map_err(|v| {
+            TrainError::Model(format!(
+                "{} loss values, expected {}",
+                v.len(),
+                StepLosses::FIELDS
+            ))
+        })?;
+        Ok(StepLosses::from_array(a))
     }
 
     /// Global-norm clipping when configured; returns the norm before clipping.
