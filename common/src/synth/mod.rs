@@ -1,4 +1,4 @@
-//! SinD-format generator for a signalised four-arm intersection (issue 3).
+//! SinD-format generator for a signalised four-arm intersection.
 //!
 //! SinD's real vehicle tracks are not public, but its file formats, one recording's
 //! metadata, its light timeline and its HD map are. This module simulates mixed
@@ -19,13 +19,17 @@
 //!   zone, gap acceptance at conflicts, pedestrians (modules `traffic`, `walkers`,
 //!   `sim`);
 //! * the writers (module `record`): the six SinD files, velocities and accelerations
-//!   derived from the written positions by central differences.
+//!   derived from the written positions by central differences;
+//! * [`Realism`] (module `realism`): opt-in behaviours of real, drone-tracked traffic
+//!   (driver spread, reaction delays, gap acceptance, wander, speed and tracking
+//!   noise); off by default, and off reproduces the idealised output byte for byte.
 //!
 //! Output is deterministic for a seed (one seeded `StdRng`, no hash-map iteration).
 
 mod geom;
 mod layout;
 mod population;
+mod realism;
 mod record;
 mod signal;
 mod sim;
@@ -48,6 +52,10 @@ pub use layout::{
 pub use population::{
     ClassLimits, ClassStats, Dynamics, MetaStats, Population, SizeStats, TIANJIN_PED_RATE,
     VEHICLE_CLASSES, class_limits,
+};
+pub use realism::{
+    DriverSpread, GapAcceptance, REALISM_PROFILES, ReactionTime, Realism, SpeedNoise,
+    TrackingNoise, Wander,
 };
 pub use record::RecordingInfo;
 pub use signal::{
@@ -133,6 +141,8 @@ pub struct SynthConfig {
     pub warmup_s: f64,
     /// Descriptive columns of `recording_metas.csv`.
     pub recording: RecordingInfo,
+    /// Behaviours of real traffic to add (all off by default; see [`Realism`]).
+    pub realism: Realism,
 }
 
 impl Default for SynthConfig {
@@ -150,6 +160,7 @@ impl Default for SynthConfig {
             approach_shares: [0.2, 0.3, 0.2, 0.3],
             warmup_s: 120.0,
             recording: RecordingInfo::default(),
+            realism: Realism::default(),
         }
     }
 }
@@ -209,7 +220,7 @@ impl SynthConfig {
                 ),
             );
         }
-        Ok(())
+        self.realism.validate()
     }
 
     /// Index of the last data frame.

@@ -221,6 +221,19 @@ impl SignalPlan {
             .unwrap_or(0)
     }
 
+    /// Seconds light `light` has shown its current state at data frame `frame`
+    /// (infinite when the state began before the plan).
+    pub fn time_in_state(&self, light: usize, frame: i64) -> f64 {
+        let start = self.run_id(light, frame);
+        if start == 0 {
+            return f64::INFINITY;
+        }
+        match self.changes.get(start) {
+            Some(c) => (frame * RAW_PER_FRAME - c.raw_frame) as f64 / RAW_FPS,
+            None => f64::INFINITY,
+        }
+    }
+
     /// Seconds from data frame `frame` until light `light` changes state (infinite when
     /// it does not change within the plan).
     pub fn time_to_change(&self, light: usize, frame: i64) -> f64 {

@@ -7,17 +7,26 @@
 //! Each step: spawn, index (per-route order, pedestrians on crosswalks), plan all
 //! vehicles from the same snapshot, integrate (ballistic, exact stop within a step,
 //! never past the hard limit), label stop-line crossings, move pedestrians, record.
+//! A [`Realism`] profile adds its per-driver draws at arrival, keeps the state its
+//! behaviours need (recent positions for reaction delays, the speed-noise process),
+//! offsets the written positions by the lateral wander and adds tracking noise to each
+//! track as it is closed.
 
 use std::collections::VecDeque;
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
 
 use crate::AgentClass;
 use crate::sind::{CrossType, LightState, Violation};
 
 use super::layout::{Intersection, LaneId, LaneKind, Movement};
 use super::population::{Dynamics, Population};
+use super::realism::{
+    HISTORY_FRAMES, History, LateralWander, Realism, V0_MARGIN, gap_traits, ou_step,
+    reaction_frames, smoothed_noise, spread_driver,
+};
 use super::record::{Recorder, TrackBuf, VehInfo};
 use super::signal::{FRAME_DT, SignalPlan};
 use super::traffic::{
@@ -35,7 +44,7 @@ struct Pending {
     route: usize,
     length: f64,
     width: f64,
-    v0: f64,
+    drv: Driver,
 }
 
 /// Counters the summary reports.
@@ -53,6 +62,7 @@ pub(crate) struct World<'a> {
     plan: &'a SignalPlan,
     pop: &'a Population,
     right_on_red: bool,
+    realism: Realism,
     approach_rate: [f64; 4],
     ped_rate: f64,
     rng: StdRng,
@@ -78,6 +88,27 @@ fn exp_gap(rng: &mut StdRng, rate: f64) -> f64 {
     }
     let u: f64 = rng.random();
     -(1.0 - u).ln() / rate
+}
+
+/// An angle in (−π, π].
+fn wrap_angle(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let w = (a + std::f64::consts::PI).rem_euclid(t) - std::f64::consts::PI;
+    if w <= -std::f64::consts::PI { w + t } else { w }
+}
+
+/// Adds a profile's smoothed tracking noise to a finished track (nothing when off).
+fn add_tracking_noise(t: &mut TrackBuf, realism: &Realism, rng: &mut StdRng) {
+    let Some(noise) = &realism.tracking else {
+        return;
+    };
+    let n = t.x.len();
+    for (c, e) in t.x.iter_mut().zip(smoothed_noise(n, noise, rng)) {
+        *c += e;
+    }
+    for (c, e) in t.y.iter_mut().zip(smoothed_noise(n, noise, rng)) {
+        *c += e;
+    }
 }
 
 fn is_two_wheeler(c: AgentClass) -> bool {
@@ -133,6 +164,7 @@ impl<'a> World<'a> {
             plan,
             pop,
             right_on_red: cfg.right_on_red,
+            realism: cfg.realism.clone(),
             approach_rate,
             ped_rate,
             rng,
@@ -174,7 +206,8 @@ impl<'a> World<'a> {
             self.close_vehicle(i, rec)?;
         }
         for i in 0..self.walkers.len() {
-            if let Some(t) = self.walkers[i].track.take() {
+            if let Some(mut t) = self.walkers[i].track.take() {
+                add_tracking_noise(&mut t, &self.realism, &mut self.rng);
                 rec.pedestrian(t)?;
             }
         }
@@ -235,14 +268,31 @@ impl<'a> World<'a> {
             return;
         };
         let (length, width) = self.pop.sample_size(class_idx, &mut self.rng);
-        let v0 = Dynamics::of(class).sample_v0(&mut self.rng);
+        let dynamics = Dynamics::of(class);
+        let mut drv = match &self.realism.drivers {
+            None => Driver::plain(dynamics.sample_v0(&mut self.rng), dynamics),
+            Some(spread) => {
+                let (v0, d) = spread_driver(dynamics, spread, &mut self.rng);
+                Driver::plain(v0, d)
+            }
+        };
+        if let Some(r) = &self.realism.reaction {
+            drv.delay = reaction_frames(r, &mut self.rng);
+        }
+        if let Some(g) = &self.realism.gaps {
+            (drv.critical_gap, drv.creep, drv.hesitation) = gap_traits(g, &mut self.rng);
+        }
+        if let Some(w) = &self.realism.wander {
+            let scale = if is_two_wheeler(class) { 0.5 } else { 1.0 };
+            drv.wander = Some(LateralWander::sample(w, scale, &mut self.rng));
+        }
         self.backlog[lane_idx].push_back(Pending {
             t,
             class_idx,
             route: route.id,
             length,
             width,
-            v0,
+            drv,
         });
         self.stats.arrivals += 1;
         self.stats.max_backlog = self.stats.max_backlog.max(self.backlog[lane_idx].len());
@@ -266,9 +316,11 @@ impl<'a> World<'a> {
                 continue;
             }
             let class = self.pop.classes[p.class_idx].class;
-            let d = Dynamics::of(class);
-            let mut v =
-                p.v0.min(profile_at(&self.profiles[p.route][p.class_idx], 0.0));
+            let d = p.drv.dynamics;
+            let mut v = p
+                .drv
+                .v0
+                .min(profile_at(&self.profiles[p.route][p.class_idx], 0.0));
             if let Some((rear, v_tail)) = *lane_tail {
                 let gap = rear - p.length;
                 if gap < d.s0 + 0.5 {
@@ -279,6 +331,13 @@ impl<'a> World<'a> {
             let Some(p) = self.backlog[li].pop_front() else {
                 continue;
             };
+            let a_noise = match &self.realism.speed_noise {
+                Some(n) => {
+                    let z: f64 = StandardNormal.sample(&mut self.rng);
+                    n.sd_mps2 * z
+                }
+                None => 0.0,
+            };
             self.vehicles.push(Vehicle {
                 class,
                 class_idx: p.class_idx,
@@ -288,10 +347,7 @@ impl<'a> World<'a> {
                 a: 0.0,
                 length: p.length,
                 width: p.width,
-                drv: Driver {
-                    v0: p.v0,
-                    dynamics: d,
-                },
+                drv: p.drv,
                 decision: Decision::Undecided,
                 decision_run: usize::MAX,
                 next_red_try: t,
@@ -301,6 +357,10 @@ impl<'a> World<'a> {
                 yield_commit: f64::NEG_INFINITY,
                 stopped_since: None,
                 forcing: false,
+                a_noise,
+                gap_ok_since: None,
+                creeping: false,
+                past: History::new(),
                 track: None,
                 track_done: false,
             });
@@ -319,12 +379,34 @@ impl<'a> World<'a> {
             }
         }
         while self.next_walker <= horizon {
-            let w = Walker::new(self.x, &mut self.rng);
+            let top = Dynamics::of(AgentClass::Pedestrian).v0_max;
+            let cap = if self.realism.tracking.is_some() {
+                top - V0_MARGIN
+            } else {
+                top
+            };
+            let w = Walker::new(self.x, &mut self.rng, cap);
             self.walkers.push(w);
             self.stats.walkers += 1;
             self.next_walker += exp_gap(&mut self.rng, self.ped_rate);
         }
         self.spawn(t);
+        if let Some(n) = &self.realism.speed_noise {
+            for v in &mut self.vehicles {
+                v.a_noise = ou_step(v.a_noise, n, &mut self.rng);
+            }
+        }
+        let pasts: Vec<History> = if self.realism.reaction.is_some() {
+            for v in &mut self.vehicles {
+                v.past.push_back((v.s, v.v));
+                while v.past.len() > HISTORY_FRAMES {
+                    v.past.pop_front();
+                }
+            }
+            self.vehicles.iter().map(|v| v.past.clone()).collect()
+        } else {
+            Vec::new()
+        };
 
         // Index.
         let snaps: Vec<Snap> = self
@@ -368,6 +450,8 @@ impl<'a> World<'a> {
             frame: k,
             t,
             right_on_red: self.right_on_red,
+            realism: &self.realism,
+            past: &pasts,
         };
         let mut controls: Vec<Control> = Vec::with_capacity(self.vehicles.len());
         for (i, v) in self.vehicles.iter_mut().enumerate() {
@@ -450,9 +534,18 @@ impl<'a> World<'a> {
                     self.next_vehicle_id += 1;
                     TrackBuf::new(id, k)
                 });
-                t.x.push(p.pos.x);
-                t.y.push(p.pos.y);
-                t.yaw.push(p.dir.y.atan2(p.dir.x));
+                let (pos, yaw) = match &v.drv.wander {
+                    None => (p.pos, p.dir.y.atan2(p.dir.x)),
+                    Some(w) => {
+                        let (off, slope) = w.at(v.s);
+                        let left = glam::DVec2::new(-p.dir.y, p.dir.x);
+                        let yaw = p.dir.y.atan2(p.dir.x) + slope.atan();
+                        (p.pos + left * off, wrap_angle(yaw))
+                    }
+                };
+                t.x.push(pos.x);
+                t.y.push(pos.y);
+                t.yaw.push(yaw);
             } else if v.track.is_some() {
                 self.close_vehicle(i, rec)?;
             }
@@ -470,8 +563,9 @@ impl<'a> World<'a> {
                 });
                 t.x.push(p.x);
                 t.y.push(p.y);
-            } else if let Some(t) = w.track.take() {
+            } else if let Some(mut t) = w.track.take() {
                 w.track_done = true;
+                add_tracking_noise(&mut t, &self.realism, &mut self.rng);
                 rec.pedestrian(t)?;
             }
         }
@@ -481,9 +575,10 @@ impl<'a> World<'a> {
     fn close_vehicle(&mut self, i: usize, rec: &mut Recorder) -> Result<(), SynthError> {
         let v = &mut self.vehicles[i];
         v.track_done = true;
-        let Some(t) = v.track.take() else {
+        let Some(mut t) = v.track.take() else {
             return Ok(());
         };
+        add_tracking_noise(&mut t, &self.realism, &mut self.rng);
         let r = &self.x.routes()[v.route];
         let inside = v
             .cross_frame
@@ -524,7 +619,8 @@ impl<'a> World<'a> {
         let mut i = 0;
         while i < self.walkers.len() {
             if self.walkers[i].finished() {
-                if let Some(t) = self.walkers[i].track.take() {
+                if let Some(mut t) = self.walkers[i].track.take() {
+                    add_tracking_noise(&mut t, &self.realism, &mut self.rng);
                     rec.pedestrian(t)?;
                 }
                 self.walkers.remove(i);

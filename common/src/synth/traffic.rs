@@ -7,6 +7,11 @@
 //! approach with green), keeping out of conflict points another vehicle occupies, and
 //! yielding to pedestrians on crosswalks.
 //!
+//! With a [`Realism`] profile drivers differ (their own IDM parameters), react late
+//! to their leader and to the green, accept gaps by their own critical gap, creep and
+//! hesitate, and their desired acceleration fluctuates; all of it sits on top of the
+//! rules above and is inert when the profile is off.
+//!
 //! Violations are steered so that the labelled shares match the configured ones: a
 //! vehicle gets an opportunity to run a red when it is first in its lane facing red
 //! (and again every 2 s while it waits there), and takes it with its class's relative
@@ -20,6 +25,7 @@ use crate::sind::{LightState, Violation};
 
 use super::layout::{Conflict, ConflictKind, Intersection, Movement, Route};
 use super::population::Dynamics;
+use super::realism::{History, LateralWander, Realism, V0_MARGIN};
 use super::record::TrackBuf;
 use super::signal::{FRAME_DT, SignalPlan};
 
@@ -60,6 +66,31 @@ pub(crate) enum Decision {
 pub(crate) struct Driver {
     pub v0: f64,
     pub dynamics: Dynamics,
+    /// Reaction delay in frames (0: instantaneous).
+    pub delay: usize,
+    /// Critical gap of a turner that gives way (s; 0: the built-in rule alone).
+    pub critical_gap: f64,
+    /// How far past the yield line the driver creeps while waiting (m).
+    pub creep: f64,
+    /// How long an acceptable gap must have lasted before a stopped driver goes (s).
+    pub hesitation: f64,
+    /// Lateral offset from the path as written.
+    pub wander: Option<LateralWander>,
+}
+
+impl Driver {
+    /// The idealised driver of a class: its dynamics, no delay, no traits.
+    pub(crate) fn plain(v0: f64, dynamics: Dynamics) -> Driver {
+        Driver {
+            v0,
+            dynamics,
+            delay: 0,
+            critical_gap: 0.0,
+            creep: 0.0,
+            hesitation: 0.0,
+            wander: None,
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -84,6 +115,14 @@ pub(crate) struct Vehicle {
     pub stopped_since: Option<f64>,
     /// Pushing through the box after being stuck there (see `control`).
     pub forcing: bool,
+    /// Ornstein–Uhlenbeck acceleration noise (m/s²; 0 without speed noise).
+    pub a_noise: f64,
+    /// Since when a stopped yielding driver has seen an acceptable gap.
+    pub gap_ok_since: Option<f64>,
+    /// Creeping forward while waiting for a gap.
+    pub creeping: bool,
+    /// (s, v) over the last frames, newest last (kept only with reaction delays).
+    pub past: History,
     pub track: Option<TrackBuf>,
     pub track_done: bool,
 }
@@ -173,6 +212,9 @@ pub(crate) struct Ctx<'a> {
     pub frame: i64,
     pub t: f64,
     pub right_on_red: bool,
+    pub realism: &'a Realism,
+    /// (s, v) history per vehicle (empty without reaction delays).
+    pub past: &'a [History],
 }
 
 /// The control of one step: acceleration, and the largest centre position allowed at
@@ -254,6 +296,9 @@ pub(crate) fn speed_profile(path: &super::geom::Path, d: &Dynamics) -> Vec<f64> 
 }
 
 struct Leader {
+    /// Index of the leader and what its arc length is shifted by to be on this route.
+    idx: usize,
+    offset: f64,
     gap: f64,
     v: f64,
     rear: f64,
@@ -273,6 +318,8 @@ fn find_leader(i: usize, r: &Route, ctx: &Ctx) -> Option<Leader> {
         if best.as_ref().is_none_or(|b| gap < b.gap) {
             let before_bar = same_lane && o.s + 0.5 * o.len < r.s_bar;
             best = Some(Leader {
+                idx: j,
+                offset: s_proj - o.s,
                 gap,
                 v: o.v,
                 rear,
@@ -455,6 +502,15 @@ fn signal_stop(
         0.0
     };
     if st == LightState::Green {
+        // A driver stopping for the red notices the green one reaction delay late (the
+        // run is marked as seen once it has, so a driver released once stays so).
+        if me.drv.delay > 0
+            && me.decision_run != run
+            && !matches!(me.decision, Decision::Go(_))
+            && ctx.plan.time_in_state(light, ctx.frame) < me.drv.delay as f64 * FRAME_DT
+        {
+            return Some(stop_at);
+        }
         ctrl.set(me, Decision::Undecided);
         me.decision_run = run;
         return None;
@@ -584,6 +640,10 @@ pub(crate) fn control(
     let v0 = me.drv.v0;
     let front = me.s + 0.5 * me.length;
     let mut a = d.a_max * (1.0 - (v / v0).powi(4));
+    if ctx.realism.speed_noise.is_some() {
+        // The fluctuation rides on the free-road term only, and stays under top speed.
+        a = (a + me.a_noise).min((d.v0_max - V0_MARGIN - v) / FRAME_DT);
+    }
     let mut limit = f64::INFINITY;
     // A vehicle stuck in the box for 20 s pushes through until it leaves the box,
     // ignoring vehicles met through merges and conflict points: this breaks the rare
@@ -598,6 +658,14 @@ pub(crate) fn control(
     let mut lane_front = true;
     if let Some(l) = &leader {
         a = a.min(idm(&d, v, v0, l.gap, v - l.v, d.s0));
+        if let Some(h) = ctx.past.get(l.idx).filter(|_| me.drv.delay > 0) {
+            // The leader as seen one reaction delay ago, extrapolated over the delay.
+            if let Some(&(s_then, v_then)) = h.get(h.len().saturating_sub(1 + me.drv.delay)) {
+                let tau = me.drv.delay as f64 * FRAME_DT;
+                let seen_rear = s_then + l.offset + v_then * tau - 0.5 * ctx.snaps[l.idx].len;
+                a = a.min(idm(&d, v, v0, seen_rear - front, v - v_then, d.s0));
+            }
+        }
         // A leader met through a merge at (nearly) no gap — two vehicles reached the
         // merge side by side — is braked for but not turned into a wall: it pulls away.
         if !l.merged || l.gap >= 0.3 {
@@ -629,10 +697,20 @@ pub(crate) fn control(
     // of the box checked at the first yield line.
     if !stuck {
         let mut first_yield_line: Option<f64> = None;
+        let mut first_zone = f64::INFINITY;
         let mut yield_blocked = false;
         let weaving =
             me.decision == Decision::Go(GoReason::RedRun) || me.label == Violation::RedLightRunning;
         let mut weave_blocked = false;
+        let critical_gap = if me.drv.critical_gap > 0.0
+            && (r.movement == Movement::Left
+                || (r.movement == Movement::Right
+                    && ctx.plan.approach_state(r.approach, ctx.frame) != LightState::Green))
+        {
+            me.drv.critical_gap
+        } else {
+            0.0
+        };
         for c in r
             .conflicts
             .iter()
@@ -662,6 +740,7 @@ pub(crate) fn control(
             if c.my_s > me.yield_commit && front < yl + 0.5 && yields_to(r, other, ctx) {
                 if first_yield_line.is_none() {
                     first_yield_line = Some(yl);
+                    first_zone = start;
                 }
                 let safety = if c.kind == ConflictKind::Merge {
                     1.5
@@ -669,7 +748,7 @@ pub(crate) fn control(
                     1.0
                 };
                 let clear = time_to_cover(c.my_s + c.zone + me.length - front, v, d.a_max, v0);
-                let blocked = view.eta < clear + safety;
+                let blocked = view.eta < (clear + safety).max(critical_gap);
                 if weaving {
                     // A red runner works through the box one conflict at a time.
                     if blocked && can_stop(yl) {
@@ -686,9 +765,30 @@ pub(crate) fn control(
             }
         }
         if let Some(first) = first_yield_line.filter(|_| !weaving) {
+            let stopped = v < 0.5;
+            if yield_blocked || !stopped {
+                me.gap_ok_since = None;
+            } else if me.drv.hesitation > 0.0 {
+                // A hesitant driver goes only once the gap has lasted a while.
+                let since = *me.gap_ok_since.get_or_insert(ctx.t);
+                yield_blocked = ctx.t - since < me.drv.hesitation;
+            }
+            if yield_blocked
+                && me.drv.creep > 0.0
+                && !me.creeping
+                && me.stopped_since.is_some_and(|t0| ctx.t - t0 >= 1.0)
+            {
+                me.creeping = true;
+            }
+            let target = if me.creeping {
+                // Never so far that the front (0.5 m short of the target) enters the area.
+                (first + me.drv.creep).min(first_zone - 0.3).max(first)
+            } else {
+                first
+            };
             if yield_blocked {
-                if can_stop(first) {
-                    line(&mut a, first);
+                if can_stop(target) {
+                    line(&mut a, target);
                 } else {
                     me.yield_commit = r.s_exit + 5.0;
                 }

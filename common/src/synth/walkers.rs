@@ -48,10 +48,11 @@ pub(crate) struct Walker {
 }
 
 impl Walker {
-    /// A new pedestrian with a random origin, route and destination.
-    pub(crate) fn new(x: &Intersection, rng: &mut StdRng) -> Walker {
+    /// A new pedestrian with a random origin, route and destination, walking at most
+    /// `v0_cap` (m/s; room under the class's top speed for tracking noise).
+    pub(crate) fn new(x: &Intersection, rng: &mut StdRng, v0_cap: f64) -> Walker {
         let d = Dynamics::of(AgentClass::Pedestrian);
-        let v0 = d.sample_v0(rng);
+        let v0 = d.sample_v0(rng).min(v0_cap);
         let corners = x.corners();
         let cws = x.crosswalks();
         let c0 = rng.random_range(0..corners.len());

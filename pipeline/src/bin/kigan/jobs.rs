@@ -202,6 +202,11 @@ pub struct SynthArgs {
     /// Recording name (the light file is TrafficLight_<name>.csv).
     #[arg(long, default_value = "synth")]
     pub name: String,
+    /// Realism profile: `off` (idealised drivers and exact positions, the shipped
+    /// data) or `drone` (driver spread, reaction delays, gap acceptance, lane wander,
+    /// speed noise, smoothed tracking noise).
+    #[arg(long, default_value = "off", value_name = "off|drone")]
+    pub realism: kigan_common::synth::Realism,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -217,6 +222,7 @@ pub fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
         meta: a.meta.clone(),
         right_on_red: !a.no_right_on_red,
         name: a.name.clone(),
+        realism: a.realism.clone(),
         ..SynthConfig::default()
     };
     if let Some(r) = a.red_runners {
