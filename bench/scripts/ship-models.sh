@@ -8,27 +8,73 @@
 #
 # RUNS holds one checkpoint directory per run (as bench/scripts/train-recipes.sh
 # writes them, unpacked from best.tar.xz); NAME defaults to every shipped model.
+# IF_BETTER=1 replaces a shipped model only if the run's best validation minADE is
+# lower than the shipped one's (both runs must have validated on the same windows).
+# A run that fine-tuned the shipped model (`--init-from models/<name>`) keeps its
+# history: meta.json's `history` lists the earlier rounds (the trainer writes it; it
+# is filled in here from the shipped meta.json where a run predates that), and
+# losses.jsonl is the shipped curve up to the shipped checkpoint followed by the
+# run's, its epochs, steps and seconds counted on from there.
 set -euo pipefail
 RUNS=$1; shift
 names=("$@")
-[ ${#names[@]} -eq 0 ] && names=(synth-vehicles sind-pedestrians eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2)
+[ ${#names[@]} -eq 0 ] && names=(synth-vehicles sind-pedestrians sind-ped-from-cq sind-ped-from-cc eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2)
 root=$(cd "$(dirname "$0")/../.." && pwd)
 for n in "${names[@]}"; do
   src="$RUNS/$n"
   v=$(cat "$src/best")
   dst="$root/models/$n"
-  rm -rf "$dst"; mkdir -p "$dst"
+  if [ "${IF_BETTER:-0}" = 1 ] && [ -f "$dst/meta.json" ]; then
+    if ! python3 - "$src/$v/meta.json" "$dst/meta.json" <<'PY'
+import json, sys
+new, old = (json.load(open(p))["val_ade"] for p in sys.argv[1:])
+print(f"{sys.argv[2]}: shipped val minADE {old:.4f}, run {new:.4f}")
+sys.exit(0 if new < old else 1)
+PY
+    then echo "models/$n kept"; continue; fi
+  fi
+  tmp=$(mktemp -d)
   for f in config.json model.mpk model.manifest.json discriminator.config.json \
            discriminator.mpk discriminator.manifest.json meta.json train.json; do
-    cp "$src/$v/$f" "$dst/"
+    cp "$src/$v/$f" "$tmp/"
   done
-  [ -f "$src/losses.jsonl" ] && cp "$src/losses.jsonl" "$dst/"
-  python3 - "$dst/meta.json" <<'PY'
-import json, sys
-p = sys.argv[1]
-m = json.load(open(p))
+  [ -f "$src/losses.jsonl" ] && cp "$src/losses.jsonl" "$tmp/"
+  python3 - "$tmp" "$dst" "models/$n" <<'PY'
+import json, os, sys
+tmp, dst, rel = sys.argv[1:]
+m = json.load(open(f"{tmp}/meta.json"))
 m["has_optimizer"] = False
-json.dump(m, open(p, "w"), indent=2)
+cmd = m.get("command") or ""
+fine_tuned = f"--init-from {rel}" in cmd or f"--init-from {dst}" in cmd
+old_meta = f"{dst}/meta.json"
+if fine_tuned and os.path.isfile(old_meta):
+    old = json.load(open(old_meta))
+    p = old.get("progress", {})
+    rounds = old.get("history", []) + [{
+        "command": old.get("command"), "data_fingerprint": old["data_fingerprint"],
+        "epoch": old["epoch"], "step": old["step"], "train_s": p.get("train_s", 0.0),
+        "samples": p.get("samples", 0), "val_ade": old.get("val_ade"),
+        "val_fde": old.get("val_fde")}]
+    m.setdefault("history", rounds)
+    m["history"] = m["history"] or rounds
+    base = m["history"][-1]
+    prev = []
+    if os.path.isfile(f"{dst}/losses.jsonl"):
+        prev = [json.loads(l) for l in open(f"{dst}/losses.jsonl") if l.strip()]
+        prev = [l for l in prev if l["epoch"] <= base["epoch"]]
+    new = []
+    if os.path.isfile(f"{tmp}/losses.jsonl"):
+        for l in open(f"{tmp}/losses.jsonl"):
+            if l.strip():
+                e = json.loads(l)
+                e["epoch"] += base["epoch"]; e["step"] += base["step"]
+                e["train_s"] += base["train_s"]
+                new.append(e)
+    with open(f"{tmp}/losses.jsonl", "w") as f:
+        for e in prev + new:
+            f.write(json.dumps(e) + "\n")
+json.dump(m, open(f"{tmp}/meta.json", "w"), indent=2)
 PY
+  rm -rf "$dst"; mv "$tmp" "$dst"; chmod 755 "$dst"
   echo "models/$n <- $src/$v ($(du -sh "$dst" | cut -f1))"
 done

@@ -11,6 +11,21 @@
 # models), `ab` (the A/B runs) or `all`. RESUME=1 continues runs found under $RUNS.
 # Each run writes $RUNS/<name>/ (checkpoints, losses.jsonl), <name>.log and
 # <name>.json (the run summary); the packed results land under $OUT.
+#
+# A finishing round at a tenth of the learning rate, on this machine's CPU, two runs at
+# a time, starting from the shipped models (each keeps its configuration):
+#
+#   BIN=target/release DATA=../shared/data SYNTH=cache/data-synth DEVICE=cpu BATCH=32 \
+#     ETH_VALW=512 INIT_FROM=models ARGS="--lr-g 1e-4 --lr-d 1e-4" PARALLEL=2 \
+#     MINUTES=6 PACK=0 RUNS=cache/finish OUT=cache/finish-out bash bench/scripts/train-recipes.sh ship
+#
+# Knobs: SYNTH (where the generated seeds 1 and 3 are, default $DATA/synth), BATCH
+# (64), CFG (the model configuration file; empty: the trainer's own, or --small in
+# ARGS), ETH_VALW (ETH/UCY validation windows, 1024), AB_BASE (the recipe the A/B runs
+# flip one switch of), INIT_FROM (a folder of models:
+# each run starts from INIT_FROM/<name> and CFG is not used), ARGS (added to every
+# run), PARALLEL (runs at a time, default 4: fifteen at once filled an H100's 80 GB and
+# one run died of it; five at once gave 1.2× the samples/s of one alone, training.md).
 set -uo pipefail
 BIN=${BIN:-gpu-train}
 DATA=${DATA:-cache/devdata}
@@ -18,12 +33,15 @@ OUT=${OUT:-/tmp/kigan-train-out}
 RUNS=${RUNS:-/tmp/kigan-runs}
 MINUTES=${MINUTES:-8}
 DEVICE=${DEVICE:-cuda}
-CFG=${CFG:-trainer/configs/medium.toml}
+CFG=${CFG-trainer/configs/medium.toml}
 mkdir -p "$OUT" "$RUNS" "$DATA"
 for f in "$BIN"/*.tar.xz; do [ -f "$f" ] && tar -C "$BIN" -xJf "$f"; done
 KT="$BIN/kigan-train"
 K="$BIN/kigan"
-S="$DATA/synth"
+S=${SYNTH:-$DATA/synth}
+BATCH=${BATCH:-64}
+ETH_VALW=${ETH_VALW:-1024}
+PARALLEL=${PARALLEL:-4}
 # The generated vehicles: train on seed 1, validate on seed 3; seed 2 is the test
 # (and the main job's serving) recording.
 if [ ! -d "$S/s1" ]; then
@@ -31,7 +49,8 @@ if [ ! -d "$S/s1" ]; then
 fi
 CQ="$DATA/sind/chongqing_6_22_NR_1"
 CC="$DATA/sind/changchun_pudong_507_009"
-COMMON="--config $CFG --device $DEVICE --epochs 10000 --max-minutes $MINUTES --k 20 --batch 64 --no-progress --json --keep 2 --lr-patience 4 --early-stop 12"
+COMMON="--device $DEVICE --epochs 10000 --max-minutes $MINUTES --k 20 --batch $BATCH --no-progress --json --keep 2 --lr-patience 4 --early-stop 12 ${ARGS:-}"
+[ -z "${INIT_FROM:-}" ] && [ -n "$CFG" ] && COMMON="--config $CFG $COMMON"
 VEH="--data $S/s1 --val $S/s3 --val-windows 512"
 PED="--augment rotate"
 
@@ -43,18 +62,20 @@ recipe() {
     sind-ped-from-cq)    echo "--data $CQ --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 8" ;;
     sind-ped-from-cc)    echo "--data $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 8" ;;
     eth-ucy-eth|eth-ucy-hotel|eth-ucy-univ|eth-ucy-zara1|eth-ucy-zara2)
-      echo "--eth-scene ${1#eth-ucy-} --eth-root $DATA/eth_ucy $PED --val-windows 1024 --epochs-per-checkpoint 2" ;;
-    # A/B of the defaults, each against synth-vehicles with one switch flipped.
-    ab-variety-scene)    echo "$VEH --variety scene" ;;
-    ab-displacement)     echo "$VEH --loss-space displacement" ;;
-    ab-clip-per-tensor)  echo "$VEH --clip-mode per-tensor" ;;
-    ab-no-adversary)     echo "$VEH --adv-weight 0" ;;
+      echo "--eth-scene ${1#eth-ucy-} --eth-root $DATA/eth_ucy $PED --val-windows $ETH_VALW --epochs-per-checkpoint 2" ;;
+    # A/B of the defaults: the AB_BASE recipe (synth-vehicles unless set) as it is and
+    # with one switch flipped.
+    ab-base)             recipe "${AB_BASE:-synth-vehicles}" ;;
+    ab-variety-scene)    echo "$(recipe "${AB_BASE:-synth-vehicles}") --variety scene" ;;
+    ab-displacement)     echo "$(recipe "${AB_BASE:-synth-vehicles}") --loss-space displacement" ;;
+    ab-clip-per-tensor)  echo "$(recipe "${AB_BASE:-synth-vehicles}") --clip-mode per-tensor" ;;
+    ab-no-adversary)     echo "$(recipe "${AB_BASE:-synth-vehicles}") --adv-weight 0" ;;
     *) return 1 ;;
   esac
 }
-SHIP="synth-vehicles sind-pedestrians eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2"
-EXTRA="synth-vehicles-p18 sind-ped-from-cq sind-ped-from-cc"
-AB="ab-variety-scene ab-displacement ab-clip-per-tensor ab-no-adversary"
+SHIP="synth-vehicles sind-pedestrians sind-ped-from-cq sind-ped-from-cc eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2"
+EXTRA="synth-vehicles-p18"
+AB="ab-base ab-variety-scene ab-displacement ab-clip-per-tensor ab-no-adversary"
 names=()
 for w in "$@"; do
   case "$w" in
@@ -70,6 +91,8 @@ for n in "${names[@]}"; do
   args=$(recipe "$n") || { echo "unknown recipe $n"; continue; }
   extra=""
   [ "${RESUME:-0}" = 1 ] && [ -f "$RUNS/$n/latest" ] && extra="--resume"
+  [ -n "${INIT_FROM:-}" ] && extra="$extra --init-from $INIT_FROM/$n"
+  while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
   # shellcheck disable=SC2086
   ( RUST_LOG=info "$KT" $args $COMMON --out "$RUNS/$n" $extra > "$RUNS/$n.json" 2> "$RUNS/$n.log"; \
     echo "$(date +%T) $n exit $?" ) &

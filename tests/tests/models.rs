@@ -2,7 +2,8 @@
 //! CPU, stays within the size budget, says how it was trained, and beats constant
 //! velocity in minADE and minFDE on a slice of data it never trained on (the generated
 //! validation seed for the vehicles, the last fifth of each SinD pedestrian
-//! recording, the held-out scene of each ETH/UCY leave-one-out model).
+//! recording, the other city for the two cross-city SinD models, the held-out scene
+//! of each ETH/UCY leave-one-out model).
 
 use std::path::{Path, PathBuf};
 
@@ -16,9 +17,11 @@ use kigan_trainer::ckpt::CheckpointDir;
 use kigan_trainer::data::{DataSpec, TrainData};
 
 /// Every model the repository ships, with its window lengths.
-const SHIPPED: [(&str, usize, usize); 7] = [
+const SHIPPED: [(&str, usize, usize); 9] = [
     ("synth-vehicles", 12, 12),
     ("sind-pedestrians", 12, 12),
+    ("sind-ped-from-cq", 12, 12),
+    ("sind-ped-from-cc", 12, 12),
     ("eth-ucy-eth", 8, 12),
     ("eth-ucy-hotel", 8, 12),
     ("eth-ucy-univ", 8, 12),
@@ -58,7 +61,8 @@ fn every_shipped_model_loads_and_says_how_it_was_trained() {
             meta.val_ade.is_some() && meta.val_fde.is_some(),
             "models/{name}: no validation scores"
         );
-        assert!(meta.epoch > 0, "models/{name}: not trained a whole epoch");
+        let epochs: usize = meta.rounds().iter().map(|r| r.epoch).sum();
+        assert!(epochs > 0, "models/{name}: not trained a whole epoch");
         let command = meta.command.unwrap_or_default();
         assert!(
             command.contains("kigan-train"),
@@ -161,6 +165,24 @@ fn sind_pedestrians_beats_cv_on_the_held_out_fifth() {
     })
     .unwrap();
     assert_beats_cv("sind-pedestrians", &slice(data.val, 3, 300), data.dt_s);
+}
+
+/// The models trained on one city's pedestrians only, scored on the other city's
+/// recording (every window of it is unseen).
+#[test]
+fn sind_cross_city_models_beat_cv_on_the_other_city() {
+    let Some(root) = data_or_skip("sind_cross_city_models_beat_cv_on_the_other_city") else {
+        return;
+    };
+    let sind = root.join("sind");
+    for (name, other) in [
+        ("sind-ped-from-cq", "changchun_pudong_507_009"),
+        ("sind-ped-from-cc", "chongqing_6_22_NR_1"),
+    ] {
+        let ds = Dataset::load(&sind.join(other)).unwrap();
+        let ws = dataset_windows(&ds, 12, 12, 1).unwrap();
+        assert_beats_cv(name, &slice(ws, 20, 300), ds.dt_s);
+    }
 }
 
 #[test]

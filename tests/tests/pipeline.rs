@@ -711,6 +711,7 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
         has_optimizer: false,
         progress: Default::default(),
         command: None,
+        history: Vec::new(),
     };
     let path = dir
         .write(&meta, |p| {

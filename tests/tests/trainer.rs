@@ -229,8 +229,8 @@ fn resume_mid_epoch_equals_an_uninterrupted_run() {
     }
 }
 
-/// `--init-from` starts from a checkpoint's weights and refuses one whose window
-/// lengths differ from the data's.
+/// `--init-from` starts from a checkpoint's weights, records that checkpoint's round
+/// in its history, and refuses one whose window lengths differ from the data's.
 #[test]
 fn init_from_fine_tunes_and_checks_window_lengths() {
     let tmp = tempfile::tempdir().unwrap();
@@ -264,6 +264,13 @@ fn init_from_fine_tunes_and_checks_window_lengths() {
         .1;
     // With zero learning rates the fine-tuned weights are the source's.
     assert_eq!(ade_of(&ft, &rec, 2).0, ade_of(&src_ckpt, &rec, 2).0);
+    // The fine-tuned checkpoint records the round it started from, then its own.
+    let src_meta = CheckpointDir::meta(&src_ckpt).unwrap();
+    let ft_meta = CheckpointDir::meta(&ft).unwrap();
+    assert!(src_meta.history.is_empty());
+    assert_eq!(ft_meta.history, vec![src_meta.round()]);
+    assert_eq!(ft_meta.history[0].step, src_meta.step);
+    assert_eq!(ft_meta.rounds().len(), 2);
     let mut bad = opts(&rec, &tmp.path().join("bad"), 1, 1);
     bad.data.pred_len = 6;
     bad.init_from = Some(src_ckpt);

@@ -82,6 +82,50 @@ pub struct CheckpointMeta {
     /// The command line that trained it (the last run, when resumed).
     #[serde(default)]
     pub command: Option<String>,
+    /// The earlier rounds of a model fine-tuned from another checkpoint
+    /// (`--init-from`), oldest first; empty for a model trained from scratch.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub history: Vec<TrainRound>,
+}
+
+/// What one round of training (one run, with its resumes) did to a model: recorded in
+/// the [`CheckpointMeta::history`] of the models fine-tuned from it.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct TrainRound {
+    pub command: Option<String>,
+    pub data_fingerprint: String,
+    pub epoch: usize,
+    pub step: u64,
+    /// Seconds of training and agent-windows seen in the round.
+    pub train_s: f64,
+    pub samples: u64,
+    pub val_ade: Option<f64>,
+    pub val_fde: Option<f64>,
+}
+
+impl CheckpointMeta {
+    /// The round that produced this checkpoint.
+    pub fn round(&self) -> TrainRound {
+        TrainRound {
+            command: self.command.clone(),
+            data_fingerprint: self.data_fingerprint.clone(),
+            epoch: self.epoch,
+            step: self.step,
+            train_s: self.progress.train_s,
+            samples: self.progress.samples,
+            val_ade: self.val_ade,
+            val_fde: self.val_fde,
+        }
+    }
+
+    /// Every round behind this checkpoint, oldest first, ending with its own: the
+    /// history a model fine-tuned from it inherits.
+    pub fn rounds(&self) -> Vec<TrainRound> {
+        let mut r = self.history.clone();
+        r.push(self.round());
+        r
+    }
 }
 
 /// The training loop's state beyond weights and optimizers.
@@ -321,6 +365,7 @@ mod tests {
             has_optimizer: false,
             progress: TrainProgress::default(),
             command: None,
+            history: Vec::new(),
         }
     }
 

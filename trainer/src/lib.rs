@@ -178,6 +178,20 @@ pub fn run<B: AutodiffBackend>(
         }
         (false, _) => (fresh(model_cfg)?, TrainProgress::default()),
     };
+    // The rounds behind the starting weights: kept on resume, inherited on --init-from.
+    let resumed = match opts.resume {
+        true => dir.pointer(LATEST)?,
+        false => None,
+    };
+    let history = match (resumed, &opts.init_from) {
+        (Some((_, p)), _) => CheckpointDir::meta(&p)
+            .map(|m| m.history)
+            .unwrap_or_default(),
+        (None, Some(p)) => CheckpointDir::meta(p)
+            .map(|m| m.rounds())
+            .unwrap_or_default(),
+        (None, None) => Vec::new(),
+    };
     let losses_path = opts.out.join(LOSSES_FILE);
     // The log keeps the epochs the checkpoint we continue from has seen.
     let mut logs: Vec<EpochLog> = if opts.resume {
@@ -249,6 +263,7 @@ pub fn run<B: AutodiffBackend>(
             has_optimizer: true,
             progress,
             command: opts.command.clone(),
+            history: history.clone(),
         };
         let path = t.save(&dir, meta)?;
         dir.set_pointer(LATEST, version)?;

@@ -258,6 +258,11 @@ const VAL_RECIPE: kigan_pipeline::cache::Recipe = kigan_pipeline::cache::Recipe 
     minutes: 5.0,
     density: 1.0,
 };
+/// Added when fine-tuning a trained model (`--init-from`): a fresh Adam at the paper's
+/// 1e-3 first throws the model away (validation minADE of the shipped vehicles model
+/// 0.064 → 0.08–0.16 over 480 steps), 3e-4 holds for ~350 steps and then diverges,
+/// 1e-4 improves it to 0.051–0.056 at every checkpoint (`bench/results/training.md`).
+const MAIN_JOB_FINETUNE_ARGS: &str = "--lr-g 1e-4 --lr-d 1e-4";
 /// Added when training from scratch: the small model (a fine-tuned or resumed model
 /// keeps its checkpoint's configuration).
 const MAIN_JOB_FRESH_ARGS: &str = "--small";
@@ -474,6 +479,9 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
             args = format!("{args} {MAIN_JOB_STEP_ARGS}");
             if fresh {
                 args = format!("{MAIN_JOB_FRESH_ARGS} {args}");
+            }
+            if matches!(start, TrainStart::InitFrom(_)) {
+                args = format!("{args} {MAIN_JOB_FINETUNE_ARGS}");
             }
             args
         });
