@@ -419,22 +419,24 @@ fn pedestrians_step_onto_crosswalks_on_their_phase() {
     assert!(entries > 30, "{entries}");
 }
 
+/// Every file of a folder with its bytes, sorted by name.
+fn files(d: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect();
+    v.sort();
+    v
+}
+
 #[test]
 fn same_seed_same_bytes_other_seed_other_bytes() {
-    let files = |d: &Path| {
-        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d)
-            .unwrap()
-            .map(|e| {
-                let p = e.unwrap().path();
-                (
-                    p.file_name().unwrap().to_string_lossy().into_owned(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        v.sort();
-        v
-    };
     let (a, b, c) = (
         tempfile::tempdir().unwrap(),
         tempfile::tempdir().unwrap(),
@@ -881,20 +883,6 @@ fn drone_recordings_keep_physics_lanes_and_limits() {
 
 #[test]
 fn drone_profile_is_deterministic_and_off_is_the_default() {
-    let files = |d: &Path| {
-        let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d)
-            .unwrap()
-            .map(|e| {
-                let p = e.unwrap().path();
-                (
-                    p.file_name().unwrap().to_string_lossy().into_owned(),
-                    std::fs::read(&p).unwrap(),
-                )
-            })
-            .collect();
-        v.sort();
-        v
-    };
     let dirs: Vec<tempfile::TempDir> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
     synth::generate(&with_realism(42, 2.0, Realism::drone()), dirs[0].path()).unwrap();
     synth::generate(&with_realism(42, 2.0, Realism::drone()), dirs[1].path()).unwrap();
