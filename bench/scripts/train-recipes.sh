@@ -16,13 +16,13 @@
 # a time, starting from the shipped models (each keeps its configuration):
 #
 #   BIN=target/release DATA=../shared/data SYNTH=cache/data-synth DEVICE=cpu BATCH=32 \
-#     ETH_VALW=512 INIT_FROM=models ARGS="--lr-g 1e-4 --lr-d 1e-4" PARALLEL=2 \
+#     ETH_VALW=512 INIT_FROM=models ARGS="--lr-g 1e-4 --lr-d 1e-4 --variety agent" PARALLEL=2 \
 #     MINUTES=6 PACK=0 RUNS=cache/finish OUT=cache/finish-out bash bench/scripts/train-recipes.sh ship
 #
 # Knobs: SYNTH (where the generated seeds 1 and 3 are, default $DATA/synth), BATCH
 # (64), CFG (the model configuration file; empty: the trainer's own, or --small in
 # ARGS), ETH_VALW (ETH/UCY validation windows, 1024), AB_BASE (the recipe the A/B runs
-# flip one switch of), INIT_FROM (a folder of models:
+# flip one switch of), AB_HALF_LIFE (steps, for ab-lr-decay; 120), INIT_FROM (a folder of models:
 # each run starts from INIT_FROM/<name> and CFG is not used), ARGS (added to every
 # run), PARALLEL (runs at a time, default 4: fifteen at once filled an H100's 80 GB and
 # one run died of it; five at once gave 1.2× the samples/s of one alone, training.md).
@@ -66,16 +66,17 @@ recipe() {
     # A/B of the defaults: the AB_BASE recipe (synth-vehicles unless set) as it is and
     # with one switch flipped.
     ab-base)             recipe "${AB_BASE:-synth-vehicles}" ;;
-    ab-variety-scene)    echo "$(recipe "${AB_BASE:-synth-vehicles}") --variety scene" ;;
+    ab-variety-agent)    echo "$(recipe "${AB_BASE:-synth-vehicles}") --variety agent" ;;
     ab-displacement)     echo "$(recipe "${AB_BASE:-synth-vehicles}") --loss-space displacement" ;;
     ab-clip-per-tensor)  echo "$(recipe "${AB_BASE:-synth-vehicles}") --clip-mode per-tensor" ;;
     ab-no-adversary)     echo "$(recipe "${AB_BASE:-synth-vehicles}") --adv-weight 0" ;;
+    ab-lr-decay)         echo "$(recipe "${AB_BASE:-synth-vehicles}") --lr-half-life ${AB_HALF_LIFE:-120}" ;;
     *) return 1 ;;
   esac
 }
 SHIP="synth-vehicles sind-pedestrians sind-ped-from-cq sind-ped-from-cc eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2"
 EXTRA="synth-vehicles-p18"
-AB="ab-base ab-variety-scene ab-displacement ab-clip-per-tensor ab-no-adversary"
+AB="ab-base ab-variety-agent ab-displacement ab-clip-per-tensor ab-no-adversary ab-lr-decay"
 names=()
 for w in "$@"; do
   case "$w" in

@@ -135,8 +135,9 @@ pub struct TrainArgs {
     /// Stop after this many minutes of training (0 = no limit), with a final checkpoint.
     #[arg(long, default_value_t = 0.0)]
     max_minutes: f64,
-    /// Best-of-K minimum of the variety loss: per agent or per scene (Social-GAN).
-    #[arg(long, value_enum, default_value_t = VarietyArg::Agent)]
+    /// Best-of-K minimum of the variety loss: per scene (Social-GAN; the default, by
+    /// A/B) or per agent.
+    #[arg(long, value_enum, default_value_t = VarietyArg::Scene)]
     variety: VarietyArg,
     /// Variety loss on positions or displacements (Social-GAN).
     #[arg(long, value_enum, default_value_t = SpaceArg::Position)]
@@ -157,6 +158,9 @@ pub struct TrainArgs {
     /// Halve the learning rates after N validations without a new best (0 = off).
     #[arg(long, default_value_t = 0)]
     lr_patience: usize,
+    /// Halve the learning rates every N steps, smoothly: lr · 0.5^(step / N) (0 = off).
+    #[arg(long, default_value_t = 0)]
+    lr_half_life: u64,
     /// Stop after N validations without a new best (0 = off).
     #[arg(long, default_value_t = 0)]
     early_stop: usize,
@@ -313,6 +317,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
             },
             validate_step_checkpoints: a.validate_checkpoints,
             lr_patience: a.lr_patience,
+            lr_half_life: a.lr_half_life,
             early_stop: a.early_stop,
             ..TrainConfig::default()
         },

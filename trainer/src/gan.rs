@@ -111,6 +111,9 @@ pub struct TrainConfig {
     /// Halve both learning rates after this many validations in a row without a new
     /// best validation minADE (0 = constant rates).
     pub lr_patience: usize,
+    /// Halve both learning rates every this many steps, smoothly (0 = no decay); on
+    /// top of the plateau halving of `lr_patience`. See [`step_decay`].
+    pub lr_half_life: u64,
     /// Stop after this many validations in a row without a new best (0 = never).
     pub early_stop: usize,
     /// The discriminator's input.
@@ -138,11 +141,12 @@ impl Default for TrainConfig {
             checkpoint_every: 0,
             keep: 5,
             epochs_per_checkpoint: 1,
-            variety: VarietyReduction::Agent,
+            variety: VarietyReduction::Scene,
             loss_space: LossSpace::Position,
             clip_mode: ClipMode::Global,
             augment: Augment::None,
             lr_patience: 0,
+            lr_half_life: 0,
             early_stop: 0,
             disc_input: DiscInput::Scaled,
             validate_step_checkpoints: false,
@@ -477,6 +481,16 @@ pub fn data_scales(windows: &[SceneWindow]) -> Option<(f64, f64)> {
 /// Batches per group sorted by scene size in [`GanTrainer::epoch_batches`].
 pub const BUCKET_BATCHES: usize = 16;
 
+/// The learning-rate factor of step `step` under a decay of half-life `half_life`
+/// steps: `0.5^(step / half_life)`, 1 when `half_life` is 0. A function of the step
+/// alone, so a resumed run decays exactly as the uninterrupted one.
+pub fn step_decay(step: u64, half_life: u64) -> f64 {
+    if half_life == 0 {
+        return 1.0;
+    }
+    0.5f64.powf(step as f64 / half_life as f64)
+}
+
 /// Seed of the sampling noise of step `step` (one stream per step, so that a run
 /// resumed at any step draws what the uninterrupted run drew).
 fn step_seed(seed: u64, step: u64) -> u64 {
@@ -606,8 +620,9 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             batch.truth.clone().unsqueeze_dim::<5>(0),
         );
         let gen_err = |step, source| TrainError::Generator { step, source };
-        let lr_d = self.cfg.lr_d * self.lr_scale;
-        let lr_g = self.cfg.lr_g * self.lr_scale;
+        let scale = self.lr_scale * step_decay(self.step, self.cfg.lr_half_life);
+        let lr_d = self.cfg.lr_d * scale;
+        let lr_g = self.cfg.lr_g * scale;
         // Every reported number stays on the device until one read at the end.
         // Every reported number stays on the device until one read at the end, in the
         // order of `StepLosses::from_array`.
@@ -963,6 +978,17 @@ mod tests {
             last.0
         );
         assert!(last.1 > 0.8 && last.2 > 0.8, "accuracy {last:?}");
+    }
+
+    /// The step decay by hand: off at half-life 0, a half per half-life, smooth between.
+    #[test]
+    fn step_decay_by_hand() {
+        assert_eq!(step_decay(0, 0), 1.0);
+        assert_eq!(step_decay(12_345, 0), 1.0);
+        assert_eq!(step_decay(0, 100), 1.0);
+        assert_eq!(step_decay(100, 100), 0.5);
+        assert_eq!(step_decay(300, 100), 0.125);
+        assert!((step_decay(50, 100) - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-15);
     }
 
     /// Global clipping scales all gradients by one factor so that their joint norm is

@@ -262,7 +262,9 @@ const VAL_RECIPE: kigan_pipeline::cache::Recipe = kigan_pipeline::cache::Recipe 
 /// 1e-3 first throws the model away (validation minADE of the shipped vehicles model
 /// 0.064 → 0.08–0.16 over 480 steps), 3e-4 holds for ~350 steps and then diverges,
 /// 1e-4 improves it to 0.051–0.056 at every checkpoint (`bench/results/training.md`).
-const MAIN_JOB_FINETUNE_ARGS: &str = "--lr-g 1e-4 --lr-d 1e-4";
+/// The shipped models were trained with the variety loss per agent; fine-tuning keeps
+/// the objective they were trained with (the trainer's default is per scene).
+const MAIN_JOB_FINETUNE_ARGS: &str = "--lr-g 1e-4 --lr-d 1e-4 --variety agent";
 /// Added when training from scratch: the small model (a fine-tuned or resumed model
 /// keeps its checkpoint's configuration).
 const MAIN_JOB_FRESH_ARGS: &str = "--small";
