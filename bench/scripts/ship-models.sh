@@ -55,8 +55,8 @@ if fine_tuned and os.path.isfile(old_meta):
         "epoch": old["epoch"], "step": old["step"], "train_s": p.get("train_s", 0.0),
         "samples": p.get("samples", 0), "val_ade": old.get("val_ade"),
         "val_fde": old.get("val_fde")}]
-    m.setdefault("history", rounds)
-    m["history"] = m["history"] or rounds
+    if not m.get("history"):  # a run from before the trainer wrote it
+        m["history"] = rounds
     base = m["history"][-1]
     prev = []
     if os.path.isfile(f"{dst}/losses.jsonl"):

@@ -889,39 +889,40 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
 }
 
 /// Starts a lossless run at 2× real time on a generated recording serving checkpoint
-/// folder `root`; calls `during` once the first rolling metrics line is printed (the
-/// first model is serving); returns the report and the log.
+/// folder `root` (plus the arguments `extra`); calls `during` with the prefix and the
+/// running launch once the first rolling metrics line is printed (the first model is
+/// serving); returns the report and the log.
 fn run_with_midway(
     test: &str,
     root: &Path,
     data: &Path,
-    during: impl FnOnce(&str),
+    extra: &[&str],
+    during: impl FnOnce(&str, &mut Launched),
 ) -> (serde_json::Value, String) {
     let prefix = Prefix::new(test);
     let dir = tempfile::tempdir().unwrap();
     let report = dir.path().join("r.json");
     let report_s = report.display().to_string();
     let root_s = root.display().to_string();
-    let mut run = launch(
-        &[
-            "--lossless",
-            "--speed",
-            "2",
-            "--rolling-s",
-            "1",
-            "--prefix",
-            &prefix.0,
-            "--checkpoint",
-            &root_s,
-            "--report",
-            &report_s,
-        ],
-        data,
-    );
+    let mut args = vec![
+        "--lossless",
+        "--speed",
+        "2",
+        "--rolling-s",
+        "1",
+        "--prefix",
+        &prefix.0,
+        "--checkpoint",
+        &root_s,
+        "--report",
+        &report_s,
+    ];
+    args.extend_from_slice(extra);
+    let mut run = launch(&args, data);
     let guard = watchdog(run.child.id(), format!("kigan run ({test})"));
     run.wait_for_line("metrics: t=")
         .expect("metrics printed a rolling line");
-    during(&prefix.0);
+    during(&prefix.0, &mut run);
     let (status, log) = run.finish();
     drop(guard);
     assert!(status.success(), "kigan run failed ({status}):\n{log}");
@@ -940,7 +941,7 @@ fn hot_reload_mid_run_switches_versions_and_answers_every_window() {
     let dt = Dataset::load(&data).unwrap().dt_s;
     let root = dir.path().join("ckpt");
     write_checkpoint(&root, 1, dt, false);
-    let (r, log) = run_with_midway("hot-reload", &root, &data, |prefix| {
+    let (r, log) = run_with_midway("hot-reload", &root, &data, &[], |prefix, _| {
         // What the trainer does: write atomically, move `latest`, announce.
         write_checkpoint(&root, 2, dt, false);
         let a = kigan_common::announce::Announcer::open(prefix).expect("announcer");
@@ -968,7 +969,7 @@ fn truncated_checkpoint_is_ignored_while_the_old_model_keeps_serving() {
     let dt = Dataset::load(&data).unwrap().dt_s;
     let root = dir.path().join("ckpt");
     write_checkpoint(&root, 1, dt, false);
-    let (r, log) = run_with_midway("corrupt", &root, &data, |_| {
+    let (r, log) = run_with_midway("corrupt", &root, &data, &[], |_, _| {
         // No announcement: the folder rescan must find it.
         write_checkpoint(&root, 2, dt, true);
     });
@@ -1129,53 +1130,34 @@ fn a_checkpoint_with_a_worse_validation_score_is_not_promoted() {
     for policy in ["best-val", "latest"] {
         let root = dir.path().join(format!("ckpt-{policy}"));
         write_scored_checkpoint(&root, 1, dt, 0.5);
-        let prefix = Prefix::new(&format!("promote-{policy}"));
-        let report = dir.path().join(format!("r-{policy}.json"));
-        let (root_s, report_s) = (root.display().to_string(), report.display().to_string());
-        let mut run = launch(
-            &[
-                "--lossless",
-                "--speed",
-                "2",
-                "--rolling-s",
-                "1",
-                "--prefix",
-                &prefix.0,
-                "--checkpoint",
-                &root_s,
-                "--promote",
-                policy,
-                "--report",
-                &report_s,
-            ],
+        let test = format!("promote-{policy}");
+        let (r, log) = run_with_midway(
+            &test,
+            &root,
             &data,
+            &["--promote", policy],
+            |prefix, run| {
+                let announce = || {
+                    kigan_common::announce::Announcer::open(prefix)
+                        .expect("announcer")
+                        .announce()
+                        .expect("announce");
+                };
+                // Worse than the serving v1.
+                write_scored_checkpoint(&root, 2, dt, 0.9);
+                announce();
+                // Skipped, or serving (the rolling line names the newest version scored).
+                let seen = if policy == "best-val" {
+                    "checkpoint v2 not promoted"
+                } else {
+                    "model=v2 "
+                };
+                assert!(run.wait_for_line(seen).is_some(), "no {seen:?} line");
+                // Better than both.
+                write_scored_checkpoint(&root, 3, dt, 0.4);
+                announce();
+            },
         );
-        let guard = watchdog(run.child.id(), format!("kigan run (--promote {policy})"));
-        run.wait_for_line("metrics: t=")
-            .expect("metrics printed a rolling line");
-        let announce = || {
-            kigan_common::announce::Announcer::open(&prefix.0)
-                .expect("announcer")
-                .announce()
-                .expect("announce");
-        };
-        // Worse than the serving v1.
-        write_scored_checkpoint(&root, 2, dt, 0.9);
-        announce();
-        // Skipped, or serving (the rolling line names the newest version scored).
-        let seen = if policy == "best-val" {
-            "checkpoint v2 not promoted"
-        } else {
-            "model=v2 "
-        };
-        assert!(run.wait_for_line(seen).is_some(), "no {seen:?} line");
-        // Better than both.
-        write_scored_checkpoint(&root, 3, dt, 0.4);
-        announce();
-        let (status, log) = run.finish();
-        drop(guard);
-        assert!(status.success(), "kigan run failed ({status}):\n{log}");
-        let r = report_of(&report);
         assert_nothing_lost(&r);
         let infer = |k: &str| u(&r, &["stages", "infer", k]);
         assert_eq!(infer("reload_failures"), 0, "{log}");

@@ -1,5 +1,6 @@
 //! `kigan plot` produces a valid PNG, for the baseline and for a real checkpoint.
 
+use std::path::Path;
 use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -10,38 +11,37 @@ use kigan_trainer::data::DataSpec;
 use kigan_trainer::gan::TrainConfig;
 use kigan_trainer::{CpuBackend, RunOptions, run};
 
-fn png_ok(p: &std::path::Path) -> bool {
-    let b = std::fs::read(p).unwrap_or_default();
-    // PNG signature, then the IHDR chunk.
-    b.len() > 33 && b.starts_with(b"\x89PNG\r\n\x1a\n") && &b[12..16] == b"IHDR"
-}
-
-#[test]
-fn plot_writes_a_png_for_a_checkpoint_and_for_cv() {
-    let tmp = tempfile::tempdir().unwrap();
-    let rec = write_arc_recording(tmp.path(), 4, 40);
-    let out = tmp.path().join("ckpt");
+/// Trains the small model on `rec` into `out`: `len` observed and predicted frames,
+/// validating on `val` (else on the recording's last fifth), for `epochs` epochs or
+/// `max_steps` steps (0 = no limit).
+fn train_small(
+    rec: &Path,
+    out: &Path,
+    len: usize,
+    val: Option<&Path>,
+    epochs: usize,
+    max_steps: u64,
+) {
     let opts = RunOptions {
         data: DataSpec {
-            train: vec![rec.clone()],
-            val: vec![],
+            train: vec![rec.to_path_buf()],
+            val: val.map(Path::to_path_buf).into_iter().collect(),
             eth: None,
-            obs_len: 12,
-            pred_len: 12,
+            obs_len: len,
+            pred_len: len,
             stride: 4,
             val_fraction: 0.2,
         },
         model: KiGanConfig::small(),
         train: TrainConfig {
-            epochs: 1,
+            epochs,
             batch: 4,
             k_train: 2,
             k_val: 2,
             ..TrainConfig::default()
         },
-        out: out.clone(),
-        resume: false,
-        max_steps: 2,
+        out: out.to_path_buf(),
+        max_steps,
         progress: false,
         ..RunOptions::default()
     };
@@ -52,6 +52,20 @@ fn plot_writes_a_png_for_a_checkpoint_and_for_cv() {
         &mut |_, _| {},
     )
     .unwrap();
+}
+
+fn png_ok(p: &Path) -> bool {
+    let b = std::fs::read(p).unwrap_or_default();
+    // PNG signature, then the IHDR chunk.
+    b.len() > 33 && b.starts_with(b"\x89PNG\r\n\x1a\n") && &b[12..16] == b"IHDR"
+}
+
+#[test]
+fn plot_writes_a_png_for_a_checkpoint_and_for_cv() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 40);
+    let out = tmp.path().join("ckpt");
+    train_small(&rec, &out, 12, None, 1, 2);
     for (name, ckpt) in [("model.png", Some(&out)), ("cv.png", None)] {
         let png = tmp.path().join(name);
         let mut cmd = Command::new(bin("kigan"));
@@ -94,34 +108,7 @@ fn plot_losses_draws_the_curves_of_a_run() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 4, 40);
     let out = tmp.path().join("ckpt");
-    let opts = RunOptions {
-        data: DataSpec {
-            train: vec![rec.clone()],
-            val: vec![rec.clone()],
-            eth: None,
-            obs_len: 8,
-            pred_len: 8,
-            stride: 4,
-            val_fraction: 0.2,
-        },
-        model: KiGanConfig::small(),
-        train: TrainConfig {
-            epochs: 3,
-            batch: 4,
-            k_train: 2,
-            k_val: 2,
-            ..TrainConfig::default()
-        },
-        out: out.clone(),
-        ..RunOptions::default()
-    };
-    run::<CpuBackend>(
-        &opts,
-        Default::default(),
-        Arc::new(AtomicBool::new(false)),
-        &mut |_, _| {},
-    )
-    .unwrap();
+    train_small(&rec, &out, 8, Some(&rec), 3, 0);
     let logs = kigan_trainer::read_losses(&out.join(kigan_trainer::LOSSES_FILE)).unwrap();
     assert_eq!(logs.len(), 3);
     assert!(logs.iter().all(|l| l.val_ade.is_some() && l.mean.d > 0.0));

@@ -17,7 +17,7 @@ use burn::tensor::backend::AutodiffBackend;
 use kigan_common::model::KiGanConfig;
 use kigan_common::window::SceneWindow;
 
-use crate::ckpt::{BEST, CheckpointDir, CheckpointMeta, LATEST, TrainProgress};
+use crate::ckpt::{BEST, CheckpointDir, CheckpointMeta, LATEST, TrainProgress, TrainRound};
 use crate::data::{DataSpec, TrainData};
 use crate::gan::{GanTrainer, StepLosses, TrainConfig, TrainError, make_batch};
 
@@ -162,35 +162,32 @@ pub fn run<B: AutodiffBackend>(
             ),
         }
     };
+    // The rounds behind the starting weights: kept on resume, inherited on --init-from.
+    let inherited = || match &opts.init_from {
+        Some(p) => CheckpointDir::meta(p)
+            .map(|m| m.rounds())
+            .unwrap_or_default(),
+        None => Vec::new(),
+    };
     let latest = dir.pointer(LATEST)?;
-    let (mut t, mut progress): (GanTrainer<B>, TrainProgress) = match (opts.resume, latest) {
+    let (mut t, mut progress, history): (GanTrainer<B>, TrainProgress, Vec<TrainRound>) = match (
+        opts.resume,
+        latest,
+    ) {
         (true, Some((v, path))) => {
             tracing::info!(version = v, path = %path.display(), "resuming");
             let meta = CheckpointDir::meta(&path)?;
             (
                 GanTrainer::resume(&path, opts.train.clone(), device.clone())?,
                 meta.progress,
+                meta.history,
             )
         }
         (true, None) => {
             tracing::warn!(dir = %opts.out.display(), "--resume: no checkpoint yet, starting fresh");
-            (fresh(model_cfg)?, TrainProgress::default())
+            (fresh(model_cfg)?, TrainProgress::default(), inherited())
         }
-        (false, _) => (fresh(model_cfg)?, TrainProgress::default()),
-    };
-    // The rounds behind the starting weights: kept on resume, inherited on --init-from.
-    let resumed = match opts.resume {
-        true => dir.pointer(LATEST)?,
-        false => None,
-    };
-    let history = match (resumed, &opts.init_from) {
-        (Some((_, p)), _) => CheckpointDir::meta(&p)
-            .map(|m| m.history)
-            .unwrap_or_default(),
-        (None, Some(p)) => CheckpointDir::meta(p)
-            .map(|m| m.rounds())
-            .unwrap_or_default(),
-        (None, None) => Vec::new(),
+        (false, _) => (fresh(model_cfg)?, TrainProgress::default(), inherited()),
     };
     let losses_path = opts.out.join(LOSSES_FILE);
     // The log keeps the epochs the checkpoint we continue from has seen.
