@@ -14,7 +14,8 @@
 # history: meta.json's `history` lists the earlier rounds (the trainer writes it; it
 # is filled in here from the shipped meta.json where a run predates that), and
 # losses.jsonl is the shipped curve up to the shipped checkpoint followed by the
-# run's, its epochs, steps and seconds counted on from there.
+# run's, its epochs, steps and seconds counted on from there. A run that fine-tuned a
+# checkpoint from elsewhere gets the same with FIRST_CURVE=<that run's losses.jsonl>.
 set -euo pipefail
 RUNS=$1; shift
 names=("$@")
@@ -70,6 +71,18 @@ if fine_tuned and os.path.isfile(old_meta):
                 e["epoch"] += base["epoch"]; e["step"] += base["step"]
                 e["train_s"] += base["train_s"]
                 new.append(e)
+    with open(f"{tmp}/losses.jsonl", "w") as f:
+        for e in prev + new:
+            f.write(json.dumps(e) + "\n")
+first = os.environ.get("FIRST_CURVE")
+if first and not fine_tuned and m.get("history"):
+    # A run fine-tuned from a checkpoint outside models/: its first round's curve.
+    base = m["history"][-1]
+    prev = [json.loads(l) for l in open(first) if l.strip()]
+    prev = [e for e in prev if e["epoch"] <= base["epoch"]]
+    new = [json.loads(l) for l in open(f"{tmp}/losses.jsonl") if l.strip()]
+    for e in new:
+        e["epoch"] += base["epoch"]; e["step"] += base["step"]; e["train_s"] += base["train_s"]
     with open(f"{tmp}/losses.jsonl", "w") as f:
         for e in prev + new:
             f.write(json.dumps(e) + "\n")

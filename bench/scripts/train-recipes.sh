@@ -8,7 +8,9 @@
 # BIN holds `kigan-train` (built with --features cuda) and `kigan` (any build; used for
 # `kigan synth`); DATA holds a copy of ../shared/data's eth_ucy/ and the two SinD
 # pedestrian recordings under sind/. Words: recipe names, `ship` (the shipped
-# models), `ab` (the A/B runs) or `all`. RESUME=1 continues runs found under $RUNS.
+# models), `ab` (the A/B runs), `tables` (the paper's Tables 2-4: VAP-Net, Social-GAN
+# pooling, no pooling and the three encoder ablations of the TAB_BASE recipe, default
+# synth-vehicles, each with the seeds in TAB_SEEDS, default "1 2 3") or `all`. RESUME=1 continues runs found under $RUNS.
 # Each run writes $RUNS/<name>/ (checkpoints, losses.jsonl), <name>.log and
 # <name>.json (the run summary); the packed results land under $OUT.
 #
@@ -19,7 +21,8 @@
 #     ETH_VALW=512 INIT_FROM=models ARGS="--lr-g 1e-4 --lr-d 1e-4 --variety agent" PARALLEL=2 \
 #     MINUTES=6 PACK=0 RUNS=cache/finish OUT=cache/finish-out bash bench/scripts/train-recipes.sh ship
 #
-# Knobs: SYNTH (where the generated seeds 1 and 3 are, default $DATA/synth), BATCH
+# Knobs: SYNTH (where the generated seeds 1 and 3 are, default $DATA/synth), TRAIN_MIN
+# (minutes of the drone training seed when it is generated, 20), BATCH
 # (64), CFG (the model configuration file; empty: the trainer's own, or --small in
 # ARGS), ETH_VALW (ETH/UCY validation windows, 1024), AB_BASE (the recipe the A/B runs
 # flip one switch of), AB_HALF_LIFE (steps, for ab-lr-decay; 120), INIT_FROM (a folder of models:
@@ -43,21 +46,29 @@ BATCH=${BATCH:-64}
 ETH_VALW=${ETH_VALW:-1024}
 PARALLEL=${PARALLEL:-4}
 # The generated vehicles: train on seed 1, validate on seed 3; seed 2 is the test
-# (and the main job's serving) recording.
+# (and the main job's serving) recording. drone-s* have the drone realism profile
+# (the shipped model's data), s* are the idealised ones.
 if [ ! -d "$S/s1" ]; then
   "$K" synth --out "$S/s1" --seed 1 --minutes 20 && "$K" synth --out "$S/s3" --seed 3 --minutes 5
+fi
+if [ ! -d "$S/drone-s1" ]; then
+  "$K" synth --out "$S/drone-s1" --seed 1 --minutes "${TRAIN_MIN:-20}" --realism drone &&
+    "$K" synth --out "$S/drone-s3" --seed 3 --minutes 5 --realism drone
 fi
 CQ="$DATA/sind/chongqing_6_22_NR_1"
 CC="$DATA/sind/changchun_pudong_507_009"
 COMMON="--device $DEVICE --epochs 10000 --max-minutes $MINUTES --k 20 --batch $BATCH --no-progress --json --keep 2 --lr-patience 4 --early-stop 12 ${ARGS:-}"
 [ -z "${INIT_FROM:-}" ] && [ -n "$CFG" ] && COMMON="--config $CFG $COMMON"
-VEH="--data $S/s1 --val $S/s3 --val-windows 512"
+VEH="--data $S/drone-s1 --val $S/drone-s3 --val-windows 512"
+VEH_SMOOTH="--data $S/s1 --val $S/s3 --val-windows 512"
 PED="--augment rotate"
 
 recipe() {
   case "$1" in
     synth-vehicles)      echo "$VEH" ;;
     synth-vehicles-p18)  echo "$VEH --pred 18" ;;
+    synth-smooth)        echo "$VEH_SMOOTH" ;;
+    synth-smooth-p18)    echo "$VEH_SMOOTH --pred 18" ;;
     sind-pedestrians)    echo "--data $CQ $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 4" ;;
     sind-ped-from-cq)    echo "--data $CQ --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 8" ;;
     sind-ped-from-cc)    echo "--data $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 8" ;;
@@ -71,17 +82,34 @@ recipe() {
     ab-clip-per-tensor)  echo "$(recipe "${AB_BASE:-synth-vehicles}") --clip-mode per-tensor" ;;
     ab-no-adversary)     echo "$(recipe "${AB_BASE:-synth-vehicles}") --adv-weight 0" ;;
     ab-lr-decay)         echo "$(recipe "${AB_BASE:-synth-vehicles}") --lr-half-life ${AB_HALF_LIFE:-120}" ;;
+    ab-cv-residual)      echo "$(recipe "${AB_BASE:-synth-vehicles}") --decoder cv-residual" ;;
+    # The paper's Tables 2-4: the TAB_BASE recipe (synth-vehicles unless set) with one
+    # pooling or one encoder changed, seed N: tab-<variant>-<N>.
+    tab-*-[0-9]*)
+      local v=${1#tab-}; local seed=${v##*-}; v=${v%-*}
+      local base; base=$(recipe "${TAB_BASE:-synth-vehicles}") || return 1
+      case "$v" in
+        vap) ;; sgan) base="$base --pooling sgan" ;; nopool) base="$base --pooling none" ;;
+        no-traffic|no-motion|no-physical) base="$base --$v" ;;
+        *) return 1 ;;
+      esac
+      echo "$base --seed $seed" ;;
     *) return 1 ;;
   esac
 }
 SHIP="synth-vehicles sind-pedestrians sind-ped-from-cq sind-ped-from-cc eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2"
 EXTRA="synth-vehicles-p18"
-AB="ab-base ab-variety-agent ab-displacement ab-clip-per-tensor ab-no-adversary ab-lr-decay"
+AB="ab-base ab-variety-agent ab-displacement ab-clip-per-tensor ab-no-adversary ab-lr-decay ab-cv-residual"
+TABLES=""
+for v in vap sgan nopool no-traffic no-motion no-physical; do
+  for seed in ${TAB_SEEDS:-1 2 3}; do TABLES="$TABLES tab-$v-$seed"; done
+done
 names=()
 for w in "$@"; do
   case "$w" in
     ship) names+=($SHIP) ;;
     ab) names+=($AB) ;;
+    tables) names+=($TABLES) ;;
     all) names+=($SHIP $EXTRA $AB) ;;
     *) names+=("$w") ;;
   esac

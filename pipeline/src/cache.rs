@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 
 use kigan_common::model::checkpoint::CONFIG_FILE;
-use kigan_common::synth::{SynthConfig, SynthError, generate};
+use kigan_common::synth::{Realism, SynthConfig, SynthError, generate};
 use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST, META, version_name};
 
 /// Environment variable naming the cache folder (default `./cache`).
@@ -162,16 +162,20 @@ pub struct Recipe {
     pub seed: u64,
     pub minutes: f64,
     pub density: f64,
+    /// The drone realism profile ([`kigan_common::synth::Realism::drone`]) instead of
+    /// the idealised traffic.
+    pub drone: bool,
 }
 
 impl Recipe {
     /// The folder name that identifies the recipe.
     pub fn folder(&self) -> String {
         format!(
-            "synth-s{}-m{}-d{}",
+            "synth-s{}-m{}-d{}{}",
             self.seed,
             trim(self.minutes),
-            trim(self.density)
+            trim(self.density),
+            if self.drone { "-drone" } else { "" }
         )
     }
 }
@@ -201,6 +205,11 @@ pub fn recording(root: &Path, recipe: Recipe) -> Result<(PathBuf, bool), CacheEr
         seed: recipe.seed,
         minutes: recipe.minutes,
         density: recipe.density,
+        realism: if recipe.drone {
+            Realism::drone()
+        } else {
+            Realism::default()
+        },
         ..SynthConfig::default()
     };
     generate(&cfg, &tmp).map_err(|source| CacheError::Synth {
@@ -267,8 +276,11 @@ mod tests {
             seed: 3,
             minutes: 0.2,
             density: 1.0,
+            drone: false,
         };
         assert_eq!(r.folder(), "synth-s3-m0.2-d1");
+        let drone = Recipe { drone: true, ..r };
+        assert_eq!(drone.folder(), "synth-s3-m0.2-d1-drone");
         let (dir, made) = recording(root.path(), r).unwrap();
         assert!(made && dir.join("recording_metas.csv").is_file());
         let before = std::fs::metadata(dir.join("Veh_smoothed_tracks.csv"))
@@ -289,5 +301,10 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
+        // The drone recipe is a recording of its own, made with the realism profile.
+        let (ddir, made) = recording(root.path(), drone).unwrap();
+        assert!(made && ddir != dir);
+        let tracks = |d: &Path| std::fs::read(d.join("Veh_smoothed_tracks.csv")).unwrap();
+        assert_ne!(tracks(&ddir), tracks(&dir));
     }
 }

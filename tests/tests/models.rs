@@ -1,7 +1,8 @@
 //! The shipped pretrained models under `models/`: every one is there, loads on the
 //! CPU, stays within the size budget, says how it was trained, and beats constant
 //! velocity in minADE and minFDE on a slice of data it never trained on (the generated
-//! validation seed for the vehicles, the last fifth of each SinD pedestrian
+//! drone-realism validation seed for the vehicles, where it must beat constant
+//! acceleration too, the last fifth of each SinD pedestrian
 //! recording, the other city for the two cross-city SinD models, the held-out scene
 //! of each ETH/UCY leave-one-out model).
 
@@ -10,7 +11,7 @@ use std::path::{Path, PathBuf};
 use burn::backend::NdArray;
 use kigan_common::dataset::Dataset;
 use kigan_common::eval::{EvalConfig, dataset_windows, evaluate_windows};
-use kigan_common::model::{ConstantVelocity, KiGanPredictor, load_model};
+use kigan_common::model::{ConstantAcceleration, ConstantVelocity, KiGanPredictor, load_model};
 use kigan_common::window::SceneWindow;
 use kigan_tests::{data_or_skip, workspace_root};
 use kigan_trainer::ckpt::CheckpointDir;
@@ -128,21 +129,41 @@ fn slice(ws: Vec<SceneWindow>, every: usize, max: usize) -> Vec<SceneWindow> {
 }
 
 #[test]
-fn synth_vehicles_beats_cv_on_the_validation_seed() {
+fn synth_vehicles_beats_cv_and_ca_on_the_drone_validation_seed() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("s3");
     kigan_common::synth::generate(
         &kigan_common::synth::SynthConfig {
             seed: 3,
             minutes: 1.5,
+            realism: kigan_common::synth::Realism::drone(),
             ..Default::default()
         },
         &rec,
     )
     .unwrap();
     let ds = Dataset::load(&rec).unwrap();
-    let ws = dataset_windows(&ds, 12, 12, 1).unwrap();
-    assert_beats_cv("synth-vehicles", &slice(ws, 5, 150), ds.dt_s);
+    let ws = slice(dataset_windows(&ds, 12, 12, 1).unwrap(), 5, 150);
+    let ((ade, fde), (cv_ade, cv_fde)) = model_vs_cv("synth-vehicles", &ws, ds.dt_s);
+    assert!(
+        ade < cv_ade && fde < cv_fde,
+        "not below CV {cv_ade:.3}/{cv_fde:.3}"
+    );
+    let ecfg = EvalConfig {
+        obs_len: 12,
+        pred_len: 12,
+        stride: 1,
+        k: 20,
+        batch: 32,
+    };
+    let ca = ConstantAcceleration {
+        pred_len: 12,
+        dt: ds.dt_s as f32,
+    };
+    let c = evaluate_windows(&ca, &ws, &ecfg, "synth-vehicles").unwrap();
+    eprintln!("synth-vehicles: CA {:.3}/{:.3}", c.ade, c.fde);
+    assert!(ade < c.ade, "minADE {ade:.3} not below CA {:.3}", c.ade);
+    assert!(fde < c.fde, "minFDE {fde:.3} not below CA {:.3}", c.fde);
 }
 
 #[test]

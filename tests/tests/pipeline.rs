@@ -1263,6 +1263,14 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         log.contains("serving the model") && log.contains("(--init-from)"),
         "{log}"
     );
+    // Served, trained on and validated on: recordings with the drone realism profile.
+    for seed in [
+        "synth-s2-m0.3-d1-drone",
+        "synth-s1-m10-d1-drone",
+        "synth-s3-m5-d1-drone",
+    ] {
+        assert!(cache.join("synth").join(seed).is_dir(), "no {seed}:\n{log}");
+    }
     assert_nothing_lost(&r);
     let served = versions(&r);
     assert_eq!(

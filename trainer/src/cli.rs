@@ -78,6 +78,14 @@ enum PoolingArg {
     None,
 }
 
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum DecoderArg {
+    /// Each step's displacement (the paper).
+    Paper,
+    /// A correction to constant velocity.
+    CvResidual,
+}
+
 /// Train KI-GAN and write checkpoints.
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -123,6 +131,11 @@ pub struct TrainArgs {
     /// Pool at every decoder step (the public code's default) instead of once.
     #[arg(long)]
     pool_every_step: bool,
+    /// What the decoder outputs: each step's displacement (the paper) or a correction
+    /// to constant velocity (`KiGanConfig::cv_residual`). Default: a correction, unless
+    /// --config sets `cv_residual` (chosen by an A/B, `bench/results/training.md`).
+    #[arg(long, value_enum)]
+    decoder: Option<DecoderArg>,
     /// Checkpoint directory.
     #[arg(long)]
     out: PathBuf,
@@ -217,12 +230,14 @@ pub struct TrainArgs {
 }
 
 fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
+    let mut residual_set = false;
     let mut c = match &a.config {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             let v: toml::Value =
                 toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+            residual_set = v.get("cv_residual").is_some();
             KiGanConfig::from_value_with_defaults(
                 serde_json::to_value(v).with_context(|| format!("reading {}", p.display()))?,
             )
@@ -250,6 +265,11 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
     }
     if a.pool_every_step {
         c.pool_every_step = true;
+    }
+    match a.decoder {
+        Some(d) => c.cv_residual = d == DecoderArg::CvResidual,
+        None if residual_set => {}
+        None => c.cv_residual = true,
     }
     Ok(c)
 }
@@ -409,4 +429,48 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        train: TrainArgs,
+    }
+
+    fn config(args: &[&str]) -> KiGanConfig {
+        let cli = Cli::try_parse_from(
+            ["kigan-train", "--out", "x", "--data", "d"]
+                .iter()
+                .chain(args),
+        )
+        .expect("valid arguments");
+        model_config(&cli.train).expect("valid configuration")
+    }
+
+    /// The decoder corrects constant velocity unless told otherwise, by the flag or by
+    /// a configuration file that names `cv_residual`.
+    #[test]
+    fn decoder_default_is_the_cv_residual() {
+        assert!(config(&[]).cv_residual);
+        assert!(config(&["--small"]).cv_residual);
+        assert!(!config(&["--decoder", "paper"]).cv_residual);
+        let dir = tempfile::tempdir().unwrap();
+        let (named, silent) = (
+            dir.path().join("named.toml"),
+            dir.path().join("silent.toml"),
+        );
+        std::fs::write(&named, "cv_residual = false\nembedding_dim = 8\n").unwrap();
+        std::fs::write(&silent, "embedding_dim = 8\n").unwrap();
+        let named = named.to_str().unwrap();
+        let silent = silent.to_str().unwrap();
+        let c = config(&["--config", named]);
+        assert!(!c.cv_residual && c.embedding_dim == 8);
+        assert!(config(&["--config", silent]).cv_residual);
+        assert!(config(&["--config", named, "--decoder", "cv-residual"]).cv_residual);
+    }
 }

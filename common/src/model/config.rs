@@ -131,6 +131,14 @@ pub struct KiGanConfig {
     /// by side; every row is computed exactly as on one thread.
     #[config(default = 0)]
     pub cpu_threads: usize,
+    /// Decode a correction to constant velocity: sample `k`'s position at step `t` is
+    /// `p_T + t·d_T + Σ_{s≤t} r_s`, where `d_T` is the last observed displacement and
+    /// `r_s` the decoder's output, instead of `p_T + Σ_{s≤t} r_s` (the paper). With
+    /// `r = 0` the forecast is exactly constant velocity, so the network spends its
+    /// capacity on what CV gets wrong rather than on reproducing a metre per frame to
+    /// the centimetre. Off in older checkpoints.
+    #[config(default = false)]
+    pub cv_residual: bool,
     /// Table 3 ablation: traffic-signal encoder on/off.
     #[config(default = true)]
     pub use_traffic: bool,

@@ -18,7 +18,7 @@
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{Tensor, TensorData, backend::Backend};
+use burn::tensor::{Int, Tensor, TensorData, backend::Backend};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -63,6 +63,8 @@ pub struct KiGan<B: Backend> {
     pub dt: f64,
     /// Fold the linear read-out/embedding chain into the recurrence.
     pub fold_decoder: bool,
+    /// [`KiGanConfig::cv_residual`]: the decoder's output corrects constant velocity.
+    pub cv_residual: bool,
     /// [`KiGanConfig::cpu_threads`]: 0 = as many as the process may use, 1 = one.
     pub cpu_threads: usize,
 }
@@ -136,6 +138,7 @@ impl KiGanConfig {
             noise_dim: self.noise_dim,
             dt: self.dt,
             fold_decoder: self.fold_decoder,
+            cv_residual: self.cv_residual,
             cpu_threads: self.cpu_threads,
         }))
     }
@@ -420,11 +423,18 @@ impl<B: Backend> KiGan<B> {
                 )
             };
             let mut parts = par_map(blocks.clone(), run);
-            let abs = if parts.len() == 1 {
+            let mut abs = if parts.len() == 1 {
                 parts.pop().expect("one block")
             } else {
                 Tensor::cat(parts, 0)
             }; // [N,P,2]
+            if self.cv_residual {
+                // + t·d_T for t = 1..=P.
+                let steps = Tensor::<B, 1, Int>::arange(1..p as i64 + 1, &device)
+                    .float()
+                    .reshape([1, p, 1]); // [1,P,1]
+                abs = abs + rep(&encoded.last_disp).unsqueeze_dim::<3>(1) * steps; // [N,P,2]
+            }
             return Ok(self.finish(abs, encoded, k));
         }
 
@@ -440,6 +450,8 @@ impl<B: Backend> KiGan<B> {
         };
         let mut pos = pos;
         let mut disp = rep(&encoded.last_disp); // [N,2]
+        // The constant-velocity part of each step (zero unless `cv_residual`).
+        let cv_step = self.cv_residual.then(|| disp.clone()); // [N,2]
         let mut positions = Vec::with_capacity(p);
         let step_mask = encoded
             .mask
@@ -458,12 +470,16 @@ impl<B: Backend> KiGan<B> {
             let gx = affine_prepared(emb, &w_x, bias(&self.dec_lstm.input)); // [N,4H]
             state = self.dec_lstm.step_prepared(gx, Some(state), &w_h);
             disp = affine_prepared(state.hidden.clone(), &w_out, bias(&self.dec_out)); // [N,2]
-            pos = pos + disp.clone();
+            let step = match &cv_step {
+                Some(cv) => disp.clone() + cv.clone(),
+                None => disp.clone(),
+            }; // [N,2]
+            pos = pos + step.clone();
             positions.push(pos.clone());
             if let (Some(pool), Some(mlp)) = (&self.step_pool, &self.step_mlp) {
                 let out = pool.forward(PoolInput {
                     pos: pos.clone().reshape([k * b, a, 2]),
-                    vel: disp.clone().div_scalar(self.dt).reshape([k * b, a, 2]),
+                    vel: step.div_scalar(self.dt).reshape([k * b, a, 2]),
                     hidden: state.hidden.clone().reshape([k * b, a, h_dec]),
                     mask: step_mask.clone(),
                 });
@@ -603,6 +619,10 @@ pub(crate) mod tests {
             base.clone(),
             base.clone().with_pool_every_step(true),
             base.clone().with_fold_decoder(false),
+            base.clone().with_cv_residual(true),
+            base.clone()
+                .with_cv_residual(true)
+                .with_pool_every_step(true),
             base.clone().with_pooling(Pooling::SocialGan),
             base.clone()
                 .with_pooling(Pooling::SocialLstm)
@@ -826,6 +846,66 @@ pub(crate) mod tests {
         let y = to_vec(unfolded.forward(&batch, noise).expect("fwd").positions);
         for (x, y) in x.iter().zip(&y) {
             assert!((x - y).abs() < 1e-4 * (1.0 + x.abs()), "{x} vs {y}");
+        }
+    }
+
+    /// With `cv_residual` the decoder's output corrects constant velocity: the same
+    /// weights give the plain forecast plus `t·d_T` (folded and unfolded alike), and a
+    /// read-out of zero gives constant velocity itself, `p_T + t·(p_T − p_{T−1})`,
+    /// computed here by hand from the batch.
+    #[test]
+    fn cv_residual_adds_constant_velocity() {
+        let dev = Default::default();
+        let cfg = test_config();
+        let (obs, pred) = (cfg.obs_len, cfg.pred_len);
+        let host = synthetic_batch(&[3, 1], 3, obs, 9);
+        let batch = SceneBatch::from_host(&host, &dev).expect("batch");
+        let shape = [2, 2, 3, cfg.noise_dim];
+        let noise = || noise_tensor(host_noise(shape, 4), shape);
+        let plain = cfg.init::<B>(&dev).expect("valid config");
+        let run = |m: &KiGan<B>| to_vec(m.forward(&batch, noise()).expect("fwd").positions);
+        // The CV step t·d_T of slot (b, a), step t (1-based), coordinate c.
+        let cv = |slot: usize, t: usize, c: usize| {
+            let last = (slot * obs + obs - 1) * 2 + c;
+            let d = host.obs_xy[last] - host.obs_xy[last - 2];
+            (host.obs_xy[last], t as f32 * d)
+        };
+        for fold in [true, false] {
+            let mut base = plain.clone();
+            base.fold_decoder = fold;
+            let mut residual = base.clone();
+            residual.cv_residual = true;
+            let (x, y) = (run(&base), run(&residual));
+            for (i, (x, y)) in x.iter().zip(&y).enumerate() {
+                let (c, t, slot) = (i % 2, i / 2 % pred + 1, i / (2 * pred) % 6);
+                let want = if host.mask[slot] == 1.0 {
+                    cv(slot, t, c).1
+                } else {
+                    0.0
+                };
+                assert!(
+                    (y - x - want).abs() < 1e-4 * (1.0 + x.abs()),
+                    "fold {fold} {i}: {y} − {x} ≠ {want}"
+                );
+            }
+            // Zero read-out: exactly constant velocity.
+            let mut zero = residual.clone();
+            zero.dec_out = LinearConfig::new(cfg.decoder_hidden, 2)
+                .with_initializer(burn::nn::Initializer::Zeros)
+                .init(&dev);
+            for (i, y) in run(&zero).iter().enumerate() {
+                let (c, t, slot) = (i % 2, i / 2 % pred + 1, i / (2 * pred) % 6);
+                let want = if host.mask[slot] == 1.0 {
+                    let (p, d) = cv(slot, t, c);
+                    p + d
+                } else {
+                    0.0
+                };
+                assert!(
+                    (y - want).abs() < 1e-4 * (1.0 + want.abs()),
+                    "fold {fold} {i}: {y} ≠ CV {want}"
+                );
+            }
         }
     }
 

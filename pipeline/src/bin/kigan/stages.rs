@@ -245,26 +245,30 @@ const MAIN_JOB_TRAIN_ARGS: &str = "--batch 16 --epochs 1000 --keep 5 --val-windo
 /// Step checkpoints, each validated, so that a new user sees scored versions arrive
 /// within minutes on a laptop CPU (an epoch of the main job's recording is ~370 steps).
 const MAIN_JOB_STEP_ARGS: &str = "--checkpoint-every 60 --validate-checkpoints";
-/// The main job's training recording (generated into the cache).
+/// The main job's training recording (generated into the cache). All of the main
+/// job's recordings have the drone realism profile, as the shipped `synth-vehicles`
+/// model's do.
 const TRAIN_RECIPE: kigan_pipeline::cache::Recipe = kigan_pipeline::cache::Recipe {
     seed: 1,
     minutes: 10.0,
     density: 1.0,
+    drone: true,
 };
-/// The main job's validation recording: `kigan synth --seed 3 --minutes 5`, the one the
-/// shipped `synth-vehicles` was validated on (seed 2 is served).
+/// The main job's validation recording: `kigan synth --seed 3 --minutes 5 --realism
+/// drone`, the one the shipped `synth-vehicles` was validated on (seed 2 is served).
 const VAL_RECIPE: kigan_pipeline::cache::Recipe = kigan_pipeline::cache::Recipe {
     seed: 3,
     minutes: 5.0,
     density: 1.0,
+    drone: true,
 };
 /// Added when fine-tuning a trained model (`--init-from`): a fresh Adam at the paper's
 /// 1e-3 first throws the model away (validation minADE of the shipped vehicles model
 /// 0.064 → 0.08–0.16 over 480 steps), 3e-4 holds for ~350 steps and then diverges,
 /// 1e-4 improves it to 0.051–0.056 at every checkpoint (`bench/results/training.md`).
-/// The shipped models were trained with the variety loss per agent; fine-tuning keeps
-/// the objective they were trained with (the trainer's default is per scene).
-const MAIN_JOB_FINETUNE_ARGS: &str = "--lr-g 1e-4 --lr-d 1e-4 --variety agent";
+/// The shipped vehicle model was trained with the trainer's own objective (the
+/// variety loss per scene), which fine-tuning keeps.
+const MAIN_JOB_FINETUNE_ARGS: &str = "--lr-g 1e-4 --lr-d 1e-4";
 /// Added when training from scratch: the small model (a fine-tuned or resumed model
 /// keeps its checkpoint's configuration).
 const MAIN_JOB_FRESH_ARGS: &str = "--small";
@@ -351,6 +355,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
                 seed: 2,
                 minutes: a.minutes,
                 density: 1.0,
+                drone: true,
             };
             let (dir, made) =
                 cache::recording(&root, recipe).context("kigan run: the default recording")?;
