@@ -43,6 +43,22 @@ PY
   python3 - "$tmp" "$dst" "models/$n" <<'PY'
 import json, os, sys
 tmp, dst, rel = sys.argv[1:]
+
+def join_curve(prev_path, base):
+    # The earlier round's curve up to its checkpoint, then this run's, counted on.
+    prev = []
+    if os.path.isfile(prev_path):
+        prev = [json.loads(l) for l in open(prev_path) if l.strip()]
+        prev = [e for e in prev if e["epoch"] <= base["epoch"]]
+    new = []
+    if os.path.isfile(f"{tmp}/losses.jsonl"):
+        new = [json.loads(l) for l in open(f"{tmp}/losses.jsonl") if l.strip()]
+    for e in new:
+        e["epoch"] += base["epoch"]; e["step"] += base["step"]; e["train_s"] += base["train_s"]
+    with open(f"{tmp}/losses.jsonl", "w") as f:
+        for e in prev + new:
+            f.write(json.dumps(e) + "\n")
+
 m = json.load(open(f"{tmp}/meta.json"))
 m["has_optimizer"] = False
 cmd = m.get("command") or ""
@@ -58,34 +74,11 @@ if fine_tuned and os.path.isfile(old_meta):
         "val_fde": old.get("val_fde")}]
     if not m.get("history"):  # a run from before the trainer wrote it
         m["history"] = rounds
-    base = m["history"][-1]
-    prev = []
-    if os.path.isfile(f"{dst}/losses.jsonl"):
-        prev = [json.loads(l) for l in open(f"{dst}/losses.jsonl") if l.strip()]
-        prev = [l for l in prev if l["epoch"] <= base["epoch"]]
-    new = []
-    if os.path.isfile(f"{tmp}/losses.jsonl"):
-        for l in open(f"{tmp}/losses.jsonl"):
-            if l.strip():
-                e = json.loads(l)
-                e["epoch"] += base["epoch"]; e["step"] += base["step"]
-                e["train_s"] += base["train_s"]
-                new.append(e)
-    with open(f"{tmp}/losses.jsonl", "w") as f:
-        for e in prev + new:
-            f.write(json.dumps(e) + "\n")
+    join_curve(f"{dst}/losses.jsonl", m["history"][-1])
 first = os.environ.get("FIRST_CURVE")
 if first and not fine_tuned and m.get("history"):
     # A run fine-tuned from a checkpoint outside models/: its first round's curve.
-    base = m["history"][-1]
-    prev = [json.loads(l) for l in open(first) if l.strip()]
-    prev = [e for e in prev if e["epoch"] <= base["epoch"]]
-    new = [json.loads(l) for l in open(f"{tmp}/losses.jsonl") if l.strip()]
-    for e in new:
-        e["epoch"] += base["epoch"]; e["step"] += base["step"]; e["train_s"] += base["train_s"]
-    with open(f"{tmp}/losses.jsonl", "w") as f:
-        for e in prev + new:
-            f.write(json.dumps(e) + "\n")
+    join_curve(first, m["history"][-1])
 json.dump(m, open(f"{tmp}/meta.json", "w"), indent=2)
 PY
   rm -rf "$dst"; mv "$tmp" "$dst"; chmod 755 "$dst"

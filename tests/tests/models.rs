@@ -81,16 +81,21 @@ fn every_shipped_model_loads_and_says_how_it_was_trained() {
     );
 }
 
-/// minADE/minFDE (K = 20) of a shipped model and of CV on `windows`.
-fn model_vs_cv(name: &str, windows: &[SceneWindow], dt: f64) -> ((f64, f64), (f64, f64)) {
-    let (model, cfg) = load_model::<NdArray>(models_dir().join(name), &Default::default()).unwrap();
-    let ecfg = EvalConfig {
-        obs_len: cfg.obs_len,
-        pred_len: cfg.pred_len,
+/// How every model here is scored: K = 20, stride 1.
+fn eval_config(obs_len: usize, pred_len: usize) -> EvalConfig {
+    EvalConfig {
+        obs_len,
+        pred_len,
         stride: 1,
         k: 20,
         batch: 32,
-    };
+    }
+}
+
+/// minADE/minFDE (K = 20) of a shipped model and of CV on `windows`.
+fn model_vs_cv(name: &str, windows: &[SceneWindow], dt: f64) -> ((f64, f64), (f64, f64)) {
+    let (model, cfg) = load_model::<NdArray>(models_dir().join(name), &Default::default()).unwrap();
+    let ecfg = eval_config(cfg.obs_len, cfg.pred_len);
     let p = KiGanPredictor::<NdArray> {
         model,
         device: Default::default(),
@@ -149,18 +154,11 @@ fn synth_vehicles_beats_cv_and_ca_on_the_drone_validation_seed() {
         ade < cv_ade && fde < cv_fde,
         "not below CV {cv_ade:.3}/{cv_fde:.3}"
     );
-    let ecfg = EvalConfig {
-        obs_len: 12,
-        pred_len: 12,
-        stride: 1,
-        k: 20,
-        batch: 32,
-    };
     let ca = ConstantAcceleration {
         pred_len: 12,
         dt: ds.dt_s as f32,
     };
-    let c = evaluate_windows(&ca, &ws, &ecfg, "synth-vehicles").unwrap();
+    let c = evaluate_windows(&ca, &ws, &eval_config(12, 12), "synth-vehicles").unwrap();
     eprintln!("synth-vehicles: CA {:.3}/{:.3}", c.ade, c.fde);
     assert!(ade < c.ade, "minADE {ade:.3} not below CA {:.3}", c.ade);
     assert!(fde < c.fde, "minFDE {fde:.3} not below CA {:.3}", c.fde);

@@ -623,7 +623,6 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         let scale = self.lr_scale * step_decay(self.step, self.cfg.lr_half_life);
         let lr_d = self.cfg.lr_d * scale;
         let lr_g = self.cfg.lr_g * scale;
-        // Every reported number stays on the device until one read at the end.
         // Every reported number stays on the device until one read at the end, in the
         // order of `StepLosses::from_array`.
         let mut d_stats: Option<Vec<Tensor<B::InnerBackend, 1>>> = None;
