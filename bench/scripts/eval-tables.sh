@@ -2,7 +2,8 @@
 # Scores the runs of `train-recipes.sh tables` on a test recording and prints the
 # paper's Tables 2-4 as markdown: per variant the mean ± sample standard deviation over
 # its seeds of minADE / minFDE (K = 20, per agent), with CV and CA on the same windows,
-# then the per-phase and per-class breakdown of VAP-Net against CV and CA.
+# then the per-phase, per-class and per-manoeuvre breakdown of VAP-Net against CV and
+# CA (the manoeuvre rows only where the cached scores have them).
 #
 #   bash bench/scripts/eval-tables.sh RUNS TEST [PRED]
 #
@@ -55,11 +56,13 @@ for v in ["vap", "sgan", "nopool", "no-traffic", "no-motion", "no-physical"]:
     print(f"| {names[v]} | {','.join(x[0] for x in xs)} | {steps:.0f} | {ms(a)} | {ms(f)} | "
           f"{pct(a, cv['ade'])} / {pct(f, cv['fde'])} | {pct(a, ca['ade'])} / {pct(f, ca['fde'])} |")
 if "vap" in runs:
-    for key, title in (("by_phase", "phase"), ("by_class", "class")):
+    for key, title in (("by_phase", "phase"), ("by_class", "class"), ("by_manoeuvre", "manoeuvre")):
+        if not cv.get(key):
+            continue
         print(f"\n| {title} | agents | CV minADE / minFDE | CA | KI-GAN (VAP-Net), mean of seeds | vs CA (ADE / FDE) |")
         print("| --- | ---: | --- | --- | --- | --- |")
         for g, c in cv[key].items():
-            k = [x[1][key][g] for x in runs["vap"] if g in x[1][key]]
+            k = [x[1][key][g] for x in runs["vap"] if g in x[1].get(key, {})]
             if not k:
                 continue
             ka = st.mean(x["ade"] for x in k); kf = st.mean(x["fde"] for x in k)

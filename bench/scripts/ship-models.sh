@@ -16,6 +16,9 @@
 # losses.jsonl is the shipped curve up to the shipped checkpoint followed by the
 # run's, its epochs, steps and seconds counted on from there. A run that fine-tuned a
 # checkpoint from elsewhere gets the same with FIRST_CURVE=<that run's losses.jsonl>.
+# The generator's weights are stored in half precision (`kigan convert`; KIGAN names
+# the binary, default target/release/kigan): on every shipped model that changed
+# minADE and minFDE by under 0.2 % (accuracy.md); HALF=0 keeps full precision.
 set -euo pipefail
 RUNS=$1; shift
 names=("$@")
@@ -82,5 +85,6 @@ if first and not fine_tuned and m.get("history"):
 json.dump(m, open(f"{tmp}/meta.json", "w"), indent=2)
 PY
   rm -rf "$dst"; mv "$tmp" "$dst"; chmod 755 "$dst"
+  [ "${HALF:-1}" = 1 ] && "${KIGAN:-$root/target/release/kigan}" convert --checkpoint "$dst" --out "$dst" --precision half
   echo "models/$n <- $src/$v ($(du -sh "$dst" | cut -f1))"
 done

@@ -28,7 +28,13 @@
 # flip one switch of), AB_HALF_LIFE (steps, for ab-lr-decay; 120), INIT_FROM (a folder of models:
 # each run starts from INIT_FROM/<name> and CFG is not used), ARGS (added to every
 # run), PARALLEL (runs at a time, default 4: fifteen at once filled an H100's 80 GB and
-# one run died of it; five at once gave 1.2× the samples/s of one alone, training.md).
+# one run died of it; five at once gave 1.2× the samples/s of one alone, training.md),
+# GPU_RUNS (with DEVICE=cuda, only the first GPU_RUNS runs use the card; the others
+# train on this machine's CPU cores, one thread each: a small model trains about as
+# fast on one core as its share of a time-sliced GPU), SEED_RUNS (a folder of tarballs
+# a previous call packed: unpacked into $RUNS first, so that RESUME=1 continues them)
+# and LATEST=all (pack the latest checkpoint, optimizer state included, of every run,
+# not only of the shipped models).
 set -uo pipefail
 BIN=${BIN:-gpu-train}
 DATA=${DATA:-cache/devdata}
@@ -38,6 +44,9 @@ MINUTES=${MINUTES:-8}
 DEVICE=${DEVICE:-cuda}
 CFG=${CFG-trainer/configs/medium.toml}
 mkdir -p "$OUT" "$RUNS" "$DATA"
+if [ -n "${SEED_RUNS:-}" ]; then
+  for f in "$SEED_RUNS"/*.tar.xz; do [ -f "$f" ] && tar -C "$RUNS" -xJf "$f"; done
+fi
 for f in "$BIN"/*.tar.xz; do [ -f "$f" ] && tar -C "$BIN" -xJf "$f"; done
 KT="$BIN/kigan-train"
 K="$BIN/kigan"
@@ -57,7 +66,7 @@ if [ ! -d "$S/drone-s1" ]; then
 fi
 CQ="$DATA/sind/chongqing_6_22_NR_1"
 CC="$DATA/sind/changchun_pudong_507_009"
-COMMON="--device $DEVICE --epochs 10000 --max-minutes $MINUTES --k 20 --batch $BATCH --no-progress --json --keep 2 --lr-patience 4 --early-stop 12 ${ARGS:-}"
+COMMON="--epochs 10000 --max-minutes $MINUTES --k 20 --batch $BATCH --no-progress --json --keep 2 --lr-patience 4 --early-stop 12 ${ARGS:-}"
 [ -z "${INIT_FROM:-}" ] && [ -n "$CFG" ] && COMMON="--config $CFG $COMMON"
 VEH="--data $S/drone-s1 --val $S/drone-s3 --val-windows 512"
 VEH_SMOOTH="--data $S/s1 --val $S/s3 --val-windows 512"
@@ -116,14 +125,20 @@ for w in "$@"; do
 done
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>/dev/null
 echo "$(date +%T) starting ${#names[@]} runs: ${names[*]}"
+i=0
 for n in "${names[@]}"; do
+  dev=$DEVICE; threads=""
+  if [ "$DEVICE" = cuda ] && [ -n "${GPU_RUNS:-}" ] && [ "$i" -ge "$GPU_RUNS" ]; then
+    dev=cpu; threads=1
+  fi
+  i=$((i + 1))
   args=$(recipe "$n") || { echo "unknown recipe $n"; continue; }
   extra=""
   [ "${RESUME:-0}" = 1 ] && [ -f "$RUNS/$n/latest" ] && extra="--resume"
   [ -n "${INIT_FROM:-}" ] && extra="$extra --init-from $INIT_FROM/$n"
   while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
   # shellcheck disable=SC2086
-  ( RUST_LOG=info "$KT" $args $COMMON --out "$RUNS/$n" $extra > "$RUNS/$n.json" 2> "$RUNS/$n.log"; \
+  ( RAYON_NUM_THREADS=${threads:-${RAYON_NUM_THREADS:-}} RUST_LOG=info "$KT" $args --device $dev $COMMON --out "$RUNS/$n" $extra > "$RUNS/$n.json" 2> "$RUNS/$n.log"; \
     echo "$(date +%T) $n exit $?" ) &
   sleep 1
 done
@@ -141,7 +156,7 @@ tar -cJf "$OUT/summaries.tar.xz" ./*.json ./*.log ./*.txt ./*/losses.jsonl 2>/de
 best=(); latest=()
 for n in "${names[@]}"; do
   [ -f "$n/best" ] && best+=("$n/$(cat "$n/best")" "$n/best")
-  case " $SHIP " in *" $n "*) [ -f "$n/latest" ] && latest+=("$n/$(cat "$n/latest")" "$n/latest") ;; esac
+  case " $SHIP ${LATEST:-} " in *" $n "*|*" all "*) [ -f "$n/latest" ] && latest+=("$n/$(cat "$n/latest")" "$n/latest") ;; esac
 done
 [ "${#best[@]}" -gt 0 ] && [ "${PACK:-1}" = 1 ] && tar -cJf "$OUT/best.tar.xz" --exclude='optim_*' "${best[@]}"
 half=$(( (${#latest[@]} / 4) * 2 ))

@@ -67,6 +67,7 @@ fn open_service(
     let name = NodeName::new(node_name).map_err(|e| err("node name")(format!("{e:?}")))?;
     let node = NodeBuilder::new()
         .name(&name)
+        .config(crate::iox::iceoryx2_config())
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| err("node")(e.to_string()))?;

@@ -1,12 +1,14 @@
 //! The ETH/UCY pedestrian benchmark: a reader for its plain-text files (frame, id, x, y;
 //! tabs or spaces; ids and frames written as ints or floats; 10 raw frames per step =
-//! 0.4 s) and the standard leave-one-out split built from `eth_ucy/{train,val}`, so the
+//! 0.4 s; frames, ids and positions checked against the readers' `table::limits`) and
+//! the standard leave-one-out split built from `eth_ucy/{train,val}`, so the
 //! model can be compared with the literature's 8-observed / 12-predicted numbers.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::agent::AgentClass;
+use crate::table::{check_range, limits};
 use crate::window::{AgentState, FrameData};
 
 /// Raw frame ids per data step.
@@ -33,7 +35,7 @@ pub enum EthUcyError {
         line: u64,
         column: &'static str,
         value: String,
-        reason: &'static str,
+        reason: String,
     },
     #[error("{path}: line {line}: expected 4 fields (frame, id, x, y), found {found}")]
     Fields {
@@ -100,25 +102,43 @@ impl EthFile {
                     found: fields.len(),
                 });
             }
-            let cell = |k: usize, column: &'static str, reason: &'static str| EthUcyError::Cell {
+            let cell = |k: usize, column: &'static str, reason: &str| EthUcyError::Cell {
                 path: path.to_path_buf(),
                 line: line_no,
                 column,
                 value: fields[k].to_string(),
-                reason,
+                reason: reason.to_string(),
             };
             let raw_frame =
                 parse_int(fields[0]).ok_or_else(|| cell(0, "frame", "not an integer"))?;
+            if raw_frame.abs() > limits::RAW_FRAME_ID {
+                return Err(cell(
+                    0,
+                    "frame",
+                    &format!(
+                        "frame id out of range (expected -{0} to {0})",
+                        limits::RAW_FRAME_ID
+                    ),
+                ));
+            }
             let id = parse_int(fields[1]).ok_or_else(|| cell(1, "id", "not an integer"))?;
+            if !(0..=i64::from(u32::MAX)).contains(&id) {
+                return Err(cell(
+                    1,
+                    "id",
+                    "agent id out of range (expected 0 to 4294967295)",
+                ));
+            }
             let num = |k: usize, column: &'static str| -> Result<f64, EthUcyError> {
                 let v: f64 = fields[k]
                     .parse()
                     .map_err(|_| cell(k, column, "not a number"))?;
-                if v.is_finite() {
-                    Ok(v)
-                } else {
-                    Err(cell(k, column, "non-finite number (NaN or infinity)"))
+                if !v.is_finite() {
+                    return Err(cell(k, column, "non-finite number (NaN or infinity)"));
                 }
+                check_range(v, -limits::POSITION_M, limits::POSITION_M, "position", "m")
+                    .map_err(|reason| cell(k, column, &reason))?;
+                Ok(v)
             };
             let x = num(2, "x")?;
             let y = num(3, "y")?;

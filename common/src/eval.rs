@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 
 use crate::agent::AgentClass;
 use crate::dataset::Dataset;
+use crate::manoeuvre::Manoeuvre;
 use crate::model::{
     AgentTrack, HostBatch, HostPrediction, HostScene, PredictError, Predictor, scene_key,
 };
@@ -145,10 +146,12 @@ pub struct EvalReport {
     pub by_class: BTreeMap<String, Errors>,
     /// Keyed by the phase code of the window's last observed frame, `"<code> <name>"`.
     pub by_phase: BTreeMap<String, Errors>,
+    /// Keyed by [`Manoeuvre`] name; empty unless [`EvalConfig::dt_s`] is given.
+    pub by_manoeuvre: BTreeMap<String, Errors>,
 }
 
 /// Evaluation settings.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EvalConfig {
     pub obs_len: usize,
     pub pred_len: usize,
@@ -157,6 +160,9 @@ pub struct EvalConfig {
     pub k: usize,
     /// Scene windows per predictor call.
     pub batch: usize,
+    /// Seconds per frame; with it the report also breaks the agents down by
+    /// [`Manoeuvre`] (which needs speeds in m/s).
+    pub dt_s: Option<f64>,
 }
 
 /// All windows of a dataset with their futures (stride as configured).
@@ -246,6 +252,7 @@ pub fn evaluate_windows(
     let mut all = Acc::default();
     let mut by_class: BTreeMap<AgentClass, Acc> = BTreeMap::new();
     let mut by_phase: BTreeMap<u8, Acc> = BTreeMap::new();
+    let mut by_manoeuvre: BTreeMap<Manoeuvre, Acc> = BTreeMap::new();
     let mut n_windows = 0u64;
     let p = cfg.pred_len;
     for chunk in windows.chunks(cfg.batch.max(1)) {
@@ -271,6 +278,12 @@ pub fn evaluate_windows(
                 .add(e[0], e[1], e[2], e[3]);
             let ph = *w.phases.last().unwrap_or(&phase::UNKNOWN);
             by_phase.entry(ph).or_default().add(e[0], e[1], e[2], e[3]);
+            if let Some(m) = cfg.dt_s.and_then(|dt| Manoeuvre::of(ag, dt)) {
+                by_manoeuvre
+                    .entry(m)
+                    .or_default()
+                    .add(e[0], e[1], e[2], e[3]);
+            }
         });
         n_windows += chunk.len() as u64;
     }
@@ -295,6 +308,10 @@ pub fn evaluate_windows(
         by_phase: by_phase
             .iter()
             .map(|(c, a)| (format!("{c} {}", phase::name(*c)), a.finish()))
+            .collect(),
+        by_manoeuvre: by_manoeuvre
+            .iter()
+            .map(|(m, a)| (m.to_string(), a.finish()))
             .collect(),
     })
 }
@@ -395,7 +412,7 @@ impl EvalReport {
         s
     }
 
-    /// Per-class and per-phase breakdown as markdown.
+    /// Per-class, per-phase and (when scored) per-manoeuvre breakdown as markdown.
     pub fn breakdown_markdown(&self) -> String {
         use std::fmt::Write;
         let mut s = String::new();
@@ -418,6 +435,16 @@ impl EvalReport {
                 "| phase | {k} | {} | {:.3} | {:.3} |",
                 e.agents, e.ade, e.fde
             );
+        }
+        // In the order of `Manoeuvre::ALL`, not alphabetically.
+        for m in Manoeuvre::ALL {
+            if let Some(e) = self.by_manoeuvre.get(m.name()) {
+                let _ = writeln!(
+                    s,
+                    "| manoeuvre | {m} | {} | {:.3} | {:.3} |",
+                    e.agents, e.ade, e.fde
+                );
+            }
         }
         s
     }
@@ -481,6 +508,7 @@ mod tests {
                 stride: 1,
                 k: 3,
                 batch: 2,
+                dt_s: Some(0.1),
             },
             "hand",
         )
@@ -498,5 +526,12 @@ mod tests {
         );
         assert_eq!(r.by_class["car"].agents, 3);
         assert_eq!(r.by_phase["1 NS green"].agents, 3);
+        // Speeds over two frames: anchors 1 and 2 still move at the horizon's end
+        // (10 and 5 m/s), anchor 3 has stood for two frames.
+        assert_eq!(r.by_manoeuvre["straight"].agents, 2);
+        assert!((r.by_manoeuvre["straight"].ade - 0.25).abs() < 1e-6);
+        assert_eq!(r.by_manoeuvre["stopping"].agents, 1);
+        assert!((r.by_manoeuvre["stopping"].fde - 2.0).abs() < 1e-6);
+        assert_eq!(r.by_manoeuvre.len(), 2);
     }
 }

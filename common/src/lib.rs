@@ -8,6 +8,8 @@ pub mod announce;
 pub mod dataset;
 pub mod ethucy;
 pub mod eval;
+pub mod iox;
+pub mod manoeuvre;
 pub mod model;
 pub mod msg;
 pub mod signal;

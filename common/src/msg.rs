@@ -6,7 +6,10 @@
 //! Every payload starts with a [`Header`] carrying [`LAYOUT_VERSION`]; readers check it
 //! and the agent count against the fixed capacity before touching the agent array, so a
 //! payload from a different build or a corrupt count is rejected, never read out of
-//! bounds.
+//! bounds. Any bit pattern is a valid payload, so the values are checked too
+//! ([`Frame::validate`], [`Window::validate`], [`Prediction::validate`]): a NaN position
+//! or a phase or class code outside its table would otherwise reach the model or the
+//! scores. Each failure has a [`Reason`], what the stages count rejections by.
 //!
 //! | payload | capacity | size |
 //! | --- | --- | --- |
@@ -16,6 +19,9 @@
 
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
+
+use crate::agent::AgentClass;
+use crate::signal::phase;
 
 pub use crate::window::MAX_AGENTS;
 
@@ -29,7 +35,7 @@ pub const MAX_PRED: usize = 18;
 pub const MAX_K: usize = 20;
 
 /// Why a received payload was rejected.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum MsgError {
     #[error(
         "payload layout version {found}, expected {expected} (peer built from another version?)"
@@ -43,7 +49,88 @@ pub enum MsgError {
     },
     #[error("too many agents for a payload: {count} > {capacity}")]
     TooMany { count: usize, capacity: usize },
+    #[error("agent {id} (slot {slot}): {field} is {value} (not finite)")]
+    NonFinite {
+        slot: usize,
+        id: u32,
+        field: &'static str,
+        value: f32,
+    },
+    #[error(
+        "phase code {code} at step {step} is not a phase (0..{})",
+        phase::COUNT
+    )]
+    Phase { step: usize, code: u8 },
+    #[error(
+        "agent {id} (slot {slot}): class code {code} is not a class (0..{})",
+        AgentClass::COUNT
+    )]
+    Class { slot: usize, id: u32, code: u8 },
 }
+
+/// What a rejected payload was rejected for: the name of the counter it goes to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Reason {
+    /// The payload's layout version is not this build's.
+    LayoutVersion,
+    /// A count (agents, steps, samples) beyond the payload's capacity.
+    OverCapacity,
+    /// A NaN or infinite value.
+    NonFinite,
+    /// A phase code outside KI-GAN's table.
+    PhaseCode,
+    /// An agent class code outside the class table.
+    ClassCode,
+}
+
+impl MsgError {
+    /// The counter this rejection goes to.
+    pub fn reason(&self) -> Reason {
+        match self {
+            MsgError::Layout { .. } => Reason::LayoutVersion,
+            MsgError::Capacity { .. } | MsgError::TooMany { .. } => Reason::OverCapacity,
+            MsgError::NonFinite { .. } => Reason::NonFinite,
+            MsgError::Phase { .. } => Reason::PhaseCode,
+            MsgError::Class { .. } => Reason::ClassCode,
+        }
+    }
+}
+
+fn check_phase(step: usize, code: u8) -> Result<(), MsgError> {
+    if (code as usize) < phase::COUNT {
+        Ok(())
+    } else {
+        Err(MsgError::Phase { step, code })
+    }
+}
+
+fn check_class(slot: usize, id: u32, code: u8) -> Result<(), MsgError> {
+    if AgentClass::from_code(code).is_some() {
+        Ok(())
+    } else {
+        Err(MsgError::Class { slot, id, code })
+    }
+}
+
+/// The first non-finite value of `fields` (name, value), as an error for agent `id`.
+fn check_finite<'a>(
+    slot: usize,
+    id: u32,
+    fields: impl IntoIterator<Item = (&'static str, &'a f32)>,
+) -> Result<(), MsgError> {
+    match fields.into_iter().find(|(_, v)| !v.is_finite()) {
+        Some((field, &value)) => Err(MsgError::NonFinite {
+            slot,
+            id,
+            field,
+            value,
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Names of the six per-step values of a [`WindowAgentRecord`].
+const OBS_FIELDS: [&str; 6] = ["x", "y", "vx", "vy", "ax", "ay"];
 
 /// Common header of every payload.
 #[repr(C)]
@@ -155,6 +242,31 @@ impl Frame {
         let n = self.header.check(MAX_AGENTS, "agents")?;
         Ok(&self.agents[..n])
     }
+
+    /// [`Frame::agents`], after also checking every value: the phase and class codes in
+    /// their tables, every number finite.
+    pub fn validate(&self) -> Result<&[AgentRecord], MsgError> {
+        let agents = self.agents()?;
+        check_phase(0, self.phase)?;
+        for (slot, a) in agents.iter().enumerate() {
+            check_class(slot, a.id, a.class)?;
+            check_finite(
+                slot,
+                a.id,
+                [
+                    ("x", &a.x),
+                    ("y", &a.y),
+                    ("vx", &a.vx),
+                    ("vy", &a.vy),
+                    ("ax", &a.ax),
+                    ("ay", &a.ay),
+                    ("length", &a.length),
+                    ("width", &a.width),
+                ],
+            )?;
+        }
+        Ok(agents)
+    }
 }
 
 /// One agent of a [`Window`].
@@ -201,6 +313,25 @@ impl Window {
         let n = self.header.check(MAX_AGENTS, "agents")?;
         Ok(&self.agents[..n])
     }
+
+    /// [`Window::agents`], after also checking every value the model reads: the phase
+    /// code of each observed step, each agent's class code, and every observed number
+    /// and size finite.
+    pub fn validate(&self) -> Result<&[WindowAgentRecord], MsgError> {
+        let agents = self.agents()?;
+        let obs = self.obs_len as usize;
+        for (step, &code) in self.phases[..obs].iter().enumerate() {
+            check_phase(step, code)?;
+        }
+        for (slot, a) in agents.iter().enumerate() {
+            check_class(slot, a.id, a.class)?;
+            check_finite(slot, a.id, [("length", &a.length), ("width", &a.width)])?;
+            for step in &a.obs[..obs] {
+                check_finite(slot, a.id, OBS_FIELDS.into_iter().zip(step))?;
+            }
+        }
+        Ok(agents)
+    }
 }
 
 /// K sampled futures of every agent of one window.
@@ -242,6 +373,21 @@ impl Prediction {
         let n = self.header.check(MAX_AGENTS, "agents")?;
         Ok((n, self.k as usize, self.pred_len as usize))
     }
+
+    /// [`Prediction::checked_dims`], after also checking that every valid position is
+    /// finite and every class code is in the table.
+    pub fn validate(&self) -> Result<(usize, usize, usize), MsgError> {
+        let (n, k, pred_len) = self.checked_dims()?;
+        for a in 0..n {
+            check_class(a, self.ids[a], self.classes[a])?;
+            for s in 0..k {
+                for xy in &self.positions[s][a][..pred_len] {
+                    check_finite(a, self.ids[a], [("x", &xy[0]), ("y", &xy[1])])?;
+                }
+            }
+        }
+        Ok((n, k, pred_len))
+    }
 }
 
 /// Nanoseconds since the Unix epoch (the clock of [`Stamps`]; shared by every process
@@ -282,5 +428,84 @@ mod tests {
         assert_eq!(p.checked_dims().unwrap(), (2, 20, 12));
         p.pred_len = 19;
         assert!(p.checked_dims().is_err());
+    }
+
+    fn good_window() -> Box<Window> {
+        let mut w: Box<Window> = bytemuck::zeroed_box();
+        w.header = Header::new(0, 0, 20, 2, 0.0);
+        w.obs_len = 3;
+        w.parts = 1;
+        w.phases[..3].copy_from_slice(&[1, 2, 3]);
+        for (i, a) in w.agents[..2].iter_mut().enumerate() {
+            a.id = 7 + i as u32;
+            a.class = AgentClass::Pedestrian.code();
+            a.length = 0.5;
+            a.width = 0.5;
+        }
+        w
+    }
+
+    #[test]
+    fn window_values_are_checked() {
+        let w = good_window();
+        assert_eq!(w.validate().unwrap().len(), 2);
+
+        let mut nan = good_window();
+        nan.agents[1].obs[2][3] = f32::NAN;
+        let e = nan.validate().unwrap_err();
+        assert_eq!(e.reason(), Reason::NonFinite);
+        assert!(
+            e.to_string().contains("agent 8") && e.to_string().contains("vy"),
+            "{e}"
+        );
+        // Beyond obs_len or agent_count nothing is read.
+        let mut unread = good_window();
+        unread.agents[1].obs[3][0] = f32::NAN;
+        unread.agents[2].length = f32::INFINITY;
+        unread.phases[5] = 200;
+        assert!(unread.validate().is_ok());
+
+        let mut phase = good_window();
+        phase.phases[1] = phase::COUNT as u8;
+        assert_eq!(phase.validate().unwrap_err().reason(), Reason::PhaseCode);
+        let mut class = good_window();
+        class.agents[0].class = AgentClass::COUNT as u8;
+        assert_eq!(class.validate().unwrap_err().reason(), Reason::ClassCode);
+        let mut size = good_window();
+        size.agents[0].width = f32::NEG_INFINITY;
+        assert_eq!(size.validate().unwrap_err().reason(), Reason::NonFinite);
+        let mut layout = good_window();
+        layout.header.layout_version = 2;
+        assert_eq!(
+            layout.validate().unwrap_err().reason(),
+            Reason::LayoutVersion
+        );
+        let mut count = good_window();
+        count.header.agent_count = MAX_AGENTS as u32 + 1;
+        assert_eq!(count.validate().unwrap_err().reason(), Reason::OverCapacity);
+    }
+
+    #[test]
+    fn frame_and_prediction_values_are_checked() {
+        let mut f: Frame = Zeroable::zeroed();
+        f.header = Header::new(0, 0, 0, 1, 0.0);
+        f.phase = phase::EW_YELLOW;
+        assert!(f.validate().is_ok());
+        f.agents[0].vx = f32::NAN;
+        assert_eq!(f.validate().unwrap_err().reason(), Reason::NonFinite);
+        f.agents[0].vx = 0.0;
+        f.phase = 9;
+        assert_eq!(f.validate().unwrap_err().reason(), Reason::PhaseCode);
+
+        let mut p: Box<Prediction> = bytemuck::zeroed_box();
+        p.header = Header::new(0, 0, 0, 1, 0.0);
+        p.k = 2;
+        p.pred_len = 3;
+        assert!(p.validate().is_ok());
+        p.positions[1][0][2][1] = f32::INFINITY;
+        assert_eq!(p.validate().unwrap_err().reason(), Reason::NonFinite);
+        p.positions[1][0][2][1] = 0.0;
+        p.positions[2][0][0][0] = f32::NAN; // sample 2 of k = 2: not read
+        assert!(p.validate().is_ok());
     }
 }

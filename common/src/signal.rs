@@ -427,6 +427,7 @@ mod tests {
                     line: i as u64 + 2,
                 })
                 .collect(),
+            repeated: Vec::new(),
         }
     }
 

@@ -1,14 +1,17 @@
 //! Typed readers for every file of a SinD recording (see `SinD-Format.md`): vehicle and
 //! pedestrian tracks, their metadata, the traffic-light timeline and the recording
 //! metadata. A recording is a folder; its files are found by name pattern. Columns are
-//! read by header name (the real `Veh_tracks_meta.csv` puts width before length), and
-//! every bad cell is reported with its file, line and column.
+//! read by header name (the real `Veh_tracks_meta.csv` puts width before length), every
+//! number with a physical meaning is checked against [`limits`], and every bad cell is
+//! reported with its file, line and column. A light timeline that repeats an earlier
+//! change row verbatim (real recordings do) is read with a warning; one that goes back
+//! in time with other states is an error.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use crate::agent::AgentClass;
-use crate::table::{Row, Table, TableError};
+use crate::table::{Row, Table, TableError, check_range, limits};
 
 /// Why a SinD recording (or one of its files) could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -219,6 +222,18 @@ pub struct LightTimeline {
     pub columns: Vec<LightColumn>,
     /// Change rows, in file order (checked non-decreasing in `raw_frame`).
     pub changes: Vec<LightChange>,
+    /// Rows left out because they repeat an earlier change row verbatim.
+    pub repeated: Vec<RepeatedRow>,
+}
+
+/// A light-timeline row that repeats an earlier one verbatim (raw frame, timestamp and
+/// every state), left out of [`LightTimeline::changes`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RepeatedRow {
+    /// Its line in the file.
+    pub line: u64,
+    /// The line of the row it repeats.
+    pub of_line: u64,
 }
 
 /// `recording_metas.csv`.
@@ -438,6 +453,26 @@ impl Interner {
     }
 }
 
+fn position(r: &Row<'_>, col: usize) -> Result<f64, TableError> {
+    r.f64_abs(col, limits::POSITION_M, "position", "m")
+}
+
+fn speed(r: &Row<'_>, col: usize) -> Result<f64, TableError> {
+    r.f64_abs(col, limits::SPEED_M_S, "speed", "m/s")
+}
+
+fn accel(r: &Row<'_>, col: usize) -> Result<f64, TableError> {
+    r.f64_abs(col, limits::ACCEL_M_S2, "acceleration", "m/s²")
+}
+
+fn size(r: &Row<'_>, col: usize) -> Result<f64, TableError> {
+    r.f64_in(col, 0.0, limits::SIZE_M, "size", "m")
+}
+
+fn timestamp(r: &Row<'_>, col: usize) -> Result<f64, TableError> {
+    r.f64_abs(col, limits::TIMESTAMP_MS, "timestamp", "ms")
+}
+
 fn class_cell(row: &Row<'_>, col: usize) -> Result<AgentClass, TableError> {
     row.text(col)?
         .parse::<AgentClass>()
@@ -478,23 +513,23 @@ fn read_veh_tracks(path: &Path, interner: &mut Interner) -> Result<Vec<VehRow>, 
         let track = interner.get(r.text(c[0])?);
         out.push(VehRow {
             track,
-            frame_id: r.u32(c[1])?,
-            timestamp_ms: r.f64(c[2])?,
+            frame_id: r.frame_id(c[1])?,
+            timestamp_ms: timestamp(r, c[2])?,
             agent_type: class_cell(r, c[3])?,
-            x: r.f64(c[4])?,
-            y: r.f64(c[5])?,
-            vx: r.f64(c[6])?,
-            vy: r.f64(c[7])?,
+            x: position(r, c[4])?,
+            y: position(r, c[5])?,
+            vx: speed(r, c[6])?,
+            vy: speed(r, c[7])?,
             yaw_rad: r.f64(c[8])?,
             heading_rad: r.f64(c[9])?,
-            length: r.f64(c[10])?,
-            width: r.f64(c[11])?,
-            ax: r.f64(c[12])?,
-            ay: r.f64(c[13])?,
-            v_lon: r.f64(c[14])?,
-            v_lat: r.f64(c[15])?,
-            a_lon: r.f64(c[16])?,
-            a_lat: r.f64(c[17])?,
+            length: size(r, c[10])?,
+            width: size(r, c[11])?,
+            ax: accel(r, c[12])?,
+            ay: accel(r, c[13])?,
+            v_lon: speed(r, c[14])?,
+            v_lat: speed(r, c[15])?,
+            a_lon: accel(r, c[16])?,
+            a_lat: accel(r, c[17])?,
         });
         Ok(())
     })?;
@@ -527,15 +562,15 @@ fn read_ped_tracks(path: &Path, interner: &mut Interner) -> Result<Vec<PedRow>, 
         let track = interner.get(r.text(c[0])?);
         out.push(PedRow {
             track,
-            frame_id: r.u32(c[1])?,
-            timestamp_ms: r.f64(c[2])?,
+            frame_id: r.frame_id(c[1])?,
+            timestamp_ms: timestamp(r, c[2])?,
             agent_type: class_cell(r, c[3])?,
-            x: r.f64(c[4])?,
-            y: r.f64(c[5])?,
-            vx: r.f64(c[6])?,
-            vy: r.f64(c[7])?,
-            ax: r.f64(c[8])?,
-            ay: r.f64(c[9])?,
+            x: position(r, c[4])?,
+            y: position(r, c[5])?,
+            vx: speed(r, c[6])?,
+            vy: speed(r, c[7])?,
+            ax: accel(r, c[8])?,
+            ay: accel(r, c[9])?,
         });
         Ok(())
     })?;
@@ -565,8 +600,8 @@ pub fn read_veh_meta(path: &Path) -> Result<Vec<VehMeta>, SindError> {
                 "unknown Signal_Violation_Behavior (expected red-light running, yellow-light running or No violation of traffic lights)",
             )
         })?;
-        let initial_frame = r.u32(c_init)?;
-        let final_frame = r.u32(c_fin)?;
+        let initial_frame = r.frame_id(c_init)?;
+        let final_frame = r.frame_id(c_fin)?;
         if final_frame < initial_frame {
             return Err(r.error(c_fin, "finalFrame is before initialFrame").into());
         }
@@ -575,8 +610,8 @@ pub fn read_veh_meta(path: &Path) -> Result<Vec<VehMeta>, SindError> {
             initial_frame,
             final_frame,
             frame_nums: r.u32(c_num)?,
-            length: r.f64(c_len)?,
-            width: r.f64(c_wid)?,
+            length: size(r, c_len)?,
+            width: size(r, c_wid)?,
             class: class_cell(r, c_cls)?,
             cross_type,
             violation,
@@ -602,8 +637,8 @@ pub fn read_ped_meta(path: &Path) -> Result<Vec<PedMeta>, SindError> {
         };
         out.push(PedMeta {
             track_id: r.text(c_id)?.to_string(),
-            initial_frame: r.u32(c_init)?,
-            final_frame: r.u32(c_fin)?,
+            initial_frame: r.frame_id(c_init)?,
+            final_frame: r.frame_id(c_fin)?,
             frame_nums: r.u32(c_num)?,
             class,
         });
@@ -652,24 +687,23 @@ pub fn read_lights(path: &Path) -> Result<LightTimeline, SindError> {
         .into());
     }
     let mut changes: Vec<LightChange> = Vec::new();
+    let mut repeated: Vec<RepeatedRow> = Vec::new();
     t.for_each(|r| -> Result<(), SindError> {
         let raw_frame = r.i64(c_raw)?;
-        if let Some(prev) = changes.last()
-            && raw_frame < prev.raw_frame
-        {
+        if raw_frame.abs() > limits::RAW_FRAME_ID {
             return Err(r
                 .error(
                     c_raw,
                     format!(
-                        "RawFrameID goes backwards (previous row {} at line {})",
-                        prev.raw_frame, prev.line
+                        "raw frame id out of range (expected -{0} to {0})",
+                        limits::RAW_FRAME_ID
                     ),
                 )
                 .into());
         }
         let timestamp_ms = match c_ts {
-            Some(c) => r.opt_f64(c)?,
-            None => None,
+            Some(c) if !r.str(c).is_empty() => Some(timestamp(r, c)?),
+            _ => None,
         };
         let mut states = Vec::with_capacity(cols.len());
         for (c, _) in &cols {
@@ -689,18 +723,51 @@ pub fn read_lights(path: &Path) -> Result<LightTimeline, SindError> {
             };
             states.push(s);
         }
-        changes.push(LightChange {
+        let row = LightChange {
             raw_frame,
             timestamp_ms,
             states,
             line: r.line(),
-        });
+        };
+        let same = |c: &&LightChange| {
+            c.raw_frame == row.raw_frame
+                && c.timestamp_ms == row.timestamp_ms
+                && c.states == row.states
+        };
+        if let Some(earlier) = changes.iter().find(same) {
+            tracing::warn!(
+                "{}: line {}: repeats the change row of line {} verbatim; read once",
+                path.display(),
+                row.line,
+                earlier.line
+            );
+            repeated.push(RepeatedRow {
+                line: row.line,
+                of_line: earlier.line,
+            });
+            return Ok(());
+        }
+        if let Some(prev) = changes.last()
+            && raw_frame < prev.raw_frame
+        {
+            return Err(r
+                .error(
+                    c_raw,
+                    format!(
+                        "RawFrameID goes backwards (previous row {} at line {})",
+                        prev.raw_frame, prev.line
+                    ),
+                )
+                .into());
+        }
+        changes.push(row);
         Ok(())
     })?;
     Ok(LightTimeline {
         path: path.to_path_buf(),
         columns: cols.into_iter().map(|(_, c)| c).collect(),
         changes,
+        repeated,
     })
 }
 
@@ -733,8 +800,10 @@ pub fn read_recording_meta(path: &Path) -> Result<RecordingMeta, SindError> {
             .trim()
             .parse()
             .ok()
-            .filter(|v: &f64| v.is_finite() && *v >= 0.0)
+            .filter(|v: &f64| v.is_finite())
             .ok_or_else(|| r.error(c_dur, "expected a duration in seconds such as 1201.6s"))?;
+        check_range(duration_s, 0.0, limits::DURATION_S, "duration", "s")
+            .map_err(|reason| r.error(c_dur, reason))?;
         let mut class_counts = Vec::new();
         for (c, cls) in &class_cols {
             class_counts.push((*cls, r.u32(*c)?));
@@ -745,7 +814,13 @@ pub fn read_recording_meta(path: &Path) -> Result<RecordingMeta, SindError> {
             weekday: r.str(c_wd).to_string(),
             time_period: r.str(c_tp).to_string(),
             weather: r.str(c_w).to_string(),
-            raw_frame_rate: r.f64(c_rate)?,
+            raw_frame_rate: r.f64_in(
+                c_rate,
+                limits::FRAME_RATE_HZ.0,
+                limits::FRAME_RATE_HZ.1,
+                "frame rate",
+                "Hz",
+            )?,
             duration_s,
             tps_num: r.u32(c_tps)?,
             class_counts,

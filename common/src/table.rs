@@ -1,10 +1,36 @@
 //! A small typed layer over the `csv` crate shared by the SinD and ETH/UCY readers:
 //! columns are looked up by header name, every cell is parsed with an error that names
-//! the file, the line and the column, and non-finite numbers are rejected. Keeping this
+//! the file, the line and the column, and non-finite numbers are rejected. Values with
+//! a physical meaning are checked against the [`limits`] too: a frame rate of 10^20 Hz
+//! parses as a number, yet would turn into four billion frames downstream. Keeping this
 //! in one place is what makes every reader report bad input the same way.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
+
+/// The physical ranges the readers accept, generous for a road intersection or a
+/// pedestrian scene; a value outside is a broken file, not data.
+pub mod limits {
+    /// Largest |x|, |y|, metres from the scene's origin.
+    pub const POSITION_M: f64 = 100_000.0;
+    /// Largest |velocity component|, m/s (360 km/h).
+    pub const SPEED_M_S: f64 = 100.0;
+    /// Largest |acceleration component|, m/s² (about 10 g).
+    pub const ACCEL_M_S2: f64 = 100.0;
+    /// Largest agent length or width, metres (sizes are at least 0).
+    pub const SIZE_M: f64 = 50.0;
+    /// Raw video frame rates, Hz.
+    pub const FRAME_RATE_HZ: (f64, f64) = (1.0, 240.0);
+    /// Longest recording, seconds (one day).
+    pub const DURATION_S: f64 = 86_400.0;
+    /// Largest data-frame id (11.6 days at 10 Hz); recordings are read into one slot
+    /// per frame, so a larger id would mean gigabytes of empty frames.
+    pub const FRAME_ID: u32 = 10_000_000;
+    /// Largest |raw frame id| (video frames, light timelines, ETH/UCY files).
+    pub const RAW_FRAME_ID: i64 = 100_000_000;
+    /// Largest |timestamp|, milliseconds (11.6 days).
+    pub const TIMESTAMP_MS: f64 = 1.0e9;
+}
 
 /// Why one data file could not be read. Every variant names the file; those about a
 /// cell also name the 1-based line and the column.
@@ -291,5 +317,48 @@ impl Row<'_> {
         } else {
             Ok(s)
         }
+    }
+
+    /// A finite number in `lo..=hi`; `what` and `unit` name the quantity in the error
+    /// (`"speed", "m/s"`).
+    pub fn f64_in(
+        &self,
+        col: usize,
+        lo: f64,
+        hi: f64,
+        what: &str,
+        unit: &str,
+    ) -> Result<f64, TableError> {
+        let v = self.f64(col)?;
+        check_range(v, lo, hi, what, unit).map_err(|reason| self.error(col, reason))?;
+        Ok(v)
+    }
+
+    /// A finite number of magnitude at most `max` ([`Row::f64_in`] over `-max..=max`).
+    pub fn f64_abs(&self, col: usize, max: f64, what: &str, unit: &str) -> Result<f64, TableError> {
+        self.f64_in(col, -max, max, what, unit)
+    }
+
+    /// A data-frame id: an integer in `0..=`[`limits::FRAME_ID`].
+    pub fn frame_id(&self, col: usize) -> Result<u32, TableError> {
+        let v = self.i64(col)?;
+        match u32::try_from(v) {
+            Ok(f) if f <= limits::FRAME_ID => Ok(f),
+            _ => Err(self.error(
+                col,
+                format!("frame id out of range (expected 0 to {})", limits::FRAME_ID),
+            )),
+        }
+    }
+}
+
+/// `Ok` when `lo <= v <= hi`, else the reason for a cell error.
+pub fn check_range(v: f64, lo: f64, hi: f64, what: &str, unit: &str) -> Result<(), String> {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(format!(
+            "{what} out of range (expected {lo} to {hi} {unit})"
+        ))
     }
 }

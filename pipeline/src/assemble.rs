@@ -3,14 +3,19 @@
 //! is emitted at its anchor), so that the windows the model sees live are exactly the
 //! windows it was trained and scored on.
 //!
-//! Each [`Frame`] is checked (layout version, agent capacity, class codes) before it is
-//! read, converted to a [`FrameData`] and pushed; every window part the assembler emits
+//! Each [`Frame`] is checked ([`Frame::validate`]: layout version, agent capacity, phase
+//! and class codes, finite numbers) before it is read, converted to a [`FrameData`] and
+//! pushed; a frame that fails, or that the assembler refuses (out of order, an agent
+//! twice), is counted by reason, logged once per reason ([`crate::reject`]) and
+//! skipped. Every window part the assembler emits
 //! is written straight into a loaned [`Window`] and published. A change of the
 //! `recording` id (a new `--loop` pass) restarts the assembler, since frame numbers
 //! start over. The end of stream is forwarded after the stage report.
 
 use kigan_common::AgentClass;
-use kigan_common::msg::{Frame, LAYOUT_VERSION, MAX_OBS, Window, WindowAgentRecord, now_ns};
+use kigan_common::msg::{
+    Frame, LAYOUT_VERSION, MAX_OBS, MsgError, Window, WindowAgentRecord, now_ns,
+};
 use kigan_common::window::{
     AgentState, Assembler, FrameData, MAX_AGENTS, SceneWindow, WindowConfig, WindowError,
 };
@@ -21,6 +26,7 @@ use crate::ipc::{
     self, Delivery, Ending, FRAMES, Inlet, IpcError, LINGER, Names, Outlet, STATS, Stage,
     StageReport, WINDOWS, Wake,
 };
+use crate::reject::{Reason, Rejecter};
 
 /// Settings of the assemble stage.
 #[derive(Debug, Clone)]
@@ -68,17 +74,20 @@ pub struct Assemble {
     stats: Outlet<StageReport>,
 }
 
-/// Converts a checked frame payload to the assembler's input (reusing `out`'s buffer).
-/// Fails on an unknown class code.
-pub fn frame_data(frame: &Frame, out: &mut FrameData) -> Result<(), String> {
-    let agents = frame.agents().map_err(|e| e.to_string())?;
+/// Converts a frame payload to the assembler's input (reusing `out`'s buffer) after
+/// [`Frame::validate`].
+pub fn frame_data(frame: &Frame, out: &mut FrameData) -> Result<(), MsgError> {
+    let agents = frame.validate()?;
     out.frame = frame.header.frame;
     out.timestamp_ms = frame.header.timestamp_ms;
     out.phase = frame.phase;
     out.agents.clear();
-    for a in agents {
-        let class = AgentClass::from_code(a.class)
-            .ok_or_else(|| format!("agent {} has unknown class code {}", a.id, a.class))?;
+    for (slot, a) in agents.iter().enumerate() {
+        let class = AgentClass::from_code(a.class).ok_or(MsgError::Class {
+            slot,
+            id: a.id,
+            code: a.class,
+        })?;
         out.agents.push(AgentState {
             id: a.id,
             class,
@@ -178,6 +187,7 @@ impl Assemble {
         let mut out: Vec<SceneWindow> = Vec::new();
         let mut eos = false;
         let mut stopped = None;
+        let mut rejecter = Rejecter::new("assemble", "frame");
         tracing::info!(
             input = self.frames.name(),
             output = self.windows.name(),
@@ -199,12 +209,13 @@ impl Assemble {
                 }
                 report.received += 1;
                 if let Err(e) = frame_data(frame, &mut fd) {
-                    report.rejected += 1;
-                    tracing::warn!(
-                        service = self.frames.name(),
-                        seq = frame.header.seq,
-                        error = %e,
-                        "assemble: rejected a frame payload"
+                    rejecter.reject(
+                        &mut report,
+                        (&e).into(),
+                        1,
+                        self.frames.name(),
+                        &frame.header,
+                        &e,
                     );
                     continue;
                 }
@@ -220,11 +231,17 @@ impl Assemble {
                 }
                 let replay_ns = frame.stamps.replay_ns;
                 let rec = frame.header.recording;
+                let header = frame.header;
                 drop(sample);
                 out.clear();
                 if let Err(e) = assembler.push(&fd, &mut out) {
-                    report.rejected += 1;
-                    tracing::warn!(error = %e, "assemble: frame rejected by the assembler");
+                    let reason = match &e {
+                        WindowError::OutOfOrder { .. } => Reason::OutOfOrder,
+                        WindowError::DuplicateAgent { .. } => Reason::DuplicateAgent,
+                        WindowError::NonFinite { .. } => Reason::NonFinite,
+                        WindowError::Config(_) => return Err(e.into()),
+                    };
+                    rejecter.reject(&mut report, reason, 1, self.frames.name(), &header, &e);
                     continue;
                 }
                 for sw in &out {

@@ -297,6 +297,7 @@ pub fn run_eval(
         stride,
         k,
         batch,
+        dt_s: Some(dt),
     };
     let mut out = Vec::new();
     for s in subjects {

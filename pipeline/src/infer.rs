@@ -20,8 +20,12 @@
 //! live consumer, and forecasting the backlog would make every later one late too.
 //! `InferConfig::serve_stale` turns that off; lossless delivery never skips.
 //!
-//! A window whose header fails [`Window::agents`] (wrong layout version, an agent count
-//! or `obs_len` beyond capacity) is counted as rejected, logged, and never read.
+//! A window that fails [`Window::validate`] (wrong layout version, an agent count or
+//! `obs_len` beyond capacity, a non-finite number, a phase or class code outside its
+//! table) or whose observation length the forecaster does not take is rejected before
+//! it reaches the forecaster ([`check_window`]), counted by reason and logged once per
+//! reason ([`crate::reject`]); the stage goes on with the next window. So does a batch
+//! the forecaster fails on anyway: its windows are counted as `forecast_failed`.
 
 pub mod model;
 pub mod reload;
@@ -32,7 +36,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use kigan_common::dataset::SIND_DT_S;
-use kigan_common::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, Prediction, Window, now_ns};
+use kigan_common::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, MsgError, Prediction, Window, now_ns};
 
 use iceoryx2::prelude::CallbackProgression;
 
@@ -40,6 +44,49 @@ use crate::ipc::{
     self, Delivery, Ending, Inlet, IpcError, LINGER, MAX_BATCH, Names, Outlet, PREDICTIONS, STATS,
     Stage, StageReport, WINDOWS, Wake,
 };
+use crate::reject::{Reason, Rejecter};
+
+/// Why infer does not forecast a window it received.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WindowRejection {
+    #[error(transparent)]
+    Payload(#[from] MsgError),
+    #[error("observation length {found}, the forecaster takes {expected}")]
+    ObsLen { found: u16, expected: usize },
+    #[error("observation length {0}: fewer than 2 observed steps")]
+    TooShort(u16),
+}
+
+impl WindowRejection {
+    /// The counter it goes to.
+    pub fn reason(&self) -> Reason {
+        match self {
+            WindowRejection::Payload(e) => e.into(),
+            WindowRejection::ObsLen { .. } | WindowRejection::TooShort(_) => {
+                Reason::ObservationLength
+            }
+        }
+    }
+}
+
+/// The checks a window passes before it is batched: [`Window::validate`], then an
+/// observation length of at least 2 steps that the forecaster takes (`want`, `None`:
+/// any).
+pub fn check_window(w: &Window, want: Option<usize>) -> Result<(), WindowRejection> {
+    w.validate()?;
+    if let Some(expected) = want
+        && expected != w.obs_len as usize
+    {
+        return Err(WindowRejection::ObsLen {
+            found: w.obs_len,
+            expected,
+        });
+    }
+    if w.obs_len < 2 {
+        return Err(WindowRejection::TooShort(w.obs_len));
+    }
+    Ok(())
+}
 
 /// Why a forecaster failed on a batch.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -425,6 +472,7 @@ impl Infer {
         );
         let mut eos: Option<u32> = None;
         let mut stopped = None;
+        let mut rejecter = Rejecter::new("infer", "window");
         let mut batch = Vec::with_capacity(self.cfg.max_batch);
         let skip_stale = self.cfg.skips_stale();
         'outer: while eos.is_none() {
@@ -447,19 +495,8 @@ impl Infer {
                         break;
                     }
                     report.received += 1;
-                    let want = self.forecaster.obs_len();
-                    match w.agents() {
-                        Ok(_) if want.is_some_and(|o| o != w.obs_len as usize) => {
-                            report.rejected += 1;
-                            tracing::warn!(
-                                service = self.windows.name(),
-                                seq = w.header.seq,
-                                obs_len = w.obs_len,
-                                model_obs_len = want,
-                                "infer: rejected a window whose observation length the model does not take"
-                            );
-                        }
-                        Ok(_) if w.obs_len >= 2 => {
+                    match check_window(w, self.forecaster.obs_len()) {
+                        Ok(()) => {
                             batch.push(sample);
                             if skip_stale {
                                 report.superseded += supersede(&mut batch, |s| {
@@ -468,24 +505,14 @@ impl Infer {
                                 });
                             }
                         }
-                        Ok(_) => {
-                            report.rejected += 1;
-                            tracing::warn!(
-                                service = self.windows.name(),
-                                seq = w.header.seq,
-                                obs_len = w.obs_len,
-                                "infer: rejected a window with fewer than 2 observed steps"
-                            );
-                        }
-                        Err(e) => {
-                            report.rejected += 1;
-                            tracing::warn!(
-                                service = self.windows.name(),
-                                seq = w.header.seq,
-                                error = %e,
-                                "infer: rejected a window payload"
-                            );
-                        }
+                        Err(e) => rejecter.reject(
+                            &mut report,
+                            e.reason(),
+                            1,
+                            self.windows.name(),
+                            &w.header,
+                            &e,
+                        ),
                     }
                 }
                 if batch.is_empty() {
@@ -509,6 +536,16 @@ impl Infer {
                         stopped = Some(s);
                         break 'outer;
                     }
+                    // Every window passed its checks, yet the forecaster failed: the
+                    // batch is not answered, the stage goes on with the next one.
+                    Err(InferError::Forecast(e)) => rejecter.reject(
+                        &mut report,
+                        Reason::ForecastFailed,
+                        batch.len() as u64,
+                        self.windows.name(),
+                        &batch[0].payload().header,
+                        &e,
+                    ),
                     Err(e) => return Err(e),
                 }
                 if eos.is_some() {
@@ -646,9 +683,7 @@ fn serve(
         let w = s.payload();
         let mut p = predictions.loan()?;
         let out = p.payload_mut();
-        let seq = out.header.seq;
         out.header = w.header;
-        out.header.seq = seq;
         out.stamps = w.stamps;
         out.stamps.infer_start_ns = start_ns;
         out.model_version = version;
@@ -732,6 +767,33 @@ mod tests {
         for f in 0..5 {
             assert_eq!(drain(&[(1, f)]), (vec![(1, f)], 0));
         }
+    }
+
+    #[test]
+    fn windows_are_checked_before_they_are_batched() {
+        use kigan_common::msg::Header;
+        let mut w: Box<Window> = bytemuck::zeroed_box();
+        w.header = Header::new(0, 0, 5, 1, 0.0);
+        w.obs_len = 12;
+        w.parts = 1;
+        assert_eq!(check_window(&w, None), Ok(()));
+        assert_eq!(check_window(&w, Some(12)), Ok(()));
+        let e = check_window(&w, Some(8)).unwrap_err();
+        assert_eq!(e.reason(), Reason::ObservationLength);
+        w.agents[0].obs[11][0] = f32::NAN;
+        assert_eq!(
+            check_window(&w, None).unwrap_err().reason(),
+            Reason::NonFinite
+        );
+        w.agents[0].obs[11][0] = 0.0;
+        w.phases[4] = 6;
+        assert_eq!(
+            check_window(&w, None).unwrap_err().reason(),
+            Reason::PhaseCode
+        );
+        w.phases[4] = 0;
+        w.obs_len = 1;
+        assert_eq!(check_window(&w, None), Err(WindowRejection::TooShort(1)));
     }
 
     #[test]

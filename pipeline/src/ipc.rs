@@ -19,7 +19,10 @@
 //!   stage never stalls replay; [`Delivery::Lossless`] retries until delivered, so
 //!   backpressure propagates up to replay. End-of-stream markers are always retried. A
 //!   stop request (SIGINT/SIGTERM) aborts a retrying send.
-//! * **Drops.** Every payload carries a per-publisher `seq`; an [`Inlet`] counts the gaps.
+//! * **Drops.** Every payload carries a per-publisher `seq`; an [`Inlet`] counts the gaps
+//!   of each publisher apart (iceoryx2 names the publisher of every sample), so a second
+//!   publisher on a service — a restarted upstream, a tool injecting payloads — is
+//!   neither a loss nor hides one.
 //! * **End of stream.** Frames and windows have an `end_of_stream` field. A
 //!   [`Prediction`] marks it with `parts == 0 && agent_count == 0` (a real prediction
 //!   has at least one part) — see [`Sequenced::is_eos`]. An end-of-stream payload is a
@@ -31,12 +34,14 @@
 pub mod stop;
 
 use std::cell::{Cell, RefCell};
+use std::collections::HashMap;
 use std::fmt::Debug;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use bytemuck::{Pod, Zeroable};
+use iceoryx2::identifiers::UniquePublisherId;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -62,7 +67,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 4;
+pub const REPORT_VERSION: u32 = 5;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -298,22 +303,19 @@ fn service_name(s: &str) -> Result<ServiceName, IpcError> {
     })
 }
 
-/// iceoryx2's own log level: errors only (it warns on every start that no config file
-/// exists), unless `IOX2_LOG_LEVEL` says otherwise.
-pub fn quiet_iceoryx2() {
-    set_log_level_from_env_or(LogLevel::Error);
-}
+pub use kigan_common::iox::{iceoryx2_config, quiet_iceoryx2};
 
 /// Creates this process's iceoryx2 node (named `kigan-<stage>`), removing the stale
 /// resources of dead nodes first. iceoryx2 is told not to handle signals: [`stop`] does.
 pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
-    quiet_iceoryx2();
+    let config = iceoryx2_config();
     let node_name = NodeName::new(name).map_err(|e| IpcError::Node {
         node: name.to_string(),
         cause: format!("{e:?}"),
     })?;
     let node = NodeBuilder::new()
         .name(&node_name)
+        .config(config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| IpcError::Node {
@@ -471,7 +473,8 @@ pub struct StageReport {
     pub received: u64,
     /// Payloads missing from the input (sequence gaps).
     pub dropped: u64,
-    /// Payloads received but rejected (bad layout, capacity, order, values).
+    /// Payloads received but rejected (bad layout, capacity, order, values): the sum of
+    /// `rejected_by`.
     pub rejected: u64,
     /// Payloads published (data only).
     pub published: u64,
@@ -495,6 +498,67 @@ pub struct StageReport {
     /// Infer: checkpoints found but not promoted (a worse validation score than the
     /// serving one's; see `infer::reload::Promote`).
     pub reload_skipped: u64,
+    /// The rejected payloads by what was wrong with them.
+    pub rejected_by: Rejections,
+}
+
+/// Rejected payloads by what was wrong with them (see [`crate::reject`]).
+#[repr(C)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend, serde::Serialize,
+)]
+#[type_name("kigan::Rejections")]
+pub struct Rejections {
+    /// A payload layout version other than this build's.
+    pub layout_version: u64,
+    /// A count (agents, observed or predicted steps, samples) beyond the capacity.
+    pub over_capacity: u64,
+    /// A NaN or infinite number.
+    pub non_finite: u64,
+    /// A phase code outside KI-GAN's table (0..6).
+    pub phase_code: u64,
+    /// An agent class code outside the class table (0..7).
+    pub class_code: u64,
+    /// Infer: a window whose observation length the forecaster does not take (or
+    /// shorter than 2 steps).
+    pub observation_length: u64,
+    /// Assemble: a frame not after the previous one of its recording.
+    pub out_of_order: u64,
+    /// Assemble: a frame listing one agent twice.
+    pub duplicate_agent: u64,
+    /// Infer: windows of a batch the forecaster failed on (after every check passed).
+    pub forecast_failed: u64,
+}
+
+impl Rejections {
+    /// The counter of `reason`.
+    pub fn counter(&mut self, reason: crate::reject::Reason) -> &mut u64 {
+        use crate::reject::Reason as R;
+        match reason {
+            R::LayoutVersion => &mut self.layout_version,
+            R::OverCapacity => &mut self.over_capacity,
+            R::NonFinite => &mut self.non_finite,
+            R::PhaseCode => &mut self.phase_code,
+            R::ClassCode => &mut self.class_code,
+            R::ObservationLength => &mut self.observation_length,
+            R::OutOfOrder => &mut self.out_of_order,
+            R::DuplicateAgent => &mut self.duplicate_agent,
+            R::ForecastFailed => &mut self.forecast_failed,
+        }
+    }
+
+    /// All rejections.
+    pub fn total(&self) -> u64 {
+        self.layout_version
+            + self.over_capacity
+            + self.non_finite
+            + self.phase_code
+            + self.class_code
+            + self.observation_length
+            + self.out_of_order
+            + self.duplicate_agent
+            + self.forecast_failed
+    }
 }
 
 impl StageReport {
@@ -530,7 +594,7 @@ pub struct Outlet<T: Sequenced> {
     _wake_service: EventFactory<Ipc>,
     _done_service: EventFactory<Ipc>,
     name: String,
-    next_seq: u64,
+    next_seq: Cell<u64>,
     critical: Arc<AtomicBool>,
     discarded: Arc<AtomicU64>,
 }
@@ -613,7 +677,7 @@ impl<T: Sequenced> Outlet<T> {
             _wake_service: wake_service,
             _done_service: done_service,
             name,
-            next_seq: 0,
+            next_seq: Cell::new(0),
             critical,
             discarded,
         })
@@ -634,8 +698,7 @@ impl<T: Sequenced> Outlet<T> {
         self.discarded.load(Ordering::Relaxed)
     }
 
-    /// Loans a sample, zeroed in place (no large value ever crosses the stack), with the
-    /// next sequence number already set.
+    /// Loans a sample, zeroed in place (no large value ever crosses the stack).
     pub fn loan(&mut self) -> Result<SampleMut<Ipc, T, ()>, IpcError> {
         let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
             service: self.name.clone(),
@@ -643,18 +706,20 @@ impl<T: Sequenced> Outlet<T> {
         })?;
         // SAFETY: `T: Pod`, so all-zero bytes are a valid `T`, and `write_bytes` (count 1)
         // initialises every byte of the payload: `assume_init` is sound.
-        let mut s = unsafe {
+        let s = unsafe {
             std::ptr::write_bytes(s.payload_mut().as_mut_ptr(), 0, 1);
             s.assume_init()
         };
-        s.payload_mut().set_seq(self.next_seq);
-        self.next_seq += 1;
         Ok(s)
     }
 
-    /// Sends a loaned sample without waking the subscribers (see [`Outlet::wake`]).
+    /// Sends a loaned sample without waking the subscribers (see [`Outlet::wake`]),
+    /// stamped with the next sequence number: numbers are given out at sending, so a
+    /// loan given back unsent (a batch the forecaster failed on) leaves no gap.
     /// Returns the number of subscribers it reached.
-    pub fn send_quiet(&self, sample: SampleMut<Ipc, T, ()>) -> Result<usize, IpcError> {
+    pub fn send_quiet(&self, mut sample: SampleMut<Ipc, T, ()>) -> Result<usize, IpcError> {
+        sample.payload_mut().set_seq(self.next_seq.get());
+        self.next_seq.set(self.next_seq.get() + 1);
         let eos = sample.payload().is_eos();
         if eos {
             self.critical.store(true, Ordering::Relaxed);
@@ -690,9 +755,7 @@ impl<T: Sequenced> Outlet<T> {
     /// Copies a small payload into a loaned sample and sends it (for [`StageReport`]).
     pub fn send_value(&mut self, value: &T) -> Result<usize, IpcError> {
         let mut s = self.loan()?;
-        let seq = s.payload().seq();
         *s.payload_mut() = *value;
-        s.payload_mut().set_seq(seq);
         self.send(s)
     }
 
@@ -827,28 +890,45 @@ impl<T: Sequenced> Outlet<T> {
     }
 }
 
-/// Counts sequence gaps of one input.
-#[derive(Debug, Default)]
-struct SeqTracker {
-    next: Cell<Option<u64>>,
+/// Counts sequence gaps of one input, per publisher (`P`: how publishers are told apart).
+#[derive(Debug)]
+struct SeqTracker<P = UniquePublisherId> {
+    next: RefCell<HashMap<P, u64>>,
     dropped: Cell<u64>,
     resets: Cell<u64>,
 }
 
-impl SeqTracker {
-    fn see(&self, seq: u64) {
-        if let Some(n) = self.next.get() {
-            if seq > n {
-                self.dropped.set(self.dropped.get() + (seq - n));
-            } else if seq < n {
-                // A new publisher (restarted upstream) starts again at 0.
-                self.resets.set(self.resets.get() + 1);
-            }
-        } else if seq > 0 {
-            // Joined late: what was sent before we subscribed is not a drop.
-            tracing::debug!(seq, "first sample has seq > 0");
+impl<P> Default for SeqTracker<P> {
+    fn default() -> Self {
+        SeqTracker {
+            next: RefCell::new(HashMap::new()),
+            dropped: Cell::new(0),
+            resets: Cell::new(0),
         }
-        self.next.set(Some(seq + 1));
+    }
+}
+
+impl<P: std::hash::Hash + Eq> SeqTracker<P> {
+    fn see(&self, publisher: P, seq: u64) {
+        let mut next = self.next.borrow_mut();
+        match next.get(&publisher) {
+            Some(&n) if seq > n => self.dropped.set(self.dropped.get() + (seq - n)),
+            Some(&n) if seq < n => {
+                tracing::debug!(seq, expected = n, "sequence went backwards");
+            }
+            Some(_) => {}
+            None => {
+                // A publisher that came after the first (a restarted upstream, a second
+                // producer); what it sent before we saw it is not a drop.
+                if !next.is_empty() {
+                    self.resets.set(self.resets.get() + 1);
+                }
+                if seq > 0 {
+                    tracing::debug!(seq, "first sample of a publisher has seq > 0");
+                }
+            }
+        }
+        next.insert(publisher, seq + 1);
     }
 }
 
@@ -969,7 +1049,7 @@ impl<T: Sequenced> Inlet<T> {
             cause: e.to_string(),
         })?;
         if let Some(s) = &s {
-            self.seq.see(s.payload().seq());
+            self.seq.see(s.header().publisher_id(), s.payload().seq());
         }
         Ok(s)
     }
@@ -979,7 +1059,7 @@ impl<T: Sequenced> Inlet<T> {
         self.seq.dropped.get()
     }
 
-    /// Upstream publisher restarts seen (sequence went backwards).
+    /// Publishers seen after the first (a restarted upstream, a second producer).
     pub fn resets(&self) -> u64 {
         self.seq.resets.get()
     }
@@ -1088,9 +1168,8 @@ pub struct CleanupReport {
 /// Removes the stale shared memory of every dead iceoryx2 node and lists the services
 /// under `prefix` that remain (a service disappears with its last node).
 pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
-    quiet_iceoryx2();
     let mut report = CleanupReport::default();
-    let config = Config::global_config();
+    let config = iceoryx2_config();
     let mut dead = Vec::new();
     Node::<Ipc>::list(config, |state| {
         if let NodeState::Dead(view) = state {
@@ -1116,7 +1195,7 @@ pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
 pub fn services_under(prefix: &str) -> Result<Vec<String>, IpcError> {
     let want = format!("{}/", prefix.trim_end_matches('/'));
     let mut out = Vec::new();
-    <Ipc as Service>::list(Config::global_config(), |details| {
+    <Ipc as Service>::list(iceoryx2_config(), |details| {
         let name = details.static_details.name().to_string();
         if name.starts_with(&want) {
             out.push(format!(
@@ -1151,13 +1230,20 @@ mod tests {
 
     #[test]
     fn seq_gaps_are_counted() {
-        let t = SeqTracker::default();
+        let t = SeqTracker::<u8>::default();
         for s in [0, 1, 2, 5, 6, 9] {
-            t.see(s);
+            t.see(1, s);
         }
         assert_eq!(t.dropped.get(), 4);
-        t.see(0);
+        // A second publisher, interleaved: its own sequence, no gap in either.
+        t.see(2, 0);
+        t.see(1, 10);
+        t.see(2, 1);
+        t.see(1, 11);
         assert_eq!(t.resets.get(), 1);
         assert_eq!(t.dropped.get(), 4);
+        // A gap of the second publisher counts.
+        t.see(2, 4);
+        assert_eq!(t.dropped.get(), 6);
     }
 }

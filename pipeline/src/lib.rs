@@ -11,4 +11,6 @@ pub mod ipc;
 pub mod launcher;
 pub mod metrics;
 pub mod plot;
+pub mod reject;
 pub mod replay;
+pub mod stdout;

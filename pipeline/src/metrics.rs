@@ -21,6 +21,11 @@
 //! whose anchor frame metrics did not receive has no shadow (counted apart as
 //! `scored - cv_scored`), and the printed comparison leaves it out on both sides.
 //!
+//! Bad input: a frame that fails [`Frame::validate`] or a prediction that fails
+//! [`Prediction::validate`] (a NaN position would make every mean after it NaN) is
+//! rejected, counted by reason (`rejected`, `rejected_by`) and logged once per reason
+//! ([`crate::reject`]); metrics goes on with the next one.
+//!
 //! Latency: the stages stamp wall-clock nanoseconds (`msg::now_ns`, one clock for every
 //! process on the box); metrics adds its receive time. With `--lossless` at `--speed
 //! max` these include queueing behind backpressure, by design.
@@ -38,8 +43,10 @@ use kigan_common::model::baseline::constant_velocity_step;
 use kigan_common::msg::{Frame, Prediction, now_ns};
 
 use crate::ipc::{
-    self, Ending, FRAMES, Inlet, IpcError, Names, PREDICTIONS, STATS, Stage, StageReport, Wake,
+    self, Ending, FRAMES, Inlet, IpcError, Names, PREDICTIONS, Rejections, STATS, Stage,
+    StageReport, Wake,
 };
+use crate::reject::Rejecter;
 
 /// Settings of the metrics stage.
 #[derive(Debug, Clone)]
@@ -83,6 +90,8 @@ pub enum MetricsError {
     },
     #[error("metrics: cannot serialise the report: {0}")]
     Json(#[from] serde_json::Error),
+    #[error("metrics: cannot print the report")]
+    Print(#[from] crate::stdout::PrintError),
     #[error("metrics: {0}")]
     Ipc(#[from] IpcError),
 }
@@ -274,6 +283,8 @@ pub struct StageAccount {
     pub groups: u64,
     pub agents: u64,
     pub extra: u64,
+    /// The rejected payloads by what was wrong with them (they add up to `rejected`).
+    pub rejected_by: Rejections,
     /// Infer: checkpoints swapped in / rejected while running.
     pub reloads: u64,
     pub reload_failures: u64,
@@ -297,6 +308,7 @@ impl From<&StageReport> for StageAccount {
             groups: r.groups,
             agents: r.agents,
             extra: r.extra,
+            rejected_by: r.rejected_by,
             reloads: r.reloads,
             reload_failures: r.reload_failures,
             reload_skipped: r.reload_skipped,
@@ -327,8 +339,10 @@ pub struct MetricsReport {
     pub agent_predictions: u64,
     pub scored: u64,
     pub unscorable: u64,
-    /// Predictions and frames rejected by metrics' checks.
+    /// Predictions and frames rejected by metrics' checks, and by what was wrong with
+    /// them (the other stages' are in `stages`).
     pub rejected: u64,
+    pub rejected_by: Rejections,
     pub dropped: Drops,
     pub ade: Option<f64>,
     pub fde: Option<f64>,
@@ -415,7 +429,11 @@ pub struct Scorer {
     agent_predictions: u64,
     unscorable: u64,
     frames_seen: u64,
-    rejected: u64,
+    rejected: Rejections,
+    frame_rejecter: Rejecter,
+    prediction_rejecter: Rejecter,
+    /// Input service names, for the log of a rejection.
+    services: (String, String),
     h: BTreeMap<&'static str, Histogram<u64>>,
     first_ns: Option<u64>,
     last_ns: u64,
@@ -466,11 +484,20 @@ impl Scorer {
             agent_predictions: 0,
             unscorable: 0,
             frames_seen: 0,
-            rejected: 0,
+            rejected: Rejections::default(),
+            frame_rejecter: Rejecter::new("metrics", "frame"),
+            prediction_rejecter: Rejecter::new("metrics", "prediction"),
+            services: ("frames".into(), "predictions".into()),
             h: LATENCIES.iter().map(|&n| (n, hist())).collect(),
             first_ns: None,
             last_ns: 0,
         }
+    }
+
+    /// Names the frames and predictions services in the log of a rejection.
+    pub fn with_services(mut self, frames: &str, predictions: &str) -> Scorer {
+        self.services = (frames.to_string(), predictions.to_string());
+        self
     }
 
     fn seen_at(&mut self, t: u64) {
@@ -480,11 +507,16 @@ impl Scorer {
 
     /// A ground-truth frame (data, not end of stream) received at `recv_ns`.
     pub fn frame(&mut self, f: &Frame, recv_ns: u64) {
-        let agents = match f.agents() {
+        let agents = match f.validate() {
             Ok(a) => a,
             Err(e) => {
-                self.rejected += 1;
-                tracing::warn!(error = %e, seq = f.header.seq, "metrics: rejected a frame payload");
+                self.frame_rejecter.reject_into(
+                    &mut self.rejected,
+                    (&e).into(),
+                    &self.services.0,
+                    &f.header,
+                    &e,
+                );
                 return;
             }
         };
@@ -508,11 +540,16 @@ impl Scorer {
 
     /// A prediction (data, not end of stream) received at `recv_ns`.
     pub fn prediction(&mut self, p: &Prediction, recv_ns: u64) {
-        let (n, k, pred_len) = match p.checked_dims() {
+        let (n, k, pred_len) = match p.validate() {
             Ok(d) => d,
             Err(e) => {
-                self.rejected += 1;
-                tracing::warn!(error = %e, seq = p.header.seq, "metrics: rejected a prediction payload");
+                self.prediction_rejecter.reject_into(
+                    &mut self.rejected,
+                    (&e).into(),
+                    &self.services.1,
+                    &p.header,
+                    &e,
+                );
                 return;
             }
         };
@@ -762,7 +799,8 @@ impl Scorer {
             agent_predictions: self.agent_predictions,
             scored: self.all.n,
             unscorable: self.unscorable,
-            rejected: self.rejected,
+            rejected: self.rejected.total(),
+            rejected_by: self.rejected,
             dropped: drops,
             ade: self.all.ade(),
             fde: self.all.fde(),
@@ -881,7 +919,8 @@ impl Metrics {
             None
         };
         let start = Instant::now();
-        let mut scorer = Scorer::new(self.cfg.frame_buffer, self.cfg.dt_s);
+        let mut scorer = Scorer::new(self.cfg.frame_buffer, self.cfg.dt_s)
+            .with_services(self.frames.name(), self.predictions.name());
         let mut stages: BTreeMap<Stage, StageReport> = BTreeMap::new();
         let mut rolling: Vec<Rolling> = Vec::new();
         let (mut frames_eos, mut preds_eos) = (false, false);
@@ -981,18 +1020,17 @@ impl Metrics {
             &rolling,
         );
         let json = serde_json::to_string_pretty(&report)?;
-        match &self.cfg.report {
+        let written = match &self.cfg.report {
             Some(path) => {
-                std::fs::write(path, format!("{json}\n")).map_err(|source| {
-                    MetricsError::Write {
-                        path: path.clone(),
-                        source,
-                    }
-                })?;
+                std::fs::write(path, format!("{json}\n")).map_err(|source| MetricsError::Write {
+                    path: path.clone(),
+                    source,
+                })
             }
-            None => println!("{json}"),
-        }
+            None => crate::stdout::println(&json).map_err(MetricsError::from),
+        };
         self.stats.finish()?;
+        written?;
         let ending = match stopped {
             Some(s) => Ending::Stopped(s),
             None => Ending::Complete,
@@ -1213,6 +1251,36 @@ mod tests {
         let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
         assert_eq!((r.scored, r.cv_scored, r.cv_ade), (1, 0, None));
         assert!(s.summary_lines().iter().any(|l| l.contains("no CV shadow")));
+    }
+
+    /// A prediction with a NaN position, or a frame with a phase code outside the table,
+    /// is counted by reason and leaves the scores alone; the next good one is scored.
+    #[test]
+    fn poison_input_is_counted_and_leaves_the_scores_alone() {
+        let mut s = Scorer::new(100, 0.1);
+        let pred = |seq: u64, poison: bool| {
+            let mut p: Box<Prediction> = bytemuck::zeroed_box();
+            p.header = Header::new(0, seq, 10, 1, 1000.0);
+            p.k = 1;
+            p.pred_len = 1;
+            p.parts = 1;
+            p.ids[0] = 1;
+            p.classes[0] = 6;
+            p.positions[0][0][0] = [if poison { f32::NAN } else { 0.5 }, 0.0];
+            p
+        };
+        s.prediction(&pred(0, true), 1);
+        let mut bad = frame(11, &[(1, 0.0, 0.0)]);
+        bad.phase = 6;
+        s.frame(&bad, 2);
+        s.prediction(&pred(1, false), 3);
+        s.frame(&frame(11, &[(1, 0.0, 0.0)]), 4);
+        s.resolve(false);
+        let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
+        assert_eq!((r.rejected, r.rejected_by.non_finite), (2, 1));
+        assert_eq!(r.rejected_by.phase_code, 1);
+        assert_eq!((r.predictions, r.frames, r.scored), (1, 1, 1));
+        assert!((r.ade.unwrap() - 0.5).abs() < 1e-9, "{:?}", r.ade);
     }
 
     #[test]

@@ -81,6 +81,51 @@ fn every_shipped_model_loads_and_says_how_it_was_trained() {
     );
 }
 
+/// The shipped weights are half precision (the size halves, minADE moves < 0.2 %,
+/// `bench/results/accuracy.md`), and half → full is exact: a full-precision copy
+/// forecasts the same bits.
+#[test]
+fn shipped_weights_are_half_precision_and_widen_exactly() {
+    use kigan_common::model::{Precision, save_model_with};
+    let tmp = tempfile::tempdir().unwrap();
+    for (name, _, _) in SHIPPED {
+        let dir = models_dir().join(name);
+        let manifest: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("model.manifest.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(manifest["precision"], "half", "models/{name}");
+    }
+    let (model, cfg) =
+        load_model::<NdArray>(models_dir().join("synth-vehicles"), &Default::default()).unwrap();
+    let full = tmp.path().join("full");
+    save_model_with(&full, &model, &cfg, Precision::Full).unwrap();
+    let (widened, _) = load_model::<NdArray>(&full, &Default::default()).unwrap();
+    let rec = tmp.path().join("s3");
+    kigan_common::synth::generate(
+        &kigan_common::synth::SynthConfig {
+            seed: 3,
+            minutes: 0.5,
+            ..Default::default()
+        },
+        &rec,
+    )
+    .unwrap();
+    let ds = Dataset::load(&rec).unwrap();
+    let ws = slice(dataset_windows(&ds, 12, 12, 1).unwrap(), 7, 20);
+    let score = |m| {
+        let p = KiGanPredictor::<NdArray> {
+            model: m,
+            device: Default::default(),
+            seed: 0,
+            obs_len: 12,
+        };
+        let r = evaluate_windows(&p, &ws, &eval_config(12, 12), "half").unwrap();
+        (r.ade, r.fde)
+    };
+    assert_eq!(score(model), score(widened));
+}
+
 /// How every model here is scored: K = 20, stride 1.
 fn eval_config(obs_len: usize, pred_len: usize) -> EvalConfig {
     EvalConfig {
@@ -89,6 +134,7 @@ fn eval_config(obs_len: usize, pred_len: usize) -> EvalConfig {
         stride: 1,
         k: 20,
         batch: 32,
+        dt_s: None,
     }
 }
 

@@ -2,7 +2,10 @@
 //! SinD recording loses nothing and scores exactly what an offline evaluation of the
 //! same windows scores; a stage killed with SIGKILL is named by the launcher and leaves
 //! nothing behind that would stop a re-run; a window payload claiming more agents than
-//! it can hold is rejected by the inference stage, never read.
+//! it can hold is rejected by the inference stage, never read; a NaN window and a window
+//! with an out-of-range phase code published into a running pipeline are rejected and
+//! counted, and the next good window is forecast and scored, by the baseline and by a
+//! KI-GAN checkpoint alike.
 //!
 //! Every test uses its own service prefix, removes leftover shared memory on drop, and
 //! guards each process with a watchdog that kills it after a generous timeout (instead
@@ -26,7 +29,7 @@ use kigan_pipeline::ipc::{
     self, Delivery, Inlet, Names, Outlet, PREDICTIONS, ReadyListener, STATS, Sequenced, Stage,
     StageReport, WINDOWS,
 };
-use kigan_tests::{bin, data_or_skip};
+use kigan_tests::{bin, data_or_skip, write_arc_recording};
 
 /// Generous: debug builds on two shared cores.
 const WATCHDOG: Duration = Duration::from_secs(300);
@@ -661,6 +664,133 @@ fn oversized_window_is_rejected_by_infer() {
         "infer did not log the rejection:\n{stderr}"
     );
     drop(windows);
+}
+
+/// A rogue publisher (this test process) sends into a running pipeline's window service
+/// a window with a NaN position, one with a phase code outside KI-GAN's table and then a
+/// good window of the same recording (a copy of one assemble also sends). Infer must
+/// reject and count the first two — each reason logged once — and go on: the good one
+/// is forecast and scored, and so is every window assemble sends after them.
+#[test]
+fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = write_arc_recording(dir.path(), 6, 150);
+    let ds = Dataset::load(&data).unwrap();
+    let ckpt = write_checkpoint(&dir.path().join("ckpt"), 1, ds.dt_s, false);
+    let (obs, pred) = (12, 12);
+    let cfg = WindowConfig {
+        obs_len: obs,
+        pred_len: pred,
+        stride: 1,
+        max_agents: MAX_AGENTS,
+        with_future: true,
+    };
+    let (offline, _) = Assembler::run_all(cfg, &ds.frames).expect("offline windows");
+    let good = &offline[offline.len() / 3];
+    let (scorable, _, _) = offline_cv(&data, obs, pred);
+    for (path, model) in [("cv", None), ("ki-gan", Some(&ckpt))] {
+        let prefix = Prefix::new(&format!("poison-{path}"));
+        let report = dir.path().join(format!("r-{path}.json"));
+        let mut args = vec![
+            "--lossless",
+            "--speed",
+            "1",
+            "--rolling-s",
+            "0",
+            "--prefix",
+            &prefix.0,
+            "--report",
+            report.to_str().unwrap(),
+        ];
+        if let Some(m) = model {
+            args.extend(["--checkpoint", m.to_str().unwrap()]);
+        }
+        let mut run = launch(&args, &data);
+        let guard = watchdog(run.child.id(), format!("kigan run ({path})"));
+        run.wait_for_line("started replay (pid")
+            .expect("launcher started replay");
+
+        let names = Names::new(&prefix.0);
+        let node = ipc::node("kigan-test-rogue").unwrap();
+        let mut windows =
+            Outlet::<Window>::open(&node, &names, &WINDOWS, Delivery::Lossless).unwrap();
+        assert_eq!(
+            windows.connect(Duration::from_secs(60)).unwrap(),
+            1,
+            "{path}: infer is subscribed"
+        );
+        let send = |windows: &mut Outlet<Window>, poison: Option<fn(&mut Window)>| {
+            let mut s = windows.loan().unwrap();
+            fill_window(s.payload_mut(), good, 0, kigan_common::msg::now_ns());
+            if let Some(p) = poison {
+                p(s.payload_mut());
+            }
+            windows.send(s).unwrap();
+        };
+        fn nan_position(w: &mut Window) {
+            w.agents[0].obs[5][1] = f32::NAN;
+        }
+        fn phase_out_of_range(w: &mut Window) {
+            w.phases[3] = 9;
+        }
+        send(&mut windows, Some(nan_position));
+        send(&mut windows, Some(phase_out_of_range));
+        send(&mut windows, None);
+
+        let (status, log) = run.finish();
+        drop(guard);
+        drop(windows);
+        assert!(status.success(), "{path}: kigan run failed:\n{log}");
+        let r = report_of(&report);
+        let infer = &r["stages"]["infer"];
+        assert_eq!(r["complete"], true, "{path}: {r}");
+        assert_eq!(u(infer, &["rejected"]), 2, "{path}: {infer}");
+        assert_eq!(
+            u(infer, &["rejected_by", "non_finite"]),
+            1,
+            "{path}: {infer}"
+        );
+        assert_eq!(
+            u(infer, &["rejected_by", "phase_code"]),
+            1,
+            "{path}: {infer}"
+        );
+        assert_eq!(
+            u(infer, &["rejected_by", "forecast_failed"]),
+            0,
+            "{path}: {infer}"
+        );
+        // Two publishers on one service: neither's windows count as lost.
+        assert_eq!(u(&r, &["dropped", "total"]), 0, "{path}: {}", r["dropped"]);
+        let assembled = u(&r, &["windows"]);
+        assert_eq!(u(infer, &["received"]), assembled + 3, "{path}: {infer}");
+        assert_eq!(u(infer, &["published"]), assembled + 1, "{path}: {infer}");
+        assert_eq!(u(&r, &["predictions"]), assembled + 1, "{path}");
+        // Every agent of the good window is scored, on top of what assemble's windows give.
+        assert_eq!(
+            u(&r, &["scored"]),
+            scorable + good.agents.len() as u64,
+            "{path}: {r}"
+        );
+        let version = if model.is_some() { "1" } else { "0" };
+        assert_eq!(versions(&r), vec![version.to_string()], "{path}");
+        for reason in ["non_finite", "phase_code"] {
+            assert_eq!(
+                log.matches(&format!("rejected_by.{reason}, not logged"))
+                    .count(),
+                1,
+                "{path}: {reason} logged once:\n{log}"
+            );
+        }
+        assert!(
+            log.contains(&format!("{}/windows", prefix.0)),
+            "{path}: the log names the service:\n{log}"
+        );
+        assert!(
+            !log.contains("error: kigan run"),
+            "{path}: the run failed:\n{log}"
+        );
+    }
 }
 
 // ---------------------------------------------------------------------------------

@@ -407,7 +407,14 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         }
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
+        use std::io::Write;
+        let text = serde_json::to_string_pretty(&summary)?;
+        match writeln!(std::io::stdout().lock(), "{text}") {
+            // The reader has gone (`kigan-train --json | head`): the checkpoints are
+            // written, nothing is wrong; end quietly as the Unix tools do.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {}
+            r => r?,
+        }
     } else {
         eprintln!(
             "kigan-train: {} steps, {} epochs in {:.0} s, {:.0} samples/s, D {:.3} (acc real {:.2}, fake {:.2}), val minADE {:?} minFDE {:?}, best {:?}, checkpoints {:?}",

@@ -781,6 +781,7 @@ impl<B: AutodiffBackend> GanTrainer<B> {
                 stride: 1,
                 k: self.cfg.k_val,
                 batch: self.cfg.batch,
+                dt_s: None,
             },
             "validation",
         )

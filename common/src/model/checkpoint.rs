@@ -5,8 +5,8 @@
 //! | file                  | content                                                     |
 //! |-----------------------|-------------------------------------------------------------|
 //! | `config.json`         | the [`KiGanConfig`] (Burn `Config` JSON)                     |
-//! | `model.mpk`           | the module record, Burn named MessagePack, full precision    |
-//! | `model.manifest.json` | format tag, byte length and FNV-1a-64 checksum of `model.mpk` |
+//! | `model.mpk`           | the module record, Burn named MessagePack, full or half precision |
+//! | `model.manifest.json` | format tag, precision, byte length and FNV-1a-64 checksum of `model.mpk` |
 //!
 //! A discriminator is stored the same way as `discriminator.config.json`,
 //! `discriminator.mpk`, `discriminator.manifest.json` (same directory or another).
@@ -18,6 +18,10 @@
 //! failure is a [`CheckpointError`]; decoding runs under `catch_unwind` as a last guard
 //! so that even a defect in a dependency surfaces as an error, not a crash.
 //!
+//! Weights are written in full precision (f32) unless asked for half (f16, half the
+//! size; [`save_model_with`]); a manifest without a `precision` field is full. Either
+//! loads into f32 tensors.
+//!
 //! Writes are plain (not atomic); the trainer layers atomic renames on top.
 
 use std::collections::BTreeMap;
@@ -25,7 +29,10 @@ use std::path::{Path, PathBuf};
 
 use burn::config::Config;
 use burn::module::{Module, ModuleVisitor, Param};
-use burn::record::{FullPrecisionSettings, NamedMpkBytesRecorder, Recorder};
+use burn::record::{
+    FullPrecisionSettings, HalfPrecisionSettings, NamedMpkBytesRecorder, PrecisionSettings,
+    Recorder,
+};
 use burn::tensor::{Bool, Int, Tensor, backend::Backend};
 use serde::{Deserialize, Serialize};
 
@@ -39,7 +46,16 @@ pub const FORMAT: &str = "kigan-checkpoint";
 /// Manifest format version.
 pub const FORMAT_VERSION: u32 = 1;
 
-type WeightsRecorder = NamedMpkBytesRecorder<FullPrecisionSettings>;
+/// How the weights' floats are stored.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32, exactly the trained weights.
+    #[default]
+    Full,
+    /// f16: half the size, each weight rounded to 11 significant bits.
+    Half,
+}
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -111,6 +127,8 @@ struct Manifest {
     weights_bytes: u64,
     weights_fnv1a64: String,
     burn_version: String,
+    #[serde(default)]
+    precision: Precision,
 }
 
 /// FNV-1a, 64 bit: cheap, dependency-free integrity check (not a security measure).
@@ -171,6 +189,19 @@ fn shapes<B: Backend, M: Module<B>>(module: &M) -> BTreeMap<String, Vec<usize>> 
     v.shapes
 }
 
+/// The record of `module` as named MessagePack with the floats at precision `S`.
+fn encode<B: Backend, M: Module<B>, S: PrecisionSettings>(
+    module: &M,
+    path: &Path,
+) -> Result<Vec<u8>, CheckpointError> {
+    NamedMpkBytesRecorder::<S>::default()
+        .record(module.clone().into_record(), ())
+        .map_err(|e| CheckpointError::Record {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+}
+
 fn save_module<B: Backend, M: Module<B>, C: Config>(
     dir: &Path,
     stem: &str,
@@ -178,6 +209,7 @@ fn save_module<B: Backend, M: Module<B>, C: Config>(
     kind: &str,
     module: &M,
     config: &C,
+    precision: Precision,
 ) -> Result<(), CheckpointError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let config_path = dir.join(config_file);
@@ -188,12 +220,10 @@ fn save_module<B: Backend, M: Module<B>, C: Config>(
     // Initialise lazily-initialised parameters in place first, so that the clone
     // recorded is the module the caller holds (see `nn::materialize`).
     super::nn::materialize_in_place(module);
-    let bytes = WeightsRecorder::default()
-        .record(module.clone().into_record(), ())
-        .map_err(|e| CheckpointError::Record {
-            path: weights_path.clone(),
-            message: e.to_string(),
-        })?;
+    let bytes = match precision {
+        Precision::Full => encode::<B, M, FullPrecisionSettings>(module, &weights_path)?,
+        Precision::Half => encode::<B, M, HalfPrecisionSettings>(module, &weights_path)?,
+    };
     std::fs::write(&weights_path, &bytes).map_err(io_err(&weights_path))?;
     let manifest = Manifest {
         format: FORMAT.into(),
@@ -203,6 +233,7 @@ fn save_module<B: Backend, M: Module<B>, C: Config>(
         weights_bytes: bytes.len() as u64,
         weights_fnv1a64: format!("{:016x}", fnv1a64(&bytes)),
         burn_version: "0.21.0".into(),
+        precision,
     };
     let manifest_path = dir.join(format!("{stem}.manifest.json"));
     let text = serde_json::to_string_pretty(&manifest).map_err(|e| CheckpointError::Parse {
@@ -274,9 +305,13 @@ fn load_module<B: Backend, M: Module<B>>(
 
     let expected = shapes::<B, M>(&fresh);
     let decoded = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        WeightsRecorder::default()
-            .load::<M::Record>(bytes, device)
-            .map(|record| fresh.load_record(record))
+        match manifest.precision {
+            Precision::Full => NamedMpkBytesRecorder::<FullPrecisionSettings>::default()
+                .load::<M::Record>(bytes, device),
+            Precision::Half => NamedMpkBytesRecorder::<HalfPrecisionSettings>::default()
+                .load::<M::Record>(bytes, device),
+        }
+        .map(|record| fresh.load_record(record))
     }));
     let module = match decoded {
         Ok(Ok(module)) => module,
@@ -328,11 +363,21 @@ const DISC_STEM: &str = "discriminator";
 const DISC_CONFIG_FILE: &str = "discriminator.config.json";
 
 /// Writes `config.json`, `model.mpk` and `model.manifest.json` into `dir` (created
-/// if needed; existing files are replaced).
+/// if needed; existing files are replaced), in full precision.
 pub fn save_model<B: Backend>(
     dir: impl AsRef<Path>,
     model: &KiGan<B>,
     config: &KiGanConfig,
+) -> Result<(), CheckpointError> {
+    save_model_with(dir, model, config, Precision::Full)
+}
+
+/// [`save_model`] with the weights at `precision`.
+pub fn save_model_with<B: Backend>(
+    dir: impl AsRef<Path>,
+    model: &KiGan<B>,
+    config: &KiGanConfig,
+    precision: Precision,
 ) -> Result<(), CheckpointError> {
     let dir = dir.as_ref();
     config
@@ -341,7 +386,15 @@ pub fn save_model<B: Backend>(
             path: dir.join(CONFIG_FILE),
             source,
         })?;
-    save_module(dir, MODEL_STEM, CONFIG_FILE, "generator", model, config)
+    save_module(
+        dir,
+        MODEL_STEM,
+        CONFIG_FILE,
+        "generator",
+        model,
+        config,
+        precision,
+    )
 }
 
 /// Loads a generator saved by [`save_model`], checking everything listed in the
@@ -382,6 +435,7 @@ pub fn save_discriminator<B: Backend>(
         "discriminator",
         model,
         config,
+        Precision::Full,
     )
 }
 
@@ -468,6 +522,59 @@ mod tests {
         let s1: Vec<f32> = d.forward(traj.clone()).into_data().to_vec().expect("f32");
         let s2: Vec<f32> = d2.forward(traj).into_data().to_vec().expect("f32");
         assert_eq!(s1, s2);
+    }
+
+    /// Half precision: about half the bytes, outputs within f16 rounding of the full
+    /// model's; a manifest written before the `precision` field loads as full.
+    #[test]
+    fn half_precision_is_half_the_size_and_close() {
+        let full = tempfile::tempdir().expect("tempdir");
+        let half = tempfile::tempdir().expect("tempdir");
+        let (model, cfg) = saved(full.path());
+        save_model_with(half.path(), &model, &cfg, Precision::Half).expect("save half");
+        let size = |d: &Path| std::fs::metadata(d.join("model.mpk")).expect("mpk").len();
+        let (f, h) = (size(full.path()), size(half.path()));
+        assert!(h * 10 < f * 6, "half {h} bytes against full {f}");
+        let manifest: Manifest =
+            read_json(&half.path().join("model.manifest.json")).expect("manifest");
+        assert_eq!(manifest.precision, Precision::Half);
+
+        let dev = Default::default();
+        let (loaded, _) = load_model::<B>(half.path(), &dev).expect("load half");
+        let batch =
+            SceneBatch::from_host(&synthetic_batch(&[3, 2], 3, cfg.obs_len, 2), &dev).expect("b");
+        let noise = sample_noise(
+            [2, 2, 3, cfg.noise_dim],
+            &mut StdRng::seed_from_u64(1),
+            &dev,
+        );
+        let out = |m: &KiGan<B>| -> Vec<f32> {
+            m.forward(&batch, noise.clone())
+                .expect("fwd")
+                .positions
+                .into_data()
+                .to_vec()
+                .expect("f32")
+        };
+        let (x, y) = (out(&model), out(&loaded));
+        let worst = x
+            .iter()
+            .zip(&y)
+            .map(|(a, b)| (a - b).abs() / a.abs().max(1.0))
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst > 0.0,
+            "f16 rounding changed nothing: not half precision"
+        );
+        assert!(worst < 1e-2, "relative error {worst}");
+
+        // The manifest as written before precision was recorded: full.
+        let path = full.path().join("model.manifest.json");
+        let mut v: serde_json::Value = read_json(&path).expect("manifest");
+        v.as_object_mut().expect("object").remove("precision");
+        std::fs::write(&path, v.to_string()).expect("write");
+        let (old, _) = load_model::<B>(full.path(), &dev).expect("load old manifest");
+        assert_eq!(out(&old), x);
     }
 
     #[test]

@@ -39,7 +39,8 @@ pub use baseline::{
 };
 pub use batch::{AgentTrack, BatchError, HostBatch, HostScene, SceneBatch, scene_key};
 pub use checkpoint::{
-    CheckpointError, load_discriminator, load_model, save_discriminator, save_model,
+    CheckpointError, Precision, load_discriminator, load_model, save_discriminator, save_model,
+    save_model_with,
 };
 pub use config::{KiGanConfig, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
 pub use discriminator::{Discriminator, DiscriminatorConfig};

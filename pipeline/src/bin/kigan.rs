@@ -7,7 +7,10 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use kigan_common::signal::SiteLights;
+use kigan_pipeline::stdout;
 
+#[path = "kigan/convert.rs"]
+mod convert;
 #[path = "kigan/jobs.rs"]
 mod jobs;
 #[path = "kigan/stages.rs"]
@@ -59,6 +62,8 @@ enum Cmd {
     Run(stages::RunArgs),
     /// Train KI-GAN and write checkpoints (the same as the `kigan-train` binary).
     Train(kigan_trainer::cli::TrainArgs),
+    /// Copy a checkpoint folder with the generator's weights at another precision.
+    Convert(convert::ConvertArgs),
     /// Remove stale iceoryx2 resources of dead processes; list what is left under a prefix.
     Clean(stages::CleanArgs),
 }
@@ -87,9 +92,9 @@ fn run() -> anyhow::Result<ExitCode> {
             let report = kigan_pipeline::inspect::inspect(&path, site.as_ref())
                 .with_context(|| format!("kigan inspect {}", path.display()))?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                stdout::println(&serde_json::to_string_pretty(&report)?)?;
             } else {
-                print!("{}", report.to_text());
+                stdout::print(&report.to_text())?;
             }
         }
         Cmd::Eval(a) => return jobs::eval(a),
@@ -102,11 +107,34 @@ fn run() -> anyhow::Result<ExitCode> {
         Cmd::Run(a) => return stages::run(a),
         Cmd::Train(a) => return kigan_trainer::cli::train_main(a),
         Cmd::Clean(a) => return stages::clean(a),
+        Cmd::Convert(a) => return convert::convert(a),
     }
     Ok(ExitCode::SUCCESS)
 }
 
+/// `print!` in code that does not go through [`stdout`] (the trainer's `--json` summary)
+/// panics when the reader has closed stdout; that panic ends the process quietly with
+/// exit status 0 as well. Every other panic goes to the default hook.
+fn quiet_closed_stdout_panics() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let payload = info.payload();
+        let msg = payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.starts_with("failed printing to stdout")
+            && msg.contains(&format!("(os error {})", libc::EPIPE))
+        {
+            std::process::exit(0);
+        }
+        default(info)
+    }));
+}
+
 fn main() -> ExitCode {
+    quiet_closed_stdout_panics();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
@@ -115,6 +143,8 @@ fn main() -> ExitCode {
         .init();
     match run() {
         Ok(code) => code,
+        // The reader of stdout has gone (`kigan eval … | head`): nothing is wrong.
+        Err(e) if stdout::is_closed(e.as_ref()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

@@ -11,6 +11,7 @@ use kigan_common::eval::EvalReport;
 use kigan_pipeline::evaluate::{
     EvalData, EvalOptions, Protocol, Subject, run_eval, variant_subjects, variants_markdown,
 };
+use kigan_pipeline::stdout;
 
 /// `kigan eval`.
 #[derive(Args, Debug)]
@@ -49,7 +50,7 @@ pub struct EvalArgs {
     /// JSON on stdout (one object per subject; a single object for one subject).
     #[arg(long)]
     pub json: bool,
-    /// Also print the per-class and per-phase breakdown.
+    /// Also print the per-class, per-phase and per-manoeuvre breakdown.
     #[arg(long)]
     pub breakdown: bool,
     /// Scene composition: `standard` (agents present over obs + pred, as in the
@@ -137,18 +138,17 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     )?;
     if a.json {
         if reports.len() == 1 {
-            println!("{}", serde_json::to_string_pretty(&reports[0])?);
+            stdout::println(&serde_json::to_string_pretty(&reports[0])?)?;
         } else {
-            println!("{}", serde_json::to_string_pretty(&reports)?);
+            stdout::println(&serde_json::to_string_pretty(&reports)?)?;
         }
     } else if let Some((title, _, reference)) = table {
-        print!("{}", variants_markdown(title, &names, &reports, reference));
+        stdout::print(&variants_markdown(title, &names, &reports, reference))?;
     } else {
-        print!("{}", EvalReport::markdown_table(&reports));
+        stdout::print(&EvalReport::markdown_table(&reports))?;
         if a.breakdown {
             for r in &reports {
-                println!();
-                print!("{}", r.breakdown_markdown());
+                stdout::print(&format!("\n{}", r.breakdown_markdown()))?;
             }
         }
     }
@@ -248,7 +248,7 @@ pub fn synth(a: SynthArgs) -> anyhow::Result<ExitCode> {
             "yellow_runners": s.yellow_runners,
             "generate_s": secs,
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        stdout::println(&serde_json::to_string_pretty(&v)?)?;
     } else {
         eprintln!(
             "kigan synth: {} — {:.0} s, {} vehicles ({} rows), {} pedestrians ({} rows), {} red / {} yellow runners, in {:.2} s",

@@ -17,6 +17,7 @@ use kigan_pipeline::launcher::{
 };
 use kigan_pipeline::metrics::{Metrics, MetricsConfig};
 use kigan_pipeline::replay::{Replay, ReplayConfig, Speed};
+use kigan_pipeline::stdout;
 use kigan_trainer::ckpt::{CheckpointDir, LATEST};
 
 /// Options every stage shares.
@@ -534,11 +535,16 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         ..RunConfig::default()
     };
     let out = Launcher::new(cfg).run()?;
-    if let Some(r) = &out.report {
-        print!("{r}");
-    }
+    // A failed run is reported as such even when its report could not be printed.
+    let printed = match &out.report {
+        Some(r) => stdout::print(r),
+        None => Ok(()),
+    };
     match out.status {
-        RunStatus::Ok => Ok(ExitCode::SUCCESS),
+        RunStatus::Ok => {
+            printed?;
+            Ok(ExitCode::SUCCESS)
+        }
         RunStatus::Interrupted(s) => {
             eprintln!(
                 "kigan run: interrupted ({})",
@@ -565,6 +571,6 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
 pub fn clean(a: CleanArgs) -> anyhow::Result<ExitCode> {
     let prefix = a.prefix.unwrap_or_else(ipc::default_prefix);
     let r = ipc::cleanup(&prefix).with_context(|| format!("kigan clean --prefix {prefix}"))?;
-    println!("{}", serde_json::to_string_pretty(&r)?);
+    stdout::println(&serde_json::to_string_pretty(&r)?)?;
     Ok(ExitCode::SUCCESS)
 }
