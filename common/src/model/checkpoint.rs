@@ -483,13 +483,9 @@ mod tests {
         (model, cfg)
     }
 
-    #[test]
-    fn round_trip_gives_identical_outputs() {
-        let tmp = tempfile::tempdir().expect("tempdir");
-        let (model, cfg) = saved(tmp.path());
+    /// The positions `model` forecasts for a fixed two-scene batch and fixed noise.
+    fn forecast(model: &KiGan<B>, cfg: &KiGanConfig) -> Vec<f32> {
         let dev = Default::default();
-        let (loaded, loaded_cfg) = load_model::<B>(tmp.path(), &dev).expect("load");
-        assert_eq!(loaded_cfg.to_string(), cfg.to_string());
         let batch =
             SceneBatch::from_host(&synthetic_batch(&[3, 2], 3, cfg.obs_len, 2), &dev).expect("b");
         let noise = sample_noise(
@@ -497,21 +493,23 @@ mod tests {
             &mut StdRng::seed_from_u64(1),
             &dev,
         );
-        let x: Vec<f32> = model
-            .forward(&batch, noise.clone())
-            .expect("fwd")
-            .positions
-            .into_data()
-            .to_vec()
-            .expect("f32");
-        let y: Vec<f32> = loaded
+        model
             .forward(&batch, noise)
             .expect("fwd")
             .positions
             .into_data()
             .to_vec()
-            .expect("f32");
-        assert_eq!(x, y);
+            .expect("f32")
+    }
+
+    #[test]
+    fn round_trip_gives_identical_outputs() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let (model, cfg) = saved(tmp.path());
+        let dev = Default::default();
+        let (loaded, loaded_cfg) = load_model::<B>(tmp.path(), &dev).expect("load");
+        assert_eq!(loaded_cfg.to_string(), cfg.to_string());
+        assert_eq!(forecast(&model, &cfg), forecast(&loaded, &cfg));
         assert_eq!(shapes::<B, _>(&model), shapes::<B, _>(&loaded));
 
         let d_cfg = cfg.discriminator().with_mlp_dim(16);
@@ -541,22 +539,7 @@ mod tests {
 
         let dev = Default::default();
         let (loaded, _) = load_model::<B>(half.path(), &dev).expect("load half");
-        let batch =
-            SceneBatch::from_host(&synthetic_batch(&[3, 2], 3, cfg.obs_len, 2), &dev).expect("b");
-        let noise = sample_noise(
-            [2, 2, 3, cfg.noise_dim],
-            &mut StdRng::seed_from_u64(1),
-            &dev,
-        );
-        let out = |m: &KiGan<B>| -> Vec<f32> {
-            m.forward(&batch, noise.clone())
-                .expect("fwd")
-                .positions
-                .into_data()
-                .to_vec()
-                .expect("f32")
-        };
-        let (x, y) = (out(&model), out(&loaded));
+        let (x, y) = (forecast(&model, &cfg), forecast(&loaded, &cfg));
         let worst = x
             .iter()
             .zip(&y)
@@ -574,7 +557,7 @@ mod tests {
         v.as_object_mut().expect("object").remove("precision");
         std::fs::write(&path, v.to_string()).expect("write");
         let (old, _) = load_model::<B>(full.path(), &dev).expect("load old manifest");
-        assert_eq!(out(&old), x);
+        assert_eq!(forecast(&old, &cfg), x);
     }
 
     #[test]
