@@ -261,6 +261,7 @@ impl Assemble {
         }
         let st = assembler.stats();
         report.dropped = self.frames.dropped();
+        report.joined_after = self.frames.joined_after();
         report.discarded = self.windows.discarded();
         report.groups = st.windows;
         report.agents = st.agent_windows;

@@ -562,6 +562,7 @@ impl Infer {
             true,
         );
         report.dropped = self.windows.dropped();
+        report.joined_after = self.windows.joined_after();
         report.discarded = self.predictions.discarded();
         report.complete = u32::from(eos.is_some());
         report.ended_ns = now_ns();

@@ -22,7 +22,9 @@
 //! * **Drops.** Every payload carries a per-publisher `seq`; an [`Inlet`] counts the gaps
 //!   of each publisher apart (iceoryx2 names the publisher of every sample), so a second
 //!   publisher on a service — a restarted upstream, a tool injecting payloads — is
-//!   neither a loss nor hides one.
+//!   neither a loss nor hides one. What a publisher had sent before an inlet first heard
+//!   from it (a restarted consumer joining mid-stream) is counted apart, as
+//!   `joined_after`, not as a drop.
 //! * **End of stream.** Frames and windows have an `end_of_stream` field. A
 //!   [`Prediction`] marks it with `parts == 0 && agent_count == 0` (a real prediction
 //!   has at least one part) — see [`Sequenced::is_eos`]. An end-of-stream payload is a
@@ -67,7 +69,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 5;
+pub const REPORT_VERSION: u32 = 6;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -498,6 +500,11 @@ pub struct StageReport {
     /// Infer: checkpoints found but not promoted (a worse validation score than the
     /// serving one's; see `infer::reload::Promote`).
     pub reload_skipped: u64,
+    /// Payloads the upstream publishers had sent before this process received its first
+    /// one from each (the sum of those first sequence numbers): 0 for a stage that was
+    /// there from the start; for a stage the launcher restarted, what its predecessors
+    /// took or what was lost in between (see `Inlet::joined_after`).
+    pub joined_after: u64,
     /// The rejected payloads by what was wrong with them.
     pub rejected_by: Rejections,
 }
@@ -597,6 +604,10 @@ pub struct Outlet<T: Sequenced> {
     next_seq: Cell<u64>,
     critical: Arc<AtomicBool>,
     discarded: Arc<AtomicU64>,
+    /// A copy of the end of stream once sent, repeated by [`Outlet::finish`] under lossy
+    /// delivery.
+    eos: RefCell<Option<Box<T>>>,
+    lossless: bool,
 }
 
 impl<T: Sequenced> Debug for Outlet<T> {
@@ -680,6 +691,8 @@ impl<T: Sequenced> Outlet<T> {
             next_seq: Cell::new(0),
             critical,
             discarded,
+            eos: RefCell::new(None),
+            lossless,
         })
     }
 
@@ -723,6 +736,10 @@ impl<T: Sequenced> Outlet<T> {
         let eos = sample.payload().is_eos();
         if eos {
             self.critical.store(true, Ordering::Relaxed);
+            let mut copy: Box<T> = bytemuck::zeroed_box();
+            bytemuck::bytes_of_mut(copy.as_mut())
+                .copy_from_slice(bytemuck::bytes_of(sample.payload()));
+            self.eos.replace(Some(copy));
         }
         let r = sample.send();
         if eos {
@@ -833,8 +850,12 @@ impl<T: Sequenced> Outlet<T> {
     /// After the end of stream: waits until every subscriber has let go of the service
     /// (they drop their subscriber after consuming the end of stream), at most
     /// `timeout`. Subscribers of dead processes are removed along the way (a one-second
-    /// housekeeping tick runs iceoryx2's dead-node cleanup). Returns how many were still
-    /// there when it gave up (0 = clean).
+    /// housekeeping tick runs iceoryx2's dead-node cleanup). Under lossy delivery each
+    /// tick also sends the end of stream again (the same sequence number; a full buffer
+    /// drops it) for a subscriber that came after it: a consumer the launcher restarted
+    /// just then. A subscriber that has its end of stream already reads no further, and
+    /// lossless runs restart nothing. Returns how many were still there when it gave up
+    /// (0 = clean).
     pub fn finish(&self, node: &Node<Ipc>, timeout: Duration) -> Result<usize, IpcError> {
         let ws = waitset()?;
         // Without stop handlers (a library user that did not install them) only the
@@ -885,8 +906,35 @@ impl<T: Sequenced> Outlet<T> {
             }
             if ticked {
                 node.try_cleanup_dead_nodes();
+                if !self.lossless && self.subscribers() > 0 {
+                    self.repeat_eos()?;
+                }
             }
         }
+    }
+
+    /// Sends the copy of the end of stream again (same sequence number; a full
+    /// subscriber buffer drops it under lossy delivery) and wakes the subscribers.
+    fn repeat_eos(&self) -> Result<(), IpcError> {
+        let eos = self.eos.borrow();
+        let Some(eos) = eos.as_ref() else {
+            return Ok(());
+        };
+        let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
+            service: self.name.clone(),
+            cause: e.to_string(),
+        })?;
+        // SAFETY: `T: Pod`; copying every byte of a valid `T` into the payload initialises
+        // it completely, so `assume_init` is sound.
+        let s = unsafe {
+            std::ptr::copy_nonoverlapping(eos.as_ref(), s.payload_mut().as_mut_ptr(), 1);
+            s.assume_init()
+        };
+        s.send().map_err(|e| IpcError::Send {
+            service: self.name.clone(),
+            cause: e.to_string(),
+        })?;
+        self.wake()
     }
 }
 
@@ -894,21 +942,38 @@ impl<T: Sequenced> Outlet<T> {
 #[derive(Debug)]
 struct SeqTracker<P = UniquePublisherId> {
     next: RefCell<HashMap<P, u64>>,
+    /// Publishers in the order they were first seen, with the first sequence number
+    /// seen of each.
+    order: RefCell<Vec<(P, u64)>>,
     dropped: Cell<u64>,
     resets: Cell<u64>,
+    joined_after: Cell<u64>,
 }
 
 impl<P> Default for SeqTracker<P> {
     fn default() -> Self {
         SeqTracker {
             next: RefCell::new(HashMap::new()),
+            order: RefCell::new(Vec::new()),
             dropped: Cell::new(0),
             resets: Cell::new(0),
+            joined_after: Cell::new(0),
         }
     }
 }
 
-impl<P: std::hash::Hash + Eq> SeqTracker<P> {
+impl<P: std::hash::Hash + Eq + Clone> SeqTracker<P> {
+    /// Per publisher, in the order first seen: the sequence numbers it covered from the
+    /// first one seen here to the last (received or counted as dropped).
+    fn spans(&self) -> Vec<u64> {
+        let next = self.next.borrow();
+        self.order
+            .borrow()
+            .iter()
+            .map(|(p, first)| next.get(p).map_or(0, |n| n.saturating_sub(*first)))
+            .collect()
+    }
+
     fn see(&self, publisher: P, seq: u64) {
         let mut next = self.next.borrow_mut();
         match next.get(&publisher) {
@@ -926,6 +991,8 @@ impl<P: std::hash::Hash + Eq> SeqTracker<P> {
                 if seq > 0 {
                     tracing::debug!(seq, "first sample of a publisher has seq > 0");
                 }
+                self.joined_after.set(self.joined_after.get() + seq);
+                self.order.borrow_mut().push((publisher.clone(), seq));
             }
         }
         next.insert(publisher, seq + 1);
@@ -1062,6 +1129,22 @@ impl<T: Sequenced> Inlet<T> {
     /// Publishers seen after the first (a restarted upstream, a second producer).
     pub fn resets(&self) -> u64 {
         self.seq.resets.get()
+    }
+
+    /// Payloads the publishers had sent before this inlet received its first one from
+    /// each: the sum of every publisher's first sequence number seen here. 0 when this
+    /// process was subscribed before its producers started (the launcher's start-up
+    /// order); for a restarted stage, the payloads that went to its predecessor or were
+    /// lost while no one was subscribed.
+    pub fn joined_after(&self) -> u64 {
+        self.seq.joined_after.get()
+    }
+
+    /// Per publisher, in the order they were first seen: how many payloads it sent from
+    /// the first one seen here to the last (received or counted as dropped; an end of
+    /// stream counts too).
+    pub fn publisher_spans(&self) -> Vec<u64> {
+        self.seq.spans()
     }
 
     /// Lets go of the channel (unsubscribes) and tells the producer.
@@ -1245,5 +1328,21 @@ mod tests {
         // A gap of the second publisher counts.
         t.see(2, 4);
         assert_eq!(t.dropped.get(), 6);
+        assert_eq!(t.joined_after.get(), 0);
+        assert_eq!(t.spans(), vec![12, 5]);
+    }
+
+    #[test]
+    fn a_late_subscriber_counts_what_it_joined_after() {
+        let t = SeqTracker::<u8>::default();
+        // Joined a publisher that had sent 40 payloads, then a fresh one.
+        for s in 40..45 {
+            t.see(1, s);
+        }
+        t.see(2, 0);
+        t.see(2, 1);
+        assert_eq!(t.joined_after.get(), 40);
+        assert_eq!(t.dropped.get(), 0);
+        assert_eq!(t.spans(), vec![5, 2]);
     }
 }

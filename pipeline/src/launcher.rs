@@ -6,10 +6,15 @@
 //! (metrics, infer, assemble) start first, each announces on `<prefix>/ready` once its
 //! subscribers exist, and only then does replay start publishing. The launcher waits
 //! for children with a waitset on two self-pipes (SIGCHLD, SIGINT/SIGTERM), never by
-//! polling. A stage that dies or exits non-zero before the run is over is named, the
-//! others get SIGTERM (SIGKILL after a grace period) and the run fails. Ctrl-C / SIGTERM
-//! to the launcher is forwarded to every child (a second one escalates to SIGKILL);
-//! metrics still writes its partial report, which is printed. Children get
+//! polling. A stage that dies or exits non-zero before the run is over is named; what
+//! happens next is the [`Restart`] policy. Under [`Restart::Never`] the others get
+//! SIGTERM (SIGKILL after a grace period) and the run fails. Under
+//! [`Restart::OnFailure`] (live delivery only) the stage is started again after a
+//! backoff, within a restart budget per stage, while the other stages keep running (a
+//! replay resumes after the last frame it published); see [`Restart`] for what a restart
+//! cannot bring back. Ctrl-C / SIGTERM to the launcher is forwarded to every child (a
+//! second one escalates to SIGKILL); metrics still writes its partial report, which is
+//! printed. Children get
 //! `PR_SET_PDEATHSIG` so that they do not outlive a killed launcher. Stale shared
 //! memory of dead nodes is removed before and after the run.
 //!
@@ -24,8 +29,141 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::CallbackProgression;
 
-use crate::ipc::{self, IpcError, Names, ReadyListener, Stage, stop};
-use crate::replay::{self, ReplayError, Speed};
+use std::cell::Cell;
+use std::rc::Rc;
+
+use kigan_common::msg::Frame;
+
+use crate::ipc::{self, FRAMES, Inlet, IpcError, Names, ReadyListener, Stage, stop};
+use crate::replay::{self, ReplayError, ResumePoint, Speed};
+
+/// What the launcher does with a stage that dies (or exits non-zero) before the run is
+/// over.
+///
+/// Under [`Restart::OnFailure`] the stage is started again with the same arguments
+/// (replay: see below), after `restart_backoff` doubled for each earlier restart of that
+/// stage (at most [`MAX_BACKOFF`]), while the other stages keep running; the run fails
+/// as under [`Restart::Never`] once a stage has used up its `restart_budget`. The
+/// restarted process removes the dead one's iceoryx2 resources when it creates its node
+/// (dead-node cleanup), so its ports fit in the services' limits again, and it
+/// subscribes to the producers that are still publishing. What it cannot get back, and
+/// where it is not restarted:
+///
+/// * what the dead process held or had queued (infer: the windows in its queue and
+///   batch; metrics: every score so far, as the restarted metrics writes the report; the
+///   report then says what it joined after, `joined_after`);
+/// * a stage is restarted only while the stages it reads from still run (assemble:
+///   replay; infer: assemble; metrics: replay and infer): once they ended, their end of
+///   stream is gone and a new process would wait for it forever, so the run fails;
+/// * replay is restarted after the last frame the launcher saw it publish (the launcher
+///   subscribes to `<prefix>/frames` for that under this policy, `FrameWatch`; the new
+///   replay gets `--resume-after PASS:FRAME` and is paced from there), so nothing is sent
+///   twice; frames the dead replay would have published during the gap are published
+///   late, not lost. Once replay has sent its end of stream it is not restarted;
+/// * lossless delivery promises every window an answer, and a restarted infer cannot
+///   receive again what its predecessor held: `--lossless` runs take
+///   [`Restart::Never`], and asking for both is an error ([`LaunchError::RestartLossless`]).
+///
+/// A stage that dies before replay has started (while the consumers subscribe) or after a
+/// stop was requested fails the run under either policy; so does the trainer, as before
+/// (the pipeline keeps serving the last model).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Restart {
+    /// Stop every stage and fail the run.
+    #[default]
+    Never,
+    /// Start the stage again, within the budget.
+    OnFailure,
+}
+
+/// Why a `--restart` value was not understood.
+#[derive(Debug, thiserror::Error)]
+#[error("unknown restart policy {0:?} (never, on-failure)")]
+pub struct RestartParseError(String);
+
+impl std::str::FromStr for Restart {
+    type Err = RestartParseError;
+    fn from_str(s: &str) -> Result<Restart, RestartParseError> {
+        match s.to_ascii_lowercase().as_str() {
+            "never" | "no" => Ok(Restart::Never),
+            "on-failure" | "on_failure" => Ok(Restart::OnFailure),
+            _ => Err(RestartParseError(s.to_string())),
+        }
+    }
+}
+
+impl std::fmt::Display for Restart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Restart::Never => "never",
+            Restart::OnFailure => "on-failure",
+        })
+    }
+}
+
+/// The launcher's own subscription to `<prefix>/frames` under [`Restart::OnFailure`]:
+/// the last frame replay published, so that a restarted replay resumes after it.
+struct FrameWatch {
+    inlet: Inlet<Frame>,
+    last: Cell<Option<ResumePoint>>,
+    ended: Cell<bool>,
+    /// Draining failed; the frames are no longer followed.
+    broken: Cell<bool>,
+}
+
+impl FrameWatch {
+    /// Answers replay's connection handshake and takes every frame waiting; keeps the
+    /// newest frame's place. Releases the channel at the end of stream.
+    fn drain(&self) {
+        if self.ended.get() || self.broken.get() {
+            return;
+        }
+        let r = (|| -> Result<(), IpcError> {
+            self.inlet.clear_wakeups()?;
+            while let Some(s) = self.inlet.receive()? {
+                let f = s.payload();
+                if f.end_of_stream != 0 {
+                    self.ended.set(true);
+                    break;
+                }
+                self.last.set(Some(ResumePoint {
+                    pass: f.header.recording,
+                    frame: f.header.frame,
+                }));
+            }
+            if self.ended.get() {
+                self.inlet.finish()?;
+            }
+            Ok(())
+        })();
+        if let Err(e) = r {
+            eprintln!(
+                "kigan run: cannot follow the frames any more ({e}); a replay that dies now is not restarted"
+            );
+            self.broken.set(true);
+        }
+    }
+}
+
+/// The longest wait before a restart.
+pub const MAX_BACKOFF: Duration = Duration::from_secs(10);
+
+/// One restart of a stage, as the run report lists it (`restarts`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RestartEvent {
+    pub stage: Stage,
+    /// The process that died, how it ended and what it used.
+    pub pid: i32,
+    pub status: String,
+    pub usage: Option<Usage>,
+    /// Seconds since the launcher started the pipeline when it died.
+    pub died_at_s: f64,
+    /// The process started in its place (`None`: the run ended before the backoff ran
+    /// out).
+    pub restarted_pid: Option<i32>,
+    /// Seconds from the death to the new process's start.
+    pub down_s: Option<f64>,
+}
 
 /// Settings of a whole run.
 #[derive(Debug, Clone)]
@@ -66,6 +204,12 @@ pub struct RunConfig {
     pub promote: crate::infer::reload::Promote,
     /// Also run the trainer (writing into `checkpoint`).
     pub train: Option<TrainSpec>,
+    /// What to do with a stage that dies mid-run.
+    pub restart: Restart,
+    /// Restarts allowed per stage over the run.
+    pub restart_budget: u32,
+    /// Wait before a stage's first restart; doubled for each later one.
+    pub restart_backoff: Duration,
 }
 
 /// How the trainer of a run starts.
@@ -151,6 +295,9 @@ impl Default for RunConfig {
             seed: 0,
             promote: crate::infer::reload::Promote::BestVal,
             train: None,
+            restart: Restart::Never,
+            restart_budget: 5,
+            restart_backoff: Duration::from_millis(200),
         }
     }
 }
@@ -178,6 +325,10 @@ pub enum LaunchError {
     },
     #[error("run: {0}")]
     Ipc(#[from] IpcError),
+    #[error(
+        "run: --restart on-failure needs live delivery: a restarted infer cannot receive again the windows its predecessor held, which --lossless promises to answer"
+    )]
+    RestartLossless,
     #[error("run: cannot read the metrics report {path}: {source}")]
     Report {
         path: PathBuf,
@@ -265,9 +416,14 @@ struct Child {
     stage: Option<Stage>,
     pid: i32,
     exited: Option<(bool, String)>,
-    /// The trainer was asked to stop (SIGINT) because the pipeline ended.
+    /// The trainer was asked to stop (SIGINT) because the pipeline ended, or a restarted
+    /// stage was stopped because it waited for an end of stream that no longer comes.
     asked_to_stop: bool,
     usage: Option<Usage>,
+    /// Started by a restart.
+    restarted: bool,
+    /// Since when every stage it reads from has ended (a restarted stage only).
+    orphaned_since: Option<Instant>,
 }
 
 impl Child {
@@ -323,58 +479,58 @@ pub struct Launcher {
     cfg: RunConfig,
 }
 
+/// Starts `exe` (a stage subcommand of it when `stage` is given, else the trainer).
+fn spawn(exe: &Path, stage: Option<Stage>, args: &[String]) -> Result<Child, LaunchError> {
+    let mut cmd = Command::new(exe);
+    if let Some(s) = stage {
+        cmd.arg(s.name());
+    }
+    cmd.args(args).stdin(Stdio::null());
+    // SAFETY: the closure runs in the forked child before exec and only calls
+    // prctl(2), which is async-signal-safe; it allocates nothing and takes no locks.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    let mut c = Child {
+        stage,
+        pid: 0,
+        exited: None,
+        asked_to_stop: false,
+        usage: None,
+        restarted: false,
+        orphaned_since: None,
+    };
+    let child = cmd.spawn().map_err(|source| LaunchError::Spawn {
+        process: c.name(),
+        exe: exe.to_path_buf(),
+        source,
+    })?;
+    c.pid = child.id() as i32;
+    // The child is reaped with wait4 below; std's handle is not needed (dropping it
+    // neither waits nor kills).
+    drop(child);
+    eprintln!(
+        "kigan run: started {} (pid {})",
+        c.stage.map_or("trainer", |s| s.name()),
+        c.pid
+    );
+    Ok(c)
+}
+
 impl Launcher {
     pub fn new(cfg: RunConfig) -> Launcher {
         Launcher { cfg }
     }
 
-    /// Starts `exe` (a stage subcommand of it when `stage` is given, else the trainer).
-    fn spawn(
-        &self,
-        exe: &Path,
-        stage: Option<Stage>,
-        args: &[String],
-    ) -> Result<Child, LaunchError> {
-        let mut cmd = Command::new(exe);
-        if let Some(s) = stage {
-            cmd.arg(s.name());
-        }
-        cmd.args(args).stdin(Stdio::null());
-        // SAFETY: the closure runs in the forked child before exec and only calls
-        // prctl(2), which is async-signal-safe; it allocates nothing and takes no locks.
-        unsafe {
-            cmd.pre_exec(|| {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                Ok(())
-            });
-        }
-        let mut c = Child {
-            stage,
-            pid: 0,
-            exited: None,
-            asked_to_stop: false,
-            usage: None,
-        };
-        let child = cmd.spawn().map_err(|source| LaunchError::Spawn {
-            process: c.name(),
-            exe: exe.to_path_buf(),
-            source,
-        })?;
-        c.pid = child.id() as i32;
-        // The child is reaped with wait4 below; std's handle is not needed (dropping it
-        // neither waits nor kills).
-        drop(child);
-        eprintln!(
-            "kigan run: started {} (pid {})",
-            c.stage.map_or("trainer", |s| s.name()),
-            c.pid
-        );
-        Ok(c)
-    }
-
     /// Runs the pipeline to the end (or until it fails or is stopped).
     pub fn run(&self) -> Result<RunOutcome, LaunchError> {
         let cfg = &self.cfg;
+        if cfg.lossless && cfg.restart == Restart::OnFailure {
+            return Err(LaunchError::RestartLossless);
+        }
         stop::install_child_notices().map_err(IpcError::from)?;
         let ds = replay::load(&cfg.data)?;
         let (obs_default, _) = ds.default_obs_pred();
@@ -506,6 +662,15 @@ impl Launcher {
             grace: cfg.grace,
             trainer_stop_since: None,
             trainer_grace: cfg.train.as_ref().map(|t| t.grace).unwrap_or_default(),
+            exe: exe.clone(),
+            stage_args: start_order.to_vec(),
+            restart: cfg.restart,
+            restart_budget: cfg.restart_budget,
+            restart_backoff: cfg.restart_backoff,
+            started: None,
+            pending: Vec::new(),
+            restarts: Vec::new(),
+            frames: None,
         };
         // One consumer at a time: each must have subscribed (and so be ready to attach
         // to its producer's connection handshake) before its producer starts.
@@ -521,7 +686,7 @@ impl Launcher {
             let _g3 = ws.attach_notification(&child_waker).map_err(att)?;
             let mut announced: Vec<Stage> = Vec::new();
             for (stage, args) in &start_order {
-                let c = self.spawn(&exe, Some(*stage), args)?;
+                let c = spawn(&exe, Some(*stage), args)?;
                 sup.children.push(c);
                 let deadline = Instant::now() + cfg.startup_timeout;
                 loop {
@@ -599,14 +764,26 @@ impl Launcher {
                     }
                 }
                 targs.extend(t.args.iter().cloned());
-                let c = self.spawn(&texe, None, &targs)?;
+                let c = spawn(&texe, None, &targs)?;
                 sup.children.push(c);
             }
-            let c = self.spawn(&exe, Some(Stage::Replay), &args)?;
+            if cfg.restart == Restart::OnFailure {
+                sup.frames = Some(Rc::new(FrameWatch {
+                    inlet: Inlet::open(&node, &names, &FRAMES)?,
+                    last: Cell::new(None),
+                    ended: Cell::new(false),
+                    broken: Cell::new(false),
+                }));
+            }
+            let c = spawn(&exe, Some(Stage::Replay), &args)?;
             sup.children.push(c);
+            sup.stage_args.push((Stage::Replay, args));
+            // From here on a stage that dies may be restarted.
+            sup.started = Some(Instant::now());
         }
 
         sup.supervise()?;
+        sup.frames = None;
         let status = if let Some(s) = status_override {
             s
         } else if !sup.failures.is_empty() {
@@ -646,8 +823,9 @@ impl Launcher {
                 c.usage.map(|u| (key, u))
             })
             .collect();
+        let restarts = sup.restarts.clone();
         let report = match std::fs::read_to_string(&report_path) {
-            Ok(s) => Some(with_processes(&s, &usages)),
+            Ok(s) => Some(with_restarts(&with_processes(&s, &usages), &restarts)),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(source) => {
                 return Err(LaunchError::Report {
@@ -684,6 +862,20 @@ struct Supervisor<'a> {
     /// When the trainer was asked to stop because the pipeline ended.
     trainer_stop_since: Option<Instant>,
     trainer_grace: Duration,
+    /// What a restart starts: the executable and each stage's arguments.
+    exe: PathBuf,
+    stage_args: Vec<(Stage, Vec<String>)>,
+    restart: Restart,
+    restart_budget: u32,
+    restart_backoff: Duration,
+    /// When replay was started (restarts are possible from then on).
+    started: Option<Instant>,
+    /// Restarts waiting for their backoff: the stage, when it is due, and its entry in
+    /// `restarts`.
+    pending: Vec<(Stage, Instant, usize)>,
+    restarts: Vec<RestartEvent>,
+    /// The frames as replay publishes them (under [`Restart::OnFailure`]).
+    frames: Option<Rc<FrameWatch>>,
 }
 
 impl Supervisor<'_> {
@@ -700,6 +892,7 @@ impl Supervisor<'_> {
         if self.teardown_since.is_none() {
             self.teardown_since = Some(Instant::now());
         }
+        self.pending.clear();
         for c in self.children.iter().filter(|c| c.exited.is_none()) {
             send_signal(c.pid, sig);
         }
@@ -709,6 +902,7 @@ impl Supervisor<'_> {
     /// and exits 130).
     fn stop_trainer_when_stages_done(&mut self) {
         if self.trainer_stop_since.is_some()
+            || !self.pending.is_empty()
             || self
                 .children
                 .iter()
@@ -732,6 +926,10 @@ impl Supervisor<'_> {
     /// Handles child exits and stop requests.
     fn react(&mut self) {
         stop::drain_child_notices();
+        // Before any exit is handled: a dead replay's last frames are still queued here.
+        if let Some(f) = &self.frames {
+            f.drain();
+        }
         for i in 0..self.children.len() {
             if self.children[i].exited.is_some() {
                 continue;
@@ -740,6 +938,8 @@ impl Supervisor<'_> {
                 let (mut ok, what) = describe(st);
                 let c = &mut self.children[i];
                 c.usage = Some(usage);
+                // A restarted stage stopped for waiting in vain ended on our request.
+                ok = ok || (c.stage.is_some() && c.asked_to_stop);
                 if c.stage.is_none() && (c.asked_to_stop || self.teardown_since.is_some()) {
                     // Interrupted on our request: 130 (Ctrl-C handled), or the signal.
                     ok = ok
@@ -760,10 +960,15 @@ impl Supervisor<'_> {
                     // the end.
                     eprintln!("kigan run: {f}; the pipeline keeps serving the last model");
                     self.failures.push(f);
-                } else if self.teardown_since.is_none() {
-                    eprintln!("kigan run: {f}; stopping the other stages");
-                    self.failures.push(f);
-                    self.begin_teardown(libc::SIGTERM);
+                } else if let (Some(stage), None) = (c.stage, self.teardown_since) {
+                    match self.may_restart(stage) {
+                        Ok(delay) => self.schedule_restart(f, usage, delay),
+                        Err(why) => {
+                            eprintln!("kigan run: {f}; {why}stopping the other stages");
+                            self.failures.push(f);
+                            self.begin_teardown(libc::SIGTERM);
+                        }
+                    }
                 } else {
                     tracing::info!(process = %c.name(), status = %what, "ended during teardown");
                 }
@@ -790,7 +995,193 @@ impl Supervisor<'_> {
             }
         }
         if self.teardown_since.is_none() {
+            self.start_due_restarts();
+        }
+        if self.teardown_since.is_none() {
             self.stop_trainer_when_stages_done();
+        }
+    }
+
+    /// Whether `stage` may be started again now, and after what wait; else why not (as
+    /// the start of a sentence that goes on "stopping the other stages").
+    fn may_restart(&self, stage: Stage) -> Result<Duration, String> {
+        if self.restart == Restart::Never {
+            return Err(String::new());
+        }
+        if self.started.is_none() {
+            return Err("it failed before the pipeline started; ".into());
+        }
+        // Ctrl-C reaches the stages too (one process group), maybe before the launcher
+        // has seen it: a stage that ends then is not restarted.
+        if stop::requested().is_some() {
+            return Err("a stop was requested; ".into());
+        }
+        if stage == Stage::Replay {
+            match &self.frames {
+                None => {
+                    return Err(
+                        "replay is not restarted (the launcher does not follow its frames); "
+                            .into(),
+                    );
+                }
+                Some(f) if f.broken.get() => {
+                    return Err(
+                        "replay is not restarted (the launcher lost track of its frames); ".into(),
+                    );
+                }
+                Some(f) if f.ended.get() => {
+                    return Err(
+                        "replay is not restarted (it had sent its end of stream already); ".into(),
+                    );
+                }
+                Some(_) => {}
+            }
+        }
+        let done = self.restarts.iter().filter(|r| r.stage == stage).count() as u32;
+        if done >= self.restart_budget {
+            return Err(format!(
+                "its restart budget ({}) is used up; ",
+                self.restart_budget
+            ));
+        }
+        self.upstream_running(stage)?;
+        let factor = 1u32.checked_shl(done).unwrap_or(u32::MAX);
+        Ok(self
+            .restart_backoff
+            .checked_mul(factor)
+            .unwrap_or(MAX_BACKOFF)
+            .min(MAX_BACKOFF))
+    }
+
+    /// Whether every stage `stage` reads from still runs (or is about to restart); else
+    /// why not, as in [`Supervisor::may_restart`].
+    fn upstream_running(&self, stage: Stage) -> Result<(), String> {
+        for up in upstream(stage) {
+            if !self.stage_running(*up) {
+                return Err(format!(
+                    "it is not restarted because {up} has ended (its end of stream is gone); "
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn stage_running(&self, stage: Stage) -> bool {
+        self.children
+            .iter()
+            .any(|c| c.stage == Some(stage) && c.exited.is_none())
+            || self.pending.iter().any(|(s, _, _)| *s == stage)
+    }
+
+    /// A restarted stage may have subscribed just after its upstream sent the end of
+    /// stream and left: it would wait for it forever, and so would the stages after it.
+    /// Once every stage it reads from has ended and the grace period has passed, it gets
+    /// SIGTERM (a stopped stage forwards its report and an end of stream); that ending
+    /// is not a failure. Returns the next such deadline.
+    fn stop_orphans(&mut self) -> Option<Instant> {
+        let mut next = None;
+        for i in 0..self.children.len() {
+            let c = &self.children[i];
+            let Some(stage) = c.stage else { continue };
+            if !c.restarted || c.exited.is_some() || c.asked_to_stop {
+                continue;
+            }
+            // Replay reads from no stage: it is never waiting for anyone.
+            let ups = upstream(stage);
+            let orphaned = !ups.is_empty() && ups.iter().all(|up| !self.stage_running(*up));
+            let grace = self.grace;
+            let c = &mut self.children[i];
+            if !orphaned {
+                c.orphaned_since = None;
+                continue;
+            }
+            let since = *c.orphaned_since.get_or_insert_with(Instant::now);
+            if since.elapsed() >= grace {
+                eprintln!(
+                    "kigan run: the restarted {stage} (pid {}) still runs {grace:?} after the stages it reads from ended; stopping it",
+                    c.pid
+                );
+                c.asked_to_stop = true;
+                send_signal(c.pid, libc::SIGTERM);
+            } else {
+                let at = since + grace;
+                next = Some(next.map_or(at, |n: Instant| n.min(at)));
+            }
+        }
+        next
+    }
+
+    fn schedule_restart(&mut self, f: StageFailure, usage: Usage, delay: Duration) {
+        let Some(stage) = f.stage else { return };
+        let n = self.restarts.iter().filter(|r| r.stage == stage).count() + 1;
+        eprintln!(
+            "kigan run: {f}; restarting it in {delay:?} (restart {n} of at most {}); the other stages keep running",
+            self.restart_budget
+        );
+        let died_at_s = self.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        self.restarts.push(RestartEvent {
+            stage,
+            pid: f.pid,
+            status: f.status,
+            usage: Some(usage),
+            died_at_s,
+            restarted_pid: None,
+            down_s: None,
+        });
+        self.pending
+            .push((stage, Instant::now() + delay, self.restarts.len() - 1));
+    }
+
+    /// Starts the restarts whose backoff has run out.
+    fn start_due_restarts(&mut self) {
+        let now = Instant::now();
+        let (due, later): (Vec<_>, Vec<_>) =
+            self.pending.drain(..).partition(|(_, at, _)| *at <= now);
+        self.pending = later;
+        for (stage, _, event) in due {
+            let mut args = self
+                .stage_args
+                .iter()
+                .find(|(s, _)| *s == stage)
+                .map(|(_, a)| a.clone())
+                .unwrap_or_default();
+            if stage == Stage::Replay
+                && let Some(at) = self.frames.as_ref().and_then(|f| f.last.get())
+            {
+                args.extend(["--resume-after".to_string(), at.to_string()]);
+                eprintln!(
+                    "kigan run: replay resumes after frame {} of pass {}",
+                    at.frame, at.pass
+                );
+            }
+            let spawned = match self.upstream_running(stage) {
+                Ok(()) => spawn(&self.exe, Some(stage), &args).map_err(|e| e.to_string()),
+                Err(why) => Err(why),
+            };
+            match spawned {
+                Ok(mut c) => {
+                    c.restarted = true;
+                    let started = self.started.map_or(0.0, |t| t.elapsed().as_secs_f64());
+                    let e = &mut self.restarts[event];
+                    e.restarted_pid = Some(c.pid);
+                    e.down_s = Some(started - e.died_at_s);
+                    self.children.push(c);
+                }
+                Err(err) => {
+                    eprintln!(
+                        "kigan run: cannot restart {stage}: {}; stopping the other stages",
+                        err.trim_end_matches("; ")
+                    );
+                    let e = &self.restarts[event];
+                    self.failures.push(StageFailure {
+                        stage: Some(stage),
+                        pid: e.pid,
+                        status: e.status.clone(),
+                    });
+                    self.begin_teardown(libc::SIGTERM);
+                    return;
+                }
+            }
         }
     }
 
@@ -802,10 +1193,15 @@ impl Supervisor<'_> {
         let att = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.to_string());
         let _g1 = ws.attach_notification(&stop_waker).map_err(att)?;
         let _g2 = ws.attach_notification(&child_waker).map_err(att)?;
+        let frames = self.frames.clone();
+        let _g3 = match &frames {
+            Some(f) => Some(ws.attach_notification(f.inlet.listener()).map_err(att)?),
+            None => None,
+        };
         let mut killed = false;
         loop {
             self.react();
-            if self.live().next().is_none() {
+            if self.live().next().is_none() && self.pending.is_empty() {
                 return Ok(());
             }
             // One deadline at a time: the teardown's grace, else the trainer's time to
@@ -835,6 +1231,20 @@ impl Supervisor<'_> {
                 }
                 None => Duration::MAX,
             };
+            // A restart waiting for its backoff, or a restarted stage waiting in vain,
+            // wakes the loop when it is due.
+            let orphans = if self.teardown_since.is_none() {
+                self.stop_orphans()
+            } else {
+                None
+            };
+            let timeout = self
+                .pending
+                .iter()
+                .map(|(_, at, _)| *at)
+                .chain(orphans)
+                .map(|at| at.saturating_duration_since(Instant::now()))
+                .fold(timeout, Duration::min);
             ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
                 .map_err(|e| IpcError::WaitSet(e.to_string()))?;
         }
@@ -861,9 +1271,87 @@ fn with_processes(report: &str, usages: &[(String, Usage)]) -> String {
         .unwrap_or_else(|_| report.to_string())
 }
 
+/// The stages `stage` reads from: their end of stream ends its input.
+fn upstream(stage: Stage) -> &'static [Stage] {
+    match stage {
+        Stage::Replay => &[],
+        Stage::Assemble => &[Stage::Replay],
+        Stage::Infer => &[Stage::Assemble],
+        Stage::Metrics => &[Stage::Replay, Stage::Infer],
+    }
+}
+
+/// The report with the launcher's restarts added: `restarts` lists every one
+/// ([`RestartEvent`]) and `stages.<stage>.restarts` counts them per stage (0 for a stage
+/// that never restarted; a stage without an account of its own gets one with the count
+/// only). The report is returned unchanged when it is not a JSON object.
+fn with_restarts(report: &str, restarts: &[RestartEvent]) -> String {
+    let Ok(serde_json::Value::Object(mut map)) = serde_json::from_str::<serde_json::Value>(report)
+    else {
+        return report.to_string();
+    };
+    let stages = map
+        .entry("stages")
+        .or_insert_with(|| serde_json::Value::Object(Default::default()));
+    if let serde_json::Value::Object(stages) = stages {
+        for stage in Stage::ALL {
+            let n = restarts.iter().filter(|r| r.stage == stage).count();
+            let entry = stages
+                .entry(stage.name())
+                .or_insert_with(|| serde_json::Value::Object(Default::default()));
+            if let serde_json::Value::Object(acc) = entry {
+                acc.insert("restarts".into(), n.into());
+            }
+        }
+    }
+    map.insert(
+        "restarts".into(),
+        serde_json::to_value(restarts).unwrap_or_default(),
+    );
+    serde_json::to_string_pretty(&serde_json::Value::Object(map))
+        .map(|mut s| {
+            s.push('\n');
+            s
+        })
+        .unwrap_or_else(|_| report.to_string())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn restart_policy_parses_and_prints() {
+        for r in [Restart::Never, Restart::OnFailure] {
+            assert_eq!(r.to_string().parse::<Restart>().unwrap(), r);
+        }
+        assert!("always".parse::<Restart>().is_err());
+    }
+
+    #[test]
+    fn restarts_are_counted_per_stage_in_the_report() {
+        let report = r#"{"stages": {"infer": {"pid": 7}, "replay": {"pid": 5}}}"#;
+        let ev = RestartEvent {
+            stage: Stage::Infer,
+            pid: 6,
+            status: "was killed by signal 9 (SIGKILL)".into(),
+            usage: None,
+            died_at_s: 1.0,
+            restarted_pid: Some(7),
+            down_s: Some(0.2),
+        };
+        let v: serde_json::Value =
+            serde_json::from_str(&with_restarts(report, &[ev.clone(), ev])).unwrap();
+        assert_eq!(v["stages"]["infer"]["restarts"], 2);
+        assert_eq!(v["stages"]["infer"]["pid"], 7);
+        assert_eq!(v["stages"]["replay"]["restarts"], 0);
+        // A stage without an account of its own still shows its count.
+        assert_eq!(v["stages"]["metrics"]["restarts"], 0);
+        assert_eq!(v["restarts"].as_array().unwrap().len(), 2);
+        assert_eq!(v["restarts"][0]["restarted_pid"], 7);
+        // Not JSON: unchanged.
+        assert_eq!(with_restarts("oops", &[]), "oops");
+    }
 
     #[test]
     fn a_trained_folder_is_continued_never_replaced() {

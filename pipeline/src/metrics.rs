@@ -242,6 +242,41 @@ pub struct Drops {
     /// Windows infer skipped on purpose because a newer one of the same recording was
     /// waiting (live delivery under overload). Not a loss, so not in `total`.
     pub windows_superseded_at_infer: Option<u64>,
+    /// Windows lost because an infer process died and the launcher restarted it: the
+    /// windows assemble had published before the last infer process received its first
+    /// one (its `joined_after`), less the predictions the earlier infer processes
+    /// published (as metrics saw their sequence numbers, see
+    /// [`MetricsReport::prediction_publishers`]). So: what was queued for or held by the
+    /// dead process, and what assemble sent while no infer was subscribed. An upper bound:
+    /// windows an earlier process skipped as superseded or rejected count too. 0 without
+    /// a restart; `None` without infer's report. In `total`.
+    pub windows_lost_in_infer_restarts: Option<u64>,
+}
+
+/// Windows lost across infer restarts (see [`Drops::windows_lost_in_infer_restarts`]):
+/// `infer` is the last infer process's report, `publishers` the predictions each infer
+/// process published, in the order metrics first saw them (the last is the one that
+/// reported).
+pub fn windows_lost_in_infer_restarts(
+    infer: Option<&StageReport>,
+    publishers: &[u64],
+) -> Option<u64> {
+    let infer = infer?;
+    let earlier: u64 = publishers
+        .split_last()
+        .map_or(0, |(_, rest)| rest.iter().sum());
+    Some(infer.joined_after.saturating_sub(earlier))
+}
+
+/// What metrics itself joined after (non-zero only for a metrics process the launcher
+/// restarted: the scores then cover only what came after).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct JoinedAfter {
+    /// Frames replay had published before metrics received its first one.
+    pub frames: u64,
+    /// Predictions the infer process had published before metrics received its first one
+    /// from it.
+    pub predictions: u64,
 }
 
 /// Rates over the time metrics saw data.
@@ -292,6 +327,9 @@ pub struct StageAccount {
     pub reload_skipped: u64,
     /// Infer: windows skipped for a newer one of the same recording.
     pub superseded: u64,
+    /// Input payloads sent before this process received its first one (non-zero for a
+    /// restarted stage; see `ipc::Inlet::joined_after`).
+    pub joined_after: u64,
     pub wall_s: f64,
 }
 
@@ -313,6 +351,7 @@ impl From<&StageReport> for StageAccount {
             reload_failures: r.reload_failures,
             reload_skipped: r.reload_skipped,
             superseded: r.superseded,
+            joined_after: r.joined_after,
             wall_s: r.ended_ns.saturating_sub(r.started_ns) as f64 * 1e-9,
         }
     }
@@ -356,6 +395,12 @@ pub struct MetricsReport {
     pub latency_ms: LatencyReport,
     pub throughput: Throughput,
     pub stages: BTreeMap<&'static str, StageAccount>,
+    /// Predictions each infer process published (from the first sequence number metrics
+    /// saw of it to the last), in the order metrics first saw them: one entry per infer
+    /// process, so a restart shows as a second entry.
+    pub prediction_publishers: Vec<u64>,
+    /// What this metrics process joined after (see [`JoinedAfter`]).
+    pub joined_after: JoinedAfter,
     pub rolling: Vec<Rolling>,
 }
 
@@ -782,6 +827,7 @@ impl Scorer {
             windows_at_infer: get(Stage::Infer).map(|r| r.dropped),
             predictions_at_metrics: drops_at_metrics.1,
             windows_superseded_at_infer: get(Stage::Infer).map(|r| r.superseded),
+            windows_lost_in_infer_restarts: None,
         };
         drops.total = drops.frames_at_assemble.unwrap_or(0)
             + drops.frames_at_metrics
@@ -827,6 +873,8 @@ impl Scorer {
                 .iter()
                 .map(|(s, r)| (s.name(), StageAccount::from(r)))
                 .collect(),
+            prediction_publishers: Vec::new(),
+            joined_after: JoinedAfter::default(),
             rolling: rolling.to_vec(),
         }
     }
@@ -1012,13 +1060,24 @@ impl Metrics {
         for l in scorer.summary_lines() {
             eprintln!("{l}");
         }
-        let report = scorer.report(
+        let mut report = scorer.report(
             complete,
             &self.cfg.prefix,
             (frames_dropped, preds_dropped),
             &stages,
             &rolling,
         );
+        report.prediction_publishers = self.predictions.publisher_spans();
+        report.joined_after = JoinedAfter {
+            frames: self.frames.joined_after(),
+            predictions: self.predictions.joined_after(),
+        };
+        let lost = windows_lost_in_infer_restarts(
+            stages.get(&Stage::Infer),
+            &report.prediction_publishers,
+        );
+        report.dropped.windows_lost_in_infer_restarts = lost;
+        report.dropped.total += lost.unwrap_or(0);
         let json = serde_json::to_string_pretty(&report)?;
         let written = match &self.cfg.report {
             Some(path) => {
@@ -1281,6 +1340,29 @@ mod tests {
         assert_eq!(r.rejected_by.phase_code, 1);
         assert_eq!((r.predictions, r.frames, r.scored), (1, 1, 1));
         assert!((r.ade.unwrap() - 0.5).abs() < 1e-9, "{:?}", r.ade);
+    }
+
+    #[test]
+    fn windows_lost_in_a_restart_are_what_no_infer_process_answered() {
+        let mut infer = StageReport::new(Stage::Infer);
+        assert_eq!(windows_lost_in_infer_restarts(None, &[]), None);
+        // No restart: one publisher, joined from the start.
+        assert_eq!(
+            windows_lost_in_infer_restarts(Some(&infer), &[120]),
+            Some(0)
+        );
+        // The first process answered 50 windows; the second joined after window 57.
+        infer.joined_after = 57;
+        assert_eq!(
+            windows_lost_in_infer_restarts(Some(&infer), &[50, 70]),
+            Some(7)
+        );
+        // Two restarts: 30 + 20 answered before the last joined after 60.
+        infer.joined_after = 60;
+        assert_eq!(
+            windows_lost_in_infer_restarts(Some(&infer), &[30, 20, 40]),
+            Some(10)
+        );
     }
 
     #[test]

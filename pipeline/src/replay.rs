@@ -9,6 +9,9 @@
 //! stage slows replay down instead of losing frames; by default a full subscriber loses
 //! the frame (and counts the gap). `--loop` replays the recording again and again, each
 //! pass with the next `recording` id so that downstream keeps the passes apart.
+//! `--resume-after PASS:FRAME` starts right after that frame of that pass, paced from
+//! there: how the launcher restarts a replay that died mid-run without sending the
+//! recording again from its first frame.
 
 use std::path::PathBuf;
 use std::str::FromStr;
@@ -65,6 +68,41 @@ pub struct ReplayConfig {
     pub looped: bool,
     pub prefix: String,
     pub delivery: Delivery,
+    /// Start after this frame of this pass (the `recording` id of a frame) instead of at
+    /// the first frame.
+    pub resume_after: Option<ResumePoint>,
+}
+
+/// Where a resumed replay starts: after frame `frame` of pass `pass` (the `recording`
+/// id and frame id of the last frame a previous replay published). Written and parsed
+/// as `PASS:FRAME`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ResumePoint {
+    pub pass: u32,
+    pub frame: u32,
+}
+
+/// Why a `--resume-after` value was not understood.
+#[derive(Debug, thiserror::Error)]
+#[error("resume point {0:?} is not PASS:FRAME (two whole numbers)")]
+pub struct ResumeParseError(String);
+
+impl FromStr for ResumePoint {
+    type Err = ResumeParseError;
+    fn from_str(s: &str) -> Result<ResumePoint, ResumeParseError> {
+        let bad = || ResumeParseError(s.to_string());
+        let (p, f) = s.split_once(':').ok_or_else(bad)?;
+        Ok(ResumePoint {
+            pass: p.trim().parse().map_err(|_| bad())?,
+            frame: f.trim().parse().map_err(|_| bad())?,
+        })
+    }
+}
+
+impl std::fmt::Display for ResumePoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}:{}", self.pass, self.frame)
+    }
 }
 
 /// Why replay failed.
@@ -78,6 +116,16 @@ pub enum ReplayError {
     },
     #[error("replay: {path} has no frames")]
     Empty { path: PathBuf },
+    #[error(
+        "replay: cannot resume after frame {frame} of pass {pass}: {path} has no such frame{}",
+        if *looped { "" } else { " (or that pass needs --loop)" }
+    )]
+    ResumePoint {
+        path: PathBuf,
+        pass: u32,
+        frame: u32,
+        looped: bool,
+    },
     #[error(
         "replay: frame {frame} of {path} has {agents} agents, a Frame payload holds {MAX_AGENTS}"
     )]
@@ -201,14 +249,51 @@ impl Replay {
         );
         self.frames.connect(CONNECT_TIMEOUT)?;
         self.stats.connect(CONNECT_TIMEOUT)?;
-        let start = Instant::now();
         let t0 = self.ds.frames[0].timestamp_ms;
         let span_ms = self.ds.frames.last().map(|f| f.timestamp_ms).unwrap_or(t0) - t0
             + self.ds.dt_s * 1000.0;
-        let mut pass: u32 = 0;
+        // Where to start: the first frame, or the one after the resume point (the next
+        // pass when it was the last frame of one).
+        let (mut pass, mut first) = (0u32, 0usize);
+        if let Some(r) = self.cfg.resume_after {
+            let i = self
+                .ds
+                .frames
+                .iter()
+                .position(|f| f.frame == r.frame)
+                .filter(|_| r.pass == 0 || self.cfg.looped)
+                .ok_or(ReplayError::ResumePoint {
+                    path: self.cfg.data.clone(),
+                    pass: r.pass,
+                    frame: r.frame,
+                    looped: self.cfg.looped,
+                })?;
+            (pass, first) = if i + 1 < self.ds.frames.len() {
+                (r.pass, i + 1)
+            } else {
+                (r.pass + 1, self.ds.frames.len())
+            };
+            report.joined_after = r.pass as u64 * self.ds.frames.len() as u64 + first as u64;
+        }
+        // Pacing from the first frame published: it is due now.
+        let first_ms = match self.ds.frames.get(first) {
+            Some(f) => (f.timestamp_ms - t0) + pass as f64 * span_ms,
+            None => (pass + 1) as f64 * span_ms,
+        };
+        let start = match self.cfg.speed {
+            Speed::Factor(speed) => Instant::now()
+                .checked_sub(Duration::from_secs_f64(
+                    (first_ms / speed).max(0.0) / 1000.0,
+                ))
+                .unwrap_or_else(Instant::now),
+            Speed::Max => Instant::now(),
+        };
         let mut stopped = None;
         'outer: loop {
-            for f in &self.ds.frames {
+            if pass > 0 && !self.cfg.looped {
+                break;
+            }
+            for f in &self.ds.frames[first.min(self.ds.frames.len())..] {
                 if let Speed::Factor(speed) = self.cfg.speed {
                     let data_ms = (f.timestamp_ms - t0) + pass as f64 * span_ms;
                     let due = start + Duration::from_secs_f64((data_ms / speed).max(0.0) / 1000.0);
@@ -242,6 +327,7 @@ impl Replay {
                 report.received += 1;
                 report.published += 1;
             }
+            first = 0;
             pass += 1;
             if !self.cfg.looped {
                 break;
@@ -308,6 +394,22 @@ mod tests {
         assert_eq!("2.5".parse::<Speed>().unwrap(), Speed::Factor(2.5));
         for bad in ["0", "-1", "fast", "nan", "inf", ""] {
             assert!(bad.parse::<Speed>().is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn resume_points_parse_and_print() {
+        let r: ResumePoint = "2:417".parse().unwrap();
+        assert_eq!(
+            r,
+            ResumePoint {
+                pass: 2,
+                frame: 417
+            }
+        );
+        assert_eq!(r.to_string(), "2:417");
+        for bad in ["417", "a:1", "1:", ":1", "-1:3"] {
+            assert!(bad.parse::<ResumePoint>().is_err(), "{bad:?}");
         }
     }
 }

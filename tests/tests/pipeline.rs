@@ -5,7 +5,10 @@
 //! it can hold is rejected by the inference stage, never read; a NaN window and a window
 //! with an out-of-range phase code published into a running pipeline are rejected and
 //! counted, and the next good window is forecast and scored, by the baseline and by a
-//! KI-GAN checkpoint alike.
+//! KI-GAN checkpoint alike; in a live run, a SIGKILLed infer, assemble, metrics or
+//! replay is restarted by the launcher (replay resuming after its last frame), the run
+//! ends with exit status 0 and the report counts the restart and what was lost in the
+//! gap, while `--restart never` still stops the run.
 //!
 //! Every test uses its own service prefix, removes leftover shared memory on drop, and
 //! guards each process with a watchdog that kills it after a generous timeout (instead
@@ -26,8 +29,8 @@ use kigan_common::window::{Assembler, SceneWindow, WindowAgent, WindowConfig};
 use kigan_pipeline::assemble::fill_window;
 use kigan_pipeline::infer::ConstantVelocity;
 use kigan_pipeline::ipc::{
-    self, Delivery, Inlet, Names, Outlet, PREDICTIONS, ReadyListener, STATS, Sequenced, Stage,
-    StageReport, WINDOWS,
+    self, Delivery, FRAMES, Inlet, Names, Outlet, PREDICTIONS, ReadyListener, STATS, Sequenced,
+    Stage, StageReport, WINDOWS,
 };
 use kigan_tests::{bin, data_or_skip, write_arc_recording};
 
@@ -1494,4 +1497,318 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         assert_cv_is_its_own_shadow(&r);
     }
     assert!(r["cv_ade"].as_f64().is_some(), "{r}");
+}
+
+/// Waits until metrics' rolling line shows predictions arriving.
+fn wait_for_predictions(run: &mut Launched) {
+    loop {
+        let l = run
+            .wait_for_line("metrics: t=")
+            .expect("metrics printed a rolling line");
+        if !l.contains("predictions=0 ") {
+            return;
+        }
+    }
+}
+
+/// A live run (the default restart policy) over a short generated recording at 2× real
+/// time, with the CV baseline; `stage` is killed with SIGKILL once predictions flow.
+/// Returns the report, the killed pid and the launcher's log.
+fn run_and_kill(stage: &str) -> (serde_json::Value, u32, String) {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 21, 0.5);
+    let prefix = Prefix::new(&format!("restart-{stage}"));
+    let report = dir.path().join("r.json");
+    let mut run = launch(
+        &[
+            "--speed",
+            "2",
+            "--rolling-s",
+            "1",
+            "--grace-s",
+            "3",
+            "--prefix",
+            &prefix.0,
+            "--report",
+            report.to_str().unwrap(),
+        ],
+        &data,
+    );
+    let watchdog_guard = watchdog(run.child.id(), format!("kigan run (kill {stage})"));
+    let started = run
+        .wait_for_line(&format!("started {stage} (pid"))
+        .expect("launcher started the stage");
+    let pid = pid_in(&started);
+    if stage != "replay" {
+        run.wait_for_line("started replay (pid")
+            .expect("launcher started replay");
+    }
+    wait_for_predictions(&mut run);
+    signal(pid, libc::SIGKILL);
+    let restarted = run
+        .wait_for_line(&format!("started {stage} (pid"))
+        .expect("launcher restarted the stage");
+    assert_ne!(pid_in(&restarted), pid);
+    let (status, log) = run.finish();
+    drop(watchdog_guard);
+    assert!(
+        status.success(),
+        "the run failed after {stage} was killed ({status}):\n{log}"
+    );
+    assert!(
+        log.contains(&format!(
+            "stage {stage} (pid {pid}) was killed by signal 9 (SIGKILL); restarting it"
+        )),
+        "launcher did not say it restarts {stage}:\n{log}"
+    );
+    assert!(
+        prefix.leftovers().is_empty(),
+        "the run left services behind: {:?}",
+        prefix.leftovers()
+    );
+    let r = report_of(&report);
+    assert_eq!(r["complete"], true, "{r}");
+    // The new process saw its input to the end (it was not stopped for waiting in vain).
+    if stage != "metrics" {
+        assert_eq!(r["stages"][stage]["complete"], true, "{}", r["stages"]);
+    }
+    assert!(!log.contains("stopping it"), "{log}");
+    assert_eq!(u(&r, &["stages", stage, "restarts"]), 1, "{}", r["stages"]);
+    for other in ["replay", "assemble", "infer", "metrics"] {
+        if other != stage {
+            assert_eq!(u(&r, &["stages", other, "restarts"]), 0, "{}", r["stages"]);
+        }
+    }
+    let events = r["restarts"].as_array().expect("restarts listed");
+    assert_eq!(events.len(), 1, "{}", r["restarts"]);
+    assert_eq!(events[0]["stage"], stage);
+    assert_eq!(events[0]["pid"].as_u64(), Some(pid as u64));
+    assert!(
+        events[0]["restarted_pid"].as_u64().is_some(),
+        "{}",
+        events[0]
+    );
+    eprintln!(
+        "{stage} killed: restart {} dropped {} prediction publishers {} joined after {}",
+        events[0], r["dropped"], r["prediction_publishers"], r["joined_after"]
+    );
+    (r, pid, log)
+}
+
+fn publishers(r: &serde_json::Value) -> Vec<u64> {
+    r["prediction_publishers"]
+        .as_array()
+        .expect("prediction_publishers")
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect()
+}
+
+/// SIGKILL of infer in a live run: the launcher starts a new infer, the other stages
+/// keep running, the run ends with exit status 0, the report counts the restart, the
+/// new infer's forecasts are scored, and the windows lost in the gap are what the
+/// report's definition says.
+#[test]
+fn killed_infer_is_restarted_and_predictions_go_on() {
+    let (r, pid, _) = run_and_kill("infer");
+    let infer = |k: &str| u(&r, &["stages", "infer", k]);
+    assert_ne!(infer("pid"), pid as u64, "the report is the new infer's");
+    assert_infer_accounts(&r);
+    let p = publishers(&r);
+    assert_eq!(p.len(), 2, "one entry per infer process: {p:?}");
+    assert!(p[0] > 0 && p[1] > 0, "{p:?}");
+    // Scored windows beyond what the killed infer answered: the new one's were scored.
+    assert!(u(&r, &["windows_scored"]) > p[0], "{r}");
+    // The new infer saw every window assemble published after it joined.
+    let windows = u(&r, &["windows"]);
+    assert_eq!(
+        infer("joined_after") + infer("received") + infer("dropped"),
+        windows,
+        "{}",
+        r["stages"]["infer"]
+    );
+    let lost = u(&r, &["dropped", "windows_lost_in_infer_restarts"]);
+    assert_eq!(lost, infer("joined_after") - p[0]);
+    assert!(lost < windows / 2, "{lost} of {windows} windows lost");
+    assert!(u(&r, &["dropped", "total"]) >= lost);
+}
+
+/// SIGKILL of assemble in a live run: a new assemble joins the frames mid-stream, infer
+/// forecasts the windows of both, and the run ends with exit status 0.
+#[test]
+fn killed_assemble_is_restarted_and_windows_go_on() {
+    let (r, pid, _) = run_and_kill("assemble");
+    let assemble = |k: &str| u(&r, &["stages", "assemble", k]);
+    assert_ne!(
+        assemble("pid"),
+        pid as u64,
+        "the report is the new assemble's"
+    );
+    assert!(assemble("joined_after") > 0, "{}", r["stages"]["assemble"]);
+    assert!(assemble("published") > 0, "{}", r["stages"]["assemble"]);
+    // Infer received the killed assemble's windows and the new one's.
+    assert!(
+        u(&r, &["stages", "infer", "received"]) > assemble("published"),
+        "{}",
+        r["stages"]
+    );
+    assert_eq!(publishers(&r).len(), 1, "infer was not restarted");
+    assert_eq!(u(&r, &["dropped", "windows_lost_in_infer_restarts"]), 0);
+    assert!(u(&r, &["windows_scored"]) > 0, "{r}");
+}
+
+/// SIGKILL of metrics in a live run: a new metrics joins mid-stream and writes the
+/// report, which scores what came after it joined and says what it joined after.
+#[test]
+fn killed_metrics_is_restarted_and_writes_the_report() {
+    let (r, _, _) = run_and_kill("metrics");
+    assert!(
+        u(&r, &["joined_after", "frames"]) > 0,
+        "{}",
+        r["joined_after"]
+    );
+    assert!(
+        u(&r, &["joined_after", "predictions"]) > 0,
+        "{}",
+        r["joined_after"]
+    );
+    assert!(u(&r, &["predictions"]) > 0, "{r}");
+    assert!(u(&r, &["windows_scored"]) > 0, "{r}");
+    assert_eq!(u(&r, &["stages", "infer", "joined_after"]), 0);
+}
+
+/// SIGKILL of replay in a live run: a new replay resumes after the last frame the old
+/// one published, so the recording is published once, in order, and the run ends with
+/// exit status 0.
+#[test]
+fn killed_replay_resumes_after_its_last_frame() {
+    let (r, pid, log) = run_and_kill("replay");
+    let replay = |k: &str| u(&r, &["stages", "replay", k]);
+    assert_ne!(replay("pid"), pid as u64, "the report is the new replay's");
+    assert!(log.contains("replay resumes after frame"), "{log}");
+    let recording = generated_frames(21, 0.5);
+    // Frames before the resume point came from the old replay, the rest from the new.
+    assert!(replay("joined_after") > 0, "{}", r["stages"]["replay"]);
+    assert_eq!(replay("joined_after") + replay("published"), recording);
+    // Nothing went back in time or came twice.
+    assert_eq!(
+        u(&r, &["stages", "assemble", "rejected_by", "out_of_order"]),
+        0,
+        "{}",
+        r["stages"]["assemble"]
+    );
+    assert!(u(&r, &["frames"]) <= recording, "{r}");
+    assert!(u(&r, &["windows_scored"]) > 0, "{r}");
+}
+
+/// Frames of the recording [`generated_recording`] makes for `seed` and `minutes`.
+fn generated_frames(seed: u64, minutes: f64) -> u64 {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), seed, minutes);
+    Dataset::load(&data).unwrap().frames.len() as u64
+}
+
+/// A consumer that subscribes after its producer sent the end of stream (a stage the
+/// launcher restarted just then) still gets it while the producer lingers, so it ends
+/// instead of waiting forever: this test publishes the frames' end of stream to nobody,
+/// starts a real `kigan assemble`, and the producer's linger ends with every subscriber
+/// gone and assemble exiting 0.
+#[test]
+fn a_consumer_that_joins_after_the_end_of_stream_still_gets_it() {
+    let prefix = Prefix::new("late-eos");
+    let names = Names::new(&prefix.0);
+    let node = ipc::node("kigan-test-late-eos").unwrap();
+    let ready = ReadyListener::open(&node, &names).unwrap();
+    let mut frames =
+        Outlet::<kigan_common::msg::Frame>::open(&node, &names, &FRAMES, Delivery::Lossy).unwrap();
+    let mut eos = frames.loan().unwrap();
+    eos.payload_mut().header.layout_version = kigan_common::msg::LAYOUT_VERSION;
+    eos.payload_mut().end_of_stream = 1;
+    assert_eq!(frames.send(eos).unwrap(), 0, "nobody subscribed yet");
+    let mut child = Command::new(bin("kigan"))
+        .args(["assemble", "--prefix", &prefix.0])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn kigan assemble");
+    let guard = watchdog(child.id(), "kigan assemble (late end of stream)".into());
+    let ws = ipc::waitset().unwrap();
+    let _g = ws.attach_notification(ready.listener()).unwrap();
+    let mut announced = Vec::new();
+    while !announced.contains(&Stage::Assemble) {
+        ipc::wait_once(&ws, Some(Duration::from_secs(1)), |_| {
+            CallbackProgression::Continue
+        })
+        .unwrap();
+        announced.extend(ready.take().unwrap());
+    }
+    assert_eq!(frames.subscribers(), 1);
+    let left = frames.finish(&node, Duration::from_secs(30)).unwrap();
+    if left != 0 {
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    assert_eq!(left, 0, "assemble never got the end of stream");
+    let status = child.wait().expect("wait assemble");
+    drop(guard);
+    assert!(status.success(), "assemble ended with {status}");
+}
+
+/// Under `--restart never` a live run still stops at the first dead stage.
+#[test]
+fn restart_never_stops_a_live_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 22, 0.5);
+    let prefix = Prefix::new("restart-never");
+    let mut run = launch(
+        &[
+            "--restart",
+            "never",
+            "--speed",
+            "1",
+            "--rolling-s",
+            "0",
+            "--grace-s",
+            "3",
+            "--prefix",
+            &prefix.0,
+        ],
+        &data,
+    );
+    let watchdog_guard = watchdog(run.child.id(), "kigan run (restart never)".into());
+    let infer = run
+        .wait_for_line("started infer (pid")
+        .expect("launcher started infer");
+    let infer_pid = pid_in(&infer);
+    run.wait_for_line("started replay (pid")
+        .expect("launcher started replay");
+    signal(infer_pid, libc::SIGKILL);
+    let (status, log) = run.finish();
+    drop(watchdog_guard);
+    assert!(!status.success(), "the run succeeded:\n{log}");
+    assert!(
+        log.contains(&format!(
+            "stage infer (pid {infer_pid}) was killed by signal 9 (SIGKILL); stopping the other stages"
+        )),
+        "{log}"
+    );
+    assert!(!log.contains("restarting it"), "{log}");
+}
+
+/// `--lossless` with `--restart on-failure` is refused before anything starts.
+#[test]
+fn lossless_refuses_restarts() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 23, 0.1);
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args(["--lossless", "--restart", "on-failure", "--data"])
+        .arg(&data);
+    let out = run_guarded(cmd, "kigan run --lossless --restart on-failure");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--restart on-failure needs live delivery"),
+        "{err}"
+    );
 }

@@ -48,6 +48,10 @@ pub struct ReplayArgs {
     /// Block on full subscriber buffers instead of dropping frames.
     #[arg(long)]
     lossless: bool,
+    /// Start right after frame FRAME of pass PASS (the frame's recording id), paced from
+    /// there, as `PASS:FRAME` (how `kigan run` restarts a replay that died).
+    #[arg(long)]
+    resume_after: Option<kigan_pipeline::replay::ResumePoint>,
     #[command(flatten)]
     common: Common,
 }
@@ -237,6 +241,20 @@ pub struct RunArgs {
     /// Service prefix (default: $KIGAN_PREFIX, else kigan/<launcher pid>).
     #[arg(long)]
     prefix: Option<String>,
+    /// What happens when a stage dies mid-run: on-failure starts it again (backoff,
+    /// --restart-budget per stage; replay resumes after its last frame) while the others
+    /// keep running; never stops every stage and fails the run. Default: on-failure,
+    /// never with --lossless (a restarted infer cannot get back the windows its
+    /// predecessor held).
+    #[arg(long)]
+    restart: Option<kigan_pipeline::launcher::Restart>,
+    /// Restarts allowed per stage over the run.
+    #[arg(long, default_value_t = 5)]
+    restart_budget: u32,
+    /// Milliseconds before a stage's first restart; doubled for each later one (at most
+    /// 10 s).
+    #[arg(long, default_value_t = 200)]
+    restart_backoff_ms: u64,
 }
 
 /// The main job's trainer settings; validation as the shipped vehicle model was
@@ -292,6 +310,7 @@ pub fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
         looped: a.looped,
         prefix: a.common.prefix(),
         delivery: Delivery::from_flag(a.lossless),
+        resume_after: a.resume_after,
     };
     let s = Replay::new(cfg)?.run()?;
     Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
@@ -532,6 +551,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         seed: a.seed,
         promote: a.promote,
         train: train_spec,
+        restart: a.restart.unwrap_or(if a.lossless {
+            kigan_pipeline::launcher::Restart::Never
+        } else {
+            kigan_pipeline::launcher::Restart::OnFailure
+        }),
+        restart_budget: a.restart_budget,
+        restart_backoff: std::time::Duration::from_millis(a.restart_backoff_ms),
         ..RunConfig::default()
     };
     let out = Launcher::new(cfg).run()?;
