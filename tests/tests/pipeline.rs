@@ -444,6 +444,22 @@ fn pid_in(line: &str) -> u32 {
         .unwrap_or_else(|_| panic!("no pid in {line:?}"))
 }
 
+/// SIGKILLs the infer stage of `run` once replay has started, then waits for the run
+/// to end (under a watchdog): its exit status, its log and the killed pid.
+fn kill_infer_once_replay_runs(mut run: Launched, what: &str) -> (ExitStatus, String, u32) {
+    let watchdog_guard = watchdog(run.child.id(), format!("kigan run ({what})"));
+    let infer = run
+        .wait_for_line("started infer (pid")
+        .expect("launcher started infer");
+    let infer_pid = pid_in(&infer);
+    run.wait_for_line("started replay (pid")
+        .expect("launcher started replay");
+    signal(infer_pid, libc::SIGKILL);
+    let (status, log) = run.finish();
+    drop(watchdog_guard);
+    (status, log, infer_pid)
+}
+
 #[test]
 fn killed_stage_is_named_and_rerun_starts_clean() {
     let test = "killed_stage_is_named_and_rerun_starts_clean";
@@ -452,7 +468,7 @@ fn killed_stage_is_named_and_rerun_starts_clean() {
     };
     let prefix = Prefix::new("kill");
     // Real time: the run lasts minutes, so infer is surely mid-stream when killed.
-    let mut run = launch(
+    let run = launch(
         &[
             "--lossless",
             "--speed",
@@ -466,16 +482,7 @@ fn killed_stage_is_named_and_rerun_starts_clean() {
         ],
         &data,
     );
-    let watchdog_guard = watchdog(run.child.id(), "kigan run (kill test)".into());
-    let infer = run
-        .wait_for_line("started infer (pid")
-        .expect("launcher started infer");
-    let infer_pid = pid_in(&infer);
-    run.wait_for_line("started replay (pid")
-        .expect("launcher started replay");
-    signal(infer_pid, libc::SIGKILL);
-    let (status, log) = run.finish();
-    drop(watchdog_guard);
+    let (status, log, infer_pid) = kill_infer_once_replay_runs(run, "kill test");
     assert!(
         !status.success(),
         "launcher succeeded after a stage was killed:\n{log}"
@@ -1760,7 +1767,7 @@ fn restart_never_stops_a_live_run() {
     let dir = tempfile::tempdir().unwrap();
     let data = generated_recording(dir.path(), 22, 0.5);
     let prefix = Prefix::new("restart-never");
-    let mut run = launch(
+    let run = launch(
         &[
             "--restart",
             "never",
@@ -1775,16 +1782,7 @@ fn restart_never_stops_a_live_run() {
         ],
         &data,
     );
-    let watchdog_guard = watchdog(run.child.id(), "kigan run (restart never)".into());
-    let infer = run
-        .wait_for_line("started infer (pid")
-        .expect("launcher started infer");
-    let infer_pid = pid_in(&infer);
-    run.wait_for_line("started replay (pid")
-        .expect("launcher started replay");
-    signal(infer_pid, libc::SIGKILL);
-    let (status, log) = run.finish();
-    drop(watchdog_guard);
+    let (status, log, infer_pid) = kill_infer_once_replay_runs(run, "restart never");
     assert!(!status.success(), "the run succeeded:\n{log}");
     assert!(
         log.contains(&format!(
