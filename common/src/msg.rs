@@ -68,7 +68,10 @@ pub enum MsgError {
     Class { slot: usize, id: u32, code: u8 },
 }
 
-/// What a rejected payload was rejected for: the name of the counter it goes to.
+/// What a rejected payload was rejected for: the counter it goes to in a stage's
+/// report. The first five are what [`MsgError`] finds in a payload; the others are
+/// found by the stages (an observation length the model does not take, frames out of
+/// order or listing an agent twice, a batch the forecaster failed on).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Reason {
     /// The payload's layout version is not this build's.
@@ -81,6 +84,44 @@ pub enum Reason {
     PhaseCode,
     /// An agent class code outside the class table.
     ClassCode,
+    /// A window whose observation length the forecaster does not take.
+    ObservationLength,
+    /// A frame not after the previous one of its recording.
+    OutOfOrder,
+    /// A frame listing one agent twice.
+    DuplicateAgent,
+    /// A batch the forecaster failed on after every check passed.
+    ForecastFailed,
+}
+
+impl Reason {
+    /// Every reason, in counter order.
+    pub const ALL: [Reason; 9] = [
+        Reason::LayoutVersion,
+        Reason::OverCapacity,
+        Reason::NonFinite,
+        Reason::PhaseCode,
+        Reason::ClassCode,
+        Reason::ObservationLength,
+        Reason::OutOfOrder,
+        Reason::DuplicateAgent,
+        Reason::ForecastFailed,
+    ];
+
+    /// The counter's name in the report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Reason::LayoutVersion => "layout_version",
+            Reason::OverCapacity => "over_capacity",
+            Reason::NonFinite => "non_finite",
+            Reason::PhaseCode => "phase_code",
+            Reason::ClassCode => "class_code",
+            Reason::ObservationLength => "observation_length",
+            Reason::OutOfOrder => "out_of_order",
+            Reason::DuplicateAgent => "duplicate_agent",
+            Reason::ForecastFailed => "forecast_failed",
+        }
+    }
 }
 
 impl MsgError {

@@ -211,7 +211,7 @@ impl Assemble {
                 if let Err(e) = frame_data(frame, &mut fd) {
                     rejecter.reject(
                         &mut report,
-                        (&e).into(),
+                        e.reason(),
                         1,
                         self.frames.name(),
                         &frame.header,

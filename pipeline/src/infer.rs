@@ -61,7 +61,7 @@ impl WindowRejection {
     /// The counter it goes to.
     pub fn reason(&self) -> Reason {
         match self {
-            WindowRejection::Payload(e) => e.into(),
+            WindowRejection::Payload(e) => e.reason(),
             WindowRejection::ObsLen { .. } | WindowRejection::TooShort(_) => {
                 Reason::ObservationLength
             }

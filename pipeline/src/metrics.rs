@@ -557,7 +557,7 @@ impl Scorer {
             Err(e) => {
                 self.frame_rejecter.reject_into(
                     &mut self.rejected,
-                    (&e).into(),
+                    e.reason(),
                     &self.services.0,
                     &f.header,
                     &e,
@@ -590,7 +590,7 @@ impl Scorer {
             Err(e) => {
                 self.prediction_rejecter.reject_into(
                     &mut self.rejected,
-                    (&e).into(),
+                    e.reason(),
                     &self.services.1,
                     &p.header,
                     &e,

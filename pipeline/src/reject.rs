@@ -9,71 +9,12 @@
 
 use std::fmt::Display;
 
-use kigan_common::msg::{self, Header};
+use kigan_common::msg::Header;
 
 use crate::ipc::{Rejections, StageReport};
 
 /// Why a stage rejected a payload: the counter of [`Rejections`] it goes to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Reason {
-    LayoutVersion,
-    OverCapacity,
-    NonFinite,
-    PhaseCode,
-    ClassCode,
-    ObservationLength,
-    OutOfOrder,
-    DuplicateAgent,
-    ForecastFailed,
-}
-
-impl Reason {
-    /// Every reason, in counter order.
-    pub const ALL: [Reason; 9] = [
-        Reason::LayoutVersion,
-        Reason::OverCapacity,
-        Reason::NonFinite,
-        Reason::PhaseCode,
-        Reason::ClassCode,
-        Reason::ObservationLength,
-        Reason::OutOfOrder,
-        Reason::DuplicateAgent,
-        Reason::ForecastFailed,
-    ];
-
-    /// The counter's name in the report.
-    pub fn name(self) -> &'static str {
-        match self {
-            Reason::LayoutVersion => "layout_version",
-            Reason::OverCapacity => "over_capacity",
-            Reason::NonFinite => "non_finite",
-            Reason::PhaseCode => "phase_code",
-            Reason::ClassCode => "class_code",
-            Reason::ObservationLength => "observation_length",
-            Reason::OutOfOrder => "out_of_order",
-            Reason::DuplicateAgent => "duplicate_agent",
-            Reason::ForecastFailed => "forecast_failed",
-        }
-    }
-}
-
-impl From<msg::Reason> for Reason {
-    fn from(r: msg::Reason) -> Reason {
-        match r {
-            msg::Reason::LayoutVersion => Reason::LayoutVersion,
-            msg::Reason::OverCapacity => Reason::OverCapacity,
-            msg::Reason::NonFinite => Reason::NonFinite,
-            msg::Reason::PhaseCode => Reason::PhaseCode,
-            msg::Reason::ClassCode => Reason::ClassCode,
-        }
-    }
-}
-
-impl From<&msg::MsgError> for Reason {
-    fn from(e: &msg::MsgError) -> Reason {
-        e.reason().into()
-    }
-}
+pub use kigan_common::msg::Reason;
 
 /// Counts a stage's rejections into its report and logs the first of each reason.
 #[derive(Debug)]
