@@ -8,7 +8,7 @@
 
 use burn::backend::NdArray;
 use burn::tensor::{Distribution, Tensor, activation::relu};
-use kigan_common::model::pooling::tree_max_dim2;
+use kigan_model::pooling::tree_max_dim2;
 use std::time::Instant;
 
 type B = NdArray;

@@ -3,7 +3,7 @@
 #
 # Built here with
 #   CARGO_TARGET_DIR=/work/target-cuda cargo build --release \
-#     -p kigan-pipeline -p kigan-bench --features kigan-pipeline/cuda,kigan-bench/cuda --bins
+#     -p kigan -p kigan-bench --features kigan/cuda,kigan-bench/cuda --bins
 # and copied (stripped) into gpu-bin/ (gitignored), then on the device machine:
 #   bash bench/scripts/gpu-session.sh infer data train eval pipeline   # results under $OUT
 # (each word runs one step; a device call has 10 minutes, so the steps are split over
@@ -56,13 +56,13 @@ done
 tail -n 3 "$OUT/$JSONL"
 }
 
-# The cfg(feature = "cuda") unit test of kigan-common (ndarray vs CUDA at exact
+# The cfg(feature = "cuda") unit test of kigan-model (ndarray vs CUDA at exact
 # precision, 2 scenes x 40 agents), built here with
-#   CARGO_TARGET_DIR=/work/target-cuda cargo test --release -p kigan-common --features cuda --no-run
-# and carried as $BIN/kigan-common-test.
+#   CARGO_TARGET_DIR=/work/target-cuda cargo test --release -p kigan-model --features cuda --no-run
+# and carried as $BIN/kigan-model-test.
 do_agree() {
 step agreement test
-timeout ${AGREE_S:-300} "$BIN/kigan-common-test" model::agreement --test-threads 1 2>&1 | tail -n 8
+timeout ${AGREE_S:-300} "$BIN/kigan-model-test" agreement --test-threads 1 2>&1 | tail -n 8
 echo "agreement test exit ${PIPESTATUS[0]}"
 }
 

@@ -5,12 +5,12 @@
 //! infer → metrics as four processes over iceoryx2) keeps up with the recording's frame
 //! rate, how the cost grows with traffic density (agents per frame), what the latency
 //! looks like under real pacing, and which process burns the CPU — on 2 pinned cores, the
-//! headless throughput test of issue 7.
+//! headless throughput test the edge box needs.
 //!
 //! It drives the real `kigan` binary as a subprocess (nothing is re-implemented here):
 //!
-//! * recordings: `--data DIR`, or `--density X[,Y..]` generated once with `kigan synth`
-//!   into `cache/bench/synth-d<X>-m<M>/` (reused afterwards);
+//! * recordings: `--data DIR`, or `--density X[,Y..]` generated once by the main job's
+//!   cache into `cache/bench/synth/synth-s<seed>-m<M>-d<X>/` (reused afterwards);
 //! * model: `--model cv` (the infer stage's constant-velocity baseline, version 0),
 //!   `untrained-full` / `untrained-small` (a one-step KI-GAN checkpoint made here with
 //!   `kigan-train --max-steps 1`, cached in `cache/bench/ckpt-{full,small}`: random-ish
@@ -41,6 +41,9 @@ use anyhow::{Context, Result, anyhow, bail, ensure};
 use clap::Args;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+
+use kigan_pipeline::cache::{self, Recipe};
+use kigan_pipeline::replay::Speed;
 
 /// The latency target at SinD density on 2 cores with K = 20 (end to end, p99).
 const TARGET_P99_MS: f64 = 50.0;
@@ -75,7 +78,7 @@ pub struct E2eArgs {
     seed: u64,
     /// Replay speed(s), comma separated: "max" and/or a factor (1 = real time); every
     /// recording is run at each.
-    #[arg(long, value_delimiter = ',', value_parser = parse_speed, default_value = "max")]
+    #[arg(long, value_delimiter = ',', value_parser = |s: &str| s.parse::<Speed>(), default_value = "max")]
     speed: Vec<Speed>,
     /// Samples per agent.
     #[arg(long, default_value_t = 20)]
@@ -129,36 +132,6 @@ pub struct E2eArgs {
     /// Where to write e2e.md and e2e.json [default: bench/results].
     #[arg(long)]
     out: Option<PathBuf>,
-}
-
-/// A replay speed: as fast as the pipeline takes it, or N× real time.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Speed {
-    Max,
-    Factor(f64),
-}
-
-impl std::fmt::Display for Speed {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Speed::Max => f.write_str("max"),
-            Speed::Factor(x) => write!(f, "{x}"),
-        }
-    }
-}
-
-fn parse_speed(s: &str) -> Result<Speed, String> {
-    let t = s.trim();
-    if t.eq_ignore_ascii_case("max") {
-        return Ok(Speed::Max);
-    }
-    let num = t.strip_suffix(['x', 'X']).unwrap_or(t);
-    match num.parse::<f64>() {
-        Ok(x) if x.is_finite() && x > 0.0 => Ok(Speed::Factor(x)),
-        _ => Err(format!(
-            "invalid speed {s:?}: expected \"max\" or a positive factor (1, 2.5, 10x)"
-        )),
-    }
 }
 
 fn parse_density(s: &str) -> Result<f64, String> {
@@ -716,7 +689,7 @@ fn sibling_exe(name: &str, given: &Option<PathBuf>) -> Result<PathBuf> {
         name,
         p.display(),
         if name == "kigan" {
-            "kigan-pipeline"
+            "kigan"
         } else {
             "kigan-trainer"
         }
@@ -739,32 +712,23 @@ struct Ctx {
     logs: PathBuf,
 }
 
-/// A generated recording in the cache, made once (into a temporary folder, then renamed).
+/// A generated recording in the cache, made once: the main job's cache
+/// ([`kigan_pipeline::cache::recording`]), so both name and build a recipe alike.
 fn synth(ctx: &Ctx, density: f64, minutes: f64, seed: u64) -> Result<PathBuf> {
-    let mut name = format!("synth-d{}-m{}", num_name(density), num_name(minutes));
-    if seed != 1 {
-        name.push_str(&format!("-s{seed}"));
-    }
-    let dir = ctx.cache.join(&name);
-    if dir.is_dir() {
-        eprintln!("e2e: reusing {}", dir.display());
-        return Ok(dir);
-    }
-    let tmp = ctx
-        .cache
-        .join(format!(".{name}.tmp-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    eprintln!("e2e: generating {} …", dir.display());
-    let mut cmd = Command::new(&ctx.kigan);
-    cmd.arg("synth")
-        .arg("--out")
-        .arg(&tmp)
-        .args(["--density", &num_name(density)])
-        .args(["--minutes", &num_name(minutes)])
-        .args(["--seed", &seed.to_string()]);
-    run_logged(cmd, &ctx.logs.join(format!("{name}.synth.log")))?;
-    std::fs::rename(&tmp, &dir)
-        .with_context(|| format!("cannot rename {} to {}", tmp.display(), dir.display()))?;
+    let recipe = Recipe {
+        seed,
+        minutes,
+        density,
+        drone: false,
+    };
+    eprintln!("e2e: recording {} …", recipe.folder());
+    let (dir, made) = cache::recording(&ctx.cache, recipe)
+        .with_context(|| format!("cannot generate the recording {}", recipe.folder()))?;
+    eprintln!(
+        "e2e: {} {}",
+        if made { "generated" } else { "reusing" },
+        dir.display()
+    );
     Ok(dir)
 }
 

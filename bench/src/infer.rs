@@ -8,10 +8,8 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use burn::tensor::backend::Backend;
 use clap::{Args, ValueEnum};
-use kigan_common::model::MatmulPrecision;
-use kigan_common::model::{
-    HostBatch, KiGan, KiGanConfig, PairwiseMode, Pooling, SceneBatch, sample_noise,
-};
+use kigan_model::MatmulPrecision;
+use kigan_model::{HostBatch, KiGan, KiGanConfig, PairwiseMode, Pooling, SceneBatch, sample_noise};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -58,7 +56,7 @@ pub struct InferArgs {
     /// 0 = the CPUs this process may use, 1 = single-threaded.
     #[arg(long, default_value_t = 0)]
     threads: usize,
-    /// Tune glibc's allocator for inference first (`kigan_common::model::nn::tune_allocator`).
+    /// Tune glibc's allocator for inference first (`kigan_model::nn::tune_allocator`).
     #[arg(long)]
     malloc_tune: bool,
     /// Stop timing after this many seconds of timed calls (at least 3 calls).
@@ -74,7 +72,7 @@ pub struct InferArgs {
     #[arg(long)]
     agree: bool,
     /// Matrix products on the GPU: `exact` (f32-accurate, the TF32 split of
-    /// `kigan_common::model::precision`) or `native` (Burn's own, TF32 tensor cores
+    /// `kigan_model::precision`) or `native` (Burn's own, TF32 tensor cores
     /// where its autotuner picks them). The CPU backends are exact either way.
     #[arg(long, default_value = "exact")]
     matmul: MatmulPrecision,
@@ -169,7 +167,7 @@ fn agreement<B: Backend>(
     device: &B::Device,
 ) -> anyhow::Result<(f32, f32, usize)> {
     let host = scene(args.scenes, args.agents, config.obs_len, 43);
-    let r = kigan_common::model::backend_agreement::<burn::backend::NdArray, B>(
+    let r = kigan_model::backend_agreement::<burn::backend::NdArray, B>(
         config,
         &host,
         args.k,
@@ -248,7 +246,7 @@ fn bench<B: Backend>(
     pcpu_times.sort_by(f64::total_cmp);
     let cpu_p50 = (!cpu_times.is_empty()).then(|| percentile(&cpu_times, 0.5));
     let pcpu_p50 = (!pcpu_times.is_empty()).then(|| percentile(&pcpu_times, 0.5));
-    let threads = kigan_common::model::nn::cpu_threads::<B>(config.cpu_threads, device);
+    let threads = kigan_model::nn::cpu_threads::<B>(config.cpu_threads, device);
     let (p50, p99) = (percentile(&times, 0.5), percentile(&times, 0.99));
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
     let params = burn::module::Module::num_params(&model);
@@ -286,7 +284,7 @@ fn bench<B: Backend>(
             "agree_max_rel": agree.map(|a| a.0),
             "agree_max_abs_m": agree.map(|a| a.1),
             "agree_values": agree.map(|a| a.2),
-            "matmul": kigan_common::model::matmul_precision::<B>().as_str(),
+            "matmul": kigan_model::matmul_precision::<B>().as_str(),
             "breakdown_wall_p50_ms": breakdown.as_ref().map(|b| b.iter().map(|(n, v)| (n.to_string(), serde_json::json!(v))).collect::<serde_json::Map<_, _>>()),
         });
         println!("{report}");
@@ -314,7 +312,7 @@ fn bench<B: Backend>(
         if let Some((rel, abs, n)) = agree {
             println!(
                 "vs ndarray (matmul={}): max_rel={rel:.2e} max_abs={abs:.2e} m over {n} values",
-                kigan_common::model::matmul_precision::<B>()
+                kigan_model::matmul_precision::<B>()
             );
         }
     }
@@ -323,7 +321,7 @@ fn bench<B: Backend>(
     {
         bail!(
             "backends disagree: max relative error {rel} (max abs {abs} m) over {n} values (matmul={})",
-            kigan_common::model::matmul_precision::<B>()
+            kigan_model::matmul_precision::<B>()
         );
     }
     Ok(())
@@ -339,7 +337,7 @@ fn stage_breakdown<B: Backend>(
     device: &B::Device,
 ) -> anyhow::Result<Vec<(&'static str, f64)>> {
     use burn::tensor::Tensor;
-    use kigan_common::model::pooling::PoolInput;
+    use kigan_model::pooling::PoolInput;
     let batch = SceneBatch::<B>::from_host(host, device)?;
     let mut rng = StdRng::seed_from_u64(7);
     let noise = sample_noise(
@@ -456,7 +454,7 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         })
         .with_fold_decoder(!args.no_fold)
         .with_cpu_threads(args.threads);
-    if args.malloc_tune && !kigan_common::model::nn::tune_allocator() {
+    if args.malloc_tune && !kigan_model::nn::tune_allocator() {
         bail!("--malloc-tune: mallopt refused a setting (or not glibc)");
     }
     match args.device {
@@ -480,7 +478,7 @@ fn run_flex(_: &InferArgs, _: &KiGanConfig) -> anyhow::Result<()> {
 
 #[cfg(feature = "cuda")]
 fn run_cuda(args: &InferArgs, config: &KiGanConfig) -> anyhow::Result<()> {
-    kigan_common::model::set_matmul_precision::<burn::backend::Cuda>(args.matmul);
+    kigan_model::set_matmul_precision::<burn::backend::Cuda>(args.matmul);
     bench::<burn::backend::Cuda>(args, config, &Default::default(), "cuda")
 }
 

@@ -19,7 +19,7 @@
 //!
 //! # How latency is measured
 //!
-//! One way, on the shared wall clock ([`kigan_common::msg::now_ns`], `CLOCK_REALTIME`, one
+//! One way, on the shared wall clock ([`kigan_wire::msg::now_ns`], `CLOCK_REALTIME`, one
 //! clock for every process of the box), closed loop: the publisher sends message `n`, the
 //! subscriber takes it, runs the consumer's checks ([`payload::Payload::check`]) and stamps
 //! `t1`; it returns `t1 − t0` in a small ack (an iceoryx2 `Ack` service, or the socket's
@@ -62,7 +62,7 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::ZeroCopySend;
 use serde::{Deserialize, Serialize};
 
-use kigan_common::msg::{Frame, Prediction, Window};
+use kigan_wire::msg::{Frame, Prediction, Window};
 
 /// How long one message (or ack) may take before the run is declared stuck.
 const MESSAGE_TIMEOUT: Duration = Duration::from_secs(20);

@@ -12,12 +12,12 @@
 //! `recording` id (a new `--loop` pass) restarts the assembler, since frame numbers
 //! start over. The end of stream is forwarded after the stage report.
 
-use kigan_common::AgentClass;
-use kigan_common::msg::{
-    Frame, LAYOUT_VERSION, MAX_OBS, MsgError, Window, WindowAgentRecord, now_ns,
-};
-use kigan_common::window::{
+use kigan_data::AgentClass;
+use kigan_data::window::{
     AgentState, Assembler, FrameData, MAX_AGENTS, SceneWindow, WindowConfig, WindowError,
+};
+use kigan_wire::msg::{
+    Frame, LAYOUT_VERSION, MAX_OBS, MsgError, Window, WindowAgentRecord, now_ns,
 };
 
 use iceoryx2::prelude::CallbackProgression;
@@ -107,7 +107,7 @@ pub fn frame_data(frame: &Frame, out: &mut FrameData) -> Result<(), MsgError> {
 /// Writes a scene window into a (zeroed) window payload.
 pub fn fill_window(w: &mut Window, sw: &SceneWindow, recording: u32, replay_ns: u64) {
     let seq = w.header.seq;
-    w.header = kigan_common::msg::Header::new(
+    w.header = kigan_wire::msg::Header::new(
         recording,
         seq,
         sw.frame,

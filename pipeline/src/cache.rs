@@ -12,9 +12,9 @@
 
 use std::path::{Path, PathBuf};
 
-use kigan_common::model::checkpoint::CONFIG_FILE;
-use kigan_common::synth::{Realism, SynthConfig, SynthError, generate};
-use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST, META, version_name};
+use kigan_model::checkpoint::CONFIG_FILE;
+use kigan_model::store::{CheckpointDir, CkptDirError, LATEST, META, version_name};
+use kigan_synth::{Realism, SynthConfig, SynthError, generate};
 
 /// Environment variable naming the cache folder (default `./cache`).
 pub const CACHE_ENV: &str = "KIGAN_CACHE";
@@ -162,7 +162,7 @@ pub struct Recipe {
     pub seed: u64,
     pub minutes: f64,
     pub density: f64,
-    /// The drone realism profile ([`kigan_common::synth::Realism::drone`]) instead of
+    /// The drone realism profile ([`kigan_synth::Realism::drone`]) instead of
     /// the idealised traffic.
     pub drone: bool,
 }

@@ -1,20 +1,20 @@
 //! `kigan eval`: minADE/minFDE of checkpoints and baselines on recordings, as markdown
 //! tables in the style of KI-GAN's Tables 2–4 and as JSON. A thin layer over
-//! `kigan_common::eval` (the same code the trainer validates with), plus checkpoint
+//! `kigan_model::eval` (the same code the trainer validates with), plus checkpoint
 //! resolution: a checkpoint folder, or a checkpoint directory whose `latest` / `best`
 //! pointer is followed.
 
 use std::path::{Path, PathBuf};
 
 use burn::backend::NdArray;
-use kigan_common::dataset::Dataset;
-use kigan_common::ethucy;
-use kigan_common::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows};
-use kigan_common::model::{
+use kigan_data::dataset::Dataset;
+use kigan_data::ethucy;
+use kigan_data::window::SceneWindow;
+use kigan_model::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows};
+use kigan_model::{
     CheckpointError, ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling,
     Predictor, load_model,
 };
-use kigan_common::window::SceneWindow;
 
 /// Why an evaluation command failed.
 #[derive(Debug, thiserror::Error)]
@@ -24,13 +24,13 @@ pub enum EvalCmdError {
     #[error("kigan eval: --device cuda needs a build with --features cuda")]
     NoCuda,
     #[error("kigan eval: {0}")]
-    Data(#[from] kigan_common::dataset::DatasetError),
+    Data(#[from] kigan_data::dataset::DatasetError),
     #[error("kigan eval: {0}")]
     EthUcy(#[from] ethucy::EthUcyError),
     #[error("kigan eval: {0}")]
-    Window(#[from] kigan_common::window::WindowError),
+    Window(#[from] kigan_data::window::WindowError),
     #[error("kigan eval: {0}")]
-    Eval(#[from] kigan_common::eval::EvalError),
+    Eval(#[from] kigan_model::eval::EvalError),
     #[error("kigan eval: checkpoint {path}: {source}")]
     Checkpoint {
         path: PathBuf,
@@ -40,23 +40,20 @@ pub enum EvalCmdError {
     #[error("kigan eval: {path}: not a checkpoint (no config.json) and no `latest` pointer inside")]
     NotCheckpoint { path: PathBuf },
     #[error("kigan eval: {0}")]
-    Dir(#[from] kigan_trainer::ckpt::CkptDirError),
+    Dir(#[from] kigan_model::store::CkptDirError),
 }
 
 /// Resolves a checkpoint argument: a folder holding `config.json`, or a checkpoint
 /// directory (its `best` pointer when `prefer_best`, else `latest`).
 pub fn resolve_checkpoint(path: &Path, prefer_best: bool) -> Result<PathBuf, EvalCmdError> {
-    if path
-        .join(kigan_common::model::checkpoint::CONFIG_FILE)
-        .is_file()
-    {
+    if path.join(kigan_model::checkpoint::CONFIG_FILE).is_file() {
         return Ok(path.to_path_buf());
     }
-    let dir = kigan_trainer::ckpt::CheckpointDir::open(path)?;
+    let dir = kigan_model::store::CheckpointDir::open(path)?;
     let order = if prefer_best {
-        [kigan_trainer::ckpt::BEST, kigan_trainer::ckpt::LATEST]
+        [kigan_model::store::BEST, kigan_model::store::LATEST]
     } else {
-        [kigan_trainer::ckpt::LATEST, kigan_trainer::ckpt::BEST]
+        [kigan_model::store::LATEST, kigan_model::store::BEST]
     };
     for p in order {
         if let Some((_, d)) = dir.pointer(p)? {
@@ -137,7 +134,7 @@ pub fn load_windows(
     Ok((windows, dt.unwrap_or(0.1), name))
 }
 
-/// Which agents make up a scene (see [`kigan_common::eval::live_windows`]).
+/// Which agents make up a scene (see [`kigan_model::eval::live_windows`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Protocol {
     /// The literature's: agents present over the whole observed + predicted span.
@@ -161,7 +158,7 @@ pub struct EvalOptions {
     /// Run checkpoints on the GPU (a build with `--features cuda`).
     pub cuda: bool,
     /// Matrix-product precision on the GPU.
-    pub gpu_matmul: kigan_common::model::MatmulPrecision,
+    pub gpu_matmul: kigan_model::MatmulPrecision,
 }
 
 /// One thing to score.
@@ -205,11 +202,9 @@ pub fn variant_subjects(root: &Path) -> Result<Vec<(String, Subject)>, EvalCmdEr
     let mut out = Vec::new();
     for e in std::fs::read_dir(root).map_err(io)? {
         let p = e.map_err(io)?.path();
-        let is_ckpt = p
-            .join(kigan_common::model::checkpoint::CONFIG_FILE)
-            .is_file()
-            || p.join(kigan_trainer::ckpt::LATEST).is_file()
-            || p.join(kigan_trainer::ckpt::BEST).is_file();
+        let is_ckpt = p.join(kigan_model::checkpoint::CONFIG_FILE).is_file()
+            || p.join(kigan_model::store::LATEST).is_file()
+            || p.join(kigan_model::store::BEST).is_file();
         if p.is_dir() && is_ckpt {
             let name = p
                 .file_name()
@@ -325,9 +320,7 @@ pub fn run_eval(
                 if o.cuda {
                     #[cfg(feature = "cuda")]
                     {
-                        kigan_common::model::set_matmul_precision::<burn::backend::Cuda>(
-                            o.gpu_matmul,
-                        );
+                        kigan_model::set_matmul_precision::<burn::backend::Cuda>(o.gpu_matmul);
                         eval_checkpoint::<burn::backend::Cuda>(&dir, seed, &windows, &cfg, &name)?
                     }
                     #[cfg(not(feature = "cuda"))]

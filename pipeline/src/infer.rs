@@ -30,13 +30,13 @@
 pub mod model;
 pub mod reload;
 
-use kigan_common::model::MatmulPrecision;
-use kigan_common::model::baseline::constant_velocity_step;
+use kigan_model::MatmulPrecision;
+use kigan_model::baseline::constant_velocity_step;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use kigan_common::dataset::SIND_DT_S;
-use kigan_common::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, MsgError, Prediction, Window, now_ns};
+use kigan_data::dataset::SIND_DT_S;
+use kigan_wire::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, MsgError, Prediction, Window, now_ns};
 
 use iceoryx2::prelude::CallbackProgression;
 
@@ -772,7 +772,7 @@ mod tests {
 
     #[test]
     fn windows_are_checked_before_they_are_batched() {
-        use kigan_common::msg::Header;
+        use kigan_wire::msg::Header;
         let mut w: Box<Window> = bytemuck::zeroed_box();
         w.header = Header::new(0, 0, 5, 1, 0.0);
         w.obs_len = 12;

@@ -6,10 +6,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use kigan_common::AgentClass;
-use kigan_common::dataset::{Dataset, DatasetError, DatasetKind};
-use kigan_common::signal::{SiteLights, phase};
-use kigan_common::window::{Assembler, WindowConfig};
+use kigan_data::AgentClass;
+use kigan_data::dataset::{Dataset, DatasetError, DatasetKind};
+use kigan_data::signal::{SiteLights, phase};
+use kigan_data::window::{Assembler, WindowConfig};
 
 /// The report printed by `kigan inspect` (and its `--json` form).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -50,7 +50,7 @@ fn count_windows(ds: &Dataset, obs: usize, pred: usize) -> (u64, u64) {
         obs_len: obs,
         pred_len: pred,
         stride: 1,
-        max_agents: kigan_common::MAX_AGENTS,
+        max_agents: kigan_data::MAX_AGENTS,
         with_future: true,
     };
     let Ok(mut a) = Assembler::new(cfg) else {

@@ -56,7 +56,7 @@ use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use kigan_common::msg::{Frame, Prediction, Window};
+use kigan_wire::msg::{Frame, Prediction, Window};
 
 /// The iceoryx2 service flavour of the pipeline (inter-process, shared memory).
 pub type Ipc = ipc::Service;
@@ -305,7 +305,7 @@ fn service_name(s: &str) -> Result<ServiceName, IpcError> {
     })
 }
 
-pub use kigan_common::iox::{iceoryx2_config, quiet_iceoryx2};
+pub use kigan_wire::iox::{iceoryx2_config, quiet_iceoryx2};
 
 /// Creates this process's iceoryx2 node (named `kigan-<stage>`), removing the stale
 /// resources of dead nodes first. iceoryx2 is told not to handle signals: [`stop`] does.
@@ -575,7 +575,7 @@ impl StageReport {
             layout_version: REPORT_VERSION,
             stage: stage as u32,
             pid: std::process::id(),
-            started_ns: kigan_common::msg::now_ns(),
+            started_ns: kigan_wire::msg::now_ns(),
             ..Default::default()
         }
     }

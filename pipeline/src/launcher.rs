@@ -32,7 +32,7 @@ use iceoryx2::prelude::CallbackProgression;
 use std::cell::Cell;
 use std::rc::Rc;
 
-use kigan_common::msg::Frame;
+use kigan_wire::msg::Frame;
 
 use crate::ipc::{self, FRAMES, Inlet, IpcError, Names, ReadyListener, Stage, stop};
 use crate::replay::{self, ReplayError, ResumePoint, Speed};
@@ -197,7 +197,7 @@ pub struct RunConfig {
     /// Where the model runs: `cpu` or `cuda`.
     pub device: String,
     /// Matrix-product precision of the infer stage on the GPU.
-    pub gpu_matmul: kigan_common::model::MatmulPrecision,
+    pub gpu_matmul: kigan_model::MatmulPrecision,
     /// Noise seed of the model's samples.
     pub seed: u64,
     /// Which newer checkpoints the infer stage takes into service.
@@ -231,7 +231,7 @@ pub enum TrainStart {
 /// fresh optimizers; e.g. an installed model shipped without them). Otherwise
 /// [`TrainStart::InitFrom`] `model` when one is given, else [`TrainStart::Fresh`].
 pub fn train_start(root: &Path, model: Option<&Path>) -> TrainStart {
-    use kigan_trainer::ckpt::{CheckpointDir, LATEST};
+    use kigan_model::store::{CheckpointDir, LATEST};
     if root.join(LATEST).is_file() {
         return match CheckpointDir::open(root).and_then(|d| d.pointer(LATEST)) {
             Ok(Some((_, dir)))
@@ -291,7 +291,7 @@ impl Default for RunConfig {
             exe: None,
             checkpoint: None,
             device: "cpu".into(),
-            gpu_matmul: kigan_common::model::MatmulPrecision::Exact,
+            gpu_matmul: kigan_model::MatmulPrecision::Exact,
             seed: 0,
             promote: crate::infer::reload::Promote::BestVal,
             train: None,
@@ -567,7 +567,7 @@ impl Launcher {
                 std::env::temp_dir().join(format!(
                     "kigan-report-{}-{}.json",
                     std::process::id(),
-                    kigan_common::msg::now_ns()
+                    kigan_wire::msg::now_ns()
                 )),
                 true,
             ),
@@ -1355,7 +1355,7 @@ mod tests {
 
     #[test]
     fn a_trained_folder_is_continued_never_replaced() {
-        use kigan_trainer::ckpt::LATEST;
+        use kigan_model::store::LATEST;
         let tmp = tempfile::tempdir().unwrap();
         let root = tmp.path().join("ckpt");
         let model = tmp.path().join("model");

@@ -1,6 +1,7 @@
-//! kigan-pipeline: the `kigan` command — data inspection, the SinD-format generator,
-//! evaluation, and the iceoryx2 pipeline stages (replay, assemble, infer, metrics) each
-//! as a library type driven by a thin subcommand.
+//! kigan-pipeline: the serving side — the iceoryx2 pipeline stages (replay, assemble,
+//! infer, metrics), the launcher that runs them as processes, and the offline jobs
+//! (inspect, evaluate, plot), each a library type that the `kigan` binary's thin
+//! subcommands drive. It links no trainer: the launcher starts the trainer as a process.
 
 pub mod assemble;
 pub mod cache;

@@ -37,10 +37,10 @@ use std::time::{Duration, Instant};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::CallbackProgression;
 
-use kigan_common::AgentClass;
-use kigan_common::dataset::SIND_DT_S;
-use kigan_common::model::baseline::constant_velocity_step;
-use kigan_common::msg::{Frame, Prediction, now_ns};
+use kigan_data::AgentClass;
+use kigan_data::dataset::SIND_DT_S;
+use kigan_model::baseline::constant_velocity_step;
+use kigan_wire::msg::{Frame, Prediction, now_ns};
 
 use crate::ipc::{
     self, Ending, FRAMES, Inlet, IpcError, Names, PREDICTIONS, Rejections, STATS, Stage,
@@ -881,25 +881,10 @@ impl Scorer {
 }
 
 /// minADE and minFDE (best of K, chosen independently) of one agent: `pos` is
-/// `k × pred_len` sample-major, `gt` has `pred_len` positions.
+/// `k × pred_len` sample-major, `gt` has `pred_len` positions. The offline
+/// evaluation's metric ([`kigan_model::min_ade_fde`]) on the stage's layout.
 pub fn min_ade_fde(pos: &[[f32; 2]], gt: &[[f32; 2]], k: usize, pred_len: usize) -> (f64, f64) {
-    let mut best_ade = f64::INFINITY;
-    let mut best_fde = f64::INFINITY;
-    for s in 0..k {
-        let mut sum = 0.0;
-        let mut last = 0.0;
-        for t in 0..pred_len {
-            let p = pos[s * pred_len + t];
-            let g = gt[t];
-            let d =
-                ((p[0] as f64 - g[0] as f64).powi(2) + (p[1] as f64 - g[1] as f64).powi(2)).sqrt();
-            sum += d;
-            last = d;
-        }
-        best_ade = best_ade.min(sum / pred_len as f64);
-        best_fde = best_fde.min(last);
-    }
-    (best_ade, best_fde)
+    kigan_model::min_ade_fde(k, pred_len, |s, t| pos[s * pred_len + t], |t| gt[t])
 }
 
 /// The metrics stage with its ports open.
@@ -1128,7 +1113,7 @@ fn fmt_opt(v: Option<f64>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use kigan_common::msg::{AgentRecord, Header};
+    use kigan_wire::msg::{AgentRecord, Header};
 
     fn frame(f: u32, agents: &[(u32, f32, f32)]) -> Box<Frame> {
         let mut fr: Box<Frame> = bytemuck::zeroed_box();

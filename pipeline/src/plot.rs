@@ -8,21 +8,21 @@ use std::path::{Path, PathBuf};
 use burn::backend::NdArray;
 use plotters::prelude::*;
 
-use kigan_common::dataset::Dataset;
-use kigan_common::eval::{dataset_windows, window_to_scene};
-use kigan_common::model::{
+use kigan_data::dataset::Dataset;
+use kigan_data::signal::phase;
+use kigan_data::window::SceneWindow;
+use kigan_model::eval::{dataset_windows, window_to_scene};
+use kigan_model::{
     ConstantVelocity, HostBatch, HostPrediction, KiGanPredictor, Predictor, load_model,
 };
-use kigan_common::signal::phase;
-use kigan_common::window::SceneWindow;
 
 /// Why a plot could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
     #[error("kigan plot: {0}")]
-    Data(#[from] kigan_common::dataset::DatasetError),
+    Data(#[from] kigan_data::dataset::DatasetError),
     #[error("kigan plot: {0}")]
-    Window(#[from] kigan_common::window::WindowError),
+    Window(#[from] kigan_data::window::WindowError),
     #[error("kigan plot: {0}")]
     Eval(#[from] crate::evaluate::EvalCmdError),
     #[error("kigan plot: checkpoint {path}: {message}")]
@@ -207,7 +207,7 @@ fn draw(a: &PlotArgs, w: &SceneWindow, pred: &HostPrediction, label: &str) -> Re
             .map_err(|e| e.to_string())?;
     }
     if a.stop_bars {
-        let layout = kigan_common::synth::Intersection::tianjin();
+        let layout = kigan_synth::Intersection::tianjin();
         for bar in layout.stop_bars() {
             let red_for_it = match ph {
                 phase::NS_GREEN | phase::NS_YELLOW => !bar.approach.is_north_south(),
@@ -296,11 +296,11 @@ pub fn plot_losses(
     let mut series = Vec::new();
     for r in runs {
         let file = if r.is_dir() {
-            r.join(kigan_trainer::LOSSES_FILE)
+            r.join(kigan_model::store::LOSSES_FILE)
         } else {
             r.clone()
         };
-        let logs = kigan_trainer::read_losses(&file).map_err(|e| PlotError::Model {
+        let logs = kigan_model::store::read_losses(&file).map_err(|e| PlotError::Model {
             path: file.clone(),
             message: e.to_string(),
         })?;
@@ -439,7 +439,7 @@ pub fn plot_losses(
 }
 
 /// Picks one value of an epoch line for a loss curve.
-type Pick = fn(&kigan_trainer::EpochLog) -> Option<f64>;
+type Pick = fn(&kigan_model::store::EpochLog) -> Option<f64>;
 
 /// One panel of the loss plot.
 struct Panel {
@@ -461,7 +461,7 @@ fn draw_runs<'a, Y>(
         BitMapBackend<'a>,
         Cartesian2d<plotters::coord::types::RangedCoordf64, Y>,
     >,
-    series: &[(String, Vec<kigan_trainer::EpochLog>)],
+    series: &[(String, Vec<kigan_model::store::EpochLog>)],
     picks: &[(&str, Pick)],
     log_y: bool,
     fonts: bool,

@@ -9,12 +9,12 @@
 
 use std::fmt::Display;
 
-use kigan_common::msg::Header;
+use kigan_wire::msg::Header;
 
 use crate::ipc::{Rejections, StageReport};
 
 /// Why a stage rejected a payload: the counter of [`Rejections`] it goes to.
-pub use kigan_common::msg::Reason;
+pub use kigan_wire::msg::Reason;
 
 /// Counts a stage's rejections into its report and logs the first of each reason.
 #[derive(Debug)]

@@ -1,5 +1,5 @@
 //! `kigan replay`: the head of the live pipeline. It turns a recording on disk into the
-//! stream of [`Frame`](kigan_common::msg::Frame)s a camera-side tracker would publish —
+//! stream of [`Frame`](kigan_wire::msg::Frame)s a camera-side tracker would publish —
 //! every data frame, empty ones included, paced by the data timestamps at N× real time
 //! or as fast as the pipeline takes them — so that the whole chain can be exercised and
 //! measured offline on real or generated data.
@@ -17,9 +17,9 @@ use std::path::PathBuf;
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
-use kigan_common::dataset::{Dataset, DatasetError};
-use kigan_common::msg::{AgentRecord, Frame, Header, LAYOUT_VERSION, MAX_AGENTS, now_ns};
-use kigan_common::window::FrameData;
+use kigan_data::dataset::{Dataset, DatasetError};
+use kigan_data::window::FrameData;
+use kigan_wire::msg::{AgentRecord, Frame, Header, LAYOUT_VERSION, MAX_AGENTS, now_ns};
 
 use crate::ipc::{
     self, CONNECT_TIMEOUT, Delivery, Ending, FRAMES, IpcError, LINGER, Names, Outlet, STATS, Stage,

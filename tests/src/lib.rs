@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
-pub use kigan_common::dataset::data_root;
+pub use kigan_data::dataset::data_root;
 
 /// The data root, or `None` after printing why the calling test skips.
 pub fn data_or_skip(test: &str) -> Option<PathBuf> {

@@ -9,8 +9,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use kigan_common::dataset::Dataset;
-use kigan_common::sind::RepeatedRow;
+use kigan_data::dataset::Dataset;
+use kigan_data::sind::RepeatedRow;
 use kigan_tests::{bad_corpus, bin, data_or_skip, write_arc_recording};
 
 /// (case, file name in the message, fragments the message must contain)

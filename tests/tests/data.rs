@@ -5,12 +5,12 @@
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
-use kigan_common::AgentClass;
-use kigan_common::dataset::Dataset;
-use kigan_common::ethucy::{self, EthFile};
-use kigan_common::signal::{PhaseTimeline, SiteLights, phase};
-use kigan_common::sind::{self, Recording, Violation};
-use kigan_common::window::{Assembler, WindowConfig};
+use kigan_data::AgentClass;
+use kigan_data::dataset::Dataset;
+use kigan_data::ethucy::{self, EthFile};
+use kigan_data::signal::{PhaseTimeline, SiteLights, phase};
+use kigan_data::sind::{self, Recording, Violation};
+use kigan_data::window::{Assembler, WindowConfig};
 use kigan_tests::data_or_skip;
 
 /// Data lines of a CSV file (non-empty lines after the header), counted as text.

@@ -9,12 +9,12 @@
 use std::path::{Path, PathBuf};
 
 use burn::backend::NdArray;
-use kigan_common::dataset::Dataset;
-use kigan_common::eval::{EvalConfig, dataset_windows, evaluate_windows};
-use kigan_common::model::{ConstantAcceleration, ConstantVelocity, KiGanPredictor, load_model};
-use kigan_common::window::SceneWindow;
+use kigan_data::dataset::Dataset;
+use kigan_data::window::SceneWindow;
+use kigan_model::eval::{EvalConfig, dataset_windows, evaluate_windows};
+use kigan_model::store::CheckpointDir;
+use kigan_model::{ConstantAcceleration, ConstantVelocity, KiGanPredictor, load_model};
 use kigan_tests::{data_or_skip, workspace_root};
-use kigan_trainer::ckpt::CheckpointDir;
 use kigan_trainer::data::{DataSpec, TrainData};
 
 /// Every model the repository ships, with its window lengths.
@@ -86,7 +86,7 @@ fn every_shipped_model_loads_and_says_how_it_was_trained() {
 /// forecasts the same bits.
 #[test]
 fn shipped_weights_are_half_precision_and_widen_exactly() {
-    use kigan_common::model::{Precision, save_model_with};
+    use kigan_model::{Precision, save_model_with};
     let tmp = tempfile::tempdir().unwrap();
     for (name, _, _) in SHIPPED {
         let dir = models_dir().join(name);
@@ -102,8 +102,8 @@ fn shipped_weights_are_half_precision_and_widen_exactly() {
     save_model_with(&full, &model, &cfg, Precision::Full).unwrap();
     let (widened, _) = load_model::<NdArray>(&full, &Default::default()).unwrap();
     let rec = tmp.path().join("s3");
-    kigan_common::synth::generate(
-        &kigan_common::synth::SynthConfig {
+    kigan_synth::generate(
+        &kigan_synth::SynthConfig {
             seed: 3,
             minutes: 0.5,
             ..Default::default()
@@ -183,11 +183,11 @@ fn slice(ws: Vec<SceneWindow>, every: usize, max: usize) -> Vec<SceneWindow> {
 fn synth_vehicles_beats_cv_and_ca_on_the_drone_validation_seed() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("s3");
-    kigan_common::synth::generate(
-        &kigan_common::synth::SynthConfig {
+    kigan_synth::generate(
+        &kigan_synth::SynthConfig {
             seed: 3,
             minutes: 1.5,
-            realism: kigan_common::synth::Realism::drone(),
+            realism: kigan_synth::Realism::drone(),
             ..Default::default()
         },
         &rec,
@@ -256,7 +256,7 @@ fn eth_ucy_models_beat_cv_on_their_held_out_scene() {
         return;
     };
     for scene in ["eth", "hotel", "univ", "zara1", "zara2"] {
-        let split = kigan_common::ethucy::loo_split(&root.join("eth_ucy"), scene).unwrap();
+        let split = kigan_data::ethucy::loo_split(&root.join("eth_ucy"), scene).unwrap();
         let mut ws = Vec::new();
         for f in &split.test {
             let ds = Dataset::load(f).unwrap();
@@ -265,7 +265,7 @@ fn eth_ucy_models_beat_cv_on_their_held_out_scene() {
         assert_beats_cv(
             &format!("eth-ucy-{scene}"),
             &slice(ws, 2, 300),
-            kigan_common::ethucy::STEP_S,
+            kigan_data::ethucy::STEP_S,
         );
     }
 }

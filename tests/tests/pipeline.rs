@@ -22,10 +22,9 @@ use std::time::Duration;
 
 use iceoryx2::prelude::CallbackProgression;
 
-use kigan_common::AgentClass;
-use kigan_common::dataset::Dataset;
-use kigan_common::msg::{MAX_AGENTS, Prediction, Window};
-use kigan_common::window::{Assembler, SceneWindow, WindowAgent, WindowConfig};
+use kigan_data::AgentClass;
+use kigan_data::dataset::Dataset;
+use kigan_data::window::{Assembler, SceneWindow, WindowAgent, WindowConfig};
 use kigan_pipeline::assemble::fill_window;
 use kigan_pipeline::infer::ConstantVelocity;
 use kigan_pipeline::ipc::{
@@ -33,6 +32,7 @@ use kigan_pipeline::ipc::{
     Stage, StageReport, WINDOWS,
 };
 use kigan_tests::{bin, data_or_skip, write_arc_recording};
+use kigan_wire::msg::{MAX_AGENTS, Prediction, Window};
 
 /// Generous: debug builds on two shared cores.
 const WATCHDOG: Duration = Duration::from_secs(300);
@@ -41,7 +41,7 @@ fn unique_prefix(test: &str) -> String {
     format!(
         "kigan-test/{test}/{}-{}",
         std::process::id(),
-        kigan_common::msg::now_ns() % 1_000_000_000
+        kigan_wire::msg::now_ns() % 1_000_000_000
     )
 }
 
@@ -607,7 +607,7 @@ fn oversized_window_is_rejected_by_infer() {
     let send =
         |windows: &mut Outlet<Window>, sw: &SceneWindow, corrupt: Option<fn(&mut Window)>| {
             let mut s = windows.loan().unwrap();
-            fill_window(s.payload_mut(), sw, 0, kigan_common::msg::now_ns());
+            fill_window(s.payload_mut(), sw, 0, kigan_wire::msg::now_ns());
             if let Some(c) = corrupt {
                 c(s.payload_mut());
             }
@@ -619,7 +619,7 @@ fn oversized_window_is_rejected_by_infer() {
     send(&mut windows, &scene(23, 2), Some(other_layout));
     send(&mut windows, &scene(24, 1), None);
     let mut eos = windows.loan().unwrap();
-    eos.payload_mut().header.layout_version = kigan_common::msg::LAYOUT_VERSION;
+    eos.payload_mut().header.layout_version = kigan_wire::msg::LAYOUT_VERSION;
     eos.payload_mut().end_of_stream = 1;
     windows.send(eos).unwrap();
 
@@ -731,7 +731,7 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
         );
         let send = |windows: &mut Outlet<Window>, poison: Option<fn(&mut Window)>| {
             let mut s = windows.loan().unwrap();
-            fill_window(s.payload_mut(), good, 0, kigan_common::msg::now_ns());
+            fill_window(s.payload_mut(), good, 0, kigan_wire::msg::now_ns());
             if let Some(p) = poison {
                 p(s.payload_mut());
             }
@@ -810,12 +810,12 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
 /// A generated SinD-format recording of `minutes` (seed `seed`) in `dir`.
 fn generated_recording(dir: &Path, seed: u64, minutes: f64) -> PathBuf {
     let out = dir.join(format!("synth-{seed}"));
-    let cfg = kigan_common::synth::SynthConfig {
+    let cfg = kigan_synth::SynthConfig {
         seed,
         minutes,
-        ..kigan_common::synth::SynthConfig::default()
+        ..kigan_synth::SynthConfig::default()
     };
-    kigan_common::synth::generate(&cfg, &out).expect("generate a recording");
+    kigan_synth::generate(&cfg, &out).expect("generate a recording");
     out
 }
 
@@ -824,8 +824,8 @@ fn generated_recording(dir: &Path, seed: u64, minutes: f64) -> PathBuf {
 /// points `latest` at it. With `truncate`, the weights file is cut in half afterwards
 /// (a broken checkpoint that still has every file).
 fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathBuf {
-    use kigan_common::model::{KiGanConfig, save_model};
-    use kigan_trainer::ckpt::{CheckpointDir, CheckpointMeta, LATEST};
+    use kigan_model::store::{CheckpointDir, CheckpointMeta, LATEST};
+    use kigan_model::{KiGanConfig, save_model};
     let cfg = KiGanConfig::small()
         .with_obs_len(12)
         .with_pred_len(12)
@@ -1084,7 +1084,7 @@ fn hot_reload_mid_run_switches_versions_and_answers_every_window() {
     let (r, log) = run_with_midway("hot-reload", &root, &data, &[], |prefix, _| {
         // What the trainer does: write atomically, move `latest`, announce.
         write_checkpoint(&root, 2, dt, false);
-        let a = kigan_common::announce::Announcer::open(prefix).expect("announcer");
+        let a = kigan_wire::announce::Announcer::open(prefix).expect("announcer");
         a.announce().expect("announce");
     });
     assert_nothing_lost(&r);
@@ -1156,7 +1156,7 @@ fn run_with_the_trainer_serves_its_checkpoints_as_they_arrive() {
     assert_nothing_lost(&r);
     // The trainer wrote checkpoints into the served folder and infer took at least one
     // of them into service while the recording played.
-    let written = kigan_trainer::ckpt::CheckpointDir::open(&ckpt)
+    let written = kigan_model::store::CheckpointDir::open(&ckpt)
         .unwrap()
         .versions()
         .unwrap();
@@ -1239,7 +1239,7 @@ fn assert_cv_is_its_own_shadow(r: &serde_json::Value) {
 /// Checkpoint `version` with validation minADE `val_ade` in `root`, written through the
 /// trainer's atomic writer, `latest` moved last.
 fn write_scored_checkpoint(root: &Path, version: u64, dt: f64, val_ade: f64) {
-    use kigan_trainer::ckpt::{CheckpointDir, LATEST};
+    use kigan_model::store::{CheckpointDir, LATEST};
     let scratch = tempfile::tempdir().unwrap();
     let made = write_checkpoint(scratch.path(), version, dt, false);
     let mut meta = CheckpointDir::meta(&made).expect("meta");
@@ -1278,7 +1278,7 @@ fn a_checkpoint_with_a_worse_validation_score_is_not_promoted() {
             &["--promote", policy],
             |prefix, run| {
                 let announce = || {
-                    kigan_common::announce::Announcer::open(prefix)
+                    kigan_wire::announce::Announcer::open(prefix)
                         .expect("announcer")
                         .announce()
                         .expect("announce");
@@ -1421,7 +1421,7 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         !served.contains(&"0".to_string()),
         "constant velocity served: {log}"
     );
-    let written = kigan_trainer::ckpt::CheckpointDir::open(&root)
+    let written = kigan_model::store::CheckpointDir::open(&root)
         .unwrap()
         .versions()
         .unwrap();
@@ -1441,9 +1441,9 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
     }
     assert!(r["model_versions"]["1"]["cv_ade"].as_f64().is_some(), "{r}");
     assert!(log.contains("vs CV"), "{log}");
-    let latest = kigan_trainer::ckpt::CheckpointDir::open(&root)
+    let latest = kigan_model::store::CheckpointDir::open(&root)
         .unwrap()
-        .pointer(kigan_trainer::ckpt::LATEST)
+        .pointer(kigan_model::store::LATEST)
         .unwrap()
         .expect("latest");
     let (before_version, before_step) = (latest.0, meta_of(&latest.1)["step"].as_u64().unwrap());
@@ -1467,7 +1467,7 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         served.iter().all(|&v| v >= before_version),
         "served {served:?}, the folder's latest was v{before_version}:\n{log}"
     );
-    let after = kigan_trainer::ckpt::CheckpointDir::open(&root)
+    let after = kigan_model::store::CheckpointDir::open(&root)
         .unwrap()
         .versions()
         .unwrap();
@@ -1491,7 +1491,7 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         log.contains("no default model") && !log.contains("--init-from"),
         "{log}"
     );
-    let written = kigan_trainer::ckpt::CheckpointDir::open(&root)
+    let written = kigan_model::store::CheckpointDir::open(&root)
         .unwrap()
         .versions()
         .unwrap();
@@ -1727,9 +1727,9 @@ fn a_consumer_that_joins_after_the_end_of_stream_still_gets_it() {
     let node = ipc::node("kigan-test-late-eos").unwrap();
     let ready = ReadyListener::open(&node, &names).unwrap();
     let mut frames =
-        Outlet::<kigan_common::msg::Frame>::open(&node, &names, &FRAMES, Delivery::Lossy).unwrap();
+        Outlet::<kigan_wire::msg::Frame>::open(&node, &names, &FRAMES, Delivery::Lossy).unwrap();
     let mut eos = frames.loan().unwrap();
-    eos.payload_mut().header.layout_version = kigan_common::msg::LAYOUT_VERSION;
+    eos.payload_mut().header.layout_version = kigan_wire::msg::LAYOUT_VERSION;
     eos.payload_mut().end_of_stream = 1;
     assert_eq!(frames.send(eos).unwrap(), 0, "nobody subscribed yet");
     let mut child = Command::new(bin("kigan"))

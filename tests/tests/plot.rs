@@ -5,7 +5,7 @@ use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use kigan_common::model::KiGanConfig;
+use kigan_model::KiGanConfig;
 use kigan_tests::{bin, write_arc_recording};
 use kigan_trainer::data::DataSpec;
 use kigan_trainer::gan::TrainConfig;
@@ -109,7 +109,7 @@ fn plot_losses_draws_the_curves_of_a_run() {
     let rec = write_arc_recording(tmp.path(), 4, 40);
     let out = tmp.path().join("ckpt");
     train_small(&rec, &out, 8, Some(&rec), 3, 0);
-    let logs = kigan_trainer::read_losses(&out.join(kigan_trainer::LOSSES_FILE)).unwrap();
+    let logs = kigan_model::store::read_losses(&out.join(kigan_model::store::LOSSES_FILE)).unwrap();
     assert_eq!(logs.len(), 3);
     assert!(logs.iter().all(|l| l.val_ade.is_some() && l.mean.d > 0.0));
     let png = tmp.path().join("losses.png");

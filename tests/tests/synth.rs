@@ -1,11 +1,11 @@
-//! The SinD-format generator (`kigan_common::synth`) end to end: every property is
+//! The SinD-format generator (`kigan_synth`) end to end: every property is
 //! checked on the files it writes, read back with the project's SinD reader (which
 //! parses them with the csv crate), never on the simulator's internal state:
 //! physics (no overlaps within a lane, class limits, derivatives consistent with the
 //! positions), signals (red crossings only by labelled violators and right turns,
 //! labelled shares as configured, pedestrians on their phase), determinism, that the
 //! light visibly matters for a constant-velocity forecast, the round trip through
-//! `kigan_common::sind`, the real Tianjin light file and metadata as inputs, and the
+//! `kigan_data::sind`, the real Tianjin light file and metadata as inputs, and the
 //! errors. The realism profiles are checked the same way, each behaviour against the
 //! idealised generator on the same seed: driver spread, start-up waves, saturation
 //! headways, accepted gaps, wander and tracking noise, the physics on a drone
@@ -14,12 +14,12 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use kigan_common::AgentClass;
-use kigan_common::sind::{CrossType, LightKind, PedRow, Recording, VehRow, Violation};
-use kigan_common::synth::{
-    self, Approach, DVec2, DriverSpread, FRAME_DT, GapAcceptance, Intersection, ReactionTime,
-    Realism, SpeedNoise, SynthConfig, SynthError, SynthSummary, TrackingNoise, Wander,
-    class_limits, frame_timestamp_ms,
+use kigan_data::AgentClass;
+use kigan_data::sind::{CrossType, LightKind, PedRow, Recording, VehRow, Violation};
+use kigan_synth::{
+    self as synth, Approach, DVec2, DriverSpread, FRAME_DT, GapAcceptance, Intersection,
+    ReactionTime, Realism, SpeedNoise, SynthConfig, SynthError, SynthSummary, TrackingNoise,
+    Wander, class_limits, frame_timestamp_ms,
 };
 use kigan_tests::data_or_skip;
 
@@ -97,7 +97,7 @@ fn light_state(rec: &Recording, n: usize, f: i64) -> u8 {
     lights.changes[i - 1].states[col] as u8
 }
 
-fn meta_by_name(rec: &Recording) -> BTreeMap<&str, &kigan_common::sind::VehMeta> {
+fn meta_by_name(rec: &Recording) -> BTreeMap<&str, &kigan_data::sind::VehMeta> {
     rec.veh_meta
         .iter()
         .map(|m| (m.track_id.as_str(), m))
@@ -602,7 +602,7 @@ fn real_tianjin_lights_and_metadata_drive_the_generator() {
     };
     let (_dir, s, rec) = generate(&c);
     // Every real change row up to the end of the real file is reproduced exactly.
-    let real = kigan_common::sind::read_lights(&lights).unwrap();
+    let real = kigan_data::sind::read_lights(&lights).unwrap();
     let ours = rec.lights.as_ref().unwrap();
     let real_changes: Vec<_> = real.changes.iter().take(real.changes.len() - 1).collect();
     for rc in &real_changes {

@@ -7,11 +7,11 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use burn::backend::NdArray;
-use kigan_common::dataset::Dataset;
-use kigan_common::eval::{EvalConfig, dataset_windows, evaluate_windows};
-use kigan_common::model::{ConstantVelocity, KiGanConfig, KiGanPredictor, load_model};
+use kigan_data::dataset::Dataset;
+use kigan_model::eval::{EvalConfig, dataset_windows, evaluate_windows};
+use kigan_model::store::{CheckpointDir, LATEST};
+use kigan_model::{ConstantVelocity, KiGanConfig, KiGanPredictor, load_model};
 use kigan_tests::{bin, write_arc_recording};
-use kigan_trainer::ckpt::{CheckpointDir, LATEST};
 use kigan_trainer::data::DataSpec;
 use kigan_trainer::gan::TrainConfig;
 use kigan_trainer::{CpuBackend, RunOptions, run};
@@ -219,8 +219,8 @@ fn resume_mid_epoch_equals_an_uninterrupted_run() {
     let (eb, _) = ade_of(&latest(&b), &rec, 3);
     assert_eq!(ea, eb, "uninterrupted {ea} vs resumed {eb}");
     // The loss log: the same epochs with the same means (wall-clock time aside).
-    let la = kigan_trainer::read_losses(&a.join(kigan_trainer::LOSSES_FILE)).unwrap();
-    let lb = kigan_trainer::read_losses(&b.join(kigan_trainer::LOSSES_FILE)).unwrap();
+    let la = kigan_model::store::read_losses(&a.join(kigan_model::store::LOSSES_FILE)).unwrap();
+    let lb = kigan_model::store::read_losses(&b.join(kigan_model::store::LOSSES_FILE)).unwrap();
     assert_eq!(la.len(), 2);
     assert_eq!(la.len(), lb.len());
     for (x, y) in la.iter().zip(&lb) {

@@ -13,7 +13,7 @@ use clap::ValueEnum;
 use crate::data::DataSpec;
 use crate::gan::{Augment, ClipMode, DiscInput, TrainConfig};
 use crate::{RunOptions, run};
-use kigan_common::model::{KiGanConfig, LossSpace, Pooling, VarietyReduction};
+use kigan_model::{KiGanConfig, LossSpace, Pooling, VarietyReduction};
 
 /// The process's command line with the program reduced to its file name (recorded in
 /// checkpoint metas, so that a shipped model says how it was trained).
@@ -280,7 +280,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         Some(scene) => {
             let root = match &a.eth_root {
                 Some(r) => r.clone(),
-                None => kigan_common::dataset::data_root()
+                None => kigan_data::dataset::data_root()
                     .map(|d| d.join("eth_ucy"))
                     .context("--eth-scene needs --eth-root or KIGAN_DATA")?,
             };
@@ -374,9 +374,9 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         .context("kigan-train: installing the Ctrl-C handler")?;
     }
     let announcer = match &a.announce {
-        Some(prefix) => Some(
-            kigan_common::announce::Announcer::open(prefix).context("kigan-train: --announce")?,
-        ),
+        Some(prefix) => {
+            Some(kigan_wire::announce::Announcer::open(prefix).context("kigan-train: --announce")?)
+        }
         None => None,
     };
     let mut announce = |v: u64, p: &std::path::Path| {

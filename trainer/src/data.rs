@@ -12,10 +12,10 @@
 
 use std::path::{Path, PathBuf};
 
-use kigan_common::dataset::{Dataset, DatasetError};
-use kigan_common::ethucy::{self, EthUcyError};
-use kigan_common::eval::dataset_windows;
-use kigan_common::window::{SceneWindow, WindowError};
+use kigan_data::dataset::{Dataset, DatasetError};
+use kigan_data::ethucy::{self, EthUcyError};
+use kigan_data::window::{SceneWindow, WindowError};
+use kigan_model::eval::dataset_windows;
 
 /// Why the training data could not be assembled.
 #[derive(Debug, thiserror::Error)]

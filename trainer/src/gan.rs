@@ -22,16 +22,16 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 
-use kigan_common::eval::{EvalConfig, evaluate_windows, window_to_scene, windows_truth};
-use kigan_common::model::{
+use kigan_data::window::SceneWindow;
+use kigan_model::eval::{EvalConfig, evaluate_windows, window_to_scene, windows_truth};
+use kigan_model::{
     Discriminator, DiscriminatorConfig, HostBatch, HostScene, KiGan, KiGanConfig, KiGanPredictor,
     LossSpace, SceneBatch, VarietyReduction, bce_masked, discriminator_accuracy,
     generator_adversarial_loss, load_discriminator, load_model, save_discriminator, save_model,
     variety_loss_with,
 };
-use kigan_common::window::SceneWindow;
 
-use crate::ckpt::{CheckpointDir, CheckpointMeta};
+use kigan_model::store::{CheckpointDir, CheckpointMeta, StepLosses};
 
 /// How gradients are clipped before the optimizer step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -163,121 +163,18 @@ pub enum TrainError {
     Generator {
         step: u64,
         #[source]
-        source: kigan_common::model::ModelError,
+        source: kigan_model::ModelError,
     },
     #[error("trainer: --init-from {path}: {message}")]
     InitFrom { path: String, message: String },
     #[error("trainer: checkpoint: {0}")]
-    Checkpoint(#[from] kigan_common::model::CheckpointError),
+    Checkpoint(#[from] kigan_model::CheckpointError),
     #[error("trainer: checkpoint dir: {0}")]
-    Dir(#[from] crate::ckpt::CkptDirError),
+    Dir(#[from] kigan_model::store::CkptDirError),
     #[error("trainer: optimizer state {path}: {message}")]
     Optim { path: String, message: String },
     #[error("trainer: resume from {path}: {message}")]
     Resume { path: String, message: String },
-}
-
-/// Losses of one step (of the last discriminator and generator step in it).
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
-pub struct StepLosses {
-    /// Discriminator loss, `d_real + d_fake` (2·ln 2 ≈ 1.386 at chance).
-    pub d: f64,
-    /// BCE of the discriminator on real trajectories.
-    pub d_real: f64,
-    /// BCE of the discriminator on generated trajectories.
-    pub d_fake: f64,
-    /// Share of real agents the discriminator calls real.
-    pub d_acc_real: f64,
-    /// Share of generated agents the discriminator calls fake.
-    pub d_acc_fake: f64,
-    /// Generator loss, `variety + adv_weight · adv`.
-    pub g: f64,
-    /// The generator's adversarial term (ln 2 ≈ 0.693 at chance).
-    pub adv: f64,
-    pub variety: f64,
-    /// Global gradient norms before clipping.
-    pub grad_norm_g: f64,
-    pub grad_norm_d: f64,
-}
-
-impl StepLosses {
-    const FIELDS: usize = 10;
-
-    fn to_array(self) -> [f64; Self::FIELDS] {
-        [
-            self.d,
-            self.d_real,
-            self.d_fake,
-            self.d_acc_real,
-            self.d_acc_fake,
-            self.g,
-            self.adv,
-            self.variety,
-            self.grad_norm_g,
-            self.grad_norm_d,
-        ]
-    }
-
-    fn from_array(a: [f64; Self::FIELDS]) -> Self {
-        let [
-            d,
-            d_real,
-            d_fake,
-            d_acc_real,
-            d_acc_fake,
-            g,
-            adv,
-            variety,
-            gn_g,
-            gn_d,
-        ] = a;
-        StepLosses {
-            d,
-            d_real,
-            d_fake,
-            d_acc_real,
-            d_acc_fake,
-            g,
-            adv,
-            variety,
-            grad_norm_g: gn_g,
-            grad_norm_d: gn_d,
-        }
-    }
-}
-
-/// Running sums of [`StepLosses`] over the steps of an epoch.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
-pub struct LossSums {
-    pub steps: u64,
-    pub sums: Vec<f64>,
-}
-
-impl LossSums {
-    /// Adds one step.
-    pub fn add(&mut self, l: &StepLosses) {
-        let a = l.to_array();
-        if self.sums.len() != a.len() {
-            self.sums = vec![0.0; a.len()];
-        }
-        for (s, v) in self.sums.iter_mut().zip(a) {
-            *s += v;
-        }
-        self.steps += 1;
-    }
-
-    /// The mean of the steps added (zeros when none).
-    pub fn mean(&self) -> StepLosses {
-        let mut a = [0.0; StepLosses::FIELDS];
-        if self.steps > 0 && self.sums.len() == a.len() {
-            for (o, s) in a.iter_mut().zip(&self.sums) {
-                *o = s / self.steps as f64;
-            }
-        }
-        StepLosses::from_array(a)
-    }
 }
 
 type OptG<B> = OptimizerAdaptor<Adam, KiGan<B>, B>;
@@ -851,7 +748,7 @@ mod tests {
     use burn::backend::{Autodiff, NdArray};
     use burn::tensor::Distribution;
     use burn::tensor::ElementConversion as _;
-    use kigan_common::model::discriminator_loss;
+    use kigan_model::discriminator_loss;
     use rand::Rng;
 
     type AB = Autodiff<NdArray>;

@@ -3,7 +3,6 @@
 //! the checkpoint directory protocol ([`ckpt`]) and the GAN loop ([`gan`]); the
 //! `kigan-train` binary is a thin command line over [`run`].
 
-pub mod ckpt;
 pub mod cli;
 pub mod data;
 pub mod gan;
@@ -14,12 +13,15 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use burn::tensor::backend::AutodiffBackend;
-use kigan_common::model::KiGanConfig;
-use kigan_common::window::SceneWindow;
+use kigan_data::window::SceneWindow;
+use kigan_model::KiGanConfig;
 
-use crate::ckpt::{BEST, CheckpointDir, CheckpointMeta, LATEST, TrainProgress, TrainRound};
 use crate::data::{DataSpec, TrainData};
-use crate::gan::{GanTrainer, StepLosses, TrainConfig, TrainError, make_batch};
+use crate::gan::{GanTrainer, TrainConfig, TrainError, make_batch};
+use kigan_model::store::{
+    BEST, CheckpointDir, CheckpointMeta, EpochLog, LATEST, LOSSES_FILE, StepLosses, TrainProgress,
+    TrainRound, read_losses,
+};
 
 /// Everything one training run needs.
 #[derive(Debug, Clone, Default)]
@@ -67,33 +69,6 @@ pub struct RunSummary {
     /// Stopped by `early_stop` (no new best validation minADE for that many
     /// validations).
     pub early_stopped: bool,
-}
-
-/// One line of `losses.jsonl`: the means of an epoch's steps and its validation.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct EpochLog {
-    /// Epochs completed (1 = the first).
-    pub epoch: usize,
-    pub step: u64,
-    /// Training seconds so far, over every resumed run.
-    pub train_s: f64,
-    pub lr_scale: f64,
-    #[serde(flatten)]
-    pub mean: StepLosses,
-    pub val_ade: Option<f64>,
-    pub val_fde: Option<f64>,
-}
-
-/// File of [`EpochLog`] lines in the checkpoint directory.
-pub const LOSSES_FILE: &str = "losses.jsonl";
-
-/// Reads `losses.jsonl`, skipping lines that do not parse (a line cut by a crash).
-pub fn read_losses(path: &std::path::Path) -> std::io::Result<Vec<EpochLog>> {
-    let text = std::fs::read_to_string(path)?;
-    Ok(text
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect())
 }
 
 fn write_losses(path: &std::path::Path, logs: &[EpochLog]) -> Result<(), TrainError> {

@@ -21,7 +21,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
-use kigan_common::msg::now_ns;
+use kigan_wire::msg::now_ns;
 
 use super::payload::{self, Payload};
 use super::{

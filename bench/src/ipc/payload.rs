@@ -12,7 +12,7 @@ use std::fmt::Debug;
 use anyhow::{Result, bail, ensure};
 use bytemuck::Pod;
 use iceoryx2::prelude::ZeroCopySend;
-use kigan_common::msg::{
+use kigan_wire::msg::{
     AgentRecord, Frame, Header, LAYOUT_VERSION, MAX_AGENTS, MAX_K, MAX_OBS, MAX_PRED, Prediction,
     Stamps, Window, WindowAgentRecord,
 };
@@ -30,7 +30,7 @@ pub trait Payload: Copy + Debug + Pod + ZeroCopySend + 'static {
     /// `p` must be valid for writes of one `Self` and aligned.
     // SAFETY: an unsafe contract, not an unsafe operation: callers uphold `# Safety`.
     unsafe fn fill(p: *mut Self, seq: u64);
-    /// Stores the send stamp (ns, [`kigan_common::msg::now_ns`] clock).
+    /// Stores the send stamp (ns, [`kigan_wire::msg::now_ns`] clock).
     fn set_stamp(&mut self, ns: u64);
     /// The send stamp.
     fn stamp(&self) -> u64;

@@ -7,7 +7,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use kigan_common::msg::now_ns;
+use kigan_wire::msg::now_ns;
 use serde::Serialize;
 
 use super::{Case, Measured, PayloadKind, Transport, Wake};
@@ -271,7 +271,7 @@ pub struct Method {
 }
 
 const METHOD: Method = Method {
-    latency: "one-way, closed loop, on the shared wall clock (kigan_common::msg::now_ns, CLOCK_REALTIME): \
+    latency: "one-way, closed loop, on the shared wall clock (kigan_wire::msg::now_ns, CLOCK_REALTIME): \
               the publisher stamps t0 into the payload right before the transport work (zero-copy: right before \
               send(), back-dated by the duration of the loan_uninit that preceded the in-place write, so the loan \
               counts and the writing does not; copy: before send_copy, which loans and copies; socket: before \

@@ -18,7 +18,7 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail, ensure};
-use kigan_common::msg::now_ns;
+use kigan_wire::msg::now_ns;
 
 use super::payload::{self, Payload};
 use super::{

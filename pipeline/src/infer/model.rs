@@ -10,13 +10,13 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::backend::Backend;
 
-use kigan_common::AgentClass;
-use kigan_common::model::{
+use kigan_data::AgentClass;
+use kigan_model::store::{CheckpointDir, CkptDirError, LATEST, META};
+use kigan_model::{
     AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, Predictor, load_model,
     scene_key,
 };
-use kigan_common::msg::{MAX_K, Prediction, Window};
-use kigan_trainer::ckpt::{CheckpointDir, CkptDirError, LATEST, META};
+use kigan_wire::msg::{MAX_K, Prediction, Window};
 
 use super::{ForecastError, Forecaster, check_args};
 
@@ -38,8 +38,8 @@ pub struct ModelSpec {
     pub dt_s: f64,
     /// Samples per agent (for the warm-up call).
     pub k: usize,
-    /// Matrix-product precision on the GPU (see `kigan_common::model::precision`).
-    pub matmul: kigan_common::model::MatmulPrecision,
+    /// Matrix-product precision on the GPU (see `kigan_model::precision`).
+    pub matmul: kigan_model::MatmulPrecision,
 }
 
 /// Why a checkpoint was not taken into service.
@@ -94,10 +94,7 @@ pub fn val_ade(dir: &Path) -> Option<f64> {
 /// `meta.json`, else 1), or the target of a root's `latest` pointer (`None` before the
 /// first checkpoint).
 pub fn candidate(source: &Path) -> Result<Option<Candidate>, LoadError> {
-    if source
-        .join(kigan_common::model::checkpoint::CONFIG_FILE)
-        .is_file()
-    {
+    if source.join(kigan_model::checkpoint::CONFIG_FILE).is_file() {
         let version = CheckpointDir::meta(source).map(|m| m.version).unwrap_or(1);
         return Ok(Some(Candidate {
             version: version.max(1),
@@ -118,9 +115,7 @@ pub fn candidate(source: &Path) -> Result<Option<Candidate>, LoadError> {
 
 /// Whether `source` is one fixed checkpoint (nothing to watch).
 pub fn is_single(source: &Path) -> bool {
-    source
-        .join(kigan_common::model::checkpoint::CONFIG_FILE)
-        .is_file()
+    source.join(kigan_model::checkpoint::CONFIG_FILE).is_file()
 }
 
 /// Smallest agent width of a padded GPU batch.
@@ -278,7 +273,7 @@ pub fn load_boxed(c: &Candidate, spec: &ModelSpec) -> Result<Box<dyn Forecaster>
     if spec.device.eq_ignore_ascii_case("cuda") {
         #[cfg(feature = "cuda")]
         {
-            kigan_common::model::set_matmul_precision::<burn::backend::Cuda>(spec.matmul);
+            kigan_model::set_matmul_precision::<burn::backend::Cuda>(spec.matmul);
             let f = ModelForecaster::<burn::backend::Cuda>::load(c, spec, Default::default())?
                 .with_shape_buckets(spec)?;
             return Ok(Box::new(f));
@@ -384,8 +379,8 @@ impl<B: Backend> Forecaster for ModelForecaster<B> {
 mod tests {
     use super::*;
     use burn::backend::NdArray;
-    use kigan_common::model::{KiGanConfig, save_model};
-    use kigan_common::msg::{Header, MAX_OBS};
+    use kigan_model::{KiGanConfig, save_model};
+    use kigan_wire::msg::{Header, MAX_OBS};
 
     fn window(frame: u32, agents: usize, obs: usize) -> Box<Window> {
         let mut w: Box<Window> = bytemuck::zeroed_box();

@@ -1,7 +1,7 @@
 //! Checkpoint hot reload, off the hot path.
 //!
 //! A loader thread owns everything slow: it waits for the trainer's announcement on
-//! `<prefix>/model` (see [`kigan_common::announce`]) or for the rescan period to pass
+//! `<prefix>/model` (see [`kigan_wire::announce`]) or for the rescan period to pass
 //! (so that checkpoints copied into the folder by hand are found too), reads the
 //! folder's `latest` pointer, and when it names a version newer than the one serving,
 //! loads, validates and warms it up ([`super::model::load_boxed`]). A model that passes
@@ -22,7 +22,7 @@ use std::sync::mpsc::{Receiver, Sender, channel};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use kigan_common::announce::ModelListener;
+use kigan_wire::announce::ModelListener;
 
 use super::Forecaster;
 use super::model::{Candidate, LoadError, ModelSpec, candidate, is_single, load_boxed};

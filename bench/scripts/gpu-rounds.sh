@@ -1,0 +1,112 @@
+#!/usr/bin/env bash
+# One device call's share of a training campaign that needs more than one call (a call
+# may run 10 minutes; the campaign runs 25): the GPU recipes train on the card while
+# the paper's Tables runs train on the machine's other CPU cores, one thread each, in
+# the two rounds of `accuracy.md` (1,200 steps at the trainer's rates, then 300 steps
+# at a tenth of them from the first round's best checkpoint). Every trainer stops at
+# the call's deadline with a checkpoint (`--max-minutes`); the state is packed into
+# $OUT and the next call, given those tarballs in SEED, resumes every run exactly
+# (`--resume` is exact mid-epoch).
+#
+#   BIN=cache/gpu-train DATA=cache/devdata SEED=cache/gpu-seed TRAIN_S=500 \
+#     GPU_NAMES="synth-vehicles synth-vehicles-p18" TAB12="tab-vap-3 …" TAB18="tab-vap-1 …" \
+#     bash bench/scripts/gpu-rounds.sh
+#
+# GPU_NAMES are train-recipes.sh recipes with its defaults (medium model, batch 64);
+# TAB12 / TAB18 are its `tab-<variant>-<seed>` runs on 12 / 18 predicted frames.
+# TRAIN_S is how long this call trains, in seconds. State lives under WORK (kept on a
+# warm machine; unpacked from SEED on a fresh one).
+set -uo pipefail
+: "${BIN:=cache/gpu-train}" "${DATA:=cache/devdata}" "${WORK:=cache/remote}" "${SEED:=cache/gpu-seed}"
+: "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
+: "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
+S=bench/scripts/train-recipes.sh
+t0=$(date +%s)
+mkdir -p "$WORK" "$OUT"
+if [ ! -f "$WORK/.unpacked" ]; then
+  for f in "$SEED"/state-*.tar.xz; do [ -f "$f" ] && tar -C "$WORK" -xJf "$f"; done
+  touch "$WORK/.unpacked"
+fi
+# The binaries, unpacked once into WORK (each train-recipes.sh below would unpack its
+# BIN's tarballs again, over binaries that other trainers are running).
+mkdir -p "$WORK/bin"
+for f in "$BIN"/*.tar.xz; do [ -f "$f" ] && tar -C "$WORK/bin" -xJf "$f"; done
+[ -n "$(ls "$BIN"/*.tar.xz 2>/dev/null)" ] || cp "$BIN"/kigan "$BIN"/kigan-train "$WORK/bin"/
+BIN="$WORK/bin"
+export SYNTH="$WORK/synth"
+# Generated once, before the trainers start (train-recipes.sh would generate it too,
+# but four invocations at once would race).
+K="$BIN/kigan"
+[ -d "$SYNTH/drone-s1" ] || { "$K" synth --out "$SYNTH/drone-s1" --seed 1 --minutes 20 --realism drone &&
+  "$K" synth --out "$SYNTH/drone-s3" --seed 3 --minutes 5 --realism drone; } > "$OUT/synth.log" 2>&1
+mkdir -p "$SYNTH/s1" "$SYNTH/s3"   # the idealised recordings are not used here
+left_min() { python3 -c "print(max(0.2, ($TRAIN_S - ($(date +%s) - $t0)) / 60))"; }
+
+COMMON=(BIN="$BIN" DATA="$DATA" PACK=0 RESUME=1)
+if [ -n "$GPU_NAMES" ]; then
+  # shellcheck disable=SC2086
+  env "${COMMON[@]}" DEVICE=cuda PARALLEL=0 MINUTES="$(left_min)" RUNS="$WORK/gpu" OUT="$WORK/gpu-out" \
+    bash $S $GPU_NAMES > "$WORK/gpu.out" 2>&1 &
+fi
+step_of() { # RUNS NAME: the step of the run's latest checkpoint, 0 if none
+  [ -f "$1/$2/latest" ] || { echo 0; return; }
+  python3 -c "import json; print(json.load(open('$1/$2/$(cat "$1/$2/latest")/meta.json'))['step'])" 2>/dev/null || echo 0
+}
+tab_rounds() { # HORIZON NAMES...
+  local h=$1; shift
+  local base=synth-vehicles; [ "$h" = 18 ] && base=synth-vehicles-p18
+  local r1="$WORK/runs$h" r2="$WORK/fin$h" init="$WORK/init$h" todo=() second=() n
+  for n in "$@"; do [ "$(step_of "$r1" "$n")" -ge "$R1_STEPS" ] || todo+=("$n"); done
+  [ "${#todo[@]}" -gt 0 ] &&
+    env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
+      MINUTES="$(left_min)" RUNS="$r1" OUT="$WORK/out$h" \
+      ARGS="--small --max-steps $R1_STEPS --checkpoint-every $((R1_STEPS / 6)) --validate-checkpoints" bash $S "${todo[@]}"
+  mkdir -p "$init"
+  for n in "$@"; do
+    [ "$(step_of "$r1" "$n")" -ge "$R1_STEPS" ] || continue
+    [ "$(step_of "$r2" "$n")" -ge "$R2_STEPS" ] && continue
+    ln -sfn "$(cd "$r1/$n" && pwd)/$(cat "$r1/$n/best")" "$init/$n"
+    second+=("$n")
+  done
+  [ "${#second[@]}" -gt 0 ] || return 0
+  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
+    MINUTES="$(left_min)" RUNS="$r2" OUT="$WORK/fout$h" INIT_FROM="$init" \
+    ARGS="--lr-g 1e-4 --lr-d 1e-4 --max-steps $R2_STEPS --checkpoint-every $((R2_STEPS / 3)) --validate-checkpoints" bash $S "${second[@]}"
+}
+# shellcheck disable=SC2086
+[ -n "$TAB12" ] && tab_rounds 12 $TAB12 > "$WORK/tab12.out" 2>&1 &
+# shellcheck disable=SC2086
+[ -n "$TAB18" ] && tab_rounds 18 $TAB18 > "$WORK/tab18.out" 2>&1 &
+while [ "$(jobs -r | wc -l)" -gt 0 ]; do
+  sleep 20
+  nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader >> "$WORK/gpu-util.txt" 2>/dev/null
+  uptime >> "$WORK/load.txt"
+done
+wait
+echo "trained $(($(date +%s) - t0)) s"
+
+# Pack: the summaries and curves of everything; per group the state a fresh machine
+# needs to go on (each run's latest checkpoint with its optimizer, its best, the
+# pointers). At most 8 files come back.
+cd "$WORK" || exit 1
+tar -cJf "$OUT/summaries.tar.xz" ./*.out ./*.txt ./*/*.json ./*/*.log ./*/*/losses.jsonl 2>/dev/null
+pack() { # NAME DIRS...
+  local name=$1; shift
+  local files=()
+  for r in "$@"; do
+    [ -d "$r" ] || continue
+    for d in "$r"/*/; do
+      d=${d%/}
+      [ -f "$d/latest" ] || continue
+      files+=("$d/latest" "$d/$(cat "$d/latest")")
+      [ -f "$d/best" ] && files+=("$d/best" "$d/$(cat "$d/best")")
+      [ -f "$d/losses.jsonl" ] && files+=("$d/losses.jsonl")
+    done
+  done
+  [ "${#files[@]}" -gt 0 ] && tar -cJf "$OUT/state-$name.tar.xz" "${files[@]}"
+}
+pack gpu gpu
+pack tab12 runs12 fin12
+pack tab18 runs18 fin18
+ls -la "$OUT"
+for f in gpu.out tab12.out tab18.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done
