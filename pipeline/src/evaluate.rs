@@ -46,23 +46,17 @@ pub enum EvalCmdError {
 /// Resolves a checkpoint argument: a folder holding `config.json`, or a checkpoint
 /// directory (its `best` pointer when `prefer_best`, else `latest`).
 pub fn resolve_checkpoint(path: &Path, prefer_best: bool) -> Result<PathBuf, EvalCmdError> {
-    if path.join(kigan_model::checkpoint::CONFIG_FILE).is_file() {
-        return Ok(path.to_path_buf());
-    }
-    let dir = kigan_model::store::CheckpointDir::open(path)?;
+    use kigan_model::store::{BEST, LATEST, resolve};
     let order = if prefer_best {
-        [kigan_model::store::BEST, kigan_model::store::LATEST]
+        [BEST, LATEST]
     } else {
-        [kigan_model::store::LATEST, kigan_model::store::BEST]
+        [LATEST, BEST]
     };
-    for p in order {
-        if let Some((_, d)) = dir.pointer(p)? {
-            return Ok(d);
-        }
-    }
-    Err(EvalCmdError::NotCheckpoint {
-        path: path.to_path_buf(),
-    })
+    resolve(path, &order)?
+        .map(|(_, dir)| dir)
+        .ok_or_else(|| EvalCmdError::NotCheckpoint {
+            path: path.to_path_buf(),
+        })
 }
 
 /// A row label describing a model configuration (pooling and ablations).

@@ -56,6 +56,27 @@ pub enum DatasetKind {
     EthUcy,
 }
 
+impl DatasetKind {
+    /// What [`Dataset::load`] reads `path` as, from the path alone: a file, or a folder
+    /// of `.txt` files without `.csv` files, is ETH/UCY; any other folder is a SinD
+    /// recording.
+    pub fn of_path(path: &Path) -> DatasetKind {
+        if path.is_file() || (path.is_dir() && is_eth_dir(path)) {
+            DatasetKind::EthUcy
+        } else {
+            DatasetKind::Sind
+        }
+    }
+
+    /// The literature's default window lengths: 12/12 for SinD, 8/12 for ETH/UCY.
+    pub fn default_obs_pred(self) -> (usize, usize) {
+        match self {
+            DatasetKind::Sind => (12, 12),
+            DatasetKind::EthUcy => (8, 12),
+        }
+    }
+}
+
 /// A loaded recording as a frame sequence.
 #[derive(Debug, Clone)]
 pub struct Dataset {
@@ -79,10 +100,7 @@ pub struct Dataset {
 impl Dataset {
     /// The literature's default window lengths: 12/12 for SinD, 8/12 for ETH/UCY.
     pub fn default_obs_pred(&self) -> (usize, usize) {
-        match self.kind {
-            DatasetKind::Sind => (12, 12),
-            DatasetKind::EthUcy => (8, 12),
-        }
+        self.kind.default_obs_pred()
     }
 
     /// Loads a SinD recording folder or an ETH/UCY file or folder.
@@ -96,10 +114,7 @@ impl Dataset {
         if !path.exists() {
             return Err(DatasetError::Missing(path.to_path_buf()));
         }
-        if path.is_dir() && is_eth_dir(path) {
-            return Self::from_eth(path);
-        }
-        if path.is_file() {
+        if DatasetKind::of_path(path) == DatasetKind::EthUcy {
             return Self::from_eth(path);
         }
         let rec = Recording::load(path)?;

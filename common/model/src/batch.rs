@@ -142,6 +142,19 @@ pub struct AgentTrack {
     pub size: [f32; 2],
 }
 
+impl AgentTrack {
+    /// From observed `[x, y, vx, vy, ax, ay]` rows, oldest first: the one conversion of
+    /// both the offline windows ([`kigan_data::SceneWindow`]) and the live payloads.
+    pub fn from_obs(obs: &[[f32; 6]], class: AgentClass, length: f32, width: f32) -> AgentTrack {
+        AgentTrack {
+            xy: obs.iter().map(|o| [o[0], o[1]]).collect(),
+            motion: obs.iter().map(|o| [o[2], o[3], o[4], o[5]]).collect(),
+            class,
+            size: [length, width],
+        }
+    }
+}
+
 /// One scene (all agents of one observation window), for [`HostBatch::from_scenes`].
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct HostScene {

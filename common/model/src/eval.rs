@@ -53,12 +53,7 @@ pub fn window_to_scene(w: &SceneWindow) -> HostScene {
         agents: w
             .agents
             .iter()
-            .map(|a| AgentTrack {
-                xy: a.obs.iter().map(|o| [o[0], o[1]]).collect(),
-                motion: a.obs.iter().map(|o| [o[2], o[3], o[4], o[5]]).collect(),
-                class: a.class,
-                size: [a.length, a.width],
-            })
+            .map(|a| AgentTrack::from_obs(&a.obs, a.class, a.length, a.width))
             .collect(),
     }
 }

@@ -298,6 +298,30 @@ pub fn read_losses(path: &Path) -> std::io::Result<Vec<EpochLog>> {
         .collect())
 }
 
+/// The checkpoint a path names, without creating anything: a folder holding
+/// `config.json` is one checkpoint (its version from its `meta.json`, else 1); any
+/// other folder is a checkpoint root, followed through the first of `pointers` it has
+/// ([`LATEST`], [`BEST`]). `None`: no such folder, or none of the pointers written yet.
+/// The one resolution of `kigan eval --checkpoint`, `kigan convert` and infer's watch.
+pub fn resolve(path: &Path, pointers: &[&str]) -> Result<Option<(u64, PathBuf)>, CkptDirError> {
+    if path.join(crate::checkpoint::CONFIG_FILE).is_file() {
+        let version = CheckpointDir::meta(path).map(|m| m.version).unwrap_or(1);
+        return Ok(Some((version.max(1), path.to_path_buf())));
+    }
+    if !path.is_dir() {
+        return Ok(None);
+    }
+    let root = CheckpointDir {
+        root: path.to_path_buf(),
+    };
+    for p in pointers {
+        if let Some((version, dir)) = root.pointer(p)? {
+            return Ok(Some((version.max(1), dir)));
+        }
+    }
+    Ok(None)
+}
+
 /// A checkpoint directory.
 #[derive(Debug, Clone)]
 pub struct CheckpointDir {

@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use anyhow::bail;
 use clap::Args;
 
+use kigan_data::DatasetKind;
 use kigan_model::eval::EvalReport;
 use kigan_pipeline::evaluate::{
     EvalData, EvalOptions, Protocol, Subject, run_eval, variant_subjects, variants_markdown,
@@ -94,11 +95,18 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         None if a.data.is_empty() => bail!("kigan eval: give --data PATH… or --eth-scene SCENE"),
         None => EvalData::Paths(a.data.clone()),
     };
-    let (obs_d, pred_d) = if a.eth_scene.is_some() || is_eth(&a.data) {
-        (8, 12)
+    // The data's own default window lengths (ETH/UCY 8/12 when every path is ETH/UCY).
+    let eth = a.eth_scene.is_some()
+        || (!a.data.is_empty()
+            && a.data
+                .iter()
+                .all(|p| DatasetKind::of_path(p) == DatasetKind::EthUcy));
+    let (obs_d, pred_d) = if eth {
+        DatasetKind::EthUcy
     } else {
-        (12, 12)
-    };
+        DatasetKind::Sind
+    }
+    .default_obs_pred();
     let mut subjects: Vec<Subject> = a.baselines.iter().cloned().map(Subject::Baseline).collect();
     let mut names: Vec<String> = a.baselines.iter().map(|b| b.to_uppercase()).collect();
     subjects.extend(a.checkpoints.iter().cloned().map(Subject::Checkpoint));
@@ -153,21 +161,6 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
-}
-
-fn is_eth(paths: &[PathBuf]) -> bool {
-    !paths.is_empty()
-        && paths.iter().all(|p| {
-            p.extension().is_some_and(|e| e == "txt")
-                || (p.is_dir()
-                    && !p.join("recording_metas.csv").exists()
-                    && std::fs::read_dir(p)
-                        .map(|rd| {
-                            rd.flatten()
-                                .any(|e| e.path().extension().is_some_and(|x| x == "txt"))
-                        })
-                        .unwrap_or(false))
-        })
 }
 
 /// `kigan synth`.

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::backend::Backend;
 
 use kigan_data::AgentClass;
-use kigan_model::store::{CheckpointDir, CkptDirError, LATEST, META};
+use kigan_model::store::{CkptDirError, LATEST, META};
 use kigan_model::{
     AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, Predictor, load_model,
     scene_key,
@@ -94,23 +94,13 @@ pub fn val_ade(dir: &Path) -> Option<f64> {
 /// `meta.json`, else 1), or the target of a root's `latest` pointer (`None` before the
 /// first checkpoint).
 pub fn candidate(source: &Path) -> Result<Option<Candidate>, LoadError> {
-    if source.join(kigan_model::checkpoint::CONFIG_FILE).is_file() {
-        let version = CheckpointDir::meta(source).map(|m| m.version).unwrap_or(1);
-        return Ok(Some(Candidate {
-            version: version.max(1),
-            dir: source.to_path_buf(),
-            val_ade: val_ade(source),
-        }));
-    }
-    if !source.is_dir() {
-        return Ok(None);
-    }
-    let root = CheckpointDir::open(source)?;
-    Ok(root.pointer(LATEST)?.map(|(version, dir)| Candidate {
-        version: version.max(1),
-        val_ade: val_ade(&dir),
-        dir,
-    }))
+    Ok(
+        kigan_model::store::resolve(source, &[LATEST])?.map(|(version, dir)| Candidate {
+            version,
+            val_ade: val_ade(&dir),
+            dir,
+        }),
+    )
 }
 
 /// Whether `source` is one fixed checkpoint (nothing to watch).
@@ -300,15 +290,12 @@ pub fn window_scene(w: &Window) -> Result<HostScene, String> {
     for a in agents {
         let class = AgentClass::from_code(a.class)
             .ok_or_else(|| format!("agent {} has unknown class code {}", a.id, a.class))?;
-        tracks.push(AgentTrack {
-            xy: a.obs[..obs].iter().map(|o| [o[0], o[1]]).collect(),
-            motion: a.obs[..obs]
-                .iter()
-                .map(|o| [o[2], o[3], o[4], o[5]])
-                .collect(),
+        tracks.push(AgentTrack::from_obs(
+            &a.obs[..obs],
             class,
-            size: [a.length, a.width],
-        });
+            a.length,
+            a.width,
+        ));
     }
     Ok(HostScene {
         key: scene_key(w.header.frame, w.part),
