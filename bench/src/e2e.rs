@@ -43,6 +43,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use kigan_pipeline::cache::{self, Recipe};
+use kigan_pipeline::launcher::RunReport;
 use kigan_pipeline::replay::Speed;
 
 /// The latency target at SinD density on 2 cores with K = 20 (end to end, p99).
@@ -344,37 +345,13 @@ struct Rates {
     processes: Option<BTreeMap<String, ProcCpu>>,
 }
 
-fn f64_at(v: &Value, path: &[&str]) -> Option<f64> {
-    let mut cur = v;
-    for p in path {
-        cur = cur.get(p)?;
-    }
-    cur.as_f64()
-}
-
-fn u64_at(v: &Value, path: &[&str]) -> Option<u64> {
-    let mut cur = v;
-    for p in path {
-        cur = cur.get(p)?;
-    }
-    cur.as_u64()
-}
-
-/// Takes the rates and latencies out of a `kigan run` report (JSON text).
+/// Takes the rates and latencies out of a `kigan run` report (JSON text): the
+/// launcher's [`RunReport`], read as that type.
 fn rates_from_report(text: &str) -> Result<Rates> {
-    let v: Value = serde_json::from_str(text).context("the run report is not JSON")?;
-    let frames = u64_at(&v, &["frames"]).context("the run report has no `frames`")?;
-    let predictions =
-        u64_at(&v, &["predictions"]).context("the run report has no `predictions`")?;
-    let agent_predictions =
-        u64_at(&v, &["agent_predictions"]).context("the run report has no `agent_predictions`")?;
-    let windows = u64_at(&v, &["windows"]).unwrap_or(predictions);
-    let dropped = match v.get("dropped") {
-        Some(Value::Number(n)) => n.as_u64().unwrap_or(0),
-        Some(d) => u64_at(d, &["total"]).context("the run report's `dropped` has no `total`")?,
-        None => bail!("the run report has no `dropped`"),
-    };
-    let data_wall_s = f64_at(&v, &["throughput", "wall_s"]).unwrap_or(0.0);
+    let r: RunReport = serde_json::from_str(text).context("not a kigan run report")?;
+    let m = &r.metrics;
+    let windows = m.windows.unwrap_or(m.predictions);
+    let data_wall_s = m.throughput.wall_s;
     let rate = |n: u64| {
         if data_wall_s > 0.0 {
             n as f64 / data_wall_s
@@ -382,73 +359,67 @@ fn rates_from_report(text: &str) -> Result<Rates> {
             0.0
         }
     };
-    let lat = v
-        .get("latency_ms")
-        .context("the run report has no `latency_ms`")?;
-    let num = |k: &str| lat.get(k).and_then(Value::as_f64).unwrap_or(0.0);
-    for k in ["p50", "p99"] {
-        ensure!(
-            lat.get(k).and_then(Value::as_f64).is_some(),
-            "the run report has no `latency_ms.{k}`"
-        );
-    }
-    let stages: BTreeMap<String, Lat> = match lat.get("stages") {
-        Some(s) => serde_json::from_value(s.clone())
-            .context("the run report's `latency_ms.stages` is malformed")?,
-        None => BTreeMap::new(),
+    let lat = |l: &kigan_pipeline::metrics::Latency| Lat {
+        count: Some(l.count),
+        p50: l.p50,
+        p90: l.p90,
+        p99: l.p99,
+        max: l.max,
+        mean: l.mean,
     };
+    let l = &m.latency_ms;
     let latency_ms = LatencyMs {
-        p50: num("p50"),
-        p90: num("p90"),
-        p99: num("p99"),
-        max: num("max"),
-        mean: num("mean"),
-        stages,
+        p50: l.p50,
+        p90: l.p90,
+        p99: l.p99,
+        max: l.max,
+        mean: l.mean,
+        stages: l.stages.iter().map(|(k, v)| (k.clone(), lat(v))).collect(),
     };
-    let stage_accounts = v.get("stages").and_then(Value::as_object);
-    let assemble = stage_accounts.and_then(|s| s.get("assemble"));
-    let scene_windows = assemble.and_then(|a| u64_at(a, &["groups"]));
-    let agent_windows = assemble.and_then(|a| u64_at(a, &["agents"]));
-    let agents_per_window = match (agent_windows, scene_windows) {
-        (Some(a), Some(g)) if g > 0 => Some(a as f64 / g as f64),
+    let account = |stage: &str| m.stages.get(stage).and_then(|e| e.account.as_ref());
+    let assemble = account("assemble");
+    let scene_windows = assemble.map(|a| a.groups);
+    let agents_per_window = match assemble {
+        Some(a) if a.groups > 0 => Some(a.agents as f64 / a.groups as f64),
         _ => None,
     };
-    let stage_wall_s = stage_accounts
-        .map(|s| {
-            s.iter()
-                .filter_map(|(k, a)| f64_at(a, &["wall_s"]).map(|w| (k.clone(), w)))
-                .collect()
-        })
-        .unwrap_or_default();
-    let processes = match v.get("processes") {
-        None | Some(Value::Null) => None,
-        Some(p) => Some(
-            serde_json::from_value(p.clone())
-                .context("the run report's `processes` is malformed")?,
-        ),
-    };
+    let stage_wall_s = m
+        .stages
+        .iter()
+        .filter_map(|(k, e)| e.account.as_ref().map(|a| (k.clone(), a.wall_s)))
+        .collect();
+    let processes = (!r.processes.is_empty()).then(|| {
+        r.processes
+            .iter()
+            .map(|(k, u)| {
+                let cpu = ProcCpu {
+                    pid: u64::try_from(u.pid).ok(),
+                    user_s: Some(u.user_s),
+                    sys_s: Some(u.sys_s),
+                    max_rss_kib: u64::try_from(u.max_rss_kib).ok(),
+                };
+                (k.clone(), cpu)
+            })
+            .collect()
+    });
     Ok(Rates {
-        complete: v.get("complete").and_then(Value::as_bool).unwrap_or(false),
-        frames,
+        complete: m.complete,
+        frames: m.frames,
         windows,
         scene_windows,
-        predictions,
-        agent_predictions,
-        scored: u64_at(&v, &["scored"]).unwrap_or(0),
-        dropped,
-        ade: f64_at(&v, &["ade"]),
-        fde: f64_at(&v, &["fde"]),
+        predictions: m.predictions,
+        agent_predictions: m.agent_predictions,
+        scored: m.scored,
+        dropped: m.dropped.total,
+        ade: m.ade,
+        fde: m.fde,
         data_wall_s,
-        frames_per_s: rate(frames),
+        frames_per_s: rate(m.frames),
         windows_per_s: rate(windows),
-        predictions_per_s: rate(agent_predictions),
+        predictions_per_s: rate(m.agent_predictions),
         agents_per_window,
         latency_ms,
-        model_versions: v
-            .get("model_versions")
-            .and_then(Value::as_object)
-            .map(|m| m.keys().cloned().collect())
-            .unwrap_or_default(),
+        model_versions: m.model_versions.keys().cloned().collect(),
         stage_wall_s,
         processes,
     })
@@ -747,16 +718,27 @@ fn inspect(ctx: &Ctx, recording: &Path) -> Result<RecordingInfo> {
             String::from_utf8_lossy(&out.stderr)
         );
     }
-    let v: Value = serde_json::from_slice(&out.stdout)
-        .with_context(|| format!("`{shown}` did not print JSON"))?;
-    let frames = u64_at(&v, &["frames"]).context("inspect: no `frames`")?;
-    let duration_s = f64_at(&v, &["duration_s"]).context("inspect: no `duration_s`")?;
-    let rows = u64_at(&v, &["rows"]).context("inspect: no `rows`")?;
+    /// The part of `kigan inspect --json` this bench uses.
+    #[derive(Deserialize)]
+    struct Inspected {
+        frames: u64,
+        duration_s: f64,
+        rows: u64,
+        #[serde(default)]
+        tracks: u64,
+    }
+    let Inspected {
+        frames,
+        duration_s,
+        rows,
+        tracks,
+    } = serde_json::from_slice(&out.stdout)
+        .with_context(|| format!("`{shown}` did not print the inspect report"))?;
     Ok(RecordingInfo {
         frames,
         duration_s,
         rows,
-        tracks: u64_at(&v, &["tracks"]).unwrap_or(0),
+        tracks,
         agents_per_frame: if frames > 0 {
             rows as f64 / frames as f64
         } else {
@@ -1832,28 +1814,82 @@ mod tests {
         assert_eq!(parse_model("/ck").unwrap(), Model::Checkpoint("/ck".into()));
     }
 
-    const SAMPLE: &str = r#"{
-      "complete": true, "prefix": "p", "frames": 1200, "frames_replayed": 1200,
-      "windows": 1190, "predictions": 1190, "windows_scored": 1170, "windows_unscorable": 20,
-      "agent_predictions": 23800, "scored": 23000, "unscorable": 800, "rejected": 0,
-      "dropped": {"total": 0, "frames_at_assemble": 0, "frames_at_metrics": 0,
-                  "windows_at_infer": 0, "predictions_at_metrics": 0},
-      "ade": 0.9, "fde": 2.1, "by_class": {},
-      "model_versions": {"0": {"predictions": 1190}},
-      "latency_ms": {"p50": 3.0, "p90": 5.0, "p99": 9.5, "max": 20.0, "mean": 3.4,
-        "stages": {"infer": {"count": 1190, "p50": 1.0, "p90": 1.5, "p99": 2.0, "max": 4.0, "mean": 1.1},
-                   "end_to_end": {"count": 1190, "p50": 3.0, "p90": 5.0, "p99": 9.5, "max": 20.0, "mean": 3.4}}},
-      "throughput": {"wall_s": 4.0, "frames_per_s": 300.0, "predictions_per_s": 297.5,
-                     "agent_predictions_per_s": 5950.0},
-      "stages": {"assemble": {"pid": 7, "complete": true, "received": 1200, "dropped": 0,
-                 "rejected": 0, "published": 1190, "discarded": 0, "groups": 1190,
-                 "agents": 23800, "extra": 0, "wall_s": 4.2}},
-      "rolling": []
-    }"#;
+    /// A run report as the launcher writes it, built from the types it is written from.
+    fn sample() -> RunReport {
+        use kigan_pipeline::metrics::{
+            Latency, LatencyReport, MetricsReport, StageAccount, StageEntry, Throughput,
+            VersionReport,
+        };
+        let lat = |p50, p90, p99, max, mean| Latency {
+            count: 1190,
+            p50,
+            p90,
+            p99,
+            max,
+            mean,
+        };
+        let assemble = StageAccount {
+            pid: 7,
+            complete: true,
+            received: 1200,
+            published: 1190,
+            groups: 1190,
+            agents: 23800,
+            wall_s: 4.2,
+            ..StageAccount::default()
+        };
+        let m = MetricsReport {
+            complete: true,
+            prefix: "p".into(),
+            frames: 1200,
+            frames_replayed: Some(1200),
+            windows: Some(1190),
+            predictions: 1190,
+            windows_scored: 1170,
+            windows_unscorable: 20,
+            agent_predictions: 23800,
+            scored: 23000,
+            unscorable: 800,
+            ade: Some(0.9),
+            fde: Some(2.1),
+            model_versions: [("0".to_string(), VersionReport::default())].into(),
+            latency_ms: LatencyReport {
+                p50: 3.0,
+                p90: 5.0,
+                p99: 9.5,
+                max: 20.0,
+                mean: 3.4,
+                stages: [
+                    ("infer".to_string(), lat(1.0, 1.5, 2.0, 4.0, 1.1)),
+                    ("end_to_end".to_string(), lat(3.0, 5.0, 9.5, 20.0, 3.4)),
+                ]
+                .into(),
+            },
+            throughput: Throughput {
+                wall_s: 4.0,
+                frames_per_s: 300.0,
+                predictions_per_s: 297.5,
+                agent_predictions_per_s: 5950.0,
+            },
+            stages: [(
+                "assemble".to_string(),
+                StageEntry {
+                    account: Some(assemble),
+                    restarts: None,
+                },
+            )]
+            .into(),
+            ..MetricsReport::default()
+        };
+        RunReport {
+            metrics: m,
+            ..RunReport::default()
+        }
+    }
 
     #[test]
     fn rates_from_a_sample_report() {
-        let r = rates_from_report(SAMPLE).unwrap();
+        let r = rates_from_report(&serde_json::to_string(&sample()).unwrap()).unwrap();
         assert!(r.complete);
         assert_eq!(
             (r.frames, r.windows, r.agent_predictions),
@@ -1872,12 +1908,17 @@ mod tests {
         assert_eq!(r.stage_wall_s["assemble"], 4.2);
         assert_eq!(r.processes, None, "absent before the launcher reports it");
 
-        let with = SAMPLE.replacen(
-            r#""rolling": []"#,
-            r#""rolling": [], "processes": {"infer": {"pid": 9, "user_s": 3.5, "sys_s": 0.5, "max_rss_kib": 90000}}"#,
-            1,
+        let mut with = sample();
+        with.processes.insert(
+            "infer".into(),
+            kigan_pipeline::launcher::Usage {
+                pid: 9,
+                user_s: 3.5,
+                sys_s: 0.5,
+                max_rss_kib: 90000,
+            },
         );
-        let r = rates_from_report(&with).unwrap();
+        let r = rates_from_report(&serde_json::to_string(&with).unwrap()).unwrap();
         let p = r.processes.unwrap();
         assert_eq!(p["infer"].cpu_s(), Some(4.0));
         assert_eq!(p["infer"].max_rss_kib, Some(90000));
@@ -1886,7 +1927,7 @@ mod tests {
 
     #[test]
     fn appended_runs_read_back() {
-        let rates = rates_from_report(SAMPLE).unwrap();
+        let rates = rates_from_report(&serde_json::to_string(&sample()).unwrap()).unwrap();
         let info = RecordingInfo {
             frames: 1200,
             duration_s: 120.0,

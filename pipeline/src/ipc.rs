@@ -134,7 +134,9 @@ pub const LINGER: Duration = Duration::from_secs(120);
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// The pipeline stages, as named in logs, reports and the ready handshake.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 #[repr(u32)]
 pub enum Stage {
@@ -512,7 +514,17 @@ pub struct StageReport {
 /// Rejected payloads by what was wrong with them (see [`crate::reject`]).
 #[repr(C)]
 #[derive(
-    Debug, Clone, Copy, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend, serde::Serialize,
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    Pod,
+    Zeroable,
+    ZeroCopySend,
+    serde::Serialize,
+    serde::Deserialize,
 )]
 #[type_name("kigan::Rejections")]
 pub struct Rejections {

@@ -22,6 +22,7 @@
 //! checkpoint folder that already holds a model (`--resume`), fine-tune a given model
 //! (`--init-from`), or train from scratch; [`train_start`] picks the first that applies.
 
+use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -35,6 +36,7 @@ use std::rc::Rc;
 use kigan_wire::msg::Frame;
 
 use crate::ipc::{self, FRAMES, Inlet, IpcError, Names, ReadyListener, Stage, stop};
+use crate::metrics::{MetricsReport, StageEntry};
 use crate::replay::{self, ReplayError, ResumePoint, Speed};
 
 /// What the launcher does with a stage that dies (or exits non-zero) before the run is
@@ -149,7 +151,7 @@ impl FrameWatch {
 pub const MAX_BACKOFF: Duration = Duration::from_secs(10);
 
 /// One restart of a stage, as the run report lists it (`restarts`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RestartEvent {
     pub stage: Stage,
     /// The process that died, how it ended and what it used.
@@ -436,7 +438,7 @@ impl Child {
 }
 
 /// CPU time and peak memory of a reaped child (from `wait4`).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Usage {
     pub pid: i32,
     pub user_s: f64,
@@ -825,7 +827,7 @@ impl Launcher {
             .collect();
         let restarts = sup.restarts.clone();
         let report = match std::fs::read_to_string(&report_path) {
-            Ok(s) => Some(with_restarts(&with_processes(&s, &usages), &restarts)),
+            Ok(s) => Some(run_report(&s, &usages, &restarts)),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(source) => {
                 return Err(LaunchError::Report {
@@ -1251,26 +1253,6 @@ impl Supervisor<'_> {
     }
 }
 
-/// The metrics report with each process's CPU time and peak memory added under
-/// `processes` (the report is returned unchanged when it is not a JSON object).
-fn with_processes(report: &str, usages: &[(String, Usage)]) -> String {
-    let Ok(serde_json::Value::Object(mut map)) = serde_json::from_str::<serde_json::Value>(report)
-    else {
-        return report.to_string();
-    };
-    let procs: serde_json::Map<String, serde_json::Value> = usages
-        .iter()
-        .filter_map(|(k, u)| serde_json::to_value(u).ok().map(|v| (k.clone(), v)))
-        .collect();
-    map.insert("processes".into(), serde_json::Value::Object(procs));
-    serde_json::to_string_pretty(&serde_json::Value::Object(map))
-        .map(|mut s| {
-            s.push('\n');
-            s
-        })
-        .unwrap_or_else(|_| report.to_string())
-}
-
 /// The stages `stage` reads from: their end of stream ends its input.
 fn upstream(stage: Stage) -> &'static [Stage] {
     match stage {
@@ -1281,44 +1263,97 @@ fn upstream(stage: Stage) -> &'static [Stage] {
     }
 }
 
-/// The report with the launcher's restarts added: `restarts` lists every one
-/// ([`RestartEvent`]) and `stages.<stage>.restarts` counts them per stage (0 for a stage
-/// that never restarted; a stage without an account of its own gets one with the count
-/// only). The report is returned unchanged when it is not a JSON object.
-fn with_restarts(report: &str, restarts: &[RestartEvent]) -> String {
-    let Ok(serde_json::Value::Object(mut map)) = serde_json::from_str::<serde_json::Value>(report)
-    else {
-        return report.to_string();
-    };
-    let stages = map
-        .entry("stages")
-        .or_insert_with(|| serde_json::Value::Object(Default::default()));
-    if let serde_json::Value::Object(stages) = stages {
+/// The run report `kigan run --report` writes: the metrics stage's report with what
+/// only the launcher knows added — each process's CPU time and peak memory
+/// (`processes`) and every restart, listed in `restarts` ([`RestartEvent`]) and
+/// counted per stage in `stages.<stage>.restarts` (0 for a stage that never restarted;
+/// a stage without an account of its own gets an entry with the count only). The one
+/// type the launcher writes and the bench and the tests read.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunReport {
+    #[serde(flatten)]
+    pub metrics: MetricsReport,
+    #[serde(default)]
+    pub processes: BTreeMap<String, Usage>,
+    #[serde(default)]
+    pub restarts: Vec<RestartEvent>,
+}
+
+impl RunReport {
+    /// The metrics report with the launcher's accounts added.
+    pub fn new(
+        mut metrics: MetricsReport,
+        usages: &[(String, Usage)],
+        restarts: &[RestartEvent],
+    ) -> RunReport {
         for stage in Stage::ALL {
-            let n = restarts.iter().filter(|r| r.stage == stage).count();
-            let entry = stages
-                .entry(stage.name())
-                .or_insert_with(|| serde_json::Value::Object(Default::default()));
-            if let serde_json::Value::Object(acc) = entry {
-                acc.insert("restarts".into(), n.into());
-            }
+            let n = restarts.iter().filter(|r| r.stage == stage).count() as u64;
+            metrics
+                .stages
+                .entry(stage.name().to_string())
+                .or_insert(StageEntry {
+                    account: None,
+                    restarts: None,
+                })
+                .restarts = Some(n);
+        }
+        RunReport {
+            metrics,
+            processes: usages.iter().cloned().collect(),
+            restarts: restarts.to_vec(),
         }
     }
-    map.insert(
-        "restarts".into(),
-        serde_json::to_value(restarts).unwrap_or_default(),
-    );
-    serde_json::to_string_pretty(&serde_json::Value::Object(map))
-        .map(|mut s| {
+
+    /// Reads a report file.
+    pub fn read(path: &Path) -> Result<RunReport, ReportReadError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ReportReadError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|source| ReportReadError::Json {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+}
+
+/// Why a run report could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportReadError {
+    #[error("run report {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("run report {path} is not a run report: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+/// The metrics stage's report (JSON) as the [`RunReport`] (JSON) of the run; a report
+/// that does not parse as this build's metrics report is kept as it is, with a warning.
+fn run_report(metrics: &str, usages: &[(String, Usage)], restarts: &[RestartEvent]) -> String {
+    let parsed: Result<MetricsReport, _> = serde_json::from_str(metrics);
+    match parsed.and_then(|m| serde_json::to_string_pretty(&RunReport::new(m, usages, restarts))) {
+        Ok(mut s) => {
             s.push('\n');
             s
-        })
-        .unwrap_or_else(|_| report.to_string())
+        }
+        Err(e) => {
+            eprintln!("kigan run: the metrics report does not parse ({e}); written as it is");
+            metrics.to_string()
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::metrics::StageAccount;
 
     #[test]
     fn restart_policy_parses_and_prints() {
@@ -1330,7 +1365,19 @@ mod tests {
 
     #[test]
     fn restarts_are_counted_per_stage_in_the_report() {
-        let report = r#"{"stages": {"infer": {"pid": 7}, "replay": {"pid": 5}}}"#;
+        let mut m = MetricsReport::default();
+        for (stage, pid) in [("infer", 7), ("replay", 5)] {
+            let account = StageAccount {
+                pid,
+                ..StageAccount::default()
+            };
+            let entry = StageEntry {
+                account: Some(account),
+                restarts: None,
+            };
+            m.stages.insert(stage.into(), entry);
+        }
+        let metrics = &serde_json::to_string(&m).unwrap();
         let ev = RestartEvent {
             stage: Stage::Infer,
             pid: 6,
@@ -1340,17 +1387,34 @@ mod tests {
             restarted_pid: Some(7),
             down_s: Some(0.2),
         };
-        let v: serde_json::Value =
-            serde_json::from_str(&with_restarts(report, &[ev.clone(), ev])).unwrap();
+        let usage = Usage {
+            pid: 7,
+            user_s: 1.5,
+            sys_s: 0.5,
+            max_rss_kib: 1024,
+        };
+        let written = run_report(metrics, &[("infer".into(), usage)], &[ev.clone(), ev]);
+        let v: serde_json::Value = serde_json::from_str(&written).unwrap();
         assert_eq!(v["stages"]["infer"]["restarts"], 2);
         assert_eq!(v["stages"]["infer"]["pid"], 7);
         assert_eq!(v["stages"]["replay"]["restarts"], 0);
-        // A stage without an account of its own still shows its count.
-        assert_eq!(v["stages"]["metrics"]["restarts"], 0);
+        // A stage without an account of its own still shows its count, and only that.
+        assert_eq!(v["stages"]["metrics"], serde_json::json!({"restarts": 0}));
         assert_eq!(v["restarts"].as_array().unwrap().len(), 2);
         assert_eq!(v["restarts"][0]["restarted_pid"], 7);
-        // Not JSON: unchanged.
-        assert_eq!(with_restarts("oops", &[]), "oops");
+        assert_eq!(v["processes"]["infer"]["max_rss_kib"], 1024);
+        // Read back as the type it was written from.
+        let back: RunReport = serde_json::from_str(&written).unwrap();
+        assert_eq!(back.restarts.len(), 2);
+        assert_eq!(back.processes["infer"], usage);
+        assert_eq!(back.metrics.stages["metrics"].account, None);
+        assert_eq!(back.metrics.stages["infer"].restarts, Some(2));
+        assert_eq!(
+            back.metrics.stages["infer"].account.as_ref().unwrap().pid,
+            7
+        );
+        // Not a metrics report: kept as it is.
+        assert_eq!(run_report("oops", &[], &[]), "oops");
     }
 
     #[test]

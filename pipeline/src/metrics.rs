@@ -163,7 +163,7 @@ pub fn vs_cv(model: f64, cv: f64) -> String {
 }
 
 /// Accuracy of one group (all, one class).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Accuracy {
     pub scored: u64,
     pub ade: Option<f64>,
@@ -191,7 +191,7 @@ struct VersionAcc {
 }
 
 /// Per model version.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct VersionReport {
     pub predictions: u64,
     pub agent_predictions: u64,
@@ -209,7 +209,7 @@ pub struct VersionReport {
 }
 
 /// Percentiles of one latency, milliseconds.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Latency {
     pub count: u64,
     pub p50: f64,
@@ -220,7 +220,7 @@ pub struct Latency {
 }
 
 /// End-to-end latency plus the per-stage split.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LatencyReport {
     /// End to end (replay stamp of the window's last frame → metrics receive).
     pub p50: f64,
@@ -228,11 +228,11 @@ pub struct LatencyReport {
     pub p99: f64,
     pub max: f64,
     pub mean: f64,
-    pub stages: BTreeMap<&'static str, Latency>,
+    pub stages: BTreeMap<String, Latency>,
 }
 
 /// Losses per service and place.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Drops {
     pub total: u64,
     pub frames_at_assemble: Option<u64>,
@@ -270,7 +270,7 @@ pub fn windows_lost_in_infer_restarts(
 
 /// What metrics itself joined after (non-zero only for a metrics process the launcher
 /// restarted: the scores then cover only what came after).
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct JoinedAfter {
     /// Frames replay had published before metrics received its first one.
     pub frames: u64,
@@ -280,7 +280,7 @@ pub struct JoinedAfter {
 }
 
 /// Rates over the time metrics saw data.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Throughput {
     pub wall_s: f64,
     pub frames_per_s: f64,
@@ -289,7 +289,7 @@ pub struct Throughput {
 }
 
 /// One rolling line.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Rolling {
     pub t_s: f64,
     /// Newest model version scored in this interval.
@@ -306,7 +306,7 @@ pub struct Rolling {
 }
 
 /// A stage's own account, as published on `<prefix>/stats`.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StageAccount {
     pub pid: u32,
     pub complete: bool,
@@ -331,6 +331,17 @@ pub struct StageAccount {
     /// restarted stage; see `ipc::Inlet::joined_after`).
     pub joined_after: u64,
     pub wall_s: f64,
+}
+
+/// A stage's entry in the report's `stages`: its own account (absent when metrics never
+/// received one) and, in a report the launcher wrote, how often the launcher restarted
+/// it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StageEntry {
+    #[serde(flatten)]
+    pub account: Option<StageAccount>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restarts: Option<u64>,
 }
 
 impl From<&StageReport> for StageAccount {
@@ -358,7 +369,7 @@ impl From<&StageReport> for StageAccount {
 }
 
 /// The final report.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MetricsReport {
     /// Both inputs reached their end of stream.
     pub complete: bool,
@@ -394,7 +405,7 @@ pub struct MetricsReport {
     pub model_versions: BTreeMap<String, VersionReport>,
     pub latency_ms: LatencyReport,
     pub throughput: Throughput,
-    pub stages: BTreeMap<&'static str, StageAccount>,
+    pub stages: BTreeMap<String, StageEntry>,
     /// Predictions each infer process published (from the first sequence number metrics
     /// saw of it to the last), in the order metrics first saw them: one entry per infer
     /// process, so a restart shows as a second entry.
@@ -861,7 +872,7 @@ impl Scorer {
                 p99: e2e.p99,
                 max: e2e.max,
                 mean: e2e.mean,
-                stages: lat,
+                stages: lat.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
             },
             throughput: Throughput {
                 wall_s,
@@ -871,7 +882,13 @@ impl Scorer {
             },
             stages: stages
                 .iter()
-                .map(|(s, r)| (s.name(), StageAccount::from(r)))
+                .map(|(s, r)| {
+                    let entry = StageEntry {
+                        account: Some(StageAccount::from(r)),
+                        restarts: None,
+                    };
+                    (s.name().to_string(), entry)
+                })
                 .collect(),
             prediction_publishers: Vec::new(),
             joined_after: JoinedAfter::default(),
