@@ -30,8 +30,8 @@
 pub mod model;
 pub mod reload;
 
-use kigan_model::MatmulPrecision;
 use kigan_model::baseline::constant_velocity_step;
+use kigan_model::{BatchError, MatmulPrecision, PredictError};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -91,8 +91,58 @@ pub fn check_window(w: &Window, want: Option<usize>) -> Result<(), WindowRejecti
 /// Why a forecaster failed on a batch.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ForecastError {
-    #[error("forecaster {name}: {msg}")]
-    Failed { name: &'static str, msg: String },
+    /// The outputs do not match the windows one to one.
+    #[error("forecaster {name}: {windows} windows but {outputs} outputs")]
+    Outputs {
+        name: &'static str,
+        windows: usize,
+        outputs: usize,
+    },
+    /// `k` or `pred_len` beyond what a [`Prediction`] holds.
+    #[error("forecaster {name}: k {k} / pred_len {pred_len} out of range")]
+    Range {
+        name: &'static str,
+        k: usize,
+        pred_len: usize,
+    },
+    /// The model forecasts another horizon than the stage asks for.
+    #[error("forecaster {name}: the model forecasts {model} steps, the stage asks for {asked}")]
+    Horizon {
+        name: &'static str,
+        model: usize,
+        asked: usize,
+    },
+    /// A window without an observed frame.
+    #[error("forecaster {name}: window with obs_len 0")]
+    NoObservation { name: &'static str },
+    /// A window's payload does not read.
+    #[error("forecaster {name}: {source}")]
+    Window {
+        name: &'static str,
+        #[source]
+        source: MsgError,
+    },
+    /// A window's agent has a class code no [`kigan_data::AgentClass`] has.
+    #[error("forecaster {name}: agent {id} has unknown class code {code}")]
+    Class {
+        name: &'static str,
+        id: u32,
+        code: u8,
+    },
+    /// The windows do not make a model batch.
+    #[error("forecaster {name}: {source}")]
+    Batch {
+        name: &'static str,
+        #[source]
+        source: BatchError,
+    },
+    /// The model's forward pass failed.
+    #[error("forecaster {name}: {source}")]
+    Predict {
+        name: &'static str,
+        #[source]
+        source: PredictError,
+    },
 }
 
 /// Something that forecasts K futures for every agent of a batch of windows.
@@ -129,12 +179,15 @@ pub fn check_args(
     k: usize,
     pred_len: usize,
 ) -> Result<(), ForecastError> {
-    let fail = |msg: String| ForecastError::Failed { name, msg };
     if windows != outputs {
-        return Err(fail(format!("{windows} windows but {outputs} outputs")));
+        return Err(ForecastError::Outputs {
+            name,
+            windows,
+            outputs,
+        });
     }
     if k == 0 || k > MAX_K || pred_len == 0 || pred_len > MAX_PRED {
-        return Err(fail(format!("k {k} / pred_len {pred_len} out of range")));
+        return Err(ForecastError::Range { name, k, pred_len });
     }
     Ok(())
 }
@@ -172,16 +225,15 @@ impl Forecaster for ConstantVelocity {
         pred_len: usize,
         out: &mut [&mut Prediction],
     ) -> Result<(), ForecastError> {
-        let fail = |msg: String| ForecastError::Failed {
-            name: "constant-velocity",
-            msg,
-        };
-        check_args("constant-velocity", windows.len(), out.len(), k, pred_len)?;
+        let name = "constant-velocity";
+        check_args(name, windows.len(), out.len(), k, pred_len)?;
         for (w, p) in windows.iter().zip(out.iter_mut()) {
-            let agents = w.agents().map_err(|e| fail(e.to_string()))?;
+            let agents = w
+                .agents()
+                .map_err(|source| ForecastError::Window { name, source })?;
             let obs = w.obs_len as usize;
             if obs == 0 {
-                return Err(fail("window with obs_len 0".into()));
+                return Err(ForecastError::NoObservation { name });
             }
             for (a, agent) in agents.iter().enumerate() {
                 let last = &agent.obs[obs - 1];
@@ -693,9 +745,9 @@ fn serve(
         out.part = w.part;
         out.parts = w.parts.max(1);
         // Checked when the batch was built.
-        let agents = w.agents().map_err(|e| ForecastError::Failed {
+        let agents = w.agents().map_err(|source| ForecastError::Window {
             name: "infer",
-            msg: e.to_string(),
+            source,
         })?;
         for (i, a) in agents.iter().enumerate() {
             out.ids[i] = a.id;

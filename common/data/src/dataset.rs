@@ -304,3 +304,32 @@ fn is_eth_dir(dir: &Path) -> bool {
     }
     txt && !csv
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_kind_of_a_path() {
+        let d = tempfile::tempdir().unwrap();
+        let eth = d.path().join("eth");
+        std::fs::create_dir_all(&eth).unwrap();
+        std::fs::write(eth.join("a.txt"), "0 1 2.0 3.0\n").unwrap();
+        let sind = d.path().join("sind");
+        std::fs::create_dir_all(&sind).unwrap();
+        std::fs::write(sind.join("recording_metas.csv"), "x\n").unwrap();
+        std::fs::write(sind.join("notes.txt"), "x\n").unwrap();
+        assert_eq!(DatasetKind::of_path(&eth), DatasetKind::EthUcy);
+        assert_eq!(
+            DatasetKind::of_path(&eth.join("a.txt")),
+            DatasetKind::EthUcy
+        );
+        assert_eq!(
+            DatasetKind::of_path(&sind),
+            DatasetKind::Sind,
+            "csv beside txt: SinD"
+        );
+        assert_eq!(DatasetKind::EthUcy.default_obs_pred(), (8, 12));
+        assert_eq!(DatasetKind::Sind.default_obs_pred(), (12, 12));
+    }
+}

@@ -530,6 +530,40 @@ mod tests {
     }
 
     #[test]
+    fn resolve_follows_pointers_and_creates_nothing() {
+        let d = tempfile::tempdir().unwrap();
+        let missing = d.path().join("typo");
+        assert_eq!(resolve(&missing, &[LATEST, BEST]).unwrap(), None);
+        assert!(
+            !missing.exists(),
+            "resolving a missing path must not create it"
+        );
+        let c = CheckpointDir::open(d.path().join("root")).unwrap();
+        assert_eq!(
+            resolve(c.root(), &[LATEST]).unwrap(),
+            None,
+            "no pointer yet"
+        );
+        for v in 1..=2 {
+            c.write(&meta(v), |p| {
+                std::fs::write(p.join(crate::checkpoint::CONFIG_FILE), b"{}")?;
+                Ok(())
+            })
+            .unwrap();
+        }
+        c.set_pointer(LATEST, 2).unwrap();
+        c.set_pointer(BEST, 1).unwrap();
+        let (v, dir) = resolve(c.root(), &[BEST, LATEST]).unwrap().unwrap();
+        assert_eq!((v, dir.clone()), (1, c.path_of(1)));
+        assert_eq!(resolve(c.root(), &[LATEST]).unwrap().unwrap().0, 2);
+        // One checkpoint folder stands for itself, its version from its meta.json.
+        assert_eq!(
+            resolve(&c.path_of(2), &[LATEST]).unwrap(),
+            Some((2, c.path_of(2)))
+        );
+    }
+
+    #[test]
     fn versions_pointers_and_prune() {
         let d = tempfile::tempdir().unwrap();
         let c = CheckpointDir::open(d.path()).unwrap();

@@ -283,13 +283,19 @@ pub fn load_boxed(c: &Candidate, spec: &ModelSpec) -> Result<Box<dyn Forecaster>
 }
 
 /// A window payload in the model's host layout (see the module docs).
-pub fn window_scene(w: &Window) -> Result<HostScene, String> {
-    let agents = w.agents().map_err(|e| e.to_string())?;
+pub fn window_scene(w: &Window) -> Result<HostScene, ForecastError> {
+    const NAME: &str = "ki-gan";
+    let agents = w
+        .agents()
+        .map_err(|source| ForecastError::Window { name: NAME, source })?;
     let obs = w.obs_len as usize;
     let mut tracks = Vec::with_capacity(agents.len());
     for a in agents {
-        let class = AgentClass::from_code(a.class)
-            .ok_or_else(|| format!("agent {} has unknown class code {}", a.id, a.class))?;
+        let class = AgentClass::from_code(a.class).ok_or(ForecastError::Class {
+            name: NAME,
+            id: a.id,
+            code: a.class,
+        })?;
         tracks.push(AgentTrack::from_obs(
             &a.obs[..obs],
             class,
@@ -324,31 +330,28 @@ impl<B: Backend> Forecaster for ModelForecaster<B> {
         pred_len: usize,
         out: &mut [&mut Prediction],
     ) -> Result<(), ForecastError> {
-        let fail = |msg: String| ForecastError::Failed {
-            name: "ki-gan",
-            msg,
-        };
-        check_args("ki-gan", windows.len(), out.len(), k, pred_len)?;
+        let name = "ki-gan";
+        check_args(name, windows.len(), out.len(), k, pred_len)?;
         if pred_len != self.predictor.pred_len() {
-            return Err(fail(format!(
-                "the model forecasts {} steps, the stage asks for {pred_len}",
-                self.predictor.pred_len()
-            )));
+            return Err(ForecastError::Horizon {
+                name,
+                model: self.predictor.pred_len(),
+                asked: pred_len,
+            });
         }
         let scenes = windows
             .iter()
             .map(|w| window_scene(w))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(fail)?;
+            .collect::<Result<Vec<_>, _>>()?;
         let widest = scenes.iter().map(|s| s.agents.len()).max().unwrap_or(1);
         let (min_scenes, min_agents) = self.batch_shape(scenes.len(), widest);
         let batch =
             HostBatch::from_scenes_padded(&scenes, self.predictor.obs_len, min_scenes, min_agents)
-                .map_err(|e| fail(e.to_string()))?;
+                .map_err(|source| ForecastError::Batch { name, source })?;
         let pred = self
             .predictor
             .predict(&batch, k)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(|source| ForecastError::Predict { name, source })?;
         for (b, (scene, p)) in scenes.iter().zip(out.iter_mut()).enumerate() {
             for a in 0..scene.agents.len() {
                 for s in 0..k {
