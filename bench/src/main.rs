@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod e2e;
+mod fuzz_cmd;
 mod infer;
 mod ipc;
 
@@ -22,6 +23,8 @@ enum Command {
     Ipc(ipc::IpcArgs),
     /// The whole pipeline (kigan run --lossless): rates, latency, CPU per process.
     E2e(Box<e2e::E2eArgs>),
+    /// Mutation fuzzing of the payloads, the data readers and checkpoint loading.
+    Fuzz(fuzz_cmd::FuzzArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -29,5 +32,6 @@ fn main() -> anyhow::Result<()> {
         Command::Infer(args) => infer::run(&args),
         Command::Ipc(args) => ipc::run(&args),
         Command::E2e(args) => e2e::run(&args),
+        Command::Fuzz(args) => fuzz_cmd::run(&args),
     }
 }

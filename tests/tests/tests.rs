@@ -4,6 +4,7 @@
 
 mod bad_input;
 mod data;
+mod fuzz;
 mod inspect;
 mod models;
 mod pipeline;

@@ -1,0 +1,4 @@
+//! kigan-bench as a library: the parts the integration tests run too (the fuzz
+//! harness), so that CI and `kigan-bench fuzz` exercise one implementation.
+
+pub mod fuzz;
