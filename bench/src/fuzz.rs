@@ -350,7 +350,7 @@ fn mutate(b: &mut Vec<u8>, rng: &mut StdRng) -> Vec<String> {
                 b.truncate(i);
                 done.push(format!("cut at {i}"));
             }
-            3 | 4 | 5 => {
+            3..=5 => {
                 let mut lines: Vec<Vec<u8>> =
                     b.split(|&c| c == b'\n').map(<[u8]>::to_vec).collect();
                 let k = rng.random_range(0..lines.len());
