@@ -12,9 +12,11 @@ use kigan_bench::fuzz::{self, FuzzConfig, Target};
 /// `kigan-bench fuzz`.
 #[derive(Debug, Args)]
 pub struct FuzzArgs {
-    /// Cases per target.
-    #[arg(long, default_value_t = 10_000)]
-    cases: usize,
+    /// Cases per target: N for every target, or TARGET=N entries, comma separated
+    /// (`payload=100000,sind=1000`; targets not named get the first plain N, else
+    /// 10,000).
+    #[arg(long, value_delimiter = ',', default_value = "10000")]
+    cases: Vec<String>,
     /// Targets, comma separated (default: all).
     #[arg(long, value_delimiter = ',')]
     target: Vec<Target>,
@@ -45,20 +47,53 @@ pub fn run(a: &FuzzArgs) -> Result<()> {
         .models
         .clone()
         .unwrap_or_else(kigan_pipeline::cache::models_root);
-    let cfg = FuzzConfig {
-        cases: a.cases,
+    let mut plain = None;
+    let mut named = Vec::new();
+    for c in &a.cases {
+        match c.split_once('=') {
+            Some((t, n)) => {
+                let t = <Target as clap::ValueEnum>::from_str(t.trim(), true)
+                    .map_err(|e| anyhow::anyhow!("--cases {c}: {e}"))?;
+                named.push((
+                    t,
+                    n.trim()
+                        .parse::<usize>()
+                        .with_context(|| format!("--cases {c}"))?,
+                ));
+            }
+            None => {
+                plain = Some(
+                    c.trim()
+                        .parse::<usize>()
+                        .with_context(|| format!("--cases {c}"))?,
+                )
+            }
+        }
+    }
+    let cases_of = |t: Target| {
+        named
+            .iter()
+            .find(|(n, _)| *n == t)
+            .map(|(_, c)| *c)
+            .or(plain)
+            .unwrap_or(10_000)
+    };
+    let mut cfg = FuzzConfig {
+        cases: 0,
         seed: a.seed,
         data,
         models,
         hang: Duration::from_secs_f64(a.hang_s),
     };
-    let targets = if a.target.is_empty() {
-        Target::ALL.to_vec()
-    } else {
-        a.target.clone()
+    let targets = match (a.target.is_empty(), named.is_empty() || plain.is_some()) {
+        (false, _) => a.target.clone(),
+        (true, true) => Target::ALL.to_vec(),
+        // Only TARGET=N entries: those targets.
+        (true, false) => named.iter().map(|(t, _)| *t).collect(),
     };
     let mut reports = Vec::new();
     for t in targets {
+        cfg.cases = cases_of(t);
         eprintln!("fuzz {t:?}: {} cases …", cfg.cases);
         let r = fuzz::run(t, &cfg)?;
         eprintln!(

@@ -1,7 +1,7 @@
 //! The shipped pretrained models under `models/`: every one is there, loads on the
 //! CPU, stays within the size budget, says how it was trained, and beats constant
 //! velocity in minADE and minFDE on a slice of data it never trained on (the generated
-//! drone-realism validation seed for the vehicles, where it must beat constant
+//! drone-realism validation seed for the vehicles (12/12 and 12/18), where it must beat constant
 //! acceleration too, the last fifth of each SinD pedestrian
 //! recording, the other city for the two cross-city SinD models, the held-out scene
 //! of each ETH/UCY leave-one-out model).
@@ -18,8 +18,9 @@ use kigan_tests::{data_or_skip, workspace_root};
 use kigan_trainer::data::{DataSpec, TrainData};
 
 /// Every model the repository ships, with its window lengths.
-const SHIPPED: [(&str, usize, usize); 9] = [
+const SHIPPED: [(&str, usize, usize); 10] = [
     ("synth-vehicles", 12, 12),
+    ("synth-vehicles-p18", 12, 18),
     ("sind-pedestrians", 12, 12),
     ("sind-ped-from-cq", 12, 12),
     ("sind-ped-from-cc", 12, 12),
@@ -194,20 +195,31 @@ fn synth_vehicles_beats_cv_and_ca_on_the_drone_validation_seed() {
     )
     .unwrap();
     let ds = Dataset::load(&rec).unwrap();
-    let ws = slice(dataset_windows(&ds, 12, 12, 1).unwrap(), 5, 150);
-    let ((ade, fde), (cv_ade, cv_fde)) = model_vs_cv("synth-vehicles", &ws, ds.dt_s);
-    assert!(
-        ade < cv_ade && fde < cv_fde,
-        "not below CV {cv_ade:.3}/{cv_fde:.3}"
-    );
-    let ca = ConstantAcceleration {
-        pred_len: 12,
-        dt: ds.dt_s as f32,
-    };
-    let c = evaluate_windows(&ca, &ws, &eval_config(12, 12), "synth-vehicles").unwrap();
-    eprintln!("synth-vehicles: CA {:.3}/{:.3}", c.ade, c.fde);
-    assert!(ade < c.ade, "minADE {ade:.3} not below CA {:.3}", c.ade);
-    assert!(fde < c.fde, "minFDE {fde:.3} not below CA {:.3}", c.fde);
+    // The 12/12 model and the 12/18 one, each on its own horizon.
+    for (name, pred) in [("synth-vehicles", 12), ("synth-vehicles-p18", 18)] {
+        let ws = slice(dataset_windows(&ds, 12, pred, 1).unwrap(), 5, 150);
+        let ((ade, fde), (cv_ade, cv_fde)) = model_vs_cv(name, &ws, ds.dt_s);
+        assert!(
+            ade < cv_ade && fde < cv_fde,
+            "{name}: not below CV {cv_ade:.3}/{cv_fde:.3}"
+        );
+        let ca = ConstantAcceleration {
+            pred_len: pred,
+            dt: ds.dt_s as f32,
+        };
+        let c = evaluate_windows(&ca, &ws, &eval_config(12, pred), name).unwrap();
+        eprintln!("{name}: CA {:.3}/{:.3}", c.ade, c.fde);
+        assert!(
+            ade < c.ade,
+            "{name}: minADE {ade:.3} not below CA {:.3}",
+            c.ade
+        );
+        assert!(
+            fde < c.fde,
+            "{name}: minFDE {fde:.3} not below CA {:.3}",
+            c.fde
+        );
+    }
 }
 
 #[test]

@@ -831,9 +831,11 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
         .with_pred_len(12)
         .with_dt(dt);
     let device = Default::default();
-    let model = cfg
-        .init::<burn::backend::NdArray>(&device)
-        .expect("init model");
+    let model = {
+        let _init = kigan_model::init_lock();
+        cfg.init::<burn::backend::NdArray>(&device)
+    }
+    .expect("init model");
     let dir = CheckpointDir::open(root).expect("checkpoint folder");
     let meta = CheckpointMeta {
         version,

@@ -403,6 +403,7 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         data_scales: Option<(f64, f64)>,
         device: B::Device,
     ) -> Result<Self, TrainError> {
+        let _init = kigan_model::init_lock();
         B::seed(&device, cfg.seed);
         let generator = model_cfg
             .init::<B>(&device)
@@ -462,6 +463,7 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             path: ckpt.display().to_string(),
             message,
         };
+        let _init = kigan_model::init_lock();
         B::seed(&device, cfg.seed);
         let (generator, model_cfg) =
             load_model::<B>(ckpt, &device).map_err(|e| err(e.to_string()))?;

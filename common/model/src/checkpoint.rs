@@ -411,12 +411,14 @@ pub fn load_model<B: Backend>(
             path: config_path.clone(),
             message: e.to_string(),
         })?;
-    let fresh = config
-        .init::<B>(device)
-        .map_err(|source| CheckpointError::InvalidConfig {
-            path: config_path,
-            source,
-        })?;
+    let fresh = {
+        let _init = crate::init_lock();
+        config.init::<B>(device)
+    }
+    .map_err(|source| CheckpointError::InvalidConfig {
+        path: config_path,
+        source,
+    })?;
     let model = load_module(dir, MODEL_STEM, "generator", fresh, device)?;
     Ok((model, config))
 }
@@ -459,7 +461,10 @@ pub fn load_discriminator<B: Backend>(
             source: ModelError::InvalidConfig("discriminator widths must be positive".into()),
         });
     }
-    let fresh = config.init::<B>(device);
+    let fresh = {
+        let _init = crate::init_lock();
+        config.init::<B>(device)
+    };
     let model = load_module(dir, DISC_STEM, "discriminator", fresh, device)?;
     Ok((model, config))
 }

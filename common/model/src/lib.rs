@@ -55,6 +55,50 @@ pub use loss::{
 };
 pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 
+/// Burn's backends draw initial weights from one generator per process, which
+/// `Backend::seed` resets. Whoever seeds and initialises networks — the trainer's fresh
+/// networks, a model built only to load weights into — holds this lock for the whole
+/// sequence, so that a seeded initialisation in one thread is never interleaved with
+/// draws from another (as when tests share a process) and a seed fixes the weights.
+/// Re-entrant within a thread: an initialisation that loads a checkpoint (which takes
+/// the lock itself) nests.
+pub fn init_lock() -> InitGuard {
+    use std::sync::Mutex;
+    static INIT: Mutex<()> = Mutex::new(());
+    if INIT_HELD.with(std::cell::Cell::get) {
+        return InitGuard(None);
+    }
+    let guard = INIT
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    INIT_HELD.with(|h| h.set(true));
+    InitGuard(Some(guard))
+}
+
+thread_local! {
+    static INIT_HELD: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Holds [`init_lock`] until dropped.
+#[must_use = "the lock is released when the guard is dropped"]
+pub struct InitGuard(Option<std::sync::MutexGuard<'static, ()>>);
+
+impl Drop for InitGuard {
+    fn drop(&mut self) {
+        if self.0.is_some() {
+            INIT_HELD.with(|h| h.set(false));
+        }
+    }
+}
+
+impl std::fmt::Debug for InitGuard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("InitGuard")
+            .field("outer", &self.0.is_some())
+            .finish()
+    }
+}
+
 /// Errors of model construction and of a forward call's argument checks.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ModelError {
