@@ -112,11 +112,27 @@ pub fn run(a: &FuzzArgs) -> Result<()> {
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("results"));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|m| m.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let profile = if cfg!(debug_assertions) {
+        "debug assertions on"
+    } else {
+        "release build, debug assertions off"
+    };
+    let header = format!("# Fuzz campaign\n\n{cpu}, {cores} cores, {profile}.\n\n");
     let json = out.join("fuzz.json");
     std::fs::write(&json, serde_json::to_string_pretty(&reports)? + "\n")
         .with_context(|| format!("cannot write {}", json.display()))?;
     let md = out.join("fuzz.md");
-    std::fs::write(&md, fuzz::markdown(&reports, &command))
+    std::fs::write(&md, header + &fuzz::markdown(&reports, &command))
         .with_context(|| format!("cannot write {}", md.display()))?;
     print!("{}", fuzz::markdown(&reports, &command));
     let failed: usize = reports.iter().map(|r| r.panics.len() + r.hangs.len()).sum();
