@@ -698,7 +698,7 @@ fn take_reloads(
                 report.reload_failures += 1;
                 tracing::warn!(
                     version,
-                    error,
+                    error = %error,
                     serving = forecaster.version(),
                     "infer: checkpoint ignored, the serving model stays"
                 );

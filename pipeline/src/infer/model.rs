@@ -13,8 +13,8 @@ use burn::tensor::backend::Backend;
 use kigan_data::AgentClass;
 use kigan_model::store::{CkptDirError, LATEST, META};
 use kigan_model::{
-    AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, Predictor, load_model,
-    scene_key,
+    AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, PredictError, Predictor,
+    load_model, scene_key,
 };
 use kigan_wire::msg::{MAX_K, Prediction, Window};
 
@@ -62,8 +62,15 @@ pub enum LoadError {
         model: String,
         stage: String,
     },
-    #[error("checkpoint {path}: the warm-up forecast failed: {msg}")]
-    Warmup { path: PathBuf, msg: String },
+    #[error("checkpoint {path}: the warm-up forecast of {agents} agents failed: {source}")]
+    Warmup {
+        path: PathBuf,
+        agents: usize,
+        #[source]
+        source: PredictError,
+    },
+    #[error("checkpoint {path}: the warm-up forecast is not finite")]
+    NotFinite { path: PathBuf },
     #[error("checkpoint {path}: device {device:?} is not available in this build{hint}")]
     Device {
         path: PathBuf,
@@ -195,15 +202,13 @@ impl<B: Backend> ModelForecaster<B> {
         let out = f
             .predictor
             .predict(&warm, spec.k.clamp(1, MAX_K))
-            .map_err(|e| LoadError::Warmup {
+            .map_err(|source| LoadError::Warmup {
                 path: path.clone(),
-                msg: e.to_string(),
+                agents: warm.agents,
+                source,
             })?;
         if out.positions.iter().any(|v| !v.is_finite()) {
-            return Err(LoadError::Warmup {
-                path,
-                msg: "the forecast is not finite".into(),
-            });
+            return Err(LoadError::NotFinite { path });
         }
         Ok(f)
     }
@@ -244,9 +249,10 @@ impl<B: Backend> ModelForecaster<B> {
             }
             self.predictor
                 .predict(&warm, k)
-                .map_err(|e| LoadError::Warmup {
+                .map_err(|source| LoadError::Warmup {
                     path: self.dir.clone(),
-                    msg: format!("{width} agents: {e}"),
+                    agents: width,
+                    source,
                 })?;
             width *= 2;
         }

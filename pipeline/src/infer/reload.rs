@@ -104,7 +104,7 @@ pub enum Reload {
     /// A validated, warmed-up model: swap it in.
     Ready(Box<dyn Forecaster>),
     /// A checkpoint that was not taken into service.
-    Failed { version: u64, error: String },
+    Failed { version: u64, error: LoadError },
     /// A checkpoint that was not promoted ([`promotes`]): its validation minADE and the
     /// serving model's.
     Skipped {
@@ -324,7 +324,7 @@ fn offer(
             tracing::warn!(version = c.version, error = %e, "infer: checkpoint rejected; the serving model stays");
             tx.send(Reload::Failed {
                 version: c.version,
-                error: e.to_string(),
+                error: e,
             })
             .is_ok()
         }
