@@ -22,9 +22,11 @@ for d in "$R"/tab-*/; do
   [ -f "$R/eval/$n.json" ] ||
     "$K" eval --checkpoint "$d$(cat "$d/best")" --data "$T" --pred "$P" --json --breakdown 2>/dev/null > "$R/eval/$n.json"
 done
-python3 - "$R" <<'PY'
+python3 - "$R" "$(dirname "$0")" <<'PY'
 import json, glob, os, statistics as st, sys
 r = sys.argv[1]
+sys.path.insert(0, sys.argv[2])
+from tables_summary import main_table
 def rows(path):
     # kigan eval --json: one object, or an array of them (one per predictor).
     x = json.load(open(path))
@@ -36,25 +38,9 @@ for f in sorted(glob.glob(f"{r}/eval/tab-*.json")):
     v, seed = n.rsplit("-", 1)
     summ = json.load(open(f"{r}/tab-{n}.json"))
     runs.setdefault(v, []).append((seed, rows(f)[0], summ))
-def ms(xs):
-    return f"{st.mean(xs):.4f} ± {st.stdev(xs):.4f}" if len(xs) > 1 else f"{xs[0]:.4f}"
-names = {"vap": "KI-GAN (VAP-Net)", "sgan": "Social-GAN pooling", "nopool": "no pooling",
-         "no-traffic": "KI-GAN without traffic encoder", "no-motion": "KI-GAN without motion encoder",
-         "no-physical": "KI-GAN without physical encoder"}
-print("| model | seeds | steps (mean) | minADE | minFDE | vs CV (ADE / FDE) | vs CA (ADE / FDE) |")
-print("| --- | --- | ---: | --- | --- | --- | --- |")
+print(main_table([{"variant": v, "seed": seed, "ade": e["ade"], "fde": e["fde"], "steps": s["steps"]}
+                  for v, xs in runs.items() for seed, e, s in xs], base))
 cv, ca = base["CV"], base["CA"]
-for b in (cv, ca):
-    print(f"| {b['predictor']} | – | – | {b['ade']:.4f} | {b['fde']:.4f} | | |")
-for v in ["vap", "sgan", "nopool", "no-traffic", "no-motion", "no-physical"]:
-    if v not in runs:
-        continue
-    xs = runs[v]
-    a = [x[1]["ade"] for x in xs]; f = [x[1]["fde"] for x in xs]
-    steps = st.mean(x[2]["steps"] for x in xs)
-    pct = lambda m, b: f"{100 * (st.mean(m) / b - 1):+.0f} %"
-    print(f"| {names[v]} | {','.join(x[0] for x in xs)} | {steps:.0f} | {ms(a)} | {ms(f)} | "
-          f"{pct(a, cv['ade'])} / {pct(f, cv['fde'])} | {pct(a, ca['ade'])} / {pct(f, ca['fde'])} |")
 if "vap" in runs:
     for key, title in (("by_phase", "phase"), ("by_class", "class"), ("by_manoeuvre", "manoeuvre")):
         if not cv.get(key):

@@ -199,7 +199,6 @@ enum LoadAs {
 
 impl Subject {
     fn prepare(target: Target, cfg: &FuzzConfig) -> Result<Subject, FuzzError> {
-        let tmp = tempfile::tempdir().map_err(io(Path::new("/tmp")))?;
         let (src_dirs, load): (Vec<PathBuf>, bool) = match target {
             Target::Payload => return Ok(Subject::Payload),
             Target::Sind => (
@@ -212,6 +211,7 @@ impl Subject {
             Target::Eth => (vec![cfg.data.join("eth_ucy/val")], false),
             Target::Checkpoint => (vec![cfg.models.join("eth-ucy-zara1")], true),
         };
+        let tmp = tempfile::tempdir().map_err(io(&std::env::temp_dir()))?;
         // The first of the candidate folders that exists is the subject.
         let Some(src) = src_dirs.iter().find(|d| d.is_dir()) else {
             return Err(FuzzError::NoInput {
@@ -293,15 +293,13 @@ impl Subject {
     }
 }
 
-/// Hands `path` to the reader of `target`; whether it was accepted.
+/// Hands `path` to the reader of a file target; whether it was accepted.
 fn read(target: Target, path: &Path) -> bool {
-    match target {
-        Target::Sind | Target::Eth => Dataset::load(path).is_ok(),
-        Target::Checkpoint => {
-            kigan_model::load_model::<NdArray>(path, &Default::default()).is_ok()
-                && kigan_model::store::resolve(path, &[kigan_model::store::LATEST]).is_ok()
-        }
-        Target::Payload => true,
+    if target == Target::Checkpoint {
+        kigan_model::load_model::<NdArray>(path, &Default::default()).is_ok()
+            && kigan_model::store::resolve(path, &[kigan_model::store::LATEST]).is_ok()
+    } else {
+        Dataset::load(path).is_ok()
     }
 }
 

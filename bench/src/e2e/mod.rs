@@ -46,6 +46,7 @@ use clap::Args;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use kigan_bench::machine::{self, read_trim};
 use kigan_pipeline::cache::{self, Recipe};
 use kigan_pipeline::launcher::RunReport;
 use kigan_pipeline::replay::Speed;

@@ -240,28 +240,11 @@ pub(super) struct MachineInfo {
     pub(super) loadavg_end: String,
 }
 
-pub(super) fn read_trim(path: &str) -> String {
-    std::fs::read_to_string(path)
-        .map(|s| s.trim().to_owned())
-        .unwrap_or_else(|_| "unknown".into())
-}
-
 impl MachineInfo {
     pub(super) fn probe() -> MachineInfo {
-        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|s| {
-                s.lines()
-                    .find(|l| l.starts_with("model name"))
-                    .and_then(|l| l.split_once(':'))
-                    .map(|(_, v)| v.trim().to_owned())
-            })
-            .unwrap_or_else(|| "unknown".into());
         MachineInfo {
-            cpu_model,
-            nproc: std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(0),
+            cpu_model: machine::cpu_model(),
+            nproc: machine::cores(),
             kernel: read_trim("/proc/sys/kernel/osrelease"),
             loadavg_start: read_trim("/proc/loadavg"),
             loadavg_end: String::new(),

@@ -7,6 +7,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
+use kigan_bench::machine::{self, read_trim};
 use kigan_wire::msg::now_ns;
 use serde::Serialize;
 
@@ -27,23 +28,8 @@ pub struct Machine {
     pub loadavg_end: String,
 }
 
-fn read_trim(path: &str) -> String {
-    std::fs::read_to_string(path)
-        .map(|s| s.trim().to_owned())
-        .unwrap_or_else(|_| "unknown".into())
-}
-
 impl Machine {
     pub fn probe() -> Machine {
-        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
-            .ok()
-            .and_then(|s| {
-                s.lines()
-                    .find(|l| l.starts_with("model name"))
-                    .and_then(|l| l.split_once(':'))
-                    .map(|(_, v)| v.trim().to_owned())
-            })
-            .unwrap_or_else(|| "unknown".into());
         let n = 200_000;
         let t = std::time::Instant::now();
         let mut acc = 0u64;
@@ -53,10 +39,8 @@ impl Machine {
         std::hint::black_box(acc);
         let clock_read_ns = t.elapsed().as_nanos() as f64 / n as f64;
         Machine {
-            nproc: std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(0),
-            cpu_model,
+            nproc: machine::cores(),
+            cpu_model: machine::cpu_model(),
             kernel: read_trim("/proc/sys/kernel/osrelease"),
             clocksource: read_trim(
                 "/sys/devices/system/clocksource/clocksource0/current_clocksource",
