@@ -21,6 +21,10 @@
 #     ETH_VALW=512 INIT_FROM=models ARGS="--lr-g 1e-4 --lr-d 1e-4 --variety agent" PARALLEL=2 \
 #     MINUTES=6 PACK=0 RUNS=cache/finish OUT=cache/finish-out bash bench/scripts/train-recipes.sh ship
 #
+# FINISH_MIN=M adds that round on the same device: every run goes on for M minutes
+# from its best checkpoint at a tenth of the learning rates, into <name>-fin (packed as
+# a run of its own).
+#
 # Knobs: SYNTH (where the generated seeds 1 and 3 are, default $DATA/synth), TRAIN_MIN
 # (minutes of the drone training seed when it is generated, 20), BATCH
 # (64), CFG (the model configuration file; empty: the trainer's own, or --small in
@@ -142,11 +146,34 @@ for n in "${names[@]}"; do
     echo "$(date +%T) $n exit $?" ) &
   sleep 1
 done
-while [ "$(jobs -r | wc -l)" -gt 0 ]; do
-  sleep 30
-  nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader >> "$OUT/gpu-util.txt" 2>/dev/null
-done
-wait
+wait_all() {
+  while [ "$(jobs -r | wc -l)" -gt 0 ]; do
+    sleep 30
+    nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader >> "$OUT/gpu-util.txt" 2>/dev/null
+  done
+  wait
+}
+wait_all
+# The finishing round (FINISH_MIN > 0): each run goes on from its best checkpoint at a
+# tenth of the trainer's learning rates (FINISH_LR_G / FINISH_LR_D) into <name>-fin.
+if [ "${FINISH_MIN:-0}" != 0 ]; then
+  first=("${names[@]}"); names=()
+  for n in "${first[@]}"; do
+    names+=("$n")
+    [ -f "$RUNS/$n/best" ] || continue
+    args=$(recipe "$n")
+    names+=("$n-fin")
+    while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
+    # shellcheck disable=SC2086
+    ( RUST_LOG=info "$KT" $args --device $DEVICE --epochs 10000 --max-minutes "$FINISH_MIN" --k 20 \
+        --batch $BATCH --no-progress --json --keep 2 --early-stop 12 ${ARGS:-} \
+        --lr-g "${FINISH_LR_G:-1e-4}" --lr-d "${FINISH_LR_D:-5e-5}" \
+        --init-from "$RUNS/$n/$(cat "$RUNS/$n/best")" --out "$RUNS/$n-fin" \
+        > "$RUNS/$n-fin.json" 2> "$RUNS/$n-fin.log"; echo "$(date +%T) $n-fin exit $?" ) &
+    sleep 1
+  done
+  wait_all
+fi
 # Pack (the device returns at most 8 files of 16 MiB): summaries, logs, loss curves
 # and GPU facts; the best checkpoint of each run without its optimizer state; the
 # latest of each shipped model with it (for RESUME=1), in two halves.

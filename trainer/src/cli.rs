@@ -13,7 +13,7 @@ use clap::ValueEnum;
 use crate::data::DataSpec;
 use crate::gan::{Augment, ClipMode, DiscInput, TrainConfig};
 use crate::{RunOptions, run};
-use kigan_model::{KiGanConfig, LossSpace, Pooling, VarietyReduction};
+use kigan_model::{KiGanConfig, LossSpace, NoiseMix, Pooling, VarietyReduction};
 
 /// The process's command line with the program reduced to its file name (recorded in
 /// checkpoint metas, so that a shipped model says how it was trained).
@@ -86,6 +86,15 @@ enum DecoderArg {
     CvResidual,
 }
 
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+enum NoiseMixArg {
+    /// One noise vector per sample and agent.
+    Agent,
+    /// One noise vector per sample and scene, shared by its agents (Social-GAN's
+    /// "global" noise).
+    Scene,
+}
+
 /// Train KI-GAN and write checkpoints.
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
@@ -136,6 +145,10 @@ pub struct TrainArgs {
     /// --config sets `cv_residual` (chosen by an A/B, `bench/results/training.md`).
     #[arg(long, value_enum)]
     decoder: Option<DecoderArg>,
+    /// Who shares a noise vector (`KiGanConfig::noise_mix`). Default: per agent, unless
+    /// --config sets `noise_mix`.
+    #[arg(long, value_enum)]
+    noise_mix: Option<NoiseMixArg>,
     /// Checkpoint directory.
     #[arg(long)]
     out: PathBuf,
@@ -265,6 +278,12 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
     }
     if a.pool_every_step {
         c.pool_every_step = true;
+    }
+    if let Some(m) = a.noise_mix {
+        c.noise_mix = match m {
+            NoiseMixArg::Agent => NoiseMix::Agent,
+            NoiseMixArg::Scene => NoiseMix::Scene,
+        };
     }
     match a.decoder {
         Some(d) => c.cv_residual = d == DecoderArg::CvResidual,
@@ -479,5 +498,19 @@ mod tests {
         assert!(!c.cv_residual && c.embedding_dim == 8);
         assert!(config(&["--config", silent]).cv_residual);
         assert!(config(&["--config", named, "--decoder", "cv-residual"]).cv_residual);
+    }
+
+    /// Per-agent noise unless the flag or a configuration file says otherwise.
+    #[test]
+    fn noise_mix_flag() {
+        assert_eq!(config(&[]).noise_mix, NoiseMix::Agent);
+        assert_eq!(config(&["--noise-mix", "scene"]).noise_mix, NoiseMix::Scene);
+        let dir = tempfile::tempdir().unwrap();
+        let named = dir.path().join("named.toml");
+        std::fs::write(&named, "noise_mix = \"Scene\"\n").unwrap();
+        let named = named.to_str().unwrap();
+        assert_eq!(config(&["--config", named]).noise_mix, NoiseMix::Scene);
+        let c = config(&["--config", named, "--noise-mix", "agent"]);
+        assert_eq!(c.noise_mix, NoiseMix::Agent);
     }
 }

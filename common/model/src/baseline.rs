@@ -255,7 +255,13 @@ impl<B: Backend> Predictor for KiGanPredictor<B> {
         let shape = [k, batch.scenes, batch.agents, self.model.noise_dim];
         let noise = Tensor::from_data(
             TensorData::new(
-                keyed_noise(batch, k, self.model.noise_dim, self.seed),
+                keyed_noise(
+                    batch,
+                    k,
+                    self.model.noise_dim,
+                    self.model.noise_mix(),
+                    self.seed,
+                ),
                 shape,
             ),
             &self.device,

@@ -50,6 +50,23 @@ pub enum PairwiseMode {
     Factored,
 }
 
+/// Who shares a noise vector `z` in one sample.
+///
+/// Per-scene minADE (the public code's metric: one sample index for all of a scene's
+/// agents) can only be good if sample `k` is a coherent guess for the whole scene. With
+/// one `z` per agent the `K` samples of different agents are independent draws, so no
+/// single index fits many agents at once; with one `z` per scene (Social-GAN's
+/// `noise_mix_type = "global"`) the variety loss per scene can teach the decoder to
+/// read `z` as a scene-wide mode. Each agent's own `K` samples have the same marginal
+/// law either way, so per-agent minADE loses nothing in principle.
+#[derive(Config, Debug, Copy, PartialEq, Eq)]
+pub enum NoiseMix {
+    /// One `z` per sample and agent (older checkpoints).
+    Agent,
+    /// One `z` per sample and scene, shared by all of the scene's agents.
+    Scene,
+}
+
 /// Configuration of the KI-GAN generator (and, through
 /// [`KiGanConfig::discriminator`], of its discriminator).
 #[derive(Config, Debug)]
@@ -90,6 +107,9 @@ pub struct KiGanConfig {
     /// Size of the noise vector `z ~ N(0, 1)` appended to the decoder's initial state.
     #[config(default = 8)]
     pub noise_dim: usize,
+    /// Who shares a noise vector (see [`NoiseMix`]); per agent in older checkpoints.
+    #[config(default = "NoiseMix::Agent")]
+    pub noise_mix: NoiseMix,
     /// Interaction module.
     #[config(default = "Pooling::Vap")]
     pub pooling: Pooling,

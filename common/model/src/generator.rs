@@ -5,8 +5,8 @@
 //! batch of `K·B·A` rows), so that asking for more samples only grows the decoder.
 //!
 //! Decoder: an MLP over `[pool ; combined ; traffic]` gives `decoder_hidden −
-//! noise_dim` features, the noise `z ~ N(0, 1)` (one vector per sample and agent) is
-//! appended, and the result is the decoder LSTM's initial hidden state (cell state 0).
+//! noise_dim` features, the noise `z ~ N(0, 1)` (one vector per sample and agent, or
+//! per sample and scene with [`NoiseMix::Scene`]) is appended, and the result is the decoder LSTM's initial hidden state (cell state 0).
 //! Each step feeds the embedding of the previous displacement (the last observed one
 //! first), reads out the next displacement, and the displacements are summed onto the
 //! last observed position. With `pool_every_step` the pooling is re-run after each
@@ -25,7 +25,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 use super::ModelError;
 use super::batch::{HostBatch, SceneBatch};
-use super::config::KiGanConfig;
+use super::config::{KiGanConfig, NoiseMix};
 use super::encoder::{AgentEncoder, AgentEncoderConfig, TrafficEncoder, TrafficEncoderConfig};
 use super::nn::{
     FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine, cpu_threads,
@@ -59,6 +59,8 @@ pub struct KiGan<B: Backend> {
     pub pred_len: usize,
     /// `Z`.
     pub noise_dim: usize,
+    /// [`NoiseMix::Scene`]: the scene's agents share each sample's `z`.
+    pub noise_per_scene: bool,
     /// Seconds per frame (velocity of predicted steps).
     pub dt: f64,
     /// Fold the linear read-out/embedding chain into the recurrence.
@@ -136,6 +138,7 @@ impl KiGanConfig {
             step_mlp,
             pred_len: self.pred_len,
             noise_dim: self.noise_dim,
+            noise_per_scene: self.noise_mix == NoiseMix::Scene,
             dt: self.dt,
             fold_decoder: self.fold_decoder,
             cv_residual: self.cv_residual,
@@ -212,26 +215,44 @@ fn mix64(mut x: u64) -> u64 {
 /// never on the batch around it: real agent `j` of a scene with key `key` gets its
 /// `K × Z` values from `StdRng::seed_from_u64(mix(seed, key, j))`, and padding slots get
 /// zeros. So a scene gets the same samples alone, in any batch, padded to any width, and
-/// the first `K` samples of a larger `K` equal those of the smaller one.
-pub fn keyed_noise(batch: &HostBatch, k: usize, noise_dim: usize, seed: u64) -> Vec<f32> {
+/// the first `K` samples of a larger `K` equal those of the smaller one. With
+/// [`NoiseMix::Scene`] every real agent of a scene gets the values of rank 0.
+pub fn keyed_noise(
+    batch: &HostBatch,
+    k: usize,
+    noise_dim: usize,
+    mix: NoiseMix,
+    seed: u64,
+) -> Vec<f32> {
     let (b, a, z) = (batch.scenes, batch.agents, noise_dim);
     let mut out = vec![0.0f32; k * b * a * z];
     if z == 0 {
         return out;
     }
+    let mut shared = vec![0.0f32; k * z];
     for bi in 0..b {
         let scene = mix64(seed ^ mix64(batch.noise_keys[bi]));
+        let rng_of = |rank: u64| StdRng::seed_from_u64(mix64(scene ^ mix64(rank.wrapping_add(1))));
+        if mix == NoiseMix::Scene {
+            let mut rng = rng_of(0);
+            shared
+                .iter_mut()
+                .for_each(|v| *v = StandardNormal.sample(&mut rng));
+        }
         let mut rank = 0u64;
         for ai in 0..a {
             if batch.mask[bi * a + ai] == 0.0 {
                 continue;
             }
-            let mut rng = StdRng::seed_from_u64(mix64(scene ^ mix64(rank.wrapping_add(1))));
+            let mut rng = rng_of(rank);
             rank += 1;
             for kk in 0..k {
                 let i = ((kk * b + bi) * a + ai) * z;
-                for v in &mut out[i..i + z] {
-                    *v = StandardNormal.sample(&mut rng);
+                match mix {
+                    NoiseMix::Agent => out[i..i + z]
+                        .iter_mut()
+                        .for_each(|v| *v = StandardNormal.sample(&mut rng)),
+                    NoiseMix::Scene => out[i..i + z].copy_from_slice(&shared[kk * z..(kk + 1) * z]),
                 }
             }
         }
@@ -517,7 +538,8 @@ impl<B: Backend> KiGan<B> {
         self.decode(&encoded, noise)
     }
 
-    /// `forward` with `K` noise samples drawn from `rng` by [`sample_noise`].
+    /// `forward` with `K` noise samples drawn from `rng` by [`sample_noise`]: `[K, B, A,
+    /// Z]`, or `[K, B, 1, Z]` broadcast over the agents when the noise is per scene.
     ///
     /// # Shapes
     /// - output: `positions [K, B, A, P, 2]`
@@ -528,8 +550,23 @@ impl<B: Backend> KiGan<B> {
         rng: &mut StdRng,
     ) -> Result<GeneratorOutput<B>, ModelError> {
         let (b, a, _) = batch.dims();
-        let noise = sample_noise([k, b, a, self.noise_dim], rng, &batch.mask.device());
+        let z = self.noise_dim;
+        let device = batch.mask.device();
+        let noise = if self.noise_per_scene {
+            sample_noise([k, b, 1, z], rng, &device).expand([k, b, a, z])
+        } else {
+            sample_noise([k, b, a, z], rng, &device)
+        };
         self.forward(batch, noise)
+    }
+
+    /// Who shares a noise vector, as [`keyed_noise`] takes it.
+    pub fn noise_mix(&self) -> NoiseMix {
+        if self.noise_per_scene {
+            NoiseMix::Scene
+        } else {
+            NoiseMix::Agent
+        }
     }
 }
 
@@ -628,6 +665,7 @@ pub(crate) mod tests {
                 .with_pooling(Pooling::SocialLstm)
                 .with_pool_every_step(true),
             base.clone().with_pooling(Pooling::None),
+            base.clone().with_noise_mix(NoiseMix::Scene),
             base.clone()
                 .with_velocity_source(VelocitySource::Ego)
                 .with_pool_include_self(false),
@@ -1083,6 +1121,99 @@ pub(crate) mod tests {
             let (count, missing) = params_without_grad(&model, &grads);
             assert!(count > 20, "only {count} parameters visited");
             assert!(missing.is_empty(), "{cfg}: no gradient for {missing:?}");
+        }
+    }
+
+    /// A batch whose scene 0 has two agents with identical inputs (agent 1 a copy of
+    /// agent 0), in slots 0 and 1 of 4.
+    fn twin_batch(obs_len: usize) -> HostBatch {
+        let mut h = synthetic_batch(&[3, 2], 4, obs_len, 21);
+        let t = obs_len;
+        let (xy, mo) = (h.obs_xy[..t * 2].to_vec(), h.obs_motion[..t * 4].to_vec());
+        h.obs_xy[t * 2..t * 4].copy_from_slice(&xy);
+        h.obs_motion[t * 4..t * 8].copy_from_slice(&mo);
+        h.class[1] = h.class[0];
+        let size = [h.size[0], h.size[1]];
+        h.size[2..4].copy_from_slice(&size);
+        h.noise_keys = vec![3, 4];
+        h
+    }
+
+    /// Per-scene noise: twins in one scene get the same samples (they see the same
+    /// inputs and, without pooling, nothing of each other), per-agent noise gives them
+    /// different ones; in both modes the samples of different scenes differ.
+    #[test]
+    fn scene_noise_is_shared_by_a_scenes_agents() {
+        let dev = Default::default();
+        let base = test_config().with_pooling(Pooling::None);
+        let host = twin_batch(base.obs_len);
+        let batch = SceneBatch::<B>::from_host(&host, &dev).expect("valid batch");
+        let per = base.pred_len * 2;
+        for mix in [NoiseMix::Agent, NoiseMix::Scene] {
+            let model = base.clone().with_noise_mix(mix).init::<B>(&dev).unwrap();
+            assert_eq!(model.noise_mix(), mix);
+            let (k, b, a) = (3, 2, 4);
+            let sampled = to_vec(
+                model
+                    .sample(&batch, k, &mut StdRng::seed_from_u64(5))
+                    .unwrap()
+                    .positions,
+            );
+            let keyed = {
+                let noise = keyed_noise(&host, k, model.noise_dim, mix, 9);
+                let t = noise_tensor(noise, [k, b, a, model.noise_dim]);
+                to_vec(model.forward(&batch, t).unwrap().positions)
+            };
+            for v in [&sampled, &keyed] {
+                for kk in 0..k {
+                    let at = |bi: usize, ai: usize| {
+                        let o = ((kk * b + bi) * a + ai) * per;
+                        v[o..o + per].to_vec()
+                    };
+                    let twins_equal = at(0, 0) == at(0, 1);
+                    assert_eq!(twins_equal, mix == NoiseMix::Scene, "{mix:?} sample {kk}");
+                    assert_ne!(at(0, 0), at(1, 0));
+                }
+            }
+        }
+    }
+
+    /// Keyed scene noise: one `K × Z` block per scene, the same for each of its real
+    /// agents wherever they sit, zeros in padding, the same alone as in a batch, and
+    /// other than its per-agent draw only for agents after the first.
+    #[test]
+    fn keyed_scene_noise_is_one_block_per_scene() {
+        let (k, z) = (4, 3);
+        let mut h = synthetic_batch(&[2, 3], 5, 6, 1);
+        // Scene 1's real agents at slots 0, 2 and 4.
+        h.mask[5..10].copy_from_slice(&[1.0, 0.0, 1.0, 0.0, 1.0]);
+        h.noise_keys = vec![7, 8];
+        let noise = keyed_noise(&h, k, z, NoiseMix::Scene, 11);
+        let agent = keyed_noise(&h, k, z, NoiseMix::Agent, 11);
+        let at = |v: &[f32], kk: usize, bi: usize, ai: usize| {
+            let i = ((kk * 2 + bi) * 5 + ai) * z;
+            v[i..i + z].to_vec()
+        };
+        for kk in 0..k {
+            assert_eq!(at(&noise, kk, 0, 0), at(&noise, kk, 0, 1));
+            assert_eq!(at(&noise, kk, 1, 0), at(&noise, kk, 1, 2));
+            assert_eq!(at(&noise, kk, 1, 0), at(&noise, kk, 1, 4));
+            assert_ne!(at(&noise, kk, 0, 0), at(&noise, kk, 1, 0));
+            assert_eq!(at(&noise, kk, 1, 1), vec![0.0; z]);
+            assert_eq!(at(&noise, kk, 0, 4), vec![0.0; z]);
+            assert_eq!(at(&noise, kk, 1, 0), at(&agent, kk, 1, 0));
+            assert_ne!(at(&noise, kk, 1, 2), at(&agent, kk, 1, 2));
+        }
+        // Scene 1 alone, in a batch of its own with no padding around.
+        let mut alone = HostBatch::zeroed(1, 3, 6);
+        alone.mask.fill(1.0);
+        alone.noise_keys[0] = h.noise_keys[1];
+        let solo = keyed_noise(&alone, k, z, NoiseMix::Scene, 11);
+        for kk in 0..k {
+            assert_eq!(
+                solo[(kk * 3) * z..(kk * 3 + 1) * z],
+                at(&noise, kk, 1, 0)[..]
+            );
         }
     }
 }

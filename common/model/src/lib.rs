@@ -45,7 +45,7 @@ pub use checkpoint::{
     CheckpointError, Precision, load_discriminator, load_model, save_discriminator, save_model,
     save_model_with,
 };
-pub use config::{KiGanConfig, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
+pub use config::{KiGanConfig, NoiseMix, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
 pub use discriminator::{Discriminator, DiscriminatorConfig};
 pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
 pub use loss::{
