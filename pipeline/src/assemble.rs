@@ -177,10 +177,10 @@ impl Assemble {
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
         let _g1 = ws
             .attach_notification(self.frames.listener())
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         let _g2 = ws
             .attach_notification(&stop_waker)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         let mut assembler = Assembler::new(self.wcfg)?;
         let mut recording: Option<u32> = None;
         let mut fd = FrameData::default();

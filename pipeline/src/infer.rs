@@ -508,10 +508,10 @@ impl Infer {
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
         let _g1 = ws
             .attach_notification(self.windows.listener())
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         let _g2 = ws
             .attach_notification(&stop_waker)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         tracing::info!(
             input = self.windows.name(),
             output = self.predictions.name(),

@@ -263,47 +263,55 @@ impl Names {
     }
 }
 
-/// Why an iceoryx2 operation failed. Every message names the iceoryx2 service.
+/// The iceoryx2 error behind an [`IpcError`], kept as its source.
+pub type Cause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Why an iceoryx2 operation failed. Every message names the iceoryx2 service; the
+/// iceoryx2 error is the source.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
-    #[error("ipc: invalid service name {service:?}: {cause}")]
-    Name { service: String, cause: String },
-    #[error("ipc: cannot create the iceoryx2 node {node:?}: {cause}")]
-    Node { node: String, cause: String },
-    #[error("ipc: cannot open or create service {service} ({pattern}): {cause}")]
+    #[error("ipc: invalid service name {service:?}: {source}")]
+    Name { service: String, source: Cause },
+    #[error("ipc: cannot create the iceoryx2 node {node:?}: {source}")]
+    Node { node: String, source: Cause },
+    #[error("ipc: cannot open or create service {service} ({pattern}): {source}")]
     Service {
         service: String,
         pattern: &'static str,
-        cause: String,
+        source: Cause,
     },
-    #[error("ipc: cannot create the {port} port on service {service}: {cause}")]
+    #[error("ipc: cannot create the {port} port on service {service}: {source}")]
     Port {
         service: String,
         port: &'static str,
-        cause: String,
+        source: Cause,
     },
-    #[error("ipc: cannot loan a sample on service {service}: {cause}")]
-    Loan { service: String, cause: String },
-    #[error("ipc: cannot send on service {service}: {cause}")]
-    Send { service: String, cause: String },
-    #[error("ipc: cannot receive on service {service}: {cause}")]
-    Receive { service: String, cause: String },
-    #[error("ipc: event on service {service} failed: {cause}")]
-    Event { service: String, cause: String },
+    #[error("ipc: cannot loan a sample on service {service}: {source}")]
+    Loan { service: String, source: Cause },
+    #[error("ipc: cannot send on service {service}: {source}")]
+    Send { service: String, source: Cause },
+    #[error("ipc: cannot connect to the subscribers of service {service}: {source}")]
+    Connect { service: String, source: Cause },
+    #[error("ipc: cannot receive on service {service}: {source}")]
+    Receive { service: String, source: Cause },
+    #[error("ipc: cannot attach to the publisher of service {service}: {source}")]
+    Attach { service: String, source: Cause },
+    #[error("ipc: event on service {service} failed: {source}")]
+    Event { service: String, source: Cause },
     #[error("ipc: waitset failed: {0}")]
-    WaitSet(String),
+    WaitSet(#[source] Cause),
     #[error("ipc: {0}")]
     Stop(#[from] stop::StopError),
     #[error("ipc: stopped by signal {0} while sending on service {1}")]
     Stopped(i32, String),
     #[error("ipc: cannot list iceoryx2 nodes or services: {0}")]
-    List(String),
+    List(#[source] Cause),
 }
 
 fn service_name(s: &str) -> Result<ServiceName, IpcError> {
     ServiceName::new(s).map_err(|e| IpcError::Name {
         service: s.to_string(),
-        cause: format!("{e:?}"),
+        source: e.into(),
     })
 }
 
@@ -315,7 +323,7 @@ pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
     let config = iceoryx2_config();
     let node_name = NodeName::new(name).map_err(|e| IpcError::Node {
         node: name.to_string(),
-        cause: format!("{e:?}"),
+        source: e.into(),
     })?;
     let node = NodeBuilder::new()
         .name(&node_name)
@@ -324,7 +332,7 @@ pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
         .create::<Ipc>()
         .map_err(|e| IpcError::Node {
             node: name.to_string(),
-            cause: e.to_string(),
+            source: e.into(),
         })?;
     let c = node.try_cleanup_dead_nodes();
     if c.cleanups > 0 || c.failed_cleanups > 0 {
@@ -343,7 +351,7 @@ pub fn waitset() -> Result<WaitSet<Ipc>, IpcError> {
     WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|e| IpcError::WaitSet(e.to_string()))
+        .map_err(|e| IpcError::WaitSet(e.into()))
 }
 
 /// What one wait on a waitset ended with.
@@ -372,7 +380,7 @@ pub fn wait_once<F: FnMut(WaitSetAttachmentId<Ipc>) -> CallbackProgression>(
     match r {
         // `Interrupt`: some signal interrupted the wait; a stop is visible below.
         Ok(_) => {}
-        Err(e) => return Err(IpcError::WaitSet(e.to_string())),
+        Err(e) => return Err(IpcError::WaitSet(e.into())),
     }
     Ok(match stop::requested() {
         Some(s) => Wake::Stop(s),
@@ -391,7 +399,7 @@ fn event_service(node: &Node<Ipc>, name: &str) -> Result<EventFactory<Ipc>, IpcE
         .map_err(|e| IpcError::Service {
             service: name.to_string(),
             pattern: "event",
-            cause: e.to_string(),
+            source: e.into(),
         })
 }
 
@@ -412,7 +420,7 @@ fn pubsub_service<T: Debug + ZeroCopySend + 'static>(
         .map_err(|e| IpcError::Service {
             service: name.to_string(),
             pattern: "publish-subscribe",
-            cause: e.to_string(),
+            source: e.into(),
         })
 }
 
@@ -670,7 +678,7 @@ impl<T: Sequenced> Outlet<T> {
             .map_err(|e| IpcError::Port {
                 service: name.clone(),
                 port: "publisher",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         let wake_service = event_service(node, &name)?;
         let wake = wake_service
@@ -680,7 +688,7 @@ impl<T: Sequenced> Outlet<T> {
             .map_err(|e| IpcError::Port {
                 service: name.clone(),
                 port: "notifier",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         let done_name = names.done(spec);
         let done_service = event_service(node, &done_name)?;
@@ -690,7 +698,7 @@ impl<T: Sequenced> Outlet<T> {
             .map_err(|e| IpcError::Port {
                 service: done_name.clone(),
                 port: "listener",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         Ok(Outlet {
             service,
@@ -727,7 +735,7 @@ impl<T: Sequenced> Outlet<T> {
     pub fn loan(&mut self) -> Result<SampleMut<Ipc, T, ()>, IpcError> {
         let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
             service: self.name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })?;
         // SAFETY: `T: Pod`, so all-zero bytes are a valid `T`, and `write_bytes` (count 1)
         // initialises every byte of the payload: `assume_init` is sound.
@@ -761,7 +769,7 @@ impl<T: Sequenced> Outlet<T> {
             Some(s) => IpcError::Stopped(s, self.name.clone()),
             None => IpcError::Send {
                 service: self.name.clone(),
-                cause: e.to_string(),
+                source: e.into(),
             },
         })
     }
@@ -770,7 +778,7 @@ impl<T: Sequenced> Outlet<T> {
     pub fn wake(&self) -> Result<(), IpcError> {
         self.wake.notify().map(|_| ()).map_err(|e| IpcError::Event {
             service: self.name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })
     }
 
@@ -797,9 +805,9 @@ impl<T: Sequenced> Outlet<T> {
     pub fn connect(&self, timeout: Duration) -> Result<usize, IpcError> {
         self.publisher
             .update_connections()
-            .map_err(|e| IpcError::Send {
+            .map_err(|e| IpcError::Connect {
                 service: self.name.clone(),
-                cause: format!("cannot connect to the subscribers: {e:?}"),
+                source: e.into(),
             })?;
         let expected = self.subscribers();
         if expected == 0 {
@@ -811,11 +819,11 @@ impl<T: Sequenced> Outlet<T> {
         let stop_waker = stop::waker().ok();
         let _g1 = ws
             .attach_notification(&self.done)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         let _g2 = match &stop_waker {
             Some(w) => Some(
                 ws.attach_notification(w)
-                    .map_err(|e| IpcError::WaitSet(e.to_string()))?,
+                    .map_err(|e| IpcError::WaitSet(e.into()))?,
             ),
             None => None,
         };
@@ -823,7 +831,7 @@ impl<T: Sequenced> Outlet<T> {
             .notify_with_custom_event_id(EVENT_HELLO)
             .map_err(|e| IpcError::Event {
                 service: self.name.clone(),
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         let start = Instant::now();
         let mut acked = 0u64;
@@ -836,7 +844,7 @@ impl<T: Sequenced> Outlet<T> {
                 })
                 .map_err(|e| IpcError::Event {
                     service: self.name.clone(),
-                    cause: e.to_string(),
+                    source: e.into(),
                 })?;
             if acked as usize >= expected {
                 return Ok(acked as usize);
@@ -875,23 +883,23 @@ impl<T: Sequenced> Outlet<T> {
         let stop_waker = stop::waker().ok();
         let _g1 = ws
             .attach_notification(&self.done)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         let _g2 = match &stop_waker {
             Some(w) => Some(
                 ws.attach_notification(w)
-                    .map_err(|e| IpcError::WaitSet(e.to_string()))?,
+                    .map_err(|e| IpcError::WaitSet(e.into()))?,
             ),
             None => None,
         };
         let tick = ws
             .attach_interval(Duration::from_secs(1))
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         let start = Instant::now();
         loop {
             // Consume the notices before looking, so none is missed in between.
             self.done.try_wait(|_| {}).map_err(|e| IpcError::Event {
                 service: self.name.clone(),
-                cause: e.to_string(),
+                source: e.into(),
             })?;
             let left = self.subscribers();
             if left == 0 {
@@ -934,7 +942,7 @@ impl<T: Sequenced> Outlet<T> {
         };
         let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
             service: self.name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })?;
         // SAFETY: `T: Pod`; copying every byte of a valid `T` into the payload initialises
         // it completely, so `assume_init` is sound.
@@ -944,7 +952,7 @@ impl<T: Sequenced> Outlet<T> {
         };
         s.send().map_err(|e| IpcError::Send {
             service: self.name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })?;
         self.wake()
     }
@@ -1047,7 +1055,7 @@ impl<T: Sequenced> Inlet<T> {
             .map_err(|e| IpcError::Port {
                 service: name.clone(),
                 port: "subscriber",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         let wake_service = event_service(node, &name)?;
         let listener = wake_service
@@ -1056,7 +1064,7 @@ impl<T: Sequenced> Inlet<T> {
             .map_err(|e| IpcError::Port {
                 service: name.clone(),
                 port: "listener",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         let done_name = names.done(spec);
         let done_service = event_service(node, &done_name)?;
@@ -1067,7 +1075,7 @@ impl<T: Sequenced> Inlet<T> {
             .map_err(|e| IpcError::Port {
                 service: done_name.clone(),
                 port: "notifier",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         Ok(Inlet {
             subscriber: RefCell::new(Some(subscriber)),
@@ -1100,18 +1108,18 @@ impl<T: Sequenced> Inlet<T> {
             .try_wait(|a| hello |= a.id == EVENT_HELLO)
             .map_err(|e| IpcError::Event {
                 service: self.name.clone(),
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         if hello && let Some(sub) = self.subscriber.borrow().as_ref() {
-            sub.update_connections().map_err(|e| IpcError::Receive {
+            sub.update_connections().map_err(|e| IpcError::Attach {
                 service: self.name.clone(),
-                cause: format!("cannot attach to the publisher: {e:?}"),
+                source: e.into(),
             })?;
             self.done
                 .notify_with_custom_event_id(EVENT_ATTACHED)
                 .map_err(|e| IpcError::Event {
                     service: self.name.clone(),
-                    cause: e.to_string(),
+                    source: e.into(),
                 })?;
         }
         Ok(())
@@ -1125,7 +1133,7 @@ impl<T: Sequenced> Inlet<T> {
         };
         let s = sub.receive().map_err(|e| IpcError::Receive {
             service: self.name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })?;
         if let Some(s) = &s {
             self.seq.see(s.header().publisher_id(), s.payload().seq());
@@ -1164,7 +1172,7 @@ impl<T: Sequenced> Inlet<T> {
         self.subscriber.borrow_mut().take();
         self.done.notify().map(|_| ()).map_err(|e| IpcError::Event {
             service: self.name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })
     }
 }
@@ -1179,12 +1187,12 @@ pub fn announce_ready(node: &Node<Ipc>, names: &Names, stage: Stage) -> Result<(
         .map_err(|e| IpcError::Port {
             service: name.clone(),
             port: "notifier",
-            cause: e.to_string(),
+            source: e.into(),
         })?;
     n.notify_with_custom_event_id(EventId::new(stage as usize + 4))
         .map_err(|e| IpcError::Event {
             service: name.clone(),
-            cause: e.to_string(),
+            source: e.into(),
         })?;
     Ok(())
 }
@@ -1215,7 +1223,7 @@ impl ReadyListener {
             .map_err(|e| IpcError::Port {
                 service: name.clone(),
                 port: "listener",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         Ok(ReadyListener {
             listener,
@@ -1243,7 +1251,7 @@ impl ReadyListener {
             })
             .map_err(|e| IpcError::Event {
                 service: self.name.clone(),
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         Ok(out)
     }
@@ -1272,7 +1280,7 @@ pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::List(format!("{e:?}")))?;
+    .map_err(|e| IpcError::List(e.into()))?;
     for view in dead {
         match view.blocking_remove_stale_resources(Duration::from_secs(2)) {
             Ok(()) => report.dead_nodes_removed += 1,
@@ -1300,7 +1308,7 @@ pub fn services_under(prefix: &str) -> Result<Vec<String>, IpcError> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| IpcError::List(format!("{e:?}")))?;
+    .map_err(|e| IpcError::List(e.into()))?;
     out.sort();
     Ok(out)
 }

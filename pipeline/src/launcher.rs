@@ -682,7 +682,7 @@ impl Launcher {
             let stop_waker = stop::waker().map_err(IpcError::from)?;
             let child_waker = stop::child_waker().map_err(IpcError::from)?;
             let att =
-                |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.to_string());
+                |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
             let _g1 = ws.attach_notification(ready.listener()).map_err(att)?;
             let _g2 = ws.attach_notification(&stop_waker).map_err(att)?;
             let _g3 = ws.attach_notification(&child_waker).map_err(att)?;
@@ -710,7 +710,7 @@ impl Launcher {
                         |_| CallbackProgression::Continue,
                         deadline - now,
                     )
-                    .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+                    .map_err(|e| IpcError::WaitSet(e.into()))?;
                     sup.react();
                 }
                 if sup.busy() {
@@ -854,6 +854,54 @@ impl Launcher {
     }
 }
 
+/// Why a stage that ended is not started again (the supervisor then stops the others).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum NoRestart {
+    /// `--restart never`.
+    Never,
+    /// It failed before every stage was up.
+    BeforeStart,
+    /// A stop (Ctrl-C, SIGTERM) was requested.
+    StopRequested,
+    /// The launcher does not follow replay's frames, so it cannot resume it.
+    ReplayUnfollowed,
+    /// The launcher lost track of replay's frames.
+    ReplayLost,
+    /// Replay had sent its end of stream.
+    ReplayEnded,
+    /// The stage was restarted this many times already.
+    BudgetUsed(u32),
+    /// A stage it reads from has ended, and with it the end of stream.
+    UpstreamEnded(Stage),
+}
+
+impl std::fmt::Display for NoRestart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NoRestart::Never => write!(f, "restarts are off"),
+            NoRestart::BeforeStart => write!(f, "it failed before the pipeline started"),
+            NoRestart::StopRequested => write!(f, "a stop was requested"),
+            NoRestart::ReplayUnfollowed => write!(
+                f,
+                "replay is not restarted (the launcher does not follow its frames)"
+            ),
+            NoRestart::ReplayLost => write!(
+                f,
+                "replay is not restarted (the launcher lost track of its frames)"
+            ),
+            NoRestart::ReplayEnded => write!(
+                f,
+                "replay is not restarted (it had sent its end of stream already)"
+            ),
+            NoRestart::BudgetUsed(n) => write!(f, "its restart budget ({n}) is used up"),
+            NoRestart::UpstreamEnded(up) => write!(
+                f,
+                "it is not restarted because {up} has ended (its end of stream is gone)"
+            ),
+        }
+    }
+}
+
 struct Supervisor<'a> {
     children: &'a mut Vec<Child>,
     teardown_since: Option<Instant>,
@@ -965,8 +1013,13 @@ impl Supervisor<'_> {
                 } else if let (Some(stage), None) = (c.stage, self.teardown_since) {
                     match self.may_restart(stage) {
                         Ok(delay) => self.schedule_restart(f, usage, delay),
+                        Err(NoRestart::Never) => {
+                            eprintln!("kigan run: {f}; stopping the other stages");
+                            self.failures.push(f);
+                            self.begin_teardown(libc::SIGTERM);
+                        }
                         Err(why) => {
-                            eprintln!("kigan run: {f}; {why}stopping the other stages");
+                            eprintln!("kigan run: {f}; {why}; stopping the other stages");
                             self.failures.push(f);
                             self.begin_teardown(libc::SIGTERM);
                         }
@@ -1004,47 +1057,30 @@ impl Supervisor<'_> {
         }
     }
 
-    /// Whether `stage` may be started again now, and after what wait; else why not (as
-    /// the start of a sentence that goes on "stopping the other stages").
-    fn may_restart(&self, stage: Stage) -> Result<Duration, String> {
+    /// Whether `stage` may be started again now, and after what wait; else why not.
+    fn may_restart(&self, stage: Stage) -> Result<Duration, NoRestart> {
         if self.restart == Restart::Never {
-            return Err(String::new());
+            return Err(NoRestart::Never);
         }
         if self.started.is_none() {
-            return Err("it failed before the pipeline started; ".into());
+            return Err(NoRestart::BeforeStart);
         }
         // Ctrl-C reaches the stages too (one process group), maybe before the launcher
         // has seen it: a stage that ends then is not restarted.
         if stop::requested().is_some() {
-            return Err("a stop was requested; ".into());
+            return Err(NoRestart::StopRequested);
         }
         if stage == Stage::Replay {
             match &self.frames {
-                None => {
-                    return Err(
-                        "replay is not restarted (the launcher does not follow its frames); "
-                            .into(),
-                    );
-                }
-                Some(f) if f.broken.get() => {
-                    return Err(
-                        "replay is not restarted (the launcher lost track of its frames); ".into(),
-                    );
-                }
-                Some(f) if f.ended.get() => {
-                    return Err(
-                        "replay is not restarted (it had sent its end of stream already); ".into(),
-                    );
-                }
+                None => return Err(NoRestart::ReplayUnfollowed),
+                Some(f) if f.broken.get() => return Err(NoRestart::ReplayLost),
+                Some(f) if f.ended.get() => return Err(NoRestart::ReplayEnded),
                 Some(_) => {}
             }
         }
         let done = self.restarts.iter().filter(|r| r.stage == stage).count() as u32;
         if done >= self.restart_budget {
-            return Err(format!(
-                "its restart budget ({}) is used up; ",
-                self.restart_budget
-            ));
+            return Err(NoRestart::BudgetUsed(self.restart_budget));
         }
         self.upstream_running(stage)?;
         let factor = 1u32.checked_shl(done).unwrap_or(u32::MAX);
@@ -1056,16 +1092,12 @@ impl Supervisor<'_> {
     }
 
     /// Whether every stage `stage` reads from still runs (or is about to restart); else
-    /// why not, as in [`Supervisor::may_restart`].
-    fn upstream_running(&self, stage: Stage) -> Result<(), String> {
-        for up in upstream(stage) {
-            if !self.stage_running(*up) {
-                return Err(format!(
-                    "it is not restarted because {up} has ended (its end of stream is gone); "
-                ));
-            }
+    /// which one has ended.
+    fn upstream_running(&self, stage: Stage) -> Result<(), NoRestart> {
+        match upstream(stage).iter().find(|up| !self.stage_running(**up)) {
+            Some(up) => Err(NoRestart::UpstreamEnded(*up)),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     fn stage_running(&self, stage: Stage) -> bool {
@@ -1158,7 +1190,7 @@ impl Supervisor<'_> {
             }
             let spawned = match self.upstream_running(stage) {
                 Ok(()) => spawn(&self.exe, Some(stage), &args).map_err(|e| e.to_string()),
-                Err(why) => Err(why),
+                Err(why) => Err(why.to_string()),
             };
             match spawned {
                 Ok(mut c) => {
@@ -1171,8 +1203,7 @@ impl Supervisor<'_> {
                 }
                 Err(err) => {
                     eprintln!(
-                        "kigan run: cannot restart {stage}: {}; stopping the other stages",
-                        err.trim_end_matches("; ")
+                        "kigan run: cannot restart {stage}: {err}; stopping the other stages"
                     );
                     let e = &self.restarts[event];
                     self.failures.push(StageFailure {
@@ -1192,7 +1223,7 @@ impl Supervisor<'_> {
         let ws = ipc::waitset()?;
         let stop_waker = stop::waker().map_err(IpcError::from)?;
         let child_waker = stop::child_waker().map_err(IpcError::from)?;
-        let att = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.to_string());
+        let att = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
         let _g1 = ws.attach_notification(&stop_waker).map_err(att)?;
         let _g2 = ws.attach_notification(&child_waker).map_err(att)?;
         let frames = self.frames.clone();
@@ -1248,7 +1279,7 @@ impl Supervisor<'_> {
                 .map(|at| at.saturating_duration_since(Instant::now()))
                 .fold(timeout, Duration::min);
             ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
-                .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+                .map_err(|e| IpcError::WaitSet(e.into()))?;
         }
     }
 }

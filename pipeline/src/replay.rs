@@ -238,7 +238,7 @@ impl Replay {
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
         let _guard = ws
             .attach_notification(&stop_waker)
-            .map_err(|e| IpcError::WaitSet(e.to_string()))?;
+            .map_err(|e| IpcError::WaitSet(e.into()))?;
         tracing::info!(
             data = %self.cfg.data.display(),
             frames = self.ds.frames.len(),

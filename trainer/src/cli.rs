@@ -145,8 +145,8 @@ pub struct TrainArgs {
     /// --config sets `cv_residual` (chosen by an A/B, `bench/results/training.md`).
     #[arg(long, value_enum)]
     decoder: Option<DecoderArg>,
-    /// Who shares a noise vector (`KiGanConfig::noise_mix`). Default: per agent, unless
-    /// --config sets `noise_mix`.
+    /// Who shares a noise vector (`KiGanConfig::noise_mix`). Default: per scene, unless
+    /// --config sets `noise_mix` (chosen by an A/B, `bench/results/training.md`).
     #[arg(long, value_enum)]
     noise_mix: Option<NoiseMixArg>,
     /// Checkpoint directory.
@@ -243,7 +243,7 @@ pub struct TrainArgs {
 }
 
 fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
-    let mut residual_set = false;
+    let (mut residual_set, mut mix_set) = (false, false);
     let mut c = match &a.config {
         Some(p) => {
             let text =
@@ -251,6 +251,7 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
             let v: toml::Value =
                 toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
             residual_set = v.get("cv_residual").is_some();
+            mix_set = v.get("noise_mix").is_some();
             KiGanConfig::from_value_with_defaults(
                 serde_json::to_value(v).with_context(|| format!("reading {}", p.display()))?,
             )
@@ -279,11 +280,11 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
     if a.pool_every_step {
         c.pool_every_step = true;
     }
-    if let Some(m) = a.noise_mix {
-        c.noise_mix = match m {
-            NoiseMixArg::Agent => NoiseMix::Agent,
-            NoiseMixArg::Scene => NoiseMix::Scene,
-        };
+    match a.noise_mix {
+        Some(NoiseMixArg::Agent) => c.noise_mix = NoiseMix::Agent,
+        Some(NoiseMixArg::Scene) => c.noise_mix = NoiseMix::Scene,
+        None if mix_set => {}
+        None => c.noise_mix = NoiseMix::Scene,
     }
     match a.decoder {
         Some(d) => c.cv_residual = d == DecoderArg::CvResidual,
@@ -500,17 +501,24 @@ mod tests {
         assert!(config(&["--config", named, "--decoder", "cv-residual"]).cv_residual);
     }
 
-    /// Per-agent noise unless the flag or a configuration file says otherwise.
+    /// Noise per scene unless the flag or a configuration file that names `noise_mix`
+    /// says otherwise.
     #[test]
-    fn noise_mix_flag() {
-        assert_eq!(config(&[]).noise_mix, NoiseMix::Agent);
-        assert_eq!(config(&["--noise-mix", "scene"]).noise_mix, NoiseMix::Scene);
+    fn noise_mix_default_is_per_scene() {
+        assert_eq!(config(&[]).noise_mix, NoiseMix::Scene);
+        assert_eq!(config(&["--small"]).noise_mix, NoiseMix::Scene);
+        assert_eq!(config(&["--noise-mix", "agent"]).noise_mix, NoiseMix::Agent);
         let dir = tempfile::tempdir().unwrap();
-        let named = dir.path().join("named.toml");
-        std::fs::write(&named, "noise_mix = \"Scene\"\n").unwrap();
-        let named = named.to_str().unwrap();
-        assert_eq!(config(&["--config", named]).noise_mix, NoiseMix::Scene);
-        let c = config(&["--config", named, "--noise-mix", "agent"]);
-        assert_eq!(c.noise_mix, NoiseMix::Agent);
+        let (named, silent) = (
+            dir.path().join("named.toml"),
+            dir.path().join("silent.toml"),
+        );
+        std::fs::write(&named, "noise_mix = \"Agent\"\n").unwrap();
+        std::fs::write(&silent, "embedding_dim = 8\n").unwrap();
+        let (named, silent) = (named.to_str().unwrap(), silent.to_str().unwrap());
+        assert_eq!(config(&["--config", named]).noise_mix, NoiseMix::Agent);
+        assert_eq!(config(&["--config", silent]).noise_mix, NoiseMix::Scene);
+        let c = config(&["--config", named, "--noise-mix", "scene"]);
+        assert_eq!(c.noise_mix, NoiseMix::Scene);
     }
 }

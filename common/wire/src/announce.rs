@@ -28,22 +28,25 @@ pub fn model_service(prefix: &str) -> String {
     format!("{}/model", prefix.trim_end_matches('/'))
 }
 
+/// The iceoryx2 error behind an [`AnnounceError`], kept as its source.
+pub type Cause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 /// Why an announcement port could not be opened or used.
 #[derive(Debug, thiserror::Error)]
 pub enum AnnounceError {
     /// The node, service or port could not be created.
-    #[error("checkpoint announcements on {service}: {what}: {cause}")]
+    #[error("checkpoint announcements on {service}: {what}: {source}")]
     Open {
         service: String,
         what: &'static str,
-        cause: String,
+        source: Cause,
     },
     /// Notifying or waiting failed.
-    #[error("checkpoint announcements on {service}: {what}: {cause}")]
+    #[error("checkpoint announcements on {service}: {what}: {source}")]
     Io {
         service: String,
         what: &'static str,
-        cause: String,
+        source: Cause,
     },
 }
 
@@ -58,20 +61,20 @@ fn open_service(
     AnnounceError,
 > {
     let err = |what: &'static str| {
-        move |e: String| AnnounceError::Open {
+        move |e: Cause| AnnounceError::Open {
             service: service.to_string(),
             what,
-            cause: e,
+            source: e,
         }
     };
-    let name = NodeName::new(node_name).map_err(|e| err("node name")(format!("{e:?}")))?;
+    let name = NodeName::new(node_name).map_err(|e| err("node name")(e.into()))?;
     let node = NodeBuilder::new()
         .name(&name)
         .config(crate::iox::iceoryx2_config())
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(|e| err("node")(e.to_string()))?;
-    let sname = ServiceName::new(service).map_err(|e| err("service name")(format!("{e:?}")))?;
+        .map_err(|e| err("node")(e.into()))?;
+    let sname = ServiceName::new(service).map_err(|e| err("service name")(e.into()))?;
     let factory = node
         .service_builder(&sname)
         .event()
@@ -79,7 +82,7 @@ fn open_service(
         .max_listeners(8)
         .event_id_max_value(1)
         .open_or_create()
-        .map_err(|e| err("event service")(e.to_string()))?;
+        .map_err(|e| err("event service")(e.into()))?;
     Ok((node, factory))
 }
 
@@ -110,7 +113,7 @@ impl Announcer {
             .map_err(|e| AnnounceError::Open {
                 service: service.clone(),
                 what: "notifier",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         Ok(Announcer {
             service,
@@ -130,7 +133,7 @@ impl Announcer {
         self.notifier.notify().map_err(|e| AnnounceError::Io {
             service: self.service.clone(),
             what: "notify",
-            cause: e.to_string(),
+            source: e.into(),
         })
     }
 }
@@ -161,7 +164,7 @@ impl ModelListener {
             .map_err(|e| AnnounceError::Open {
                 service: service.clone(),
                 what: "listener",
-                cause: e.to_string(),
+                source: e.into(),
             })?;
         Ok(ModelListener {
             service,
@@ -178,15 +181,15 @@ impl ModelListener {
     /// Blocks until an announcement arrives or `timeout` passes, then takes every
     /// pending one. Returns whether any arrived.
     pub fn wait(&self, timeout: Duration) -> Result<bool, AnnounceError> {
-        let io = |e: String| AnnounceError::Io {
+        let io = |e: Cause| AnnounceError::Io {
             service: self.service.clone(),
             what: "wait",
-            cause: e,
+            source: e,
         };
         let n = self
             .listener
             .timed_wait(|_| {}, timeout)
-            .map_err(|e| io(e.to_string()))?;
+            .map_err(|e| io(e.into()))?;
         Ok(n > 0)
     }
 }
