@@ -31,6 +31,8 @@ use kigan_pipeline::ipc::{
     self, Delivery, FRAMES, Inlet, Names, Outlet, PREDICTIONS, ReadyListener, STATS, Sequenced,
     Stage, StageReport, WINDOWS,
 };
+use kigan_pipeline::launcher::RunReport;
+use kigan_pipeline::metrics::StageAccount;
 use kigan_tests::{bin, data_or_skip, write_arc_recording};
 use kigan_wire::msg::{MAX_AGENTS, Prediction, Window};
 
@@ -176,13 +178,42 @@ fn offline_cv(data: &Path, obs: usize, pred: usize) -> (u64, f64, f64) {
     (n, ade / n as f64, fde / n as f64)
 }
 
-fn u(v: &serde_json::Value, path: &[&str]) -> u64 {
-    let mut x = v;
-    for k in path {
-        x = &x[*k];
-    }
-    x.as_u64()
-        .unwrap_or_else(|| panic!("{} is not a count in the report: {x}", path.join(".")))
+/// Reads a run report (the file `kigan run --report` writes, or what the launcher
+/// prints; `what` names it in failures) as the launcher's [`RunReport`], strictly: the
+/// JSON must be exactly that report written back, no field missing and none the type
+/// does not model.
+fn parse_report(text: &str, what: &str) -> RunReport {
+    let r: RunReport = serde_json::from_str(text)
+        .unwrap_or_else(|e| panic!("{what} is not a run report: {e}\n{text}"));
+    let json: serde_json::Value = serde_json::from_str(text).expect("report JSON");
+    assert_eq!(
+        serde_json::to_value(&r).expect("a run report as JSON"),
+        json,
+        "{what} is not exactly a run report: a field missing, or one it does not model"
+    );
+    r
+}
+
+/// The run report written to `path`, read with [`parse_report`].
+fn report_of(path: &Path) -> RunReport {
+    let text = std::fs::read_to_string(path).expect("report written");
+    parse_report(&text, &path.display().to_string())
+}
+
+/// The account `stage` published of itself, from the run report; fails the test when
+/// the report has none.
+fn account<'a>(r: &'a RunReport, stage: &str) -> &'a StageAccount {
+    r.metrics
+        .stages
+        .get(stage)
+        .and_then(|e| e.account.as_ref())
+        .unwrap_or_else(|| panic!("no account of {stage}: {:?}", r.metrics.stages))
+}
+
+/// The window parts assemble published, from the run report; fails the test when the
+/// report lacks the count.
+fn windows_of(r: &RunReport) -> u64 {
+    r.metrics.windows.expect("the report counts the windows")
 }
 
 fn lossless_run_matches_offline(name: &str) {
@@ -208,60 +239,39 @@ fn lossless_run_matches_offline(name: &str) {
         "kigan run failed ({}):\n{stderr}",
         out.status
     );
-    let printed: serde_json::Value =
-        serde_json::from_slice(&out.stdout).expect("the launcher prints the report");
+    let printed = parse_report(
+        std::str::from_utf8(&out.stdout).expect("the launcher prints the report"),
+        "the printed report",
+    );
+    // Every field there, as the run report has it: `report_of` reads strictly.
     let r = report_of(&report_path);
     assert_eq!(printed, r, "printed and written reports differ");
-    for k in [
-        "frames",
-        "windows",
-        "predictions",
-        "scored",
-        "dropped",
-        "ade",
-        "fde",
-        "latency_ms",
-        "model_versions",
-    ] {
-        assert!(r.get(k).is_some(), "report lacks {k}: {r}");
-    }
-    assert_eq!(r["complete"], true);
+    let m = &r.metrics;
+    assert!(m.complete);
 
     // Nothing lost anywhere, every count agrees across the stages.
     let ds_frames = Dataset::load(&data).unwrap().frames.len() as u64;
-    assert_eq!(u(&r, &["dropped", "total"]), 0, "{}", r["dropped"]);
-    assert_eq!(u(&r, &["frames_replayed"]), ds_frames);
-    assert_eq!(u(&r, &["stages", "replay", "published"]), ds_frames);
-    assert_eq!(u(&r, &["stages", "assemble", "received"]), ds_frames);
-    assert_eq!(u(&r, &["frames"]), ds_frames, "frames received by metrics");
-    let windows = u(&r, &["windows"]);
+    assert_eq!(m.dropped.total, 0, "{:?}", m.dropped);
+    assert_eq!(m.frames_replayed, Some(ds_frames));
+    assert_eq!(account(&r, "replay").published, ds_frames);
+    assert_eq!(account(&r, "assemble").received, ds_frames);
+    assert_eq!(m.frames, ds_frames, "frames received by metrics");
+    let windows = windows_of(&r);
     assert!(windows > 1000, "{windows} windows");
-    assert_eq!(u(&r, &["stages", "infer", "received"]), windows);
-    assert_eq!(u(&r, &["stages", "infer", "rejected"]), 0);
-    assert_eq!(u(&r, &["stages", "infer", "published"]), windows);
-    assert_eq!(u(&r, &["predictions"]), windows);
-    assert_eq!(
-        u(&r, &["windows_scored"]) + u(&r, &["windows_unscorable"]),
-        windows
-    );
-    assert_eq!(
-        u(&r, &["scored"]) + u(&r, &["unscorable"]),
-        u(&r, &["agent_predictions"])
-    );
-    assert_eq!(
-        u(&r, &["agent_predictions"]),
-        u(&r, &["stages", "assemble", "agents"])
-    );
+    let infer = account(&r, "infer");
+    assert_eq!(infer.received, windows);
+    assert_eq!(infer.rejected, 0);
+    assert_eq!(infer.published, windows);
+    assert_eq!(m.predictions, windows);
+    assert_eq!(m.windows_scored + m.windows_unscorable, windows);
+    assert_eq!(m.scored + m.unscorable, m.agent_predictions);
+    assert_eq!(m.agent_predictions, account(&r, "assemble").agents);
 
     // The same accuracy as an offline evaluation of the same windows.
     let (n, ade, fde) = offline_cv(&data, 12, 12);
-    assert_eq!(
-        u(&r, &["scored"]),
-        n,
-        "scored agent-predictions vs offline windows"
-    );
-    let live_ade = r["ade"].as_f64().unwrap();
-    let live_fde = r["fde"].as_f64().unwrap();
+    assert_eq!(m.scored, n, "scored agent-predictions vs offline windows");
+    let live_ade = m.ade.unwrap();
+    let live_fde = m.fde.unwrap();
     assert!(
         (live_ade - ade).abs() < 1e-4,
         "live minADE {live_ade} vs offline {ade}"
@@ -270,25 +280,21 @@ fn lossless_run_matches_offline(name: &str) {
         (live_fde - fde).abs() < 1e-4,
         "live minFDE {live_fde} vs offline {fde}"
     );
-    let v0 = &r["model_versions"]["0"];
-    assert_eq!(u(v0, &["scored"]), n);
-    assert!((v0["ade"].as_f64().unwrap() - ade).abs() < 1e-4);
+    let v0 = &m.model_versions["0"];
+    assert_eq!(v0.scored, n);
+    assert!((v0.ade.unwrap() - ade).abs() < 1e-4);
     assert_cv_is_its_own_shadow(&r);
-    assert_eq!(u(&r, &["by_class", "pedestrian", "scored"]), n);
-    let lat = &r["latency_ms"];
-    let (p50, p99) = (lat["p50"].as_f64().unwrap(), lat["p99"].as_f64().unwrap());
-    assert!(p50 > 0.0 && p99 >= p50, "latency {lat}");
+    assert_eq!(m.by_class["pedestrian"].scored, n);
+    let lat = &m.latency_ms;
+    let (p50, p99) = (lat.p50, lat.p99);
+    assert!(p50 > 0.0 && p99 >= p50, "latency {lat:?}");
     for s in [
         "replay_to_assemble",
         "assemble_to_infer",
         "infer",
         "infer_to_metrics",
     ] {
-        assert_eq!(
-            u(lat, &["stages", s, "count"]),
-            windows,
-            "latency samples of {s}"
-        );
+        assert_eq!(lat.stages[s].count, windows, "latency samples of {s}");
     }
     assert!(
         prefix.leftovers().is_empty(),
@@ -330,48 +336,41 @@ fn lossy_run_counts_every_drop() {
         .arg(&report_path);
     run_ok(cmd, "kigan run (lossy)");
     let r = report_of(&report_path);
+    let m = &r.metrics;
+    assert!(m.complete, "end of stream must survive a lossy run");
+    let replayed = account(&r, "replay").published;
+    let frames_at_assemble = m.dropped.frames_at_assemble.expect("assemble's drops");
     assert_eq!(
-        r["complete"], true,
-        "end of stream must survive a lossy run"
-    );
-    let replayed = u(&r, &["stages", "replay", "published"]);
-    assert_eq!(
-        u(&r, &["stages", "assemble", "received"]) + u(&r, &["dropped", "frames_at_assemble"]),
+        account(&r, "assemble").received + frames_at_assemble,
         replayed
     );
+    assert_eq!(m.frames + m.dropped.frames_at_metrics, replayed);
+    let windows_at_infer = m.dropped.windows_at_infer.expect("infer's drops");
     assert_eq!(
-        u(&r, &["frames"]) + u(&r, &["dropped", "frames_at_metrics"]),
-        replayed
+        account(&r, "infer").received + windows_at_infer,
+        windows_of(&r)
     );
     assert_eq!(
-        u(&r, &["stages", "infer", "received"]) + u(&r, &["dropped", "windows_at_infer"]),
-        u(&r, &["windows"])
-    );
-    assert_eq!(
-        u(&r, &["predictions"]) + u(&r, &["dropped", "predictions_at_metrics"]),
-        u(&r, &["stages", "infer", "published"])
+        m.predictions + m.dropped.predictions_at_metrics,
+        account(&r, "infer").published
     );
     assert_infer_accounts(&r);
-    assert_eq!(
-        u(&r, &["windows_scored"]) + u(&r, &["windows_unscorable"]),
-        u(&r, &["predictions"])
-    );
-    eprintln!("lossy: dropped {}", r["dropped"]);
+    assert_eq!(m.windows_scored + m.windows_unscorable, m.predictions);
+    eprintln!("lossy: dropped {:?}", m.dropped);
 }
 
 /// Every window infer received was forecast, rejected or superseded, and the run's
 /// drop table shows the superseded ones.
-fn assert_infer_accounts(r: &serde_json::Value) {
-    let infer = |k: &str| u(r, &["stages", "infer", k]);
+fn assert_infer_accounts(r: &RunReport) {
+    let infer = account(r, "infer");
     assert_eq!(
-        infer("received"),
-        infer("published") + infer("rejected") + infer("superseded"),
-        "{}",
-        r["stages"]["infer"]
+        infer.received,
+        infer.published + infer.rejected + infer.superseded,
+        "{infer:?}"
     );
     assert_eq!(
-        u(r, &["dropped", "windows_superseded_at_infer"]),
-        infer("superseded")
+        r.metrics.dropped.windows_superseded_at_infer,
+        Some(infer.superseded)
     );
 }
 
@@ -523,9 +522,9 @@ fn killed_stage_is_named_and_rerun_starts_clean() {
         .arg(&report);
     run_ok(cmd, "kigan run (re-run)");
     let r = report_of(&report);
-    assert_eq!(r["complete"], true);
-    assert_eq!(u(&r, &["dropped", "total"]), 0);
-    assert_eq!(u(&r, &["predictions"]), u(&r, &["windows"]));
+    assert!(r.metrics.complete);
+    assert_eq!(r.metrics.dropped.total, 0);
+    assert_eq!(r.metrics.predictions, windows_of(&r));
 }
 
 fn scene(frame: u32, agents: usize) -> SceneWindow {
@@ -752,35 +751,24 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
         drop(windows);
         assert!(status.success(), "{path}: kigan run failed:\n{log}");
         let r = report_of(&report);
-        let infer = &r["stages"]["infer"];
-        assert_eq!(r["complete"], true, "{path}: {r}");
-        assert_eq!(u(infer, &["rejected"]), 2, "{path}: {infer}");
-        assert_eq!(
-            u(infer, &["rejected_by", "non_finite"]),
-            1,
-            "{path}: {infer}"
-        );
-        assert_eq!(
-            u(infer, &["rejected_by", "phase_code"]),
-            1,
-            "{path}: {infer}"
-        );
-        assert_eq!(
-            u(infer, &["rejected_by", "forecast_failed"]),
-            0,
-            "{path}: {infer}"
-        );
+        let m = &r.metrics;
+        let infer = account(&r, "infer");
+        assert!(m.complete, "{path}: {r:?}");
+        assert_eq!(infer.rejected, 2, "{path}: {infer:?}");
+        assert_eq!(infer.rejected_by.non_finite, 1, "{path}: {infer:?}");
+        assert_eq!(infer.rejected_by.phase_code, 1, "{path}: {infer:?}");
+        assert_eq!(infer.rejected_by.forecast_failed, 0, "{path}: {infer:?}");
         // Two publishers on one service: neither's windows count as lost.
-        assert_eq!(u(&r, &["dropped", "total"]), 0, "{path}: {}", r["dropped"]);
-        let assembled = u(&r, &["windows"]);
-        assert_eq!(u(infer, &["received"]), assembled + 3, "{path}: {infer}");
-        assert_eq!(u(infer, &["published"]), assembled + 1, "{path}: {infer}");
-        assert_eq!(u(&r, &["predictions"]), assembled + 1, "{path}");
+        assert_eq!(m.dropped.total, 0, "{path}: {:?}", m.dropped);
+        let assembled = windows_of(&r);
+        assert_eq!(infer.received, assembled + 3, "{path}: {infer:?}");
+        assert_eq!(infer.published, assembled + 1, "{path}: {infer:?}");
+        assert_eq!(m.predictions, assembled + 1, "{path}");
         // Every agent of the good window is scored, on top of what assemble's windows give.
         assert_eq!(
-            u(&r, &["scored"]),
+            m.scored,
             scorable + good.agents.len() as u64,
-            "{path}: {r}"
+            "{path}: {r:?}"
         );
         let version = if model.is_some() { "1" } else { "0" };
         assert_eq!(versions(&r), vec![version.to_string()], "{path}");
@@ -877,39 +865,26 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
     path
 }
 
-fn report_of(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).expect("report written"))
-        .expect("report JSON")
-}
-
-fn versions(r: &serde_json::Value) -> Vec<String> {
-    r["model_versions"]
-        .as_object()
-        .expect("model_versions")
-        .keys()
-        .cloned()
-        .collect()
+/// The model versions the run report scores, in its order.
+fn versions(r: &RunReport) -> Vec<String> {
+    r.metrics.model_versions.keys().cloned().collect()
 }
 
 /// Every window assembled was predicted and every prediction reached metrics.
-fn assert_nothing_lost(r: &serde_json::Value) {
-    assert_eq!(r["complete"], true, "{r}");
-    assert_eq!(u(r, &["dropped", "total"]), 0, "{}", r["dropped"]);
-    let windows = u(r, &["windows"]);
+fn assert_nothing_lost(r: &RunReport) {
+    let m = &r.metrics;
+    assert!(m.complete, "{r:?}");
+    assert_eq!(m.dropped.total, 0, "{:?}", m.dropped);
+    let windows = windows_of(r);
     assert!(windows > 100, "{windows} windows");
-    assert_eq!(u(r, &["stages", "infer", "received"]), windows);
-    assert_eq!(u(r, &["stages", "infer", "rejected"]), 0);
-    assert_eq!(u(r, &["stages", "infer", "superseded"]), 0);
-    assert_eq!(u(r, &["stages", "infer", "published"]), windows);
-    assert_eq!(u(r, &["predictions"]), windows);
-    assert_eq!(
-        u(r, &["windows_scored"]) + u(r, &["windows_unscorable"]),
-        windows
-    );
-    assert_eq!(
-        u(r, &["agent_predictions"]),
-        u(r, &["stages", "assemble", "agents"])
-    );
+    let infer = account(r, "infer");
+    assert_eq!(infer.received, windows);
+    assert_eq!(infer.rejected, 0);
+    assert_eq!(infer.superseded, 0);
+    assert_eq!(infer.published, windows);
+    assert_eq!(m.predictions, windows);
+    assert_eq!(m.windows_scored + m.windows_unscorable, windows);
+    assert_eq!(m.agent_predictions, account(r, "assemble").agents);
 }
 
 /// Live delivery with a model far slower than a max-speed replay: by default infer
@@ -943,18 +918,18 @@ fn overloaded_live_infer_forecasts_the_newest_window() {
         }
         run_ok(cmd, "kigan run (overloaded, live)");
         let r = report_of(&report);
-        assert_eq!(r["complete"], true, "{r}");
+        assert!(r.metrics.complete, "{r:?}");
         assert_infer_accounts(&r);
-        let superseded = u(&r, &["stages", "infer", "superseded"]);
+        let infer = account(&r, "infer");
         if serve_stale {
-            assert_eq!(superseded, 0, "{}", r["stages"]["infer"]);
+            assert_eq!(infer.superseded, 0, "{infer:?}");
         } else {
-            assert!(superseded > 0, "{}", r["stages"]["infer"]);
+            assert!(infer.superseded > 0, "{infer:?}");
         }
-        assert!(u(&r, &["predictions"]) > 0, "{r}");
+        assert!(r.metrics.predictions > 0, "{r:?}");
         eprintln!(
-            "serve_stale={serve_stale}: infer {} dropped {}",
-            r["stages"]["infer"], r["dropped"]
+            "serve_stale={serve_stale}: infer {infer:?} dropped {:?}",
+            r.metrics.dropped
         );
     }
 }
@@ -982,12 +957,12 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
     assert_nothing_lost(&r);
     // Served by the checkpoint from the first window: the baseline never ran.
     assert_eq!(versions(&r), vec!["1".to_string()]);
-    assert_eq!(u(&r, &["stages", "infer", "reloads"]), 0);
+    assert_eq!(account(&r, "infer").reloads, 0);
     for stage in ["replay", "assemble", "infer", "metrics"] {
         assert!(
-            r["processes"][stage]["user_s"].as_f64().is_some(),
-            "no CPU time for {stage}: {}",
-            r["processes"]
+            r.processes.get(stage).is_some_and(|p| p.user_s.is_finite()),
+            "no CPU time for {stage}: {:?}",
+            r.processes
         );
     }
 
@@ -1014,12 +989,12 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
     };
     let e = eval("7");
     assert_eq!(
-        u(&e, &["agents"]),
-        u(&r, &["scored"]),
+        e["agents"].as_u64().expect("agents in the eval JSON"),
+        r.metrics.scored,
         "scored agent-windows"
     );
-    for key in ["ade", "fde"] {
-        let (live, offline) = (r[key].as_f64().unwrap(), e[key].as_f64().unwrap());
+    for (key, live) in [("ade", r.metrics.ade), ("fde", r.metrics.fde)] {
+        let (live, offline) = (live.unwrap(), e[key].as_f64().unwrap());
         assert!(
             (live - offline).abs() <= 1e-5 * offline.max(1e-3),
             "live {key} {live} vs kigan eval {offline}"
@@ -1040,7 +1015,7 @@ fn run_with_midway(
     data: &Path,
     extra: &[&str],
     during: impl FnOnce(&str, &mut Launched),
-) -> (serde_json::Value, String) {
+) -> (RunReport, String) {
     let prefix = Prefix::new(test);
     let dir = tempfile::tempdir().unwrap();
     let report = dir.path().join("r.json");
@@ -1095,13 +1070,13 @@ fn hot_reload_mid_run_switches_versions_and_answers_every_window() {
         vec!["1".to_string(), "2".to_string()],
         "{log}"
     );
-    assert_eq!(u(&r, &["stages", "infer", "reloads"]), 1, "{log}");
-    assert_eq!(u(&r, &["stages", "infer", "reload_failures"]), 0);
+    assert_eq!(account(&r, "infer").reloads, 1, "{log}");
+    assert_eq!(account(&r, "infer").reload_failures, 0);
     // Both versions answered windows, and together they answered all of them.
-    let p1 = u(&r, &["model_versions", "1", "predictions"]);
-    let p2 = u(&r, &["model_versions", "2", "predictions"]);
+    let p1 = r.metrics.model_versions["1"].predictions;
+    let p2 = r.metrics.model_versions["2"].predictions;
     assert!(p1 > 0 && p2 > 0, "v1 {p1}, v2 {p2}");
-    assert_eq!(p1 + p2, u(&r, &["predictions"]));
+    assert_eq!(p1 + p2, r.metrics.predictions);
 }
 
 #[test]
@@ -1117,8 +1092,8 @@ fn truncated_checkpoint_is_ignored_while_the_old_model_keeps_serving() {
     });
     assert_nothing_lost(&r);
     assert_eq!(versions(&r), vec!["1".to_string()], "{log}");
-    assert_eq!(u(&r, &["stages", "infer", "reloads"]), 0);
-    assert_eq!(u(&r, &["stages", "infer", "reload_failures"]), 1, "{log}");
+    assert_eq!(account(&r, "infer").reloads, 0);
+    assert_eq!(account(&r, "infer").reload_failures, 1, "{log}");
     assert!(
         log.contains("checkpoint rejected") && log.contains("v000002"),
         "the rejection is not logged with the checkpoint's path:\n{log}"
@@ -1168,13 +1143,15 @@ fn run_with_the_trainer_serves_its_checkpoints_as_they_arrive() {
         served.iter().any(|&v| v > 0),
         "no checkpoint served (versions {served:?}):\n{log}"
     );
-    assert!(u(&r, &["stages", "infer", "reloads"]) >= 1);
+    assert!(account(&r, "infer").reloads >= 1);
     assert!(
-        r["processes"]["trainer"]["user_s"].as_f64().is_some(),
-        "{}",
-        r["processes"]
+        r.processes
+            .get("trainer")
+            .is_some_and(|p| p.user_s.is_finite()),
+        "{:?}",
+        r.processes
     );
-    if r["model_versions"].get("0").is_some() {
+    if r.metrics.model_versions.contains_key("0") {
         assert_cv_is_its_own_shadow(&r);
     }
 }
@@ -1220,22 +1197,21 @@ fn eval_ablation_prints_a_table_of_the_variants() {
 
 /// Version 0 (the constant-velocity baseline) scores exactly what its shadow scores,
 /// on every agent-window; the overall shadow covers every scored agent-prediction.
-fn assert_cv_is_its_own_shadow(r: &serde_json::Value) {
-    let v0 = &r["model_versions"]["0"];
-    assert_eq!(u(v0, &["cv_scored"]), u(v0, &["scored"]), "{v0}");
-    for (m, c) in [("ade", "cv_ade"), ("fde", "cv_fde")] {
-        let (model, cv) = (v0[m].as_f64().unwrap(), v0[c].as_f64().unwrap());
+fn assert_cv_is_its_own_shadow(r: &RunReport) {
+    let v0 = &r.metrics.model_versions["0"];
+    assert_eq!(v0.cv_scored, v0.scored, "{v0:?}");
+    for (m, model, cv) in [("ade", v0.ade, v0.cv_ade), ("fde", v0.fde, v0.cv_fde)] {
+        let (model, cv) = (model.unwrap(), cv.unwrap());
         assert!(
             (model - cv).abs() <= 1e-12,
             "v0 {m} {model} vs its shadow {cv}"
         );
     }
     assert_eq!(
-        u(r, &["cv_scored"]),
-        u(r, &["scored"]),
+        r.metrics.cv_scored, r.metrics.scored,
         "nothing lost, every shadow"
     );
-    assert!(r["cv_ade"].as_f64().is_some() && r["cv_fde"].as_f64().is_some());
+    assert!(r.metrics.cv_ade.is_some() && r.metrics.cv_fde.is_some());
 }
 
 /// Checkpoint `version` with validation minADE `val_ade` in `root`, written through the
@@ -1301,15 +1277,15 @@ fn a_checkpoint_with_a_worse_validation_score_is_not_promoted() {
             },
         );
         assert_nothing_lost(&r);
-        let infer = |k: &str| u(&r, &["stages", "infer", k]);
-        assert_eq!(infer("reload_failures"), 0, "{log}");
+        let infer = account(&r, "infer");
+        assert_eq!(infer.reload_failures, 0, "{log}");
         if policy == "best-val" {
             assert_eq!(
                 versions(&r),
                 vec!["1".to_string(), "3".to_string()],
                 "{log}"
             );
-            assert_eq!((infer("reloads"), infer("reload_skipped")), (1, 1), "{log}");
+            assert_eq!((infer.reloads, infer.reload_skipped), (1, 1), "{log}");
             assert!(
                 log.contains("validation minADE 0.9000 against 0.5000 of the serving v1"),
                 "the skip does not say why:\n{log}"
@@ -1320,13 +1296,12 @@ fn a_checkpoint_with_a_worse_validation_score_is_not_promoted() {
                 vec!["1".to_string(), "2".to_string(), "3".to_string()],
                 "{log}"
             );
-            assert_eq!((infer("reloads"), infer("reload_skipped")), (2, 0), "{log}");
+            assert_eq!((infer.reloads, infer.reload_skipped), (2, 0), "{log}");
         }
         // Every version is compared with constant velocity on its own agent-windows.
-        for v in versions(&r) {
-            let m = &r["model_versions"][v.as_str()];
-            assert_eq!(u(m, &["cv_scored"]), u(m, &["scored"]), "{m}");
-            assert!(m["cv_ade"].as_f64().is_some() && m["cv_fde"].as_f64().is_some());
+        for (v, m) in &r.metrics.model_versions {
+            assert_eq!(m.cv_scored, m.scored, "v{v}: {m:?}");
+            assert!(m.cv_ade.is_some() && m.cv_fde.is_some(), "v{v}: {m:?}");
         }
         assert!(log.contains("vs CV"), "{log}");
     }
@@ -1431,8 +1406,7 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         written.iter().any(|&v| v > 1),
         "the trainer wrote no checkpoint after the shipped one: {written:?}\n{log}"
     );
-    let infer = |r: &serde_json::Value, k: &str| u(r, &["stages", "infer", k]);
-    assert_eq!(infer(&r, "reload_failures"), 0, "{log}");
+    assert_eq!(account(&r, "infer").reload_failures, 0, "{log}");
     // Only checkpoints no worse on validation than the shipped model were promoted.
     for v in served.iter().skip(1) {
         let m = meta_of(&root.join(format!("v{:06}", v.parse::<u64>().unwrap())));
@@ -1441,7 +1415,7 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
             "{m}"
         );
     }
-    assert!(r["model_versions"]["1"]["cv_ade"].as_f64().is_some(), "{r}");
+    assert!(r.metrics.model_versions["1"].cv_ade.is_some(), "{r:?}");
     assert!(log.contains("vs CV"), "{log}");
     let latest = kigan_model::store::CheckpointDir::open(&root)
         .unwrap()
@@ -1502,10 +1476,10 @@ fn main_job_serves_the_shipped_model_and_fine_tunes_it() {
         Some(&1),
         "a fresh folder: {written:?}\n{log}"
     );
-    if r["model_versions"].get("0").is_some() {
+    if r.metrics.model_versions.contains_key("0") {
         assert_cv_is_its_own_shadow(&r);
     }
-    assert!(r["cv_ade"].as_f64().is_some(), "{r}");
+    assert!(r.metrics.cv_ade.is_some(), "{r:?}");
 }
 
 /// Waits until metrics' rolling line shows predictions arriving.
@@ -1523,7 +1497,7 @@ fn wait_for_predictions(run: &mut Launched) {
 /// A live run (the default restart policy) over a short generated recording at 2× real
 /// time, with the CV baseline; `stage` is killed with SIGKILL once predictions flow.
 /// Returns the report, the killed pid and the launcher's log.
-fn run_and_kill(stage: &str) -> (serde_json::Value, u32, String) {
+fn run_and_kill(stage: &str) -> (RunReport, u32, String) {
     let dir = tempfile::tempdir().unwrap();
     let data = generated_recording(dir.path(), 21, 0.5);
     let prefix = Prefix::new(&format!("restart-{stage}"));
@@ -1576,41 +1550,42 @@ fn run_and_kill(stage: &str) -> (serde_json::Value, u32, String) {
         prefix.leftovers()
     );
     let r = report_of(&report);
-    assert_eq!(r["complete"], true, "{r}");
+    assert!(r.metrics.complete, "{r:?}");
     // The new process saw its input to the end (it was not stopped for waiting in vain).
     if stage != "metrics" {
-        assert_eq!(r["stages"][stage]["complete"], true, "{}", r["stages"]);
+        assert!(account(&r, stage).complete, "{:?}", r.metrics.stages);
     }
     assert!(!log.contains("stopping it"), "{log}");
-    assert_eq!(u(&r, &["stages", stage, "restarts"]), 1, "{}", r["stages"]);
+    assert_eq!(
+        r.metrics.stages[stage].restarts,
+        Some(1),
+        "{:?}",
+        r.metrics.stages
+    );
     for other in ["replay", "assemble", "infer", "metrics"] {
         if other != stage {
-            assert_eq!(u(&r, &["stages", other, "restarts"]), 0, "{}", r["stages"]);
+            assert_eq!(
+                r.metrics.stages[other].restarts,
+                Some(0),
+                "{:?}",
+                r.metrics.stages
+            );
         }
     }
-    let events = r["restarts"].as_array().expect("restarts listed");
-    assert_eq!(events.len(), 1, "{}", r["restarts"]);
-    assert_eq!(events[0]["stage"], stage);
-    assert_eq!(events[0]["pid"].as_u64(), Some(pid as u64));
+    let events = &r.restarts;
+    assert_eq!(events.len(), 1, "{events:?}");
+    assert_eq!(events[0].stage.name(), stage);
+    assert_eq!(i64::from(events[0].pid), i64::from(pid));
     assert!(
-        events[0]["restarted_pid"].as_u64().is_some(),
-        "{}",
+        events[0].restarted_pid.is_some_and(|p| p >= 0),
+        "{:?}",
         events[0]
     );
     eprintln!(
-        "{stage} killed: restart {} dropped {} prediction publishers {} joined after {}",
-        events[0], r["dropped"], r["prediction_publishers"], r["joined_after"]
+        "{stage} killed: restart {:?} dropped {:?} prediction publishers {:?} joined after {:?}",
+        events[0], r.metrics.dropped, r.metrics.prediction_publishers, r.metrics.joined_after
     );
     (r, pid, log)
-}
-
-fn publishers(r: &serde_json::Value) -> Vec<u64> {
-    r["prediction_publishers"]
-        .as_array()
-        .expect("prediction_publishers")
-        .iter()
-        .map(|v| v.as_u64().unwrap())
-        .collect()
 }
 
 /// SIGKILL of infer in a live run: the launcher starts a new infer, the other stages
@@ -1620,26 +1595,29 @@ fn publishers(r: &serde_json::Value) -> Vec<u64> {
 #[test]
 fn killed_infer_is_restarted_and_predictions_go_on() {
     let (r, pid, _) = run_and_kill("infer");
-    let infer = |k: &str| u(&r, &["stages", "infer", k]);
-    assert_ne!(infer("pid"), pid as u64, "the report is the new infer's");
+    let m = &r.metrics;
+    let infer = account(&r, "infer");
+    assert_ne!(infer.pid, pid, "the report is the new infer's");
     assert_infer_accounts(&r);
-    let p = publishers(&r);
+    let p = &m.prediction_publishers;
     assert_eq!(p.len(), 2, "one entry per infer process: {p:?}");
     assert!(p[0] > 0 && p[1] > 0, "{p:?}");
     // Scored windows beyond what the killed infer answered: the new one's were scored.
-    assert!(u(&r, &["windows_scored"]) > p[0], "{r}");
+    assert!(m.windows_scored > p[0], "{r:?}");
     // The new infer saw every window assemble published after it joined.
-    let windows = u(&r, &["windows"]);
+    let windows = windows_of(&r);
     assert_eq!(
-        infer("joined_after") + infer("received") + infer("dropped"),
+        infer.joined_after + infer.received + infer.dropped,
         windows,
-        "{}",
-        r["stages"]["infer"]
+        "{infer:?}"
     );
-    let lost = u(&r, &["dropped", "windows_lost_in_infer_restarts"]);
-    assert_eq!(lost, infer("joined_after") - p[0]);
+    let lost = m
+        .dropped
+        .windows_lost_in_infer_restarts
+        .expect("windows lost in infer restarts");
+    assert_eq!(lost, infer.joined_after - p[0]);
     assert!(lost < windows / 2, "{lost} of {windows} windows lost");
-    assert!(u(&r, &["dropped", "total"]) >= lost);
+    assert!(m.dropped.total >= lost);
 }
 
 /// SIGKILL of assemble in a live run: a new assemble joins the frames mid-stream, infer
@@ -1647,23 +1625,23 @@ fn killed_infer_is_restarted_and_predictions_go_on() {
 #[test]
 fn killed_assemble_is_restarted_and_windows_go_on() {
     let (r, pid, _) = run_and_kill("assemble");
-    let assemble = |k: &str| u(&r, &["stages", "assemble", k]);
-    assert_ne!(
-        assemble("pid"),
-        pid as u64,
-        "the report is the new assemble's"
-    );
-    assert!(assemble("joined_after") > 0, "{}", r["stages"]["assemble"]);
-    assert!(assemble("published") > 0, "{}", r["stages"]["assemble"]);
+    let assemble = account(&r, "assemble");
+    assert_ne!(assemble.pid, pid, "the report is the new assemble's");
+    assert!(assemble.joined_after > 0, "{assemble:?}");
+    assert!(assemble.published > 0, "{assemble:?}");
     // Infer received the killed assemble's windows and the new one's.
     assert!(
-        u(&r, &["stages", "infer", "received"]) > assemble("published"),
-        "{}",
-        r["stages"]
+        account(&r, "infer").received > assemble.published,
+        "{:?}",
+        r.metrics.stages
     );
-    assert_eq!(publishers(&r).len(), 1, "infer was not restarted");
-    assert_eq!(u(&r, &["dropped", "windows_lost_in_infer_restarts"]), 0);
-    assert!(u(&r, &["windows_scored"]) > 0, "{r}");
+    assert_eq!(
+        r.metrics.prediction_publishers.len(),
+        1,
+        "infer was not restarted"
+    );
+    assert_eq!(r.metrics.dropped.windows_lost_in_infer_restarts, Some(0));
+    assert!(r.metrics.windows_scored > 0, "{r:?}");
 }
 
 /// SIGKILL of metrics in a live run: a new metrics joins mid-stream and writes the
@@ -1671,19 +1649,12 @@ fn killed_assemble_is_restarted_and_windows_go_on() {
 #[test]
 fn killed_metrics_is_restarted_and_writes_the_report() {
     let (r, _, _) = run_and_kill("metrics");
-    assert!(
-        u(&r, &["joined_after", "frames"]) > 0,
-        "{}",
-        r["joined_after"]
-    );
-    assert!(
-        u(&r, &["joined_after", "predictions"]) > 0,
-        "{}",
-        r["joined_after"]
-    );
-    assert!(u(&r, &["predictions"]) > 0, "{r}");
-    assert!(u(&r, &["windows_scored"]) > 0, "{r}");
-    assert_eq!(u(&r, &["stages", "infer", "joined_after"]), 0);
+    let m = &r.metrics;
+    assert!(m.joined_after.frames > 0, "{:?}", m.joined_after);
+    assert!(m.joined_after.predictions > 0, "{:?}", m.joined_after);
+    assert!(m.predictions > 0, "{r:?}");
+    assert!(m.windows_scored > 0, "{r:?}");
+    assert_eq!(account(&r, "infer").joined_after, 0);
 }
 
 /// SIGKILL of replay in a live run: a new replay resumes after the last frame the old
@@ -1692,22 +1663,18 @@ fn killed_metrics_is_restarted_and_writes_the_report() {
 #[test]
 fn killed_replay_resumes_after_its_last_frame() {
     let (r, pid, log) = run_and_kill("replay");
-    let replay = |k: &str| u(&r, &["stages", "replay", k]);
-    assert_ne!(replay("pid"), pid as u64, "the report is the new replay's");
+    let replay = account(&r, "replay");
+    assert_ne!(replay.pid, pid, "the report is the new replay's");
     assert!(log.contains("replay resumes after frame"), "{log}");
     let recording = generated_frames(21, 0.5);
     // Frames before the resume point came from the old replay, the rest from the new.
-    assert!(replay("joined_after") > 0, "{}", r["stages"]["replay"]);
-    assert_eq!(replay("joined_after") + replay("published"), recording);
+    assert!(replay.joined_after > 0, "{replay:?}");
+    assert_eq!(replay.joined_after + replay.published, recording);
     // Nothing went back in time or came twice.
-    assert_eq!(
-        u(&r, &["stages", "assemble", "rejected_by", "out_of_order"]),
-        0,
-        "{}",
-        r["stages"]["assemble"]
-    );
-    assert!(u(&r, &["frames"]) <= recording, "{r}");
-    assert!(u(&r, &["windows_scored"]) > 0, "{r}");
+    let assemble = account(&r, "assemble");
+    assert_eq!(assemble.rejected_by.out_of_order, 0, "{assemble:?}");
+    assert!(r.metrics.frames <= recording, "{r:?}");
+    assert!(r.metrics.windows_scored > 0, "{r:?}");
 }
 
 /// Frames of the recording [`generated_recording`] makes for `seed` and `minutes`.
