@@ -703,6 +703,14 @@ fn take_reloads(
                     "infer: checkpoint ignored, the serving model stays"
                 );
             }
+            reload::Reload::Unreadable { error } => {
+                report.reload_failures += 1;
+                tracing::warn!(
+                    error = %error,
+                    serving = forecaster.version(),
+                    "infer: checkpoint folder unreadable, the serving model stays"
+                );
+            }
             reload::Reload::Skipped {
                 version,
                 val_ade,

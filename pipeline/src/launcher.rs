@@ -681,8 +681,7 @@ impl Launcher {
             let ws = ipc::waitset()?;
             let stop_waker = stop::waker().map_err(IpcError::from)?;
             let child_waker = stop::child_waker().map_err(IpcError::from)?;
-            let att =
-                |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
+            let att = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
             let _g1 = ws.attach_notification(ready.listener()).map_err(att)?;
             let _g2 = ws.attach_notification(&stop_waker).map_err(att)?;
             let _g3 = ws.attach_notification(&child_waker).map_err(att)?;

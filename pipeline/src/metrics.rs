@@ -948,8 +948,7 @@ impl Metrics {
     pub fn run(self) -> Result<(MetricsReport, Ending), MetricsError> {
         let ws = ipc::waitset()?;
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
-        let attach =
-            |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
+        let attach = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
         let _g1 = ws
             .attach_notification(self.frames.listener())
             .map_err(attach)?;

@@ -1079,6 +1079,31 @@ fn hot_reload_mid_run_switches_versions_and_answers_every_window() {
     assert_eq!(p1 + p2, r.metrics.predictions);
 }
 
+/// A `latest` pointer that names no checkpoint is counted once as a reload failure
+/// (not at every rescan that sees it again), and the serving model stays.
+#[test]
+fn malformed_latest_pointer_is_counted_while_the_old_model_keeps_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 14, 0.5);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let root = dir.path().join("ckpt");
+    write_checkpoint(&root, 1, dt, false);
+    let (r, log) = run_with_midway("bad-pointer", &root, &data, &[], |_, _| {
+        // Renamed into place, as the trainer writes pointers: a rescan never sees half.
+        let tmp = root.join("latest.tmp");
+        std::fs::write(&tmp, "v000009-garbage\n").unwrap();
+        std::fs::rename(&tmp, root.join(kigan_model::store::LATEST)).unwrap();
+    });
+    assert_nothing_lost(&r);
+    assert_eq!(versions(&r), vec!["1".to_string()], "{log}");
+    assert_eq!(account(&r, "infer").reloads, 0);
+    assert_eq!(account(&r, "infer").reload_failures, 1, "{log}");
+    assert!(
+        log.contains("checkpoint folder unreadable") && log.contains("v000009-garbage"),
+        "the broken pointer is not logged with what it names:\n{log}"
+    );
+}
+
 #[test]
 fn truncated_checkpoint_is_ignored_while_the_old_model_keeps_serving() {
     let dir = tempfile::tempdir().unwrap();

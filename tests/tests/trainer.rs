@@ -1,6 +1,7 @@
 //! The trainer: a tiny model overfits a small set (ADE well below constant velocity),
 //! resume continues exactly as an uninterrupted run, checkpoints round-trip, and
-//! `kigan-train` writes a final checkpoint on Ctrl-C with `latest` pointing at it.
+//! `kigan-train` writes a final checkpoint on Ctrl-C with `latest` pointing at it, and
+//! a second one pointed at the same folder meanwhile refuses.
 
 use std::process::Command;
 use std::sync::Arc;
@@ -318,6 +319,19 @@ fn ctrl_c_writes_a_final_checkpoint_and_latest_points_at_it() {
         );
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
+    // A second trainer pointed at the same folder refuses while the first holds it.
+    let second = Command::new(bin("kigan-train"))
+        .arg("--data")
+        .arg(&rec)
+        .arg("--out")
+        .arg(&out)
+        .args(["--small", "--obs", "8", "--pred", "8", "--max-steps", "1"])
+        .arg("--no-progress")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "the second trainer ran: {err}");
+    assert!(err.contains("another trainer"), "{err}");
     // SAFETY: plain kill(2) on our own child's pid.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let status = child.wait().unwrap();

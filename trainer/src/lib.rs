@@ -104,6 +104,9 @@ pub fn run<B: AutodiffBackend>(
     stop: Arc<AtomicBool>,
     on_checkpoint: &mut OnCheckpoint<'_>,
 ) -> Result<RunSummary, TrainError> {
+    // The folder first: a second trainer pointed at it refuses before loading anything.
+    let dir = CheckpointDir::open(&opts.out)?;
+    let _lock = dir.lock()?;
     let data = TrainData::load(&opts.data).map_err(|e| TrainError::Model(e.to_string()))?;
     tracing::info!(
         train = data.train.len(),
@@ -112,7 +115,6 @@ pub fn run<B: AutodiffBackend>(
         "{}",
         data.description
     );
-    let dir = CheckpointDir::open(&opts.out)?;
     let mut model_cfg = opts.model.clone();
     model_cfg.obs_len = opts.data.obs_len;
     model_cfg.pred_len = opts.data.pred_len;

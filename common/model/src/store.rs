@@ -49,6 +49,12 @@ pub enum CkptDirError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// Another process (a second trainer) holds the folder's lock.
+    #[error(
+        "checkpoint dir {path}: another trainer is writing here (it holds {lock}); \
+         stop it or pick another folder"
+    )]
+    Locked { path: PathBuf, lock: PathBuf },
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CkptDirError + '_ {
@@ -322,6 +328,15 @@ pub fn resolve(path: &Path, pointers: &[&str]) -> Result<Option<(u64, PathBuf)>,
     Ok(None)
 }
 
+/// The file whose lock a checkpoint folder's writer holds ([`CheckpointDir::lock`]).
+pub const LOCK_FILE: &str = ".lock";
+
+/// A checkpoint folder's writer lock; released when dropped.
+#[derive(Debug)]
+pub struct DirLock {
+    _file: File,
+}
+
 /// A checkpoint directory.
 #[derive(Debug, Clone)]
 pub struct CheckpointDir {
@@ -363,6 +378,28 @@ impl CheckpointDir {
         let root = root.into();
         std::fs::create_dir_all(&root).map_err(io(&root))?;
         Ok(CheckpointDir { root })
+    }
+
+    /// Takes the folder's writer lock (an exclusive lock on `<root>/.lock`, held until
+    /// the returned guard drops or the process ends, however it ends), so that two
+    /// trainers never write checkpoints, pointers and temporary folders into one
+    /// folder at once. Readers (inference, `kigan eval`) take no lock.
+    pub fn lock(&self) -> Result<DirLock, CkptDirError> {
+        let path = self.root.join(LOCK_FILE);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(io(&path))?;
+        match file.try_lock() {
+            Ok(()) => Ok(DirLock { _file: file }),
+            Err(std::fs::TryLockError::WouldBlock) => Err(CkptDirError::Locked {
+                path: self.root.clone(),
+                lock: path,
+            }),
+            Err(std::fs::TryLockError::Error(e)) => Err(io(&path)(e)),
+        }
     }
 
     /// The root folder.
@@ -581,6 +618,26 @@ mod tests {
         assert_eq!(c.pointer(LATEST).unwrap().unwrap().0, 4);
         c.prune(2).unwrap();
         assert_eq!(c.versions().unwrap(), vec![1, 3, 4], "best (1) is kept");
+    }
+
+    /// One writer at a time: a second lock on the folder is refused (and names the
+    /// lock file) until the first is dropped.
+    #[test]
+    fn one_writer_holds_the_lock() {
+        let d = tempfile::tempdir().unwrap();
+        let c = CheckpointDir::open(d.path()).unwrap();
+        let first = c.lock().unwrap();
+        let again = CheckpointDir::open(d.path()).unwrap().lock();
+        match again {
+            Err(CkptDirError::Locked { lock, .. }) => assert_eq!(lock, d.path().join(LOCK_FILE)),
+            other => panic!("a second writer got {other:?}"),
+        }
+        drop(first);
+        c.lock().expect("free again once the first writer is gone");
+        assert!(
+            c.versions().unwrap().is_empty(),
+            "the lock file is no checkpoint"
+        );
     }
 
     #[test]

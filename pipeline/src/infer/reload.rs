@@ -105,6 +105,9 @@ pub enum Reload {
     Ready(Box<dyn Forecaster>),
     /// A checkpoint that was not taken into service.
     Failed { version: u64, error: LoadError },
+    /// The folder could not be read for a candidate (a malformed `latest` pointer, say):
+    /// handed over once for each new error, not at every rescan that sees it again.
+    Unreadable { error: LoadError },
     /// A checkpoint that was not promoted ([`promotes`]): its validation minADE and the
     /// serving model's.
     Skipped {
@@ -119,6 +122,7 @@ impl std::fmt::Debug for Reload {
         match self {
             Reload::Ready(m) => write!(f, "Ready({} v{})", m.name(), m.version()),
             Reload::Failed { version, error } => write!(f, "Failed(v{version}: {error})"),
+            Reload::Unreadable { error } => write!(f, "Unreadable({error})"),
             Reload::Skipped {
                 version,
                 val_ade,
@@ -245,10 +249,16 @@ fn watch(spec: ModelSpec, cfg: Watch, tx: Sender<Reload>, stop: Arc<AtomicBool>)
     });
     let mut since_scan = Duration::ZERO;
     let mut announced = true; // scan once at start
+    // The folder's last read error, so that one broken pointer is reported once.
+    let mut unreadable: Option<String> = None;
     while !stop.load(Ordering::SeqCst) {
         if announced || since_scan >= rescan {
             since_scan = Duration::ZERO;
-            match candidate(&spec.source) {
+            let found = candidate(&spec.source);
+            if found.is_ok() {
+                unreadable = None;
+            }
+            match found {
                 Ok(Some(c)) if c.version > seen => {
                     seen = c.version;
                     if !offer(&spec, &c, promote, &tx, &mut serving) {
@@ -256,7 +266,14 @@ fn watch(spec: ModelSpec, cfg: Watch, tx: Sender<Reload>, stop: Arc<AtomicBool>)
                     }
                 }
                 Ok(_) => {}
-                Err(e) => tracing::warn!(error = %e, "infer: reading the checkpoint folder failed"),
+                Err(e) if unreadable.as_deref() != Some(e.to_string().as_str()) => {
+                    tracing::warn!(error = %e, "infer: reading the checkpoint folder failed; the serving model stays");
+                    unreadable = Some(e.to_string());
+                    if tx.send(Reload::Unreadable { error: e }).is_err() {
+                        return;
+                    }
+                }
+                Err(_) => {}
             }
         }
         let slice = LISTEN_SLICE
