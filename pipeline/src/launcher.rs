@@ -437,43 +437,8 @@ impl Child {
     }
 }
 
-/// CPU time and peak memory of a reaped child (from `wait4`).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Usage {
-    pub pid: i32,
-    pub user_s: f64,
-    pub sys_s: f64,
-    pub max_rss_kib: i64,
-}
-
-fn send_signal(pid: i32, sig: i32) {
-    // SAFETY: kill(2) with a pid we spawned and have not reaped yet (so it cannot have
-    // been reused) and a valid signal number.
-    unsafe {
-        libc::kill(pid, sig);
-    }
-}
-
-/// Reaps `pid` if it has exited; returns its wait status and resource usage.
-fn try_reap(pid: i32) -> Option<(libc::c_int, Usage)> {
-    let mut status: libc::c_int = 0;
-    // SAFETY: all-zero bytes are a valid `rusage` (plain integers and timevals).
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: `status` and `ru` are valid out-pointers; WNOHANG never blocks.
-    let r = unsafe { libc::wait4(pid, &mut status, libc::WNOHANG, &mut ru) };
-    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    (r == pid).then(|| {
-        (
-            status,
-            Usage {
-                pid,
-                user_s: secs(ru.ru_utime),
-                sys_s: secs(ru.ru_stime),
-                max_rss_kib: ru.ru_maxrss,
-            },
-        )
-    })
-}
+pub use crate::process::Usage;
+use crate::process::{send_signal, try_reap};
 
 /// The launcher.
 #[derive(Debug)]

@@ -12,6 +12,7 @@ pub mod ipc;
 pub mod launcher;
 pub mod metrics;
 pub mod plot;
+pub mod process;
 pub mod reject;
 pub mod replay;
 pub mod stdout;

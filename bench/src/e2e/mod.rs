@@ -36,7 +36,6 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::fs::File;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -730,7 +729,7 @@ mod tests {
         let mut with = sample();
         with.processes.insert(
             "infer".into(),
-            kigan_pipeline::launcher::Usage {
+            kigan_pipeline::process::Usage {
                 pid: 9,
                 user_s: 3.5,
                 sys_s: 0.5,

@@ -3,17 +3,7 @@
 
 use super::*;
 
-pub(super) fn children_cpu() -> (f64, f64) {
-    // SAFETY: `rusage` is plain old data, valid when zeroed.
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: a valid `who` and a valid out-pointer; getrusage only writes `ru`.
-    let r = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut ru) };
-    if r != 0 {
-        return (0.0, 0.0);
-    }
-    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    (s(ru.ru_utime), s(ru.ru_stime))
-}
+use kigan_pipeline::process::{children_cpu, send_signal};
 
 pub(super) fn git(args: &[&str]) -> Option<String> {
     let out = Command::new("git")
@@ -257,21 +247,7 @@ pub(super) fn run_has_checkpoint(kigan: &Path) -> bool {
 }
 
 pub(super) fn check_cores_allowed(cores: &Cores) -> Result<()> {
-    // SAFETY: cpu_set_t is plain old data, valid when zeroed.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    // SAFETY: pid 0 = this thread; the size and pointer describe `set`.
-    let r = unsafe { libc::sched_getaffinity(0, size_of::<libc::cpu_set_t>(), &mut set) };
-    ensure!(
-        r == 0,
-        "sched_getaffinity failed: {}",
-        std::io::Error::last_os_error()
-    );
-    let allowed: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
-        .filter(|&c| {
-            // SAFETY: c < CPU_SETSIZE; CPU_ISSET only reads the set.
-            unsafe { libc::CPU_ISSET(c, &set) }
-        })
-        .collect();
+    let allowed = kigan_pipeline::process::allowed_cpus().context("sched_getaffinity")?;
     for c in &cores.0 {
         ensure!(
             allowed.contains(c),
@@ -284,25 +260,8 @@ pub(super) fn check_cores_allowed(cores: &Cores) -> Result<()> {
 
 /// Sets the CPU affinity of the child before exec, so that the launcher and every stage
 /// it starts run on `cores` only.
-pub(super) fn pin(cmd: &mut Command, cores: &Cores) {
-    // SAFETY: cpu_set_t is plain old data, valid when zeroed.
-    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    for &c in &cores.0 {
-        // SAFETY: c < CPU_SETSIZE (checked when parsed); CPU_SET only writes the set.
-        unsafe { libc::CPU_SET(c, &mut set) };
-    }
-    // The closure runs in the forked child before exec; it only calls
-    // sched_setaffinity(2) (a plain syscall, async-signal-safe) on a set built before the
-    // fork, and builds an io::Error from errno without allocating.
-    // SAFETY: only async-signal-safe work between fork and exec, as said above.
-    unsafe {
-        cmd.pre_exec(move || {
-            if libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set) != 0 {
-                return Err(std::io::Error::last_os_error());
-            }
-            Ok(())
-        });
-    }
+pub(super) fn pin(cmd: &mut Command, cores: &Cores) -> Result<()> {
+    kigan_pipeline::process::pin(cmd, &cores.0).context("--cores")
 }
 
 /// Waits for the child, killing it (SIGTERM, then SIGKILL) past `timeout`.
@@ -325,8 +284,7 @@ pub(super) fn wait_with_timeout(
         match termed {
             None if start.elapsed() > timeout => {
                 eprintln!("e2e: run exceeded {timeout:?}; sending SIGTERM");
-                // SAFETY: kill(2) on our own unreaped child (its pid cannot be reused).
-                unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+                send_signal(child.id() as i32, libc::SIGTERM);
                 termed = Some(Instant::now());
             }
             Some(t) if t.elapsed() > KILL_GRACE => {
@@ -391,7 +349,7 @@ pub(super) fn one_run(
         cmd.args(["--device", d]);
     }
     if let Some(cores) = &args.cores {
-        pin(&mut cmd, cores);
+        pin(&mut cmd, cores)?;
     }
     let shown = format!(
         "{}{}",
