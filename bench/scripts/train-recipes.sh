@@ -70,7 +70,9 @@ if [ ! -d "$S/drone-s1" ]; then
 fi
 CQ="$DATA/sind/chongqing_6_22_NR_1"
 CC="$DATA/sind/changchun_pudong_507_009"
-COMMON="--epochs 10000 --max-minutes $MINUTES --k 20 --batch $BATCH --no-progress --json --keep 2 --lr-patience 4 --early-stop 12 ${ARGS:-}"
+# What every run gets (the first round adds its budget and the plateau halving).
+BASE="--epochs 10000 --k 20 --batch $BATCH --no-progress --json --keep 2 --early-stop 12 ${ARGS:-}"
+COMMON="$BASE --max-minutes $MINUTES --lr-patience 4"
 [ -z "${INIT_FROM:-}" ] && [ -n "$CFG" ] && COMMON="--config $CFG $COMMON"
 VEH="--data $S/drone-s1 --val $S/drone-s3 --val-windows 512"
 VEH_SMOOTH="--data $S/s1 --val $S/s3 --val-windows 512"
@@ -165,8 +167,7 @@ if [ "${FINISH_MIN:-0}" != 0 ]; then
     names+=("$n-fin")
     while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
     # shellcheck disable=SC2086
-    ( RUST_LOG=info "$KT" $args --device $DEVICE --epochs 10000 --max-minutes "$FINISH_MIN" --k 20 \
-        --batch $BATCH --no-progress --json --keep 2 --early-stop 12 ${ARGS:-} \
+    ( RUST_LOG=info "$KT" $args --device $DEVICE $BASE --max-minutes "$FINISH_MIN" \
         --lr-g "${FINISH_LR_G:-1e-4}" --lr-d "${FINISH_LR_D:-5e-5}" \
         --init-from "$RUNS/$n/$(cat "$RUNS/$n/best")" --out "$RUNS/$n-fin" \
         > "$RUNS/$n-fin.json" 2> "$RUNS/$n-fin.log"; echo "$(date +%T) $n-fin exit $?" ) &

@@ -977,13 +977,13 @@ impl Supervisor<'_> {
                 } else if let (Some(stage), None) = (c.stage, self.teardown_since) {
                     match self.may_restart(stage) {
                         Ok(delay) => self.schedule_restart(f, usage, delay),
-                        Err(NoRestart::Never) => {
-                            eprintln!("kigan run: {f}; stopping the other stages");
-                            self.failures.push(f);
-                            self.begin_teardown(libc::SIGTERM);
-                        }
                         Err(why) => {
-                            eprintln!("kigan run: {f}; {why}; stopping the other stages");
+                            // With restarts off there is nothing to explain.
+                            let why = match why {
+                                NoRestart::Never => String::new(),
+                                why => format!("{why}; "),
+                            };
+                            eprintln!("kigan run: {f}; {why}stopping the other stages");
                             self.failures.push(f);
                             self.begin_teardown(libc::SIGTERM);
                         }

@@ -6,7 +6,8 @@
 //!
 //! Decoder: an MLP over `[pool ; combined ; traffic]` gives `decoder_hidden −
 //! noise_dim` features, the noise `z ~ N(0, 1)` (one vector per sample and agent, or
-//! per sample and scene with [`NoiseMix::Scene`]) is appended, and the result is the decoder LSTM's initial hidden state (cell state 0).
+//! per sample and scene with [`NoiseMix::Scene`]) is appended, and the result is the
+//! decoder LSTM's initial hidden state (cell state 0).
 //! Each step feeds the embedding of the previous displacement (the last observed one
 //! first), reads out the next displacement, and the displacements are summed onto the
 //! last observed position. With `pool_every_step` the pooling is re-run after each
@@ -244,15 +245,15 @@ pub fn keyed_noise(
             if batch.mask[bi * a + ai] == 0.0 {
                 continue;
             }
-            let mut rng = rng_of(rank);
+            // Per agent: its own stream; per scene: the block drawn above.
+            let mut rng = (mix == NoiseMix::Agent).then(|| rng_of(rank));
             rank += 1;
             for kk in 0..k {
                 let i = ((kk * b + bi) * a + ai) * z;
-                match mix {
-                    NoiseMix::Agent => out[i..i + z]
-                        .iter_mut()
-                        .for_each(|v| *v = StandardNormal.sample(&mut rng)),
-                    NoiseMix::Scene => out[i..i + z].copy_from_slice(&shared[kk * z..(kk + 1) * z]),
+                let dst = &mut out[i..i + z];
+                match &mut rng {
+                    Some(rng) => dst.iter_mut().for_each(|v| *v = StandardNormal.sample(rng)),
+                    None => dst.copy_from_slice(&shared[kk * z..(kk + 1) * z]),
                 }
             }
         }

@@ -254,26 +254,26 @@ fn watch(spec: ModelSpec, cfg: Watch, tx: Sender<Reload>, stop: Arc<AtomicBool>)
     while !stop.load(Ordering::SeqCst) {
         if announced || since_scan >= rescan {
             since_scan = Duration::ZERO;
-            let found = candidate(&spec.source);
-            if found.is_ok() {
-                unreadable = None;
-            }
-            match found {
-                Ok(Some(c)) if c.version > seen => {
-                    seen = c.version;
-                    if !offer(&spec, &c, promote, &tx, &mut serving) {
-                        return;
+            match candidate(&spec.source) {
+                Ok(found) => {
+                    unreadable = None;
+                    if let Some(c) = found.filter(|c| c.version > seen) {
+                        seen = c.version;
+                        if !offer(&spec, &c, promote, &tx, &mut serving) {
+                            return;
+                        }
                     }
                 }
-                Ok(_) => {}
-                Err(e) if unreadable.as_deref() != Some(e.to_string().as_str()) => {
-                    tracing::warn!(error = %e, "infer: reading the checkpoint folder failed; the serving model stays");
-                    unreadable = Some(e.to_string());
-                    if tx.send(Reload::Unreadable { error: e }).is_err() {
-                        return;
+                Err(e) => {
+                    // The stage logs and counts it when it takes the hand-over.
+                    let text = e.to_string();
+                    if unreadable.as_ref() != Some(&text) {
+                        unreadable = Some(text);
+                        if tx.send(Reload::Unreadable { error: e }).is_err() {
+                            return;
+                        }
                     }
                 }
-                Err(_) => {}
             }
         }
         let slice = LISTEN_SLICE
