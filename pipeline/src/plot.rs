@@ -327,10 +327,11 @@ pub fn plot_losses(
     let chance_loss = 2.0 * std::f64::consts::LN_2;
     let panel_specs: [Panel; 3] = [
         Panel {
-            title: "variety loss (train) · minADE m (validation, dashed)",
+            title: "variety loss (train) · minADE m per agent, per scene (validation, dashed)",
             picks: vec![
                 ("variety", |e| Some(e.mean.variety)),
                 ("val minADE", |e| e.val_ade),
+                ("val minADE/scene", |e| e.val_scene_ade),
             ],
             log_y: true,
             fixed: None,

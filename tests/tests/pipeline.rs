@@ -834,6 +834,8 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
         loss_variety: 0.0,
         val_ade: None,
         val_fde: None,
+        val_scene_ade: None,
+        val_scene_fde: None,
         data_fingerprint: "test".into(),
         obs_len: 12,
         pred_len: 12,

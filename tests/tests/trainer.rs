@@ -10,7 +10,7 @@ use std::sync::atomic::AtomicBool;
 use burn::backend::NdArray;
 use kigan_data::dataset::Dataset;
 use kigan_model::eval::{EvalConfig, dataset_windows, evaluate_windows};
-use kigan_model::store::{CheckpointDir, LATEST};
+use kigan_model::store::{BEST, CheckpointDir, LATEST, Selection};
 use kigan_model::{ConstantVelocity, KiGanConfig, KiGanPredictor, load_model};
 use kigan_tests::{bin, write_arc_recording};
 use kigan_trainer::data::DataSpec;
@@ -228,6 +228,59 @@ fn resume_mid_epoch_equals_an_uninterrupted_run() {
         assert_eq!((x.epoch, x.step), (y.epoch, y.step));
         assert!((x.mean.variety - y.mean.variety).abs() < 1e-9 * x.mean.variety.abs().max(1.0));
         assert!((x.mean.d - y.mean.d).abs() < 1e-9);
+    }
+}
+
+/// Every checkpoint records its validation per agent and per scene (never the lower
+/// of the two), and `best` names the one with the lowest score of the run's
+/// selection, whichever the selection is.
+#[test]
+fn best_is_the_lowest_score_of_the_selection() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 6, 30);
+    for select in [Selection::Agent, Selection::Scene, Selection::Sum] {
+        let out = tmp.path().join(select.to_string());
+        let mut o = opts(&rec, &out, 6, 0);
+        o.train.keep = 10;
+        o.train.select = select;
+        let summary = run::<CpuBackend>(
+            &o,
+            Default::default(),
+            Arc::new(AtomicBool::new(false)),
+            &mut |_, _| {},
+        )
+        .unwrap();
+        let dir = CheckpointDir::open(&out).unwrap();
+        let metas: Vec<_> = dir
+            .versions()
+            .unwrap()
+            .into_iter()
+            .map(|v| CheckpointDir::meta(&dir.path_of(v)).unwrap())
+            .collect();
+        assert_eq!(metas.len(), 6, "one checkpoint an epoch");
+        for m in &metas {
+            let v = m.validation().expect("every epoch checkpoint is validated");
+            assert!(
+                v.scene_ade >= v.ade - 1e-9,
+                "{select}: per scene below per agent: {v:?}"
+            );
+        }
+        let lowest = metas
+            .iter()
+            .min_by(|a, b| {
+                a.score(select)
+                    .unwrap()
+                    .total_cmp(&b.score(select).unwrap())
+            })
+            .unwrap();
+        let (best, _) = dir.pointer(BEST).unwrap().unwrap();
+        assert_eq!(
+            best, lowest.version,
+            "{select}: best is not the lowest score"
+        );
+        assert_eq!(summary.best_score, lowest.score(select));
+        let scores: Vec<f64> = metas.iter().map(|m| m.score(select).unwrap()).collect();
+        eprintln!("{select}: scores {scores:?}, best v{best}");
     }
 }
 

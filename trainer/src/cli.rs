@@ -13,6 +13,7 @@ use clap::ValueEnum;
 use crate::data::DataSpec;
 use crate::gan::{Augment, ClipMode, DiscInput, TrainConfig};
 use crate::{RunOptions, run};
+use kigan_model::store::Selection;
 use kigan_model::{KiGanConfig, LossSpace, NoiseMix, Pooling, VarietyReduction};
 
 /// The process's command line with the program reduced to its file name (recorded in
@@ -44,6 +45,13 @@ enum Device {
 enum VarietyArg {
     Agent,
     Scene,
+}
+
+#[derive(Copy, Clone, Debug, ValueEnum)]
+enum SelectArg {
+    Agent,
+    Scene,
+    Sum,
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -190,6 +198,11 @@ pub struct TrainArgs {
     /// Stop after N validations without a new best (0 = off).
     #[arg(long, default_value_t = 0)]
     early_stop: usize,
+    /// The validation score that picks the `best` checkpoint and drives --lr-patience
+    /// and --early-stop: minADE per agent, per scene, or their sum (the default, by
+    /// measurement on ETH/UCY, `bench/results/training.md`).
+    #[arg(long, value_enum, default_value_t = SelectArg::Sum)]
+    select: SelectArg,
     #[arg(long, default_value_t = 50)]
     epochs: usize,
     /// Scenes per batch.
@@ -359,6 +372,11 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
             lr_patience: a.lr_patience,
             lr_half_life: a.lr_half_life,
             early_stop: a.early_stop,
+            select: match a.select {
+                SelectArg::Agent => Selection::Agent,
+                SelectArg::Scene => Selection::Scene,
+                SelectArg::Sum => Selection::Sum,
+            },
             ..TrainConfig::default()
         },
         out: a.out.clone(),
@@ -437,7 +455,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         }
     } else {
         eprintln!(
-            "kigan-train: {} steps, {} epochs in {:.0} s, {:.0} samples/s, D {:.3} (acc real {:.2}, fake {:.2}), val minADE {:?} minFDE {:?}, best {:?}, checkpoints {:?}",
+            "kigan-train: {} steps, {} epochs in {:.0} s, {:.0} samples/s, D {:.3} (acc real {:.2}, fake {:.2}), val minADE / minFDE per agent {:?} / {:?}, per scene {:?} / {:?}, best minADE {:?} (score {:?}), checkpoints {:?}",
             summary.steps,
             summary.epochs,
             summary.wall_s,
@@ -445,9 +463,12 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
             summary.last.d,
             summary.last.d_acc_real,
             summary.last.d_acc_fake,
-            summary.val_ade,
-            summary.val_fde,
+            summary.val.map(|v| v.ade),
+            summary.val.map(|v| v.fde),
+            summary.val.map(|v| v.scene_ade),
+            summary.val.map(|v| v.scene_fde),
             summary.best_val_ade,
+            summary.best_score,
             summary.checkpoints
         );
     }

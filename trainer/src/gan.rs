@@ -31,7 +31,7 @@ use kigan_model::{
     variety_loss_with,
 };
 
-use kigan_model::store::{CheckpointDir, CheckpointMeta, StepLosses};
+use kigan_model::store::{CheckpointDir, CheckpointMeta, Selection, StepLosses, Validation};
 
 /// How gradients are clipped before the optimizer step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -116,6 +116,8 @@ pub struct TrainConfig {
     pub lr_half_life: u64,
     /// Stop after this many validations in a row without a new best (0 = never).
     pub early_stop: usize,
+    /// The validation score that ranks checkpoints (`best`, plateau, early stop).
+    pub select: Selection,
     /// The discriminator's input.
     pub disc_input: DiscInput,
     /// Validate the step checkpoints (`checkpoint_every`) too, so that each carries a
@@ -148,6 +150,7 @@ impl Default for TrainConfig {
             lr_patience: 0,
             lr_half_life: 0,
             early_stop: 0,
+            select: Selection::Sum,
             disc_input: DiscInput::Scaled,
             validate_step_checkpoints: false,
         }
@@ -650,8 +653,9 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         batches
     }
 
-    /// minADE / minFDE on validation windows (inference on the inner backend).
-    pub fn validate(&self, windows: &[SceneWindow]) -> Option<(f64, f64)> {
+    /// minADE / minFDE per agent and per scene on validation windows (inference on
+    /// the inner backend).
+    pub fn validate(&self, windows: &[SceneWindow]) -> Option<Validation> {
         if windows.is_empty() {
             return None;
         }
@@ -685,7 +689,12 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             "validation",
         )
         .ok()?;
-        Some((r.ade, r.fde))
+        Some(Validation {
+            ade: r.ade,
+            fde: r.fde,
+            scene_ade: r.scene_ade,
+            scene_fde: r.scene_fde,
+        })
     }
 
     /// Writes a checkpoint (weights, configs, optimizer state, meta) atomically.

@@ -20,7 +20,7 @@ use crate::data::{DataSpec, TrainData};
 use crate::gan::{GanTrainer, TrainConfig, TrainError, make_batch};
 use kigan_model::store::{
     BEST, CheckpointDir, CheckpointMeta, EpochLog, LATEST, LOSSES_FILE, StepLosses, TrainProgress,
-    TrainRound, read_losses,
+    TrainRound, Validation, read_losses,
 };
 
 /// Everything one training run needs.
@@ -56,10 +56,12 @@ pub struct RunSummary {
     pub train_windows: usize,
     pub val_windows: usize,
     pub last: StepLosses,
-    pub val_ade: Option<f64>,
-    pub val_fde: Option<f64>,
-    /// Best validation minADE of the run and the checkpoint version that has it.
+    /// The last validation (per agent and per scene).
+    pub val: Option<Validation>,
+    /// The `best` checkpoint's validation minADE per agent, and its score under the
+    /// run's [`Selection`](kigan_model::store::Selection).
     pub best_val_ade: Option<f64>,
+    pub best_score: Option<f64>,
     /// Agent-windows per second of training (samples/s).
     pub samples_per_s: f64,
     /// Wall-clock seconds of this run.
@@ -207,14 +209,14 @@ pub fn run<B: AutodiffBackend>(
     let samples0 = progress.samples;
     let mut last = StepLosses::default();
     let mut checkpoints = Vec::new();
-    let mut val = (None, None);
+    let mut val: Option<Validation> = None;
     let mut interrupted = false;
     let mut early_stopped = false;
     let start_step = t.step;
 
     let mut save = |t: &mut GanTrainer<B>,
                     last: &StepLosses,
-                    val: (Option<f64>, Option<f64>),
+                    val: Option<Validation>,
                     progress: &TrainProgress,
                     checkpoints: &mut Vec<u64>|
      -> Result<(), TrainError> {
@@ -228,8 +230,10 @@ pub fn run<B: AutodiffBackend>(
             loss_g: last.g,
             loss_d: last.d,
             loss_variety: last.variety,
-            val_ade: val.0,
-            val_fde: val.1,
+            val_ade: val.map(|v| v.ade),
+            val_fde: val.map(|v| v.fde),
+            val_scene_ade: val.map(|v| v.scene_ade),
+            val_scene_fde: val.map(|v| v.scene_fde),
             data_fingerprint: data.fingerprint.clone(),
             obs_len: t.model_cfg.obs_len,
             pred_len: t.model_cfg.pred_len,
@@ -241,19 +245,20 @@ pub fn run<B: AutodiffBackend>(
         };
         let path = t.save(&dir, meta)?;
         dir.set_pointer(LATEST, version)?;
+        let select = t.cfg.select;
         let best_so_far = dir
             .pointer(BEST)?
             .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
-            .and_then(|m| m.val_ade)
+            .and_then(|m| m.score(select))
             .unwrap_or(f64::INFINITY);
-        if let Some(a) = val.0
+        if let Some(a) = val.and_then(|v| select.of(&v))
             && a < best_so_far
         {
             dir.set_pointer(BEST, version)?;
         }
         dir.prune(t.cfg.keep.max(1))?;
         checkpoints.push(version);
-        tracing::info!(version, step = t.step, epoch = t.epoch, val_ade = ?val.0, "checkpoint {}", path.display());
+        tracing::info!(version, step = t.step, epoch = t.epoch, val_ade = ?val.map(|v| v.ade), val_scene_ade = ?val.map(|v| v.scene_ade), "checkpoint {}", path.display());
         on_checkpoint(version, &path);
         Ok(())
     };
@@ -298,11 +303,11 @@ pub fn run<B: AutodiffBackend>(
             if t.cfg.checkpoint_every > 0 && t.step.is_multiple_of(t.cfg.checkpoint_every) {
                 let v = if t.cfg.validate_step_checkpoints {
                     t.validate(&data.val)
-                        .map_or((None, None), |(a, f)| (Some(a), Some(f)))
                 } else {
-                    (None, None)
+                    None
                 };
                 save(&mut t, &last, v, &progress, &mut checkpoints)?;
+                val = v;
             }
         }
         t.epoch += 1;
@@ -312,12 +317,9 @@ pub fn run<B: AutodiffBackend>(
         let validate_now =
             t.epoch.is_multiple_of(t.cfg.epochs_per_checkpoint.max(1)) || t.epoch >= t.cfg.epochs;
         val = if validate_now {
-            match t.validate(&data.val) {
-                Some((a, f)) => (Some(a), Some(f)),
-                None => (None, None),
-            }
+            t.validate(&data.val)
         } else {
-            (None, None)
+            None
         };
         tracing::info!(
             epoch = t.epoch,
@@ -327,8 +329,9 @@ pub fn run<B: AutodiffBackend>(
             g = mean.g,
             adv = mean.adv,
             variety = mean.variety,
-            val_ade = ?val.0,
-            val_fde = ?val.1,
+            val_ade = ?val.map(|v| v.ade),
+            val_fde = ?val.map(|v| v.fde),
+            val_scene_ade = ?val.map(|v| v.scene_ade),
             "epoch"
         );
         logs.push(EpochLog {
@@ -337,16 +340,18 @@ pub fn run<B: AutodiffBackend>(
             train_s: progress.train_s,
             lr_scale: t.lr_scale,
             mean,
-            val_ade: val.0,
-            val_fde: val.1,
+            val_ade: val.map(|v| v.ade),
+            val_fde: val.map(|v| v.fde),
+            val_scene_ade: val.map(|v| v.scene_ade),
+            val_scene_fde: val.map(|v| v.scene_fde),
         });
         write_losses(&losses_path, &logs)?;
         if !validate_now {
             continue;
         }
-        if let Some(a) = val.0 {
-            if progress.best_val_ade.is_none_or(|b| a < b) {
-                progress.best_val_ade = Some(a);
+        if let Some(a) = val.and_then(|v| t.cfg.select.of(&v)) {
+            if progress.best_score.is_none_or(|b| a < b) {
+                progress.best_score = Some(a);
                 progress.since_best = 0;
             } else {
                 progress.since_best += 1;
@@ -364,7 +369,7 @@ pub fn run<B: AutodiffBackend>(
         }
         save(&mut t, &last, val, &progress, &mut checkpoints)?;
         if early_stopped {
-            tracing::info!(epoch = t.epoch, "early stop: no new best validation minADE");
+            tracing::info!(epoch = t.epoch, select = %t.cfg.select, "early stop: no new best validation score");
             break;
         }
     }
@@ -375,27 +380,23 @@ pub fn run<B: AutodiffBackend>(
         .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
         .map(|m| m.step);
     if t.step > start_step && latest_step != Some(t.step) {
-        val = match t.validate(&data.val) {
-            Some((a, f)) => (Some(a), Some(f)),
-            None => (None, None),
-        };
+        val = t.validate(&data.val);
         save(&mut t, &last, val, &progress, &mut checkpoints)?;
     }
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64().max(1e-9);
-    let best_val_ade = dir
+    let best = dir
         .pointer(BEST)?
-        .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
-        .and_then(|m| m.val_ade);
+        .and_then(|(_, p)| CheckpointDir::meta(&p).ok());
     Ok(RunSummary {
         steps: t.step,
         epochs: t.epoch,
         train_windows: data.train.len(),
         val_windows: data.val.len(),
         last,
-        val_ade: val.0,
-        val_fde: val.1,
-        best_val_ade,
+        val,
+        best_val_ade: best.as_ref().and_then(|m| m.val_ade),
+        best_score: best.as_ref().and_then(|m| m.score(t.cfg.select)),
         samples_per_s: (progress.samples - samples0) as f64 / secs,
         wall_s: secs,
         checkpoints,

@@ -74,9 +74,15 @@ pub struct CheckpointMeta {
     pub loss_g: f64,
     pub loss_d: f64,
     pub loss_variety: f64,
-    /// Validation minADE / minFDE (m), if a validation set was given.
+    /// Validation minADE / minFDE (m) per agent, if a validation set was given.
     pub val_ade: Option<f64>,
     pub val_fde: Option<f64>,
+    /// Validation minADE / minFDE (m) per scene (one sample index for all of a
+    /// window's agents, [`crate::eval`]); absent in checkpoints older than the field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_scene_ade: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_scene_fde: Option<f64>,
     /// Hash of the training data (paths, sizes, window settings).
     pub data_fingerprint: String,
     pub obs_len: usize,
@@ -113,7 +119,81 @@ pub struct TrainRound {
     pub val_fde: Option<f64>,
 }
 
+/// A checkpoint's validation scores (m): minADE / minFDE per agent and per scene, the
+/// two protocols of [`crate::eval`].
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Validation {
+    pub ade: f64,
+    pub fde: f64,
+    pub scene_ade: f64,
+    pub scene_fde: f64,
+}
+
+/// Which validation score ranks checkpoints: it names the `best` pointer and drives
+/// the plateau halving and early stopping of the trainer.
+///
+/// Per agent alone rewards a spread of samples that no single one of them explains
+/// a whole scene with; per scene alone, one coherent guess. Their sum is the default:
+/// on the five ETH/UCY leave-one-out splits the checkpoints it chose on validation
+/// scored better on the held-out scenes, in both protocols, than the per-agent pick
+/// (`bench/results/training.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Selection {
+    /// Per-agent minADE.
+    Agent,
+    /// Per-scene minADE.
+    Scene,
+    /// Per-agent plus per-scene minADE.
+    #[default]
+    Sum,
+}
+
+impl Selection {
+    /// The score (lower is better) of per-agent and per-scene minADE; `None` when the
+    /// one it needs is missing (an unvalidated checkpoint, or one older than the
+    /// per-scene field), which ranks below every scored one.
+    pub fn score(self, ade: Option<f64>, scene_ade: Option<f64>) -> Option<f64> {
+        let s = match self {
+            Selection::Agent => ade?,
+            Selection::Scene => scene_ade?,
+            Selection::Sum => ade? + scene_ade?,
+        };
+        s.is_finite().then_some(s)
+    }
+
+    /// The score of a validation.
+    pub fn of(self, v: &Validation) -> Option<f64> {
+        self.score(Some(v.ade), Some(v.scene_ade))
+    }
+}
+
+impl std::fmt::Display for Selection {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Selection::Agent => "agent",
+            Selection::Scene => "scene",
+            Selection::Sum => "sum",
+        })
+    }
+}
+
 impl CheckpointMeta {
+    /// This checkpoint's validation, if it has every score.
+    pub fn validation(&self) -> Option<Validation> {
+        Some(Validation {
+            ade: self.val_ade?,
+            fde: self.val_fde?,
+            scene_ade: self.val_scene_ade?,
+            scene_fde: self.val_scene_fde?,
+        })
+    }
+
+    /// This checkpoint's score under `select` (see [`Selection::score`]).
+    pub fn score(&self, select: Selection) -> Option<f64> {
+        select.score(self.val_ade, self.val_scene_ade)
+    }
+
     /// The round that produced this checkpoint.
     pub fn round(&self) -> TrainRound {
         TrainRound {
@@ -147,8 +227,11 @@ pub struct TrainProgress {
     pub lr_scale: f64,
     /// Validations in a row without a new best.
     pub since_best: usize,
-    /// Best validation minADE so far in this run.
-    pub best_val_ade: Option<f64>,
+    /// Best validation score so far in this run, under its [`Selection`]. Progress
+    /// written before the selection existed named a per-agent minADE `best_val_ade`;
+    /// that is not a score of today's default, so it is not read: a run resumed from
+    /// it takes its next validation as the best so far.
+    pub best_score: Option<f64>,
     /// Loss sums of the steps of `epoch` trained so far.
     pub epoch_losses: LossSums,
     /// Training wall-clock seconds, over every resumed run.
@@ -163,7 +246,7 @@ impl Default for TrainProgress {
             batch_in_epoch: 0,
             lr_scale: 1.0,
             since_best: 0,
-            best_val_ade: None,
+            best_score: None,
             epoch_losses: Default::default(),
             train_s: 0.0,
             samples: 0,
@@ -290,6 +373,11 @@ pub struct EpochLog {
     pub mean: StepLosses,
     pub val_ade: Option<f64>,
     pub val_fde: Option<f64>,
+    /// Per scene; absent in logs older than the field.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_scene_ade: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub val_scene_fde: Option<f64>,
 }
 
 /// File of [`EpochLog`] lines in the checkpoint directory.
@@ -555,6 +643,8 @@ mod tests {
             loss_variety: 0.0,
             val_ade: None,
             val_fde: None,
+            val_scene_ade: None,
+            val_scene_fde: None,
             data_fingerprint: "x".into(),
             obs_len: 12,
             pred_len: 12,
@@ -657,5 +747,41 @@ mod tests {
             vec![1],
             "the half-written one is not a checkpoint"
         );
+    }
+
+    #[test]
+    fn selection_scores_by_agent_scene_or_their_sum() {
+        let mut m = meta(1);
+        m.val_ade = Some(0.25);
+        m.val_scene_ade = Some(0.5);
+        assert_eq!(m.score(Selection::Agent), Some(0.25));
+        assert_eq!(m.score(Selection::Scene), Some(0.5));
+        assert_eq!(m.score(Selection::Sum), Some(0.75));
+        // A checkpoint older than the per-scene field ranks only per agent.
+        m.val_scene_ade = None;
+        assert_eq!(m.score(Selection::Agent), Some(0.25));
+        assert_eq!(m.score(Selection::Sum), None);
+        m.val_ade = Some(f64::NAN);
+        assert_eq!(m.score(Selection::Agent), None, "NaN is no score");
+    }
+
+    #[test]
+    fn old_meta_and_progress_still_load() {
+        // A meta.json written before the per-scene fields, its progress naming the
+        // best score by its old name.
+        let mut v = serde_json::to_value(meta(3)).unwrap();
+        let o = v.as_object_mut().unwrap();
+        assert!(!o.contains_key("val_scene_ade"), "None is not written");
+        let p = o["progress"].as_object_mut().unwrap();
+        let best = p.remove("best_score").unwrap();
+        assert!(best.is_null());
+        p.insert("best_val_ade".into(), serde_json::json!(0.3));
+        let m: CheckpointMeta = serde_json::from_value(v).unwrap();
+        assert_eq!(
+            m.progress.best_score, None,
+            "a per-agent minADE is no sum score"
+        );
+        assert_eq!(m.val_scene_ade, None);
+        assert_eq!(m.validation(), None);
     }
 }
