@@ -189,6 +189,10 @@ pub struct TrainArgs {
     /// Weight of the adversarial term in the generator loss.
     #[arg(long, default_value_t = 1.0)]
     adv_weight: f32,
+    /// Weight of every sample's L2 error (averaged over K) beside the variety loss of
+    /// the best one: narrows the spread of the samples (0 = off).
+    #[arg(long, default_value_t = 0.0)]
+    mean_weight: f32,
     /// Halve the learning rates after N validations without a new best (0 = off).
     #[arg(long, default_value_t = 0)]
     lr_patience: usize,
@@ -348,6 +352,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
             keep: a.keep,
             epochs_per_checkpoint: a.epochs_per_checkpoint,
             adv_weight: a.adv_weight,
+            mean_weight: a.mean_weight,
             variety: match a.variety {
                 VarietyArg::Agent => VarietyReduction::Agent,
                 VarietyArg::Scene => VarietyReduction::Scene,

@@ -27,8 +27,8 @@ use kigan_model::eval::{EvalConfig, evaluate_windows, window_to_scene, windows_t
 use kigan_model::{
     Discriminator, DiscriminatorConfig, HostBatch, HostScene, KiGan, KiGanConfig, KiGanPredictor,
     LossSpace, SceneBatch, VarietyReduction, bce_masked, discriminator_accuracy,
-    generator_adversarial_loss, load_discriminator, load_model, save_discriminator, save_model,
-    variety_loss_with,
+    generator_adversarial_loss, load_discriminator, load_model, mean_sample_loss,
+    save_discriminator, save_model, variety_loss_with,
 };
 
 use kigan_model::store::{CheckpointDir, CheckpointMeta, Selection, StepLosses, Validation};
@@ -89,6 +89,9 @@ pub struct TrainConfig {
     pub clip: f32,
     /// Weight of the adversarial term in the generator loss.
     pub adv_weight: f32,
+    /// Weight of the error of every sample ([`mean_sample_loss`]) in the generator
+    /// loss, beside the variety loss of the best (0 = off).
+    pub mean_weight: f32,
     pub seed: u64,
     /// Validation samples K.
     pub k_val: usize,
@@ -137,6 +140,7 @@ impl Default for TrainConfig {
             g_steps: 1,
             clip: 1.5,
             adv_weight: 1.0,
+            mean_weight: 0.0,
             seed: 42,
             k_val: 20,
             val_windows: 512,
@@ -568,12 +572,26 @@ impl<B: AutodiffBackend> GanTrainer<B> {
                 self.cfg.variety,
                 self.cfg.loss_space,
             );
+            // The error of every sample, when weighted: not part of the logged variety.
+            let all = (self.cfg.mean_weight > 0.0).then(|| {
+                mean_sample_loss(
+                    o.positions.clone(),
+                    batch.truth.clone(),
+                    mask.clone(),
+                    last.clone(),
+                    self.cfg.loss_space,
+                )
+                .mul_scalar(self.cfg.mean_weight)
+            });
             let first = o.positions.narrow(0, 0, 1);
             let logits = self
                 .discriminator
                 .forward(Discriminator::join(batch.scene.obs_xy.clone(), first));
             let adv = generator_adversarial_loss(logits, mask.clone());
-            let loss = variety.clone() + adv.clone().mul_scalar(self.cfg.adv_weight);
+            let mut loss = variety.clone() + adv.clone().mul_scalar(self.cfg.adv_weight);
+            if let Some(all) = all {
+                loss = loss + all;
+            }
             let mut grads = GradientsParams::from_grads(loss.backward(), &self.generator);
             let norm = self.clip(&self.generator.clone(), &mut grads);
             g_stats = Some(vec![loss.inner(), adv.inner(), variety.inner(), norm]);

@@ -50,8 +50,8 @@ pub use discriminator::{Discriminator, DiscriminatorConfig};
 pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
 pub use loss::{
     DisplacementErrors, LossSpace, VarietyReduction, ade_fde, bce_masked, discriminator_accuracy,
-    discriminator_loss, displacement_errors, generator_adversarial_loss, min_ade_fde, variety_loss,
-    variety_loss_with,
+    discriminator_loss, displacement_errors, generator_adversarial_loss, mean_sample_loss,
+    min_ade_fde, variety_loss, variety_loss_with,
 };
 pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 

@@ -68,6 +68,30 @@ fn future_displacements<B: Backend>(future: Tensor<B, 5>, last: Tensor<B, 3>) ->
     future - prev
 }
 
+/// Every sample's squared L2 error summed over the horizon and both coordinates, in
+/// `space`: the one error both [`variety_loss_with`] and [`mean_sample_loss`] reduce.
+///
+/// # Shapes
+/// - `pred`: `[K, B, A, P, 2]`, `truth`: `[B, A, P, 2]`, `last`: `[B, A, 2]`
+/// - output: `[K, B, A]`
+fn sample_errors<B: Backend>(
+    pred: Tensor<B, 5>,
+    truth: Tensor<B, 4>,
+    last: Tensor<B, 3>,
+    space: LossSpace,
+) -> Tensor<B, 3> {
+    let (pred, truth) = match space {
+        LossSpace::Position => (pred, truth),
+        LossSpace::Displacement => (
+            future_displacements(pred, last.clone()),
+            future_displacements(truth.unsqueeze_dim::<5>(0), last).squeeze_dim::<4>(0),
+        ),
+    };
+    (pred - truth.unsqueeze_dim::<5>(0))
+        .square()
+        .sum_dims_squeeze::<3, usize>(&[3, 4])
+}
+
 /// The variety loss in any of its forms: [`variety_loss`] is `Agent` + `Position`.
 ///
 /// # Shapes
@@ -83,16 +107,7 @@ pub fn variety_loss_with<B: Backend>(
     space: LossSpace,
 ) -> Tensor<B, 1> {
     let [_, b, a, _, _] = pred.dims();
-    let (pred, truth) = match space {
-        LossSpace::Position => (pred, truth),
-        LossSpace::Displacement => (
-            future_displacements(pred, last.clone()),
-            future_displacements(truth.unsqueeze_dim::<5>(0), last).squeeze_dim::<4>(0),
-        ),
-    };
-    let err = (pred - truth.unsqueeze_dim::<5>(0))
-        .square()
-        .sum_dims_squeeze::<3, usize>(&[3, 4]); // [K,B,A]
+    let err = sample_errors(pred, truth, last, space); // [K,B,A]
     match reduction {
         VarietyReduction::Agent => masked_mean(err.min_dim(0).reshape([b, a]), mask),
         VarietyReduction::Scene => {
@@ -101,6 +116,29 @@ pub fn variety_loss_with<B: Backend>(
             best.sum() / mask.sum().clamp_min(1.0)
         }
     }
+}
+
+/// The error of every sample, not only the best: the squared L2 error of
+/// [`variety_loss_with`] averaged over the `K` samples and the real agents. The
+/// variety loss trains only each scene's best sample, so the others may stray as far
+/// as they like; a small weight of this term pulls all of them toward the truth and
+/// narrows the spread (a one-sample model trained on it alone is a plain L2
+/// regression).
+///
+/// # Shapes
+/// - `pred`: `[K, B, A, P, 2]`, `truth`: `[B, A, P, 2]`, `mask`: `[B, A]`,
+///   `last`: `[B, A, 2]`
+/// - output: `[1]`
+pub fn mean_sample_loss<B: Backend>(
+    pred: Tensor<B, 5>,
+    truth: Tensor<B, 4>,
+    mask: Tensor<B, 2>,
+    last: Tensor<B, 3>,
+    space: LossSpace,
+) -> Tensor<B, 1> {
+    let [_, b, a, _, _] = pred.dims();
+    let err = sample_errors(pred, truth, last, space); // [K,B,A]
+    masked_mean(err.mean_dim(0).reshape([b, a]), mask)
 }
 
 /// Discriminator accuracy on one side: the share of real agents whose logit is on the
@@ -370,8 +408,21 @@ mod tests {
         // (0,0) then (0,1) → 1. Per agent: min(0,1) + min(1,0) = 0; per scene: min(1,1)/2.
         assert!((run(Agent, Displacement) - 0.0).abs() < 1e-6);
         assert!((run(Scene, Displacement) - 0.5).abs() < 1e-6);
+        // Every sample: agent 0 (0 + 1) / 2, agent 1 (2 + 0) / 2 → (0.5 + 1) / 2 agents.
+        let all = |m: &Tensor<B, 2>| {
+            mean_sample_loss(
+                pred.clone(),
+                truth.clone(),
+                m.clone(),
+                last.clone(),
+                Position,
+            )
+            .into_scalar()
+        };
+        assert!((all(&mask) - 0.75).abs() < 1e-6);
         // Padding is ignored in the scene sum and the count.
         let pad = t(vec![1.0, 0.0], [1, 2]);
+        assert!((all(&pad) - 0.5).abs() < 1e-6);
         let v = variety_loss_with(pred, truth, pad, last, Scene, Position).into_scalar();
         assert!((v - 0.0).abs() < 1e-6, "{v}");
     }
