@@ -76,7 +76,7 @@ COMMON="$BASE --max-minutes $MINUTES --lr-patience 4"
 [ -z "${INIT_FROM:-}" ] && [ -n "$CFG" ] && COMMON="--config $CFG $COMMON"
 VEH="--data $S/drone-s1 --val $S/drone-s3 --val-windows 512"
 VEH_SMOOTH="--data $S/s1 --val $S/s3 --val-windows 512"
-PED="--augment rotate"
+PED="--augment ${PED_AUGMENT:-rotate}"
 
 recipe() {
   case "$1" in

@@ -76,6 +76,7 @@ enum DiscArg {
 enum AugmentArg {
     None,
     Rotate,
+    RotateScale,
 }
 
 #[derive(Copy, Clone, Debug, ValueEnum)]
@@ -179,7 +180,8 @@ pub struct TrainArgs {
     /// Gradient clipping by the global norm of each network or per tensor.
     #[arg(long, value_enum, default_value_t = ClipArg::Global)]
     clip_mode: ClipArg,
-    /// Training-scene augmentation (rotate: each scene by a random angle).
+    /// Training-scene augmentation (rotate: each scene by a random angle; rotate-scale:
+    /// also zoomed by a random factor in [0.8, 1.25]).
     #[arg(long, value_enum, default_value_t = AugmentArg::None)]
     augment: AugmentArg,
     /// The discriminator's input: displacements and their changes scaled by the
@@ -368,6 +370,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
             augment: match a.augment {
                 AugmentArg::None => Augment::None,
                 AugmentArg::Rotate => Augment::Rotate,
+                AugmentArg::RotateScale => Augment::RotateScale,
             },
             disc_input: match a.disc_input {
                 DiscArg::Scaled => DiscInput::Scaled,

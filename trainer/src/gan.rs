@@ -58,6 +58,22 @@ pub enum Augment {
     /// to one heading (ETH/UCY's HOTEL) are then no longer out of distribution. Not
     /// for one fixed site whose signal phases mean north–south / east–west.
     Rotate,
+    /// `Rotate`, and every scene zoomed about the same centre by its own factor,
+    /// log-uniform in [1/[`ZOOM`], [`ZOOM`]]: the walkers of another site walk faster
+    /// or slower, and another recording's metres are calibrated differently. Agent
+    /// sizes are kept.
+    RotateScale,
+}
+
+/// The largest zoom of [`Augment::RotateScale`] (and the inverse, the smallest).
+pub const ZOOM: f32 = 1.25;
+
+/// One training scene's augmentation: turned by `angle` (radians) and zoomed by
+/// `scale` about the mean last observed position of its real agents.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SceneTransform {
+    pub angle: f32,
+    pub scale: f32,
 }
 
 /// What the discriminator reads.
@@ -279,13 +295,19 @@ pub struct DeviceBatch<B: AutodiffBackend> {
     pub truth: Tensor<B, 4>,
 }
 
-/// Rotates every scene of a host batch and its ground truth by its own angle (radians)
-/// about the mean last observed position of its real agents: positions, velocities,
-/// accelerations and future positions alike.
-pub fn rotate_scenes(host: &mut HostBatch, truth: &mut [f32], pred_len: usize, angles: &[f32]) {
+/// Turns and zooms every scene of a host batch and its ground truth by its own
+/// [`SceneTransform`], about the mean last observed position of its real agents:
+/// positions, velocities, accelerations and future positions alike.
+pub fn transform_scenes(
+    host: &mut HostBatch,
+    truth: &mut [f32],
+    pred_len: usize,
+    transforms: &[SceneTransform],
+) {
     let (a, t) = (host.agents, host.obs_len);
-    for (b, &theta) in angles.iter().enumerate().take(host.scenes) {
-        let (sin, cos) = theta.sin_cos();
+    for (b, tr) in transforms.iter().enumerate().take(host.scenes) {
+        let (sin, cos) = tr.angle.sin_cos();
+        let (sin, cos) = (sin * tr.scale, cos * tr.scale);
         let rot = |x: f32, y: f32| (cos * x - sin * y, sin * x + cos * y);
         let (mut cx, mut cy, mut n) = (0.0f32, 0.0f32, 0.0f32);
         for ai in 0..a {
@@ -327,21 +349,21 @@ pub fn rotate_scenes(host: &mut HostBatch, truth: &mut [f32], pred_len: usize, a
     }
 }
 
-/// Packs windows into a device batch; `angles` (one per window) rotates each scene
-/// (see [`rotate_scenes`]).
+/// Packs windows into a device batch; `transforms` (one per window) turns and zooms
+/// each scene (see [`transform_scenes`]).
 pub fn make_batch<B: AutodiffBackend>(
     windows: &[&SceneWindow],
     obs_len: usize,
     pred_len: usize,
-    angles: Option<&[f32]>,
+    transforms: Option<&[SceneTransform]>,
     device: &B::Device,
 ) -> Result<DeviceBatch<B>, TrainError> {
     let scenes: Vec<HostScene> = windows.iter().map(|w| window_to_scene(w)).collect();
     let mut host =
         HostBatch::from_scenes(&scenes, obs_len).map_err(|e| TrainError::Model(e.to_string()))?;
     let mut truth = windows_truth(windows, host.agents, pred_len);
-    if let Some(angles) = angles {
-        rotate_scenes(&mut host, &mut truth, pred_len, angles);
+    if let Some(tr) = transforms {
+        transform_scenes(&mut host, &mut truth, pred_len, tr);
     }
     let scene =
         SceneBatch::from_host(&host, device).map_err(|e| TrainError::Model(e.to_string()))?;
@@ -498,17 +520,27 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         ))
     }
 
-    /// Random rotation angles for a batch of `n` scenes (the configured augmentation).
-    pub fn augment_angles(&mut self, n: usize) -> Option<Vec<f32>> {
+    /// Random transforms for a batch of `n` scenes (the configured augmentation).
+    pub fn augment(&mut self, n: usize) -> Option<Vec<SceneTransform>> {
         use rand::Rng;
-        match self.cfg.augment {
-            Augment::None => None,
-            Augment::Rotate => Some(
-                (0..n)
-                    .map(|_| self.rng.random_range(0.0..std::f32::consts::TAU))
-                    .collect(),
-            ),
-        }
+        let zoom = match self.cfg.augment {
+            Augment::None => return None,
+            Augment::Rotate => false,
+            Augment::RotateScale => true,
+        };
+        let ln = ZOOM.ln();
+        Some(
+            (0..n)
+                .map(|_| SceneTransform {
+                    angle: self.rng.random_range(0.0..std::f32::consts::TAU),
+                    scale: if zoom {
+                        self.rng.random_range(-ln..=ln).exp()
+                    } else {
+                        1.0
+                    },
+                })
+                .collect(),
+        )
     }
 
     /// Re-seeds the step's sampling stream. [`crate::run`] calls it before building
@@ -976,7 +1008,11 @@ mod tests {
         };
         let mut truth = vec![2.0, 0.0, 5.0, 7.0];
         let before = (host.clone(), truth.clone());
-        rotate_scenes(&mut host, &mut truth, 1, &[1.0]);
+        let turn = SceneTransform {
+            angle: 1.0,
+            scale: 1.0,
+        };
+        transform_scenes(&mut host, &mut truth, 1, &[turn]);
         let d = |p: &[f32], i: usize, j: usize| {
             ((p[2 * i] - p[2 * j]).powi(2) + (p[2 * i + 1] - p[2 * j + 1]).powi(2)).sqrt()
         };
@@ -1000,5 +1036,51 @@ mod tests {
             (host.obs_xy[2] - before.0.obs_xy[2]).abs() > 0.1,
             "it did rotate"
         );
+    }
+
+    /// A zoom by 2 without a turn doubles every offset from the centre (the mean last
+    /// observed position), every velocity and acceleration, and every future offset.
+    #[test]
+    fn zoom_scales_about_the_centre() {
+        let mut host = HostBatch {
+            scenes: 1,
+            agents: 2,
+            obs_len: 2,
+            obs_xy: vec![0.0, 0.0, 1.0, 0.0, 5.0, 5.0, 5.0, 6.0],
+            obs_motion: vec![
+                10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 2.0,
+            ],
+            class: vec![0, 0],
+            size: vec![1.0; 4],
+            phase: vec![0, 0],
+            mask: vec![1.0, 1.0],
+            noise_keys: vec![0],
+        };
+        let mut truth = vec![2.0, 0.0, 5.0, 7.0];
+        let before = (host.clone(), truth.clone());
+        let zoom = SceneTransform {
+            angle: 0.0,
+            scale: 2.0,
+        };
+        transform_scenes(&mut host, &mut truth, 1, &[zoom]);
+        // Centre: the last observed positions (1,0) and (5,6) → (3,3).
+        let c = [3.0f32, 3.0];
+        for (got, was) in host.obs_xy.chunks(2).zip(before.0.obs_xy.chunks(2)) {
+            for d in 0..2 {
+                assert!(
+                    (got[d] - c[d] - 2.0 * (was[d] - c[d])).abs() < 1e-5,
+                    "{got:?} {was:?}"
+                );
+            }
+        }
+        for (got, was) in truth.chunks(2).zip(before.1.chunks(2)) {
+            for d in 0..2 {
+                assert!((got[d] - c[d] - 2.0 * (was[d] - c[d])).abs() < 1e-5);
+            }
+        }
+        for (got, was) in host.obs_motion.iter().zip(&before.0.obs_motion) {
+            assert!((got - 2.0 * was).abs() < 1e-5);
+        }
+        assert_eq!(host.size, before.0.size, "sizes are kept");
     }
 }

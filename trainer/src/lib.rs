@@ -282,12 +282,12 @@ pub fn run<B: AutodiffBackend>(
             }
             let ws: Vec<&SceneWindow> = chunk.iter().map(|&i| &data.train[i]).collect();
             t.begin_step();
-            let angles = t.augment_angles(ws.len());
+            let transforms = t.augment(ws.len());
             let b = make_batch::<B>(
                 &ws,
                 t.model_cfg.obs_len,
                 t.model_cfg.pred_len,
-                angles.as_deref(),
+                transforms.as_deref(),
                 &t.device,
             )?;
             last = t.train_step(&b)?;
