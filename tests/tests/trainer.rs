@@ -51,6 +51,17 @@ fn opts(rec: &std::path::Path, out: &std::path::Path, epochs: usize, steps: u64)
     }
 }
 
+/// Trains `o` to its end on the CPU.
+fn train(o: &RunOptions) -> kigan_trainer::RunSummary {
+    run::<CpuBackend>(
+        o,
+        Default::default(),
+        Arc::new(AtomicBool::new(false)),
+        &mut |_, _| {},
+    )
+    .unwrap()
+}
+
 fn ade_of(ckpt: &std::path::Path, rec: &std::path::Path, k: usize) -> (f64, f64) {
     let ds = Dataset::load(rec).unwrap();
     let windows = dataset_windows(&ds, 8, 8, 2).unwrap();
@@ -93,13 +104,7 @@ fn tiny_model_overfits_a_small_set_well_below_cv() {
     let mut o = opts(&rec, &out, 320, 0);
     o.train.epochs_per_checkpoint = 80;
     o.train.adv_weight = 0.1;
-    let summary = run::<CpuBackend>(
-        &o,
-        Default::default(),
-        Arc::new(AtomicBool::new(false)),
-        &mut |_, _| {},
-    )
-    .unwrap();
+    let summary = train(&o);
     let (_, latest) = CheckpointDir::open(&out)
         .unwrap()
         .pointer(LATEST)
@@ -243,13 +248,7 @@ fn best_is_the_lowest_score_of_the_selection() {
         let mut o = opts(&rec, &out, 6, 0);
         o.train.keep = 10;
         o.train.select = select;
-        let summary = run::<CpuBackend>(
-            &o,
-            Default::default(),
-            Arc::new(AtomicBool::new(false)),
-            &mut |_, _| {},
-        )
-        .unwrap();
+        let summary = train(&o);
         let dir = CheckpointDir::open(&out).unwrap();
         let metas: Vec<_> = dir
             .versions()

@@ -988,11 +988,9 @@ mod tests {
         assert!((norm_of(&mut unclipped) - after).abs() < 1e-6 * after.max(1.0));
     }
 
-    /// Rotating a scene keeps its shape: pairwise distances, speeds and the distance
-    /// of every future point to the last observed position are unchanged.
-    #[test]
-    fn rotation_is_rigid() {
-        let mut host = HostBatch {
+    /// One scene of two walkers, two observed frames and one future one each.
+    fn two_walkers() -> (HostBatch, Vec<f32>) {
+        let host = HostBatch {
             scenes: 1,
             agents: 2,
             obs_len: 2,
@@ -1006,7 +1004,14 @@ mod tests {
             mask: vec![1.0, 1.0],
             noise_keys: vec![0],
         };
-        let mut truth = vec![2.0, 0.0, 5.0, 7.0];
+        (host, vec![2.0, 0.0, 5.0, 7.0])
+    }
+
+    /// Rotating a scene keeps its shape: pairwise distances, speeds and the distance
+    /// of every future point to the last observed position are unchanged.
+    #[test]
+    fn rotation_is_rigid() {
+        let (mut host, mut truth) = two_walkers();
         let before = (host.clone(), truth.clone());
         let turn = SceneTransform {
             angle: 1.0,
@@ -1042,21 +1047,7 @@ mod tests {
     /// observed position), every velocity and acceleration, and every future offset.
     #[test]
     fn zoom_scales_about_the_centre() {
-        let mut host = HostBatch {
-            scenes: 1,
-            agents: 2,
-            obs_len: 2,
-            obs_xy: vec![0.0, 0.0, 1.0, 0.0, 5.0, 5.0, 5.0, 6.0],
-            obs_motion: vec![
-                10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 2.0,
-            ],
-            class: vec![0, 0],
-            size: vec![1.0; 4],
-            phase: vec![0, 0],
-            mask: vec![1.0, 1.0],
-            noise_keys: vec![0],
-        };
-        let mut truth = vec![2.0, 0.0, 5.0, 7.0];
+        let (mut host, mut truth) = two_walkers();
         let before = (host.clone(), truth.clone());
         let zoom = SceneTransform {
             angle: 0.0,
