@@ -201,6 +201,14 @@ fn resume_mid_epoch_equals_an_uninterrupted_run() {
     )
     .unwrap();
     assert_eq!((sb1.steps, sb1.epochs), (mid, 1));
+    // The cut epoch has a line of its own, marked partial, which the resume replaces.
+    let losses = |d: &std::path::Path| {
+        kigan_model::store::read_losses(&d.join(kigan_model::store::LOSSES_FILE)).unwrap()
+    };
+    let cut = losses(&b);
+    assert_eq!(cut.len(), 2, "the first epoch and the cut second");
+    assert!(!cut[0].partial && cut[1].partial);
+    assert_eq!((cut[1].epoch, cut[1].step), (2, mid));
     let mut ob = small(&b, 2, 0);
     ob.resume = true;
     let sb = run::<CpuBackend>(&ob, Default::default(), stop(), &mut |_, _| {}).unwrap();
@@ -225,10 +233,13 @@ fn resume_mid_epoch_equals_an_uninterrupted_run() {
     let (eb, _) = ade_of(&latest(&b), &rec, 3);
     assert_eq!(ea, eb, "uninterrupted {ea} vs resumed {eb}");
     // The loss log: the same epochs with the same means (wall-clock time aside).
-    let la = kigan_model::store::read_losses(&a.join(kigan_model::store::LOSSES_FILE)).unwrap();
-    let lb = kigan_model::store::read_losses(&b.join(kigan_model::store::LOSSES_FILE)).unwrap();
+    let (la, lb) = (losses(&a), losses(&b));
     assert_eq!(la.len(), 2);
     assert_eq!(la.len(), lb.len());
+    assert!(
+        lb.iter().all(|l| !l.partial),
+        "the resumed run's lines are whole"
+    );
     for (x, y) in la.iter().zip(&lb) {
         assert_eq!((x.epoch, x.step), (y.epoch, y.step));
         assert!((x.mean.variety - y.mean.variety).abs() < 1e-9 * x.mean.variety.abs().max(1.0));

@@ -344,6 +344,7 @@ pub fn run<B: AutodiffBackend>(
             val_fde: val.map(|v| v.fde),
             val_scene_ade: val.map(|v| v.scene_ade),
             val_scene_fde: val.map(|v| v.scene_fde),
+            partial: false,
         });
         write_losses(&losses_path, &logs)?;
         if !validate_now {
@@ -381,6 +382,23 @@ pub fn run<B: AutodiffBackend>(
         .map(|m| m.step);
     if t.step > start_step && latest_step != Some(t.step) {
         val = t.validate(&data.val);
+        // The cut epoch's line, so that a time-limited run's curve ends where it
+        // stopped (`l.epoch <= t.epoch` drops it again on resume).
+        if progress.batch_in_epoch > 0 {
+            logs.push(EpochLog {
+                epoch: t.epoch + 1,
+                step: t.step,
+                train_s: progress.train_s,
+                lr_scale: t.lr_scale,
+                mean: progress.epoch_losses.mean(),
+                val_ade: val.map(|v| v.ade),
+                val_fde: val.map(|v| v.fde),
+                val_scene_ade: val.map(|v| v.scene_ade),
+                val_scene_fde: val.map(|v| v.scene_fde),
+                partial: true,
+            });
+            write_losses(&losses_path, &logs)?;
+        }
         save(&mut t, &last, val, &progress, &mut checkpoints)?;
     }
     bar.finish_and_clear();

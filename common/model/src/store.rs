@@ -378,6 +378,10 @@ pub struct EpochLog {
     pub val_scene_ade: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub val_scene_fde: Option<f64>,
+    /// The epoch was cut short (Ctrl-C, or a step or time budget): the means are of
+    /// the steps it had, and a resumed run drops the line and writes the whole epoch's.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub partial: bool,
 }
 
 /// File of [`EpochLog`] lines in the checkpoint directory.
