@@ -85,6 +85,30 @@ fn write_losses(path: &std::path::Path, logs: &[EpochLog]) -> Result<(), TrainEr
         .map_err(|e| TrainError::Model(format!("{}: {e}", path.display())))
 }
 
+/// The `losses.jsonl` line of `epoch` (whole, or cut short: `partial`) as the loop
+/// stands now.
+fn epoch_line<B: AutodiffBackend>(
+    t: &GanTrainer<B>,
+    epoch: usize,
+    mean: StepLosses,
+    progress: &TrainProgress,
+    val: Option<Validation>,
+    partial: bool,
+) -> EpochLog {
+    EpochLog {
+        epoch,
+        step: t.step,
+        train_s: progress.train_s,
+        lr_scale: t.lr_scale,
+        mean,
+        val_ade: val.map(|v| v.ade),
+        val_fde: val.map(|v| v.fde),
+        val_scene_ade: val.map(|v| v.scene_ade),
+        val_scene_fde: val.map(|v| v.scene_fde),
+        partial,
+    }
+}
+
 /// Called after every checkpoint with its version and path (e.g. to announce it).
 pub type OnCheckpoint<'a> = dyn FnMut(u64, &std::path::Path) + 'a;
 
@@ -334,18 +358,7 @@ pub fn run<B: AutodiffBackend>(
             val_scene_ade = ?val.map(|v| v.scene_ade),
             "epoch"
         );
-        logs.push(EpochLog {
-            epoch: t.epoch,
-            step: t.step,
-            train_s: progress.train_s,
-            lr_scale: t.lr_scale,
-            mean,
-            val_ade: val.map(|v| v.ade),
-            val_fde: val.map(|v| v.fde),
-            val_scene_ade: val.map(|v| v.scene_ade),
-            val_scene_fde: val.map(|v| v.scene_fde),
-            partial: false,
-        });
+        logs.push(epoch_line(&t, t.epoch, mean, &progress, val, false));
         write_losses(&losses_path, &logs)?;
         if !validate_now {
             continue;
@@ -385,18 +398,8 @@ pub fn run<B: AutodiffBackend>(
         // The cut epoch's line, so that a time-limited run's curve ends where it
         // stopped (`l.epoch <= t.epoch` drops it again on resume).
         if progress.batch_in_epoch > 0 {
-            logs.push(EpochLog {
-                epoch: t.epoch + 1,
-                step: t.step,
-                train_s: progress.train_s,
-                lr_scale: t.lr_scale,
-                mean: progress.epoch_losses.mean(),
-                val_ade: val.map(|v| v.ade),
-                val_fde: val.map(|v| v.fde),
-                val_scene_ade: val.map(|v| v.scene_ade),
-                val_scene_fde: val.map(|v| v.scene_fde),
-                partial: true,
-            });
+            let mean = progress.epoch_losses.mean();
+            logs.push(epoch_line(&t, t.epoch + 1, mean, &progress, val, true));
             write_losses(&losses_path, &logs)?;
         }
         save(&mut t, &last, val, &progress, &mut checkpoints)?;
