@@ -8,12 +8,10 @@
 #   bash bench/scripts/score-eth.sh SCENE CHECKPOINT...     # SCENE: eth hotel univ zara1 zara2
 set -euo pipefail
 s=$1; shift
-K=${KIGAN:-target/release/kigan}
-E=${KIGAN_DATA:-../shared/data}/eth_ucy
-declare -A held=([eth]=biwi_eth [hotel]=biwi_hotel [univ]=students00 [zara1]=crowds_zara01 [zara2]=crowds_zara02)
-files=(); for f in "$E"/val/*.txt; do case "$(basename "$f")" in ${held[$s]}*) ;; *) files+=("$f") ;; esac; done
+. "$(dirname "$0")/eth-val.sh"
+val_files "$s"
 for c in "$@"; do
-  v=$("$K" eval --checkpoint "$c" --data "${files[@]}" --json 2>/dev/null | python3 -c "import json,sys; d=json.load(sys.stdin); d=d[0] if isinstance(d,list) else d; print(f\"{d['ade']:.4f} / {d['scene_ade']:.4f} ({d['ade']+d['scene_ade']:.4f})\")")
-  t=$("$K" eval --checkpoint "$c" --eth-scene "$s" --eth-root "$E" --json 2>/dev/null | python3 -c "import json,sys; d=json.load(sys.stdin); d=d[0] if isinstance(d,list) else d; print(f\"{d['ade']:.3f} / {d['fde']:.3f} | {d['scene_ade']:.3f} / {d['scene_fde']:.3f}\")")
+  v=$(eval_json "$c" --data "${files[@]}" | python3 -c "import json,sys; d=json.load(sys.stdin); print(f\"{d['ade']:.4f} / {d['scene_ade']:.4f} ({d['ade']+d['scene_ade']:.4f})\")")
+  t=$(eval_json "$c" --eth-scene "$s" --eth-root "$E" | fields '{ade:.3f} / {fde:.3f} | {scene_ade:.3f} / {scene_fde:.3f}')
   echo "$s $c | validation $v | held-out $t"
 done

@@ -7,14 +7,11 @@
 #   bash bench/scripts/select-eth.sh OLD NEW      # folders holding eth-ucy-<scene>/
 set -euo pipefail
 OLD=$1; NEW=$2
-K=${KIGAN:-target/release/kigan}
-V=${KIGAN_DATA:-../shared/data}/eth_ucy/val
-declare -A held=([eth]=biwi_eth [hotel]=biwi_hotel [univ]=students00 [zara1]=crowds_zara01 [zara2]=crowds_zara02)
+. "$(dirname "$0")/eth-val.sh"
 # minADE per agent and per scene of checkpoint $1 on the files in `files`.
-score() { "$K" eval --checkpoint "$1" --data "${files[@]}" --json 2>/dev/null |
-  python3 -c "import json,sys; d=json.load(sys.stdin); d=d[0] if isinstance(d,list) else d; print(f\"{d['ade']:.4f} {d['scene_ade']:.4f}\")"; }
+score() { eval_json "$1" --data "${files[@]}" | fields '{ade:.4f} {scene_ade:.4f}'; }
 for s in eth hotel univ zara1 zara2; do
-  files=(); for f in "$V"/*.txt; do case "$(basename "$f")" in ${held[$s]}*) ;; *) files+=("$f") ;; esac; done
+  val_files "$s"
   read -r oa os < <(score "$OLD/eth-ucy-$s"); read -r na ns < <(score "$NEW/eth-ucy-$s")
   pick=$(python3 -c "print('new' if $na + $ns < $oa + $os else 'old')")
   echo "eth-ucy-$s: old $oa / $os, new $na / $ns (per agent / per scene) -> $pick"

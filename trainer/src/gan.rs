@@ -26,9 +26,9 @@ use kigan_data::window::SceneWindow;
 use kigan_model::eval::{EvalConfig, evaluate_windows, window_to_scene, windows_truth};
 use kigan_model::{
     Discriminator, DiscriminatorConfig, HostBatch, HostScene, KiGan, KiGanConfig, KiGanPredictor,
-    LossSpace, SceneBatch, VarietyReduction, bce_masked, discriminator_accuracy,
-    generator_adversarial_loss, load_discriminator, load_model, mean_sample_loss,
-    save_discriminator, save_model, variety_loss_with,
+    LossSpace, SceneBatch, VarietyReduction, bce_masked, best_of_k, discriminator_accuracy,
+    generator_adversarial_loss, load_discriminator, load_model, mean_of_k, sample_errors,
+    save_discriminator, save_model,
 };
 
 use kigan_model::store::{CheckpointDir, CheckpointMeta, Selection, StepLosses, Validation};
@@ -105,7 +105,7 @@ pub struct TrainConfig {
     pub clip: f32,
     /// Weight of the adversarial term in the generator loss.
     pub adv_weight: f32,
-    /// Weight of the error of every sample ([`mean_sample_loss`]) in the generator
+    /// Weight of the error of every sample ([`mean_of_k`]) in the generator
     /// loss, beside the variety loss of the best (0 = off).
     pub mean_weight: f32,
     pub seed: u64,
@@ -596,33 +596,23 @@ impl<B: AutodiffBackend> GanTrainer<B> {
                 .generator
                 .sample(&batch.scene, self.cfg.k_train.max(1), &mut self.rng)
                 .map_err(|e| gen_err(self.step, e))?;
-            let variety = variety_loss_with(
+            // One error tensor for the variety loss and, when weighted, every
+            // sample's (not part of the logged variety).
+            let err = sample_errors(
                 o.positions.clone(),
                 batch.truth.clone(),
-                mask.clone(),
                 last.clone(),
-                self.cfg.variety,
                 self.cfg.loss_space,
             );
-            // The error of every sample, when weighted: not part of the logged variety.
-            let all = (self.cfg.mean_weight > 0.0).then(|| {
-                mean_sample_loss(
-                    o.positions.clone(),
-                    batch.truth.clone(),
-                    mask.clone(),
-                    last.clone(),
-                    self.cfg.loss_space,
-                )
-                .mul_scalar(self.cfg.mean_weight)
-            });
+            let variety = best_of_k(err.clone(), mask.clone(), self.cfg.variety);
             let first = o.positions.narrow(0, 0, 1);
             let logits = self
                 .discriminator
                 .forward(Discriminator::join(batch.scene.obs_xy.clone(), first));
             let adv = generator_adversarial_loss(logits, mask.clone());
             let mut loss = variety.clone() + adv.clone().mul_scalar(self.cfg.adv_weight);
-            if let Some(all) = all {
-                loss = loss + all;
+            if self.cfg.mean_weight > 0.0 {
+                loss = loss + mean_of_k(err, mask.clone()).mul_scalar(self.cfg.mean_weight);
             }
             let mut grads = GradientsParams::from_grads(loss.backward(), &self.generator);
             let norm = self.clip(&self.generator.clone(), &mut grads);

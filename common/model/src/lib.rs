@@ -49,9 +49,9 @@ pub use config::{KiGanConfig, NoiseMix, PHASE_COUNT, PairwiseMode, Pooling, Velo
 pub use discriminator::{Discriminator, DiscriminatorConfig};
 pub use generator::{EncodedScene, GeneratorOutput, KiGan, keyed_noise, sample_noise};
 pub use loss::{
-    DisplacementErrors, LossSpace, VarietyReduction, ade_fde, bce_masked, discriminator_accuracy,
-    discriminator_loss, displacement_errors, generator_adversarial_loss, mean_sample_loss,
-    min_ade_fde, variety_loss, variety_loss_with,
+    DisplacementErrors, LossSpace, VarietyReduction, ade_fde, bce_masked, best_of_k,
+    discriminator_accuracy, discriminator_loss, displacement_errors, generator_adversarial_loss,
+    mean_of_k, min_ade_fde, sample_errors, variety_loss, variety_loss_with,
 };
 pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
 

@@ -1,7 +1,8 @@
 //! Training losses and evaluation metrics, shared by the trainer and the evaluation so
 //! that "ADE" means one thing everywhere.
 //!
-//! * [`variety_loss`]: Social-GAN's best-of-K L2 loss (per agent, min over K);
+//! * [`variety_loss`]: Social-GAN's best-of-K L2 loss (per agent, min over K); its
+//!   parts [`sample_errors`] → [`best_of_k`], and [`mean_of_k`] over the same errors;
 //! * [`generator_adversarial_loss`] / [`discriminator_loss`]: binary cross-entropy on
 //!   the discriminator's logits, numerically stable, masked;
 //! * [`ade_fde`], [`min_ade_fde`], [`displacement_errors`]: the displacement metric
@@ -69,12 +70,14 @@ fn future_displacements<B: Backend>(future: Tensor<B, 5>, last: Tensor<B, 3>) ->
 }
 
 /// Every sample's squared L2 error summed over the horizon and both coordinates, in
-/// `space`: the one error both [`variety_loss_with`] and [`mean_sample_loss`] reduce.
+/// `space`: the one error that [`best_of_k`] (the variety loss) and [`mean_of_k`]
+/// reduce, computed once when a step needs both.
 ///
 /// # Shapes
-/// - `pred`: `[K, B, A, P, 2]`, `truth`: `[B, A, P, 2]`, `last`: `[B, A, 2]`
+/// - `pred`: `[K, B, A, P, 2]`, `truth`: `[B, A, P, 2]`, `last`: `[B, A, 2]` last
+///   observed positions (used by `Displacement`)
 /// - output: `[K, B, A]`
-fn sample_errors<B: Backend>(
+pub fn sample_errors<B: Backend>(
     pred: Tensor<B, 5>,
     truth: Tensor<B, 4>,
     last: Tensor<B, 3>,
@@ -92,6 +95,42 @@ fn sample_errors<B: Backend>(
         .sum_dims_squeeze::<3, usize>(&[3, 4])
 }
 
+/// The best-of-K minimum of [`sample_errors`], per agent or per scene, over the real
+/// agents: the variety loss.
+///
+/// # Shapes
+/// - `err`: `[K, B, A]`, `mask`: `[B, A]`
+/// - output: `[1]`
+pub fn best_of_k<B: Backend>(
+    err: Tensor<B, 3>,
+    mask: Tensor<B, 2>,
+    reduction: VarietyReduction,
+) -> Tensor<B, 1> {
+    let [_, b, a] = err.dims();
+    match reduction {
+        VarietyReduction::Agent => masked_mean(err.min_dim(0).reshape([b, a]), mask),
+        VarietyReduction::Scene => {
+            let per_scene = (err * mask.clone().unsqueeze_dim::<3>(0)).sum_dim(2); // [K,B,1]
+            let best = per_scene.min_dim(0).reshape([b]); // [B]
+            best.sum() / mask.sum().clamp_min(1.0)
+        }
+    }
+}
+
+/// The error of every sample, not only the best: [`sample_errors`] averaged over the
+/// `K` samples and the real agents. The variety loss trains only each scene's best
+/// sample, so the others may stray as far as they like; a small weight of this term
+/// pulls all of them toward the truth and narrows the spread (a one-sample model
+/// trained on it alone is a plain L2 regression).
+///
+/// # Shapes
+/// - `err`: `[K, B, A]`, `mask`: `[B, A]`
+/// - output: `[1]`
+pub fn mean_of_k<B: Backend>(err: Tensor<B, 3>, mask: Tensor<B, 2>) -> Tensor<B, 1> {
+    let [_, b, a] = err.dims();
+    masked_mean(err.mean_dim(0).reshape([b, a]), mask)
+}
+
 /// The variety loss in any of its forms: [`variety_loss`] is `Agent` + `Position`.
 ///
 /// # Shapes
@@ -106,39 +145,7 @@ pub fn variety_loss_with<B: Backend>(
     reduction: VarietyReduction,
     space: LossSpace,
 ) -> Tensor<B, 1> {
-    let [_, b, a, _, _] = pred.dims();
-    let err = sample_errors(pred, truth, last, space); // [K,B,A]
-    match reduction {
-        VarietyReduction::Agent => masked_mean(err.min_dim(0).reshape([b, a]), mask),
-        VarietyReduction::Scene => {
-            let per_scene = (err * mask.clone().unsqueeze_dim::<3>(0)).sum_dim(2); // [K,B,1]
-            let best = per_scene.min_dim(0).reshape([b]); // [B]
-            best.sum() / mask.sum().clamp_min(1.0)
-        }
-    }
-}
-
-/// The error of every sample, not only the best: the squared L2 error of
-/// [`variety_loss_with`] averaged over the `K` samples and the real agents. The
-/// variety loss trains only each scene's best sample, so the others may stray as far
-/// as they like; a small weight of this term pulls all of them toward the truth and
-/// narrows the spread (a one-sample model trained on it alone is a plain L2
-/// regression).
-///
-/// # Shapes
-/// - `pred`: `[K, B, A, P, 2]`, `truth`: `[B, A, P, 2]`, `mask`: `[B, A]`,
-///   `last`: `[B, A, 2]`
-/// - output: `[1]`
-pub fn mean_sample_loss<B: Backend>(
-    pred: Tensor<B, 5>,
-    truth: Tensor<B, 4>,
-    mask: Tensor<B, 2>,
-    last: Tensor<B, 3>,
-    space: LossSpace,
-) -> Tensor<B, 1> {
-    let [_, b, a, _, _] = pred.dims();
-    let err = sample_errors(pred, truth, last, space); // [K,B,A]
-    masked_mean(err.mean_dim(0).reshape([b, a]), mask)
+    best_of_k(sample_errors(pred, truth, last, space), mask, reduction)
 }
 
 /// Discriminator accuracy on one side: the share of real agents whose logit is on the
@@ -409,16 +416,8 @@ mod tests {
         assert!((run(Agent, Displacement) - 0.0).abs() < 1e-6);
         assert!((run(Scene, Displacement) - 0.5).abs() < 1e-6);
         // Every sample: agent 0 (0 + 1) / 2, agent 1 (2 + 0) / 2 → (0.5 + 1) / 2 agents.
-        let all = |m: &Tensor<B, 2>| {
-            mean_sample_loss(
-                pred.clone(),
-                truth.clone(),
-                m.clone(),
-                last.clone(),
-                Position,
-            )
-            .into_scalar()
-        };
+        let err = sample_errors(pred.clone(), truth.clone(), last.clone(), Position);
+        let all = |m: &Tensor<B, 2>| mean_of_k(err.clone(), m.clone()).into_scalar();
         assert!((all(&mask) - 0.75).abs() < 1e-6);
         // Padding is ignored in the scene sum and the count.
         let pad = t(vec![1.0, 0.0], [1, 2]);
