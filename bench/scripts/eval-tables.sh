@@ -3,7 +3,8 @@
 # paper's Tables 2-4 as markdown: per variant the mean ± sample standard deviation over
 # its seeds of minADE / minFDE (K = 20, per agent), with CV and CA on the same windows,
 # then the per-phase, per-class and per-manoeuvre breakdown of VAP-Net against CV and
-# CA (the manoeuvre rows only where the cached scores have them).
+# CA, with the other variants scored beside it (the manoeuvre rows only where the
+# cached scores have them).
 #
 #   bash bench/scripts/eval-tables.sh RUNS TEST [PRED]
 #
@@ -41,18 +42,31 @@ for f in sorted(glob.glob(f"{r}/eval/tab-*.json")):
 print(main_table([{"variant": v, "seed": seed, "ade": e["ade"], "fde": e["fde"], "steps": s["steps"]}
                   for v, xs in runs.items() for seed, e, s in xs], base))
 cv, ca = base["CV"], base["CA"]
+# The breakdown: VAP-Net against CA, and beside it every other variant scored (mean of
+# its seeds), so that e.g. the traffic encoder's share shows where the phase matters.
+others = [v for v in ("no-traffic", "sgan", "nopool", "no-physical", "no-motion") if v in runs]
+label = {"no-traffic": "without traffic", "sgan": "Social-GAN pooling", "nopool": "no pooling",
+         "no-physical": "without physical", "no-motion": "without motion"}
+def mean_of(v, key, g):
+    k = [x[1][key][g] for x in runs[v] if g in x[1].get(key, {})]
+    return (st.mean(x["ade"] for x in k), st.mean(x["fde"] for x in k)) if k else None
 if "vap" in runs:
     for key, title in (("by_phase", "phase"), ("by_class", "class"), ("by_manoeuvre", "manoeuvre")):
         if not cv.get(key):
             continue
-        print(f"\n| {title} | agents | CV minADE / minFDE | CA | KI-GAN (VAP-Net), mean of seeds | vs CA (ADE / FDE) |")
-        print("| --- | ---: | --- | --- | --- | --- |")
+        extra = "".join(f" {label[v]} |" for v in others)
+        print(f"\n| {title} | agents | CV minADE / minFDE | CA | KI-GAN (VAP-Net), mean of seeds | vs CA (ADE / FDE) |{extra}")
+        print("| --- | ---: | --- | --- | --- | --- |" + " --- |" * len(others))
         for g, c in cv[key].items():
-            k = [x[1][key][g] for x in runs["vap"] if g in x[1].get(key, {})]
-            if not k:
+            m = mean_of("vap", key, g)
+            if m is None:
                 continue
-            ka = st.mean(x["ade"] for x in k); kf = st.mean(x["fde"] for x in k)
+            ka, kf = m
             a2 = ca[key][g]
+            cols = ""
+            for v in others:
+                o = mean_of(v, key, g)
+                cols += f" {o[0]:.3f} / {o[1]:.3f} |" if o else " – |"
             print(f"| {g} | {c['agents']} | {c['ade']:.3f} / {c['fde']:.3f} | {a2['ade']:.3f} / {a2['fde']:.3f} | "
-                  f"{ka:.3f} / {kf:.3f} | {100 * (ka / a2['ade'] - 1):+.0f} % / {100 * (kf / a2['fde'] - 1):+.0f} % |")
+                  f"{ka:.3f} / {kf:.3f} | {100 * (ka / a2['ade'] - 1):+.0f} % / {100 * (kf / a2['fde'] - 1):+.0f} % |{cols}")
 PY

@@ -18,7 +18,7 @@
 # them), CPU_BIN a `kigan-train` built without (or its tarball); DATA a copy of
 # ../shared/data's eth_ucy/ and the SinD pedestrian recordings. Knobs: GPU_MIN and
 # FINISH_MIN (the card's two rounds, 4.3 and 1.9 minutes), CPU_MIN (the CPU runs'
-# share of the call, 8.6), ETH (the ETH/UCY recipes), ETH_ARGS, PED, PED_MIN (7).
+# share of the call, 8.6), ETH (the ETH/UCY recipes; empty: none), ETH_ARGS, PED, PED_MIN (7).
 # Results under $OUT: results.tar.xz (every run's summary, log, loss curve and best
 # checkpoint without optimizer state; nvidia-smi and load samples) and state.tar.xz
 # (the latest checkpoint of every ETH/UCY run, optimizer included: SEED of the next call).
@@ -26,7 +26,7 @@ set -uo pipefail
 : "${GPU_BIN:=cache/gpu-train}" "${CPU_BIN:=cache/cpu-bins}" "${DATA:=cache/devdata}"
 : "${OUT:=/tmp/gpu-converge-out}" "${VEH:=synth-vehicles}" "${SEED:=}"
 : "${GPU_MIN:=4.3}" "${FINISH_MIN:=1.9}" "${CPU_MIN:=8.6}" "${PED_MIN:=7}" "${PED:=}"
-: "${ETH:=eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2}"
+: "${ETH-eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2}"
 : "${ETH_ARGS:=--small --noise-mix scene --max-steps 1800 --lr-half-life 600 --seed 7}"
 W=$(mktemp -d); S=bench/scripts/train-recipes.sh
 mkdir -p "$W/gbin" "$W/cbin" "$W/synth/s1" "$W/no/s1" "$W/no/drone-s1" "$W/g" "$W/e" "$W/p" "$OUT"
@@ -43,9 +43,12 @@ done
 # ETH/UCY and the pedestrians generate nothing: an empty SYNTH.
 C=(DATA="$DATA" SYNTH="$W/no" BIN="$W/cbin" DEVICE=cpu BATCH=32 CFG= ETH_VALW="${ETH_VALW:-0}" PARALLEL=0
   PACK=0 FINISH_MIN=0 RAYON_NUM_THREADS=1)
-# shellcheck disable=SC2086
-env "${C[@]}" ARGS="$ETH_ARGS" MINUTES="$CPU_MIN" RESUME=1 RUNS="$W/e" OUT="$W/e-out" \
-  bash $S $ETH > "$W/e.out" 2>&1 & p1=$!
+p1=
+if [ -n "$ETH" ]; then
+  # shellcheck disable=SC2086
+  env "${C[@]}" ARGS="$ETH_ARGS" MINUTES="$CPU_MIN" RESUME=1 RUNS="$W/e" OUT="$W/e-out" \
+    bash $S $ETH > "$W/e.out" 2>&1 & p1=$!
+fi
 p2=
 if [ -n "$PED" ]; then
   # shellcheck disable=SC2086

@@ -99,7 +99,9 @@ recipe() {
     ab-lr-decay)         echo "$(recipe "${AB_BASE:-synth-vehicles}") --lr-half-life ${AB_HALF_LIFE:-120}" ;;
     ab-cv-residual)      echo "$(recipe "${AB_BASE:-synth-vehicles}") --decoder cv-residual" ;;
     # The paper's Tables 2-4: the TAB_BASE recipe (synth-vehicles unless set) with one
-    # pooling or one encoder changed, seed N: tab-<variant>-<N>.
+    # pooling or one encoder changed, seed N: tab-<variant>-<N>. The noise per agent
+    # and the per-agent ranking of checkpoints are pinned: they were the trainer's
+    # defaults when the Tables' protocol was fixed, and every seed of a table trains alike.
     tab-*-[0-9]*)
       local v=${1#tab-}; local seed=${v##*-}; v=${v%-*}
       local base; base=$(recipe "${TAB_BASE:-synth-vehicles}") || return 1
@@ -108,7 +110,7 @@ recipe() {
         no-traffic|no-motion|no-physical) base="$base --$v" ;;
         *) return 1 ;;
       esac
-      echo "$base --seed $seed" ;;
+      echo "$base --seed $seed --noise-mix agent --select agent" ;;
     *) return 1 ;;
   esac
 }

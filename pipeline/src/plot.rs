@@ -278,10 +278,15 @@ pub fn is_png(p: &Path) -> bool {
         .unwrap_or(false)
 }
 
+/// The x axis of the loss plot.
+const X_DESC: &str = "training minutes (a fine-tuned run after the rounds it started from)";
+
 /// Loss curves of one or more training runs (`kigan plot --losses DIR…`): for each
 /// run's `losses.jsonl`, against training minutes, (top) the training variety loss and
 /// the validation minADE, (middle) the discriminator loss with the chance level 2·ln 2,
-/// (bottom) the discriminator's accuracy on real and on generated trajectories.
+/// (bottom) the discriminator's accuracy on real and on generated trajectories. A run
+/// fine-tuned from another checkpoint (`--init-from`) is drawn after the rounds in its
+/// checkpoints' history.
 /// Returns the number of epochs drawn.
 pub fn plot_losses(
     runs: &[PathBuf],
@@ -314,6 +319,15 @@ pub fn plot_losses(
             .file_name()
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_else(|| r.display().to_string());
+        // A run fine-tuned from another checkpoint starts where its lineage left off.
+        let offset_s = prior_train_s(&file);
+        let logs: Vec<_> = logs
+            .into_iter()
+            .map(|mut e| {
+                e.train_s += offset_s;
+                e
+            })
+            .collect();
         series.push((name, logs));
     }
     let fonts = register_font();
@@ -393,7 +407,8 @@ pub fn plot_losses(
                 .map_err(|e| draw_err(&e))?;
             chart
                 .configure_mesh()
-                .x_desc("training minutes")
+                .x_desc(X_DESC)
+                .y_label_formatter(&|v| tick_label(*v))
                 .draw()
                 .map_err(|e| draw_err(&e))?;
             draw_runs(&mut chart, &series, &picks, log_y, fonts, out)?;
@@ -416,7 +431,8 @@ pub fn plot_losses(
                 .map_err(|e| draw_err(&e))?;
             chart
                 .configure_mesh()
-                .x_desc("training minutes")
+                .x_desc(X_DESC)
+                .y_label_formatter(&|v| tick_label(*v))
                 .draw()
                 .map_err(|e| draw_err(&e))?;
             if let Some(c) = chance {
@@ -437,6 +453,37 @@ pub fn plot_losses(
     }
     root.present().map_err(|e| draw_err(&e))?;
     Ok(epochs)
+}
+
+/// The seconds of training behind the run whose `losses.jsonl` is `losses`: the
+/// earlier rounds recorded in its checkpoints' history (0 for a run from scratch, or
+/// when the folder has no readable checkpoint).
+fn prior_train_s(losses: &Path) -> f64 {
+    let Some(root) = losses.parent() else {
+        return 0.0;
+    };
+    let pointers = [kigan_model::store::LATEST, kigan_model::store::BEST];
+    match kigan_model::store::resolve(root, &pointers) {
+        Ok(Some((_, dir))) => kigan_model::store::CheckpointDir::meta(&dir)
+            .map(|m| m.prior_train_s())
+            .unwrap_or(0.0),
+        _ => 0.0,
+    }
+}
+
+/// A tick label with three significant digits and no float noise (`0.3`, not
+/// `0.30000000000000004`).
+fn tick_label(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    let digits = (2 - v.abs().log10().floor() as i32).clamp(0, 6) as usize;
+    let s = format!("{v:.digits$}");
+    if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    }
 }
 
 /// Picks one value of an epoch line for a loss curve.
@@ -497,4 +544,19 @@ where
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::tick_label;
+
+    #[test]
+    fn tick_labels_have_three_significant_digits_and_no_float_noise() {
+        assert_eq!(tick_label(0.30000000000000004), "0.3");
+        assert_eq!(tick_label(0.0412345), "0.0412");
+        assert_eq!(tick_label(1.386), "1.39");
+        assert_eq!(tick_label(25.0), "25");
+        assert_eq!(tick_label(1234.0), "1234");
+        assert_eq!(tick_label(0.0), "0");
+    }
 }

@@ -247,6 +247,45 @@ fn resume_mid_epoch_equals_an_uninterrupted_run() {
     }
 }
 
+/// Older trainers wrote progress without the best score. A resume takes it from the
+/// checkpoint `best` names, so a validation that does not beat that checkpoint counts
+/// towards the plateau instead of becoming the new best.
+#[test]
+fn resume_takes_the_best_score_from_the_best_checkpoint() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 4, 30);
+    let out = tmp.path().join("c");
+    let mut o = opts(&rec, &out, 1, 0);
+    assert_eq!(train(&o).epochs, 1);
+    let dir = CheckpointDir::open(&out).unwrap();
+    let edit = |path: std::path::PathBuf, f: &dyn Fn(&mut serde_json::Value)| {
+        let mut m: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        f(&mut m);
+        std::fs::write(&path, serde_json::to_string(&m).unwrap()).unwrap();
+    };
+    // The best checkpoint claims a score no later validation beats.
+    edit(
+        dir.pointer(BEST).unwrap().unwrap().1.join("meta.json"),
+        &|m| {
+            m["val_ade"] = 0.0.into();
+            m["val_scene_ade"] = 0.0.into();
+        },
+    );
+    edit(
+        dir.pointer(LATEST).unwrap().unwrap().1.join("meta.json"),
+        &|m| {
+            m["progress"].as_object_mut().unwrap().remove("best_score");
+        },
+    );
+    o.resume = true;
+    o.train.epochs = 2;
+    assert_eq!(train(&o).epochs, 2);
+    let end = CheckpointDir::meta(&dir.pointer(LATEST).unwrap().unwrap().1).unwrap();
+    assert_eq!(end.progress.best_score, Some(0.0));
+    assert_eq!(end.progress.since_best, 1, "epoch 2 did not beat the best");
+}
+
 /// Every checkpoint records its validation per agent and per scene (never the lower
 /// of the two), and `best` names the one with the lowest score of the run's
 /// selection, whichever the selection is.

@@ -180,9 +180,18 @@ pub fn run<B: AutodiffBackend>(
         (true, Some((v, path))) => {
             tracing::info!(version = v, path = %path.display(), "resuming");
             let meta = CheckpointDir::meta(&path)?;
+            let mut progress = meta.progress;
+            // Progress written before the selection existed carries no score; the best
+            // checkpoint's meta gives it whenever it holds what the selection ranks by.
+            if progress.best_score.is_none() {
+                progress.best_score = dir
+                    .pointer(BEST)?
+                    .and_then(|(_, p)| CheckpointDir::meta(&p).ok())
+                    .and_then(|m| m.score(opts.train.select));
+            }
             (
                 GanTrainer::resume(&path, opts.train.clone(), device.clone())?,
-                meta.progress,
+                progress,
                 meta.history,
             )
         }

@@ -215,6 +215,13 @@ impl CheckpointMeta {
         r.push(self.round());
         r
     }
+
+    /// Seconds of training in the rounds before this checkpoint's own (its
+    /// [`history`](Self::history)): where a fine-tuned run's clock starts on the
+    /// lineage's time axis (`kigan plot --losses` draws it after its parent).
+    pub fn prior_train_s(&self) -> f64 {
+        self.history.iter().map(|r| r.train_s).sum()
+    }
 }
 
 /// The training loop's state beyond weights and optimizers.
@@ -692,6 +699,23 @@ mod tests {
             resolve(&c.path_of(2), &[LATEST]).unwrap(),
             Some((2, c.path_of(2)))
         );
+    }
+
+    #[test]
+    fn prior_train_s_sums_the_earlier_rounds_only() {
+        let mut m = meta(3);
+        m.progress.train_s = 50.0;
+        assert_eq!(m.prior_train_s(), 0.0, "trained from scratch");
+        let round = |train_s| TrainRound {
+            train_s,
+            ..TrainRound::default()
+        };
+        m.history = vec![round(120.0), round(30.5)];
+        assert_eq!(m.prior_train_s(), 150.5);
+        // A model fine-tuned from m starts after all three rounds.
+        let mut child = meta(1);
+        child.history = m.rounds();
+        assert_eq!(child.prior_train_s(), 200.5);
     }
 
     #[test]
