@@ -147,6 +147,14 @@ pub enum ForecastError {
 
 /// Something that forecasts K futures for every agent of a batch of windows.
 ///
+/// The stage's side of a forecast: it reads the loaned `Window` payloads and writes
+/// the loaned `Prediction`s in place. The computation behind it lives once in
+/// `kigan_model`: the KI-GAN forecaster hands a `HostBatch` to
+/// [`kigan_model::Predictor`], and [`ConstantVelocity`] writes
+/// [`kigan_model::baseline::constant_velocity_step`] straight into the payload (the
+/// function behind `kigan eval --baseline cv` and the metrics stage's shadow score),
+/// so the v0 path copies no scene.
+///
 /// `windows[i]` has passed [`Window::agents`]; `out[i]` is the zeroed prediction for
 /// it, with header, ids, classes, `k` and `pred_len` already set by the stage. The
 /// forecaster writes `out[i].positions[s][a][t]` for `s < k`, `a <` the window's agent
