@@ -34,9 +34,16 @@ pub enum PlotError {
         obs: usize,
         pred: usize,
     },
-    #[error("kigan plot: drawing {out}: {message}")]
-    Draw { out: PathBuf, message: String },
+    #[error("kigan plot: drawing {out}: {source}")]
+    Draw {
+        out: PathBuf,
+        #[source]
+        source: DrawError,
+    },
 }
+
+/// What drawing into the PNG can fail with (plotters' error of its bitmap backend).
+pub type DrawError = DrawingAreaErrorKind<<BitMapBackend<'static> as DrawingBackend>::ErrorType>;
 
 /// What to plot.
 #[derive(Debug, Clone)]
@@ -130,14 +137,19 @@ pub fn plot(a: &PlotArgs) -> Result<u32, PlotError> {
             (out, "constant velocity".into())
         }
     };
-    draw(a, &w, &pred, &label).map_err(|message| PlotError::Draw {
+    draw(a, &w, &pred, &label).map_err(|source| PlotError::Draw {
         out: a.out.clone(),
-        message,
+        source,
     })?;
     Ok(w.frame)
 }
 
-fn draw(a: &PlotArgs, w: &SceneWindow, pred: &HostPrediction, label: &str) -> Result<(), String> {
+fn draw(
+    a: &PlotArgs,
+    w: &SceneWindow,
+    pred: &HostPrediction,
+    label: &str,
+) -> Result<(), DrawError> {
     let text = register_font();
     // Extent: every point drawn, with a margin.
     let mut xs: Vec<f32> = Vec::new();
@@ -175,7 +187,7 @@ fn draw(a: &PlotArgs, w: &SceneWindow, pred: &HostPrediction, label: &str) -> Re
     (x0, x1, y0, y1) = (cx - span, cx + span, cy - span, cy + span);
 
     let root = BitMapBackend::new(&a.out, (a.width, a.height)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| e.to_string())?;
+    root.fill(&WHITE)?;
     let ph = *w.phases.last().unwrap_or(&0);
     let caption = format!(
         "frame {} | phase {} ({}) | {} agents | {} | K = {}",
@@ -194,17 +206,14 @@ fn draw(a: &PlotArgs, w: &SceneWindow, pred: &HostPrediction, label: &str) -> Re
             .x_label_area_size(30)
             .y_label_area_size(40);
     }
-    let mut chart = builder
-        .build_cartesian_2d(x0..x1, y0..y1)
-        .map_err(|e| e.to_string())?;
+    let mut chart = builder.build_cartesian_2d(x0..x1, y0..y1)?;
     if text {
         chart
             .configure_mesh()
             .x_desc("x (m, east)")
             .y_desc("y (m, north)")
             .light_line_style(WHITE)
-            .draw()
-            .map_err(|e| e.to_string())?;
+            .draw()?;
     }
     if a.stop_bars {
         let layout = kigan_synth::Intersection::tianjin();
@@ -220,15 +229,13 @@ fn draw(a: &PlotArgs, w: &SceneWindow, pred: &HostPrediction, label: &str) -> Re
             } else {
                 RGBColor(0, 150, 0)
             };
-            chart
-                .draw_series(LineSeries::new(
-                    vec![
-                        (bar.a.x as f32, bar.a.y as f32),
-                        (bar.b.x as f32, bar.b.y as f32),
-                    ],
-                    colour.stroke_width(4),
-                ))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(LineSeries::new(
+                vec![
+                    (bar.a.x as f32, bar.a.y as f32),
+                    (bar.b.x as f32, bar.b.y as f32),
+                ],
+                colour.stroke_width(4),
+            ))?;
         }
     }
     let greens = [
@@ -243,31 +250,23 @@ fn draw(a: &PlotArgs, w: &SceneWindow, pred: &HostPrediction, label: &str) -> Re
                 let p = pred.at(k, 0, ai, t);
                 (p[0], p[1])
             }));
-            chart
-                .draw_series(LineSeries::new(
-                    pts,
-                    greens[k % greens.len()].mix(0.6).stroke_width(1),
-                ))
-                .map_err(|e| e.to_string())?;
+            chart.draw_series(LineSeries::new(
+                pts,
+                greens[k % greens.len()].mix(0.6).stroke_width(1),
+            ))?;
         }
         let obs: Vec<(f32, f32)> = ag.obs.iter().map(|o| (o[0], o[1])).collect();
-        chart
-            .draw_series(LineSeries::new(obs, RGBColor(120, 0, 0).stroke_width(3)))
-            .map_err(|e| e.to_string())?;
+        chart.draw_series(LineSeries::new(obs, RGBColor(120, 0, 0).stroke_width(3)))?;
         let mut fut = vec![(ag.last_pos()[0], ag.last_pos()[1])];
         fut.extend(ag.future.iter().map(|f| (f[0], f[1])));
-        chart
-            .draw_series(LineSeries::new(fut, RGBColor(240, 90, 90).stroke_width(2)))
-            .map_err(|e| e.to_string())?;
-        chart
-            .draw_series(std::iter::once(Circle::new(
-                (ag.last_pos()[0], ag.last_pos()[1]),
-                3,
-                RGBColor(120, 0, 0).filled(),
-            )))
-            .map_err(|e| e.to_string())?;
+        chart.draw_series(LineSeries::new(fut, RGBColor(240, 90, 90).stroke_width(2)))?;
+        chart.draw_series(std::iter::once(Circle::new(
+            (ag.last_pos()[0], ag.last_pos()[1]),
+            3,
+            RGBColor(120, 0, 0).filled(),
+        )))?;
     }
-    root.present().map_err(|e| e.to_string())?;
+    root.present()?;
     Ok(())
 }
 
@@ -294,9 +293,9 @@ pub fn plot_losses(
     width: u32,
     height: u32,
 ) -> Result<usize, PlotError> {
-    let draw_err = |e: &dyn std::fmt::Display| PlotError::Draw {
+    let draw_err = |source: DrawError| PlotError::Draw {
         out: out.to_path_buf(),
-        message: e.to_string(),
+        source,
     };
     let mut series = Vec::new();
     for r in runs {
@@ -332,7 +331,7 @@ pub fn plot_losses(
     }
     let fonts = register_font();
     let root = BitMapBackend::new(out, (width, height)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| draw_err(&e))?;
+    root.fill(&WHITE).map_err(draw_err)?;
     let panels = root.split_evenly((3, 1));
     let t_max = series
         .iter()
@@ -404,13 +403,13 @@ pub fn plot_losses(
         if log_y {
             let mut chart = builder
                 .build_cartesian_2d(x, (lo.max(1e-4) * 0.8..hi * 1.2).log_scale())
-                .map_err(|e| draw_err(&e))?;
+                .map_err(draw_err)?;
             chart
                 .configure_mesh()
                 .x_desc(X_DESC)
                 .y_label_formatter(&|v| tick_label(*v))
                 .draw()
-                .map_err(|e| draw_err(&e))?;
+                .map_err(draw_err)?;
             draw_runs(&mut chart, &series, &picks, log_y, fonts, out)?;
             if fonts {
                 chart
@@ -418,7 +417,7 @@ pub fn plot_losses(
                     .background_style(WHITE.mix(0.8))
                     .border_style(BLACK)
                     .draw()
-                    .map_err(|e| draw_err(&e))?;
+                    .map_err(draw_err)?;
             }
         } else {
             // The chance line stays in view.
@@ -426,15 +425,13 @@ pub fn plot_losses(
                 Some(c) => (lo.min(c) * 0.95, hi.max(c) * 1.05),
                 None => (lo * 0.95, hi * 1.05),
             });
-            let mut chart = builder
-                .build_cartesian_2d(x, lo..hi)
-                .map_err(|e| draw_err(&e))?;
+            let mut chart = builder.build_cartesian_2d(x, lo..hi).map_err(draw_err)?;
             chart
                 .configure_mesh()
                 .x_desc(X_DESC)
                 .y_label_formatter(&|v| tick_label(*v))
                 .draw()
-                .map_err(|e| draw_err(&e))?;
+                .map_err(draw_err)?;
             if let Some(c) = chance {
                 chart
                     .draw_series(DashedLineSeries::new(
@@ -443,7 +440,7 @@ pub fn plot_losses(
                         4,
                         ShapeStyle::from(BLACK.mix(0.5)),
                     ))
-                    .map_err(|e| draw_err(&e))?;
+                    .map_err(draw_err)?;
             }
             draw_runs(&mut chart, &series, &picks, log_y, fonts, out)?;
         }
@@ -451,7 +448,7 @@ pub fn plot_losses(
     for (_, l) in &series {
         epochs += l.len();
     }
-    root.present().map_err(|e| draw_err(&e))?;
+    root.present().map_err(draw_err)?;
     Ok(epochs)
 }
 
@@ -518,9 +515,9 @@ fn draw_runs<'a, Y>(
 where
     Y: Ranged<ValueType = f64>,
 {
-    let draw_err = |e: &dyn std::fmt::Display| PlotError::Draw {
+    let draw_err = |source: DrawError| PlotError::Draw {
         out: out.to_path_buf(),
-        message: e.to_string(),
+        source,
     };
     for (i, (name, logs)) in series.iter().enumerate() {
         let c = Palette99::pick(i).to_rgba();
@@ -536,7 +533,7 @@ where
             } else {
                 chart.draw_series(DashedLineSeries::new(pts, 6, 4, style))
             }
-            .map_err(|e| draw_err(&e))?;
+            .map_err(draw_err)?;
             if fonts && j == 0 {
                 s.label(format!("{name} ({what})"))
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], c));
