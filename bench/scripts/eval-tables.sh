@@ -27,7 +27,7 @@ python3 - "$R" "$(dirname "$0")" <<'PY'
 import json, glob, os, statistics as st, sys
 r = sys.argv[1]
 sys.path.insert(0, sys.argv[2])
-from tables_summary import main_table
+from tables_summary import main_table, NAMES
 def rows(path):
     # kigan eval --json: one object, or an array of them (one per predictor).
     x = json.load(open(path))
@@ -44,9 +44,7 @@ print(main_table([{"variant": v, "seed": seed, "ade": e["ade"], "fde": e["fde"],
 cv, ca = base["CV"], base["CA"]
 # The breakdown: VAP-Net against CA, and beside it every other variant scored (mean of
 # its seeds), so that e.g. the traffic encoder's share shows where the phase matters.
-others = [v for v in ("no-traffic", "sgan", "nopool", "no-physical", "no-motion") if v in runs]
-label = {"no-traffic": "without traffic", "sgan": "Social-GAN pooling", "nopool": "no pooling",
-         "no-physical": "without physical", "no-motion": "without motion"}
+others = [v for v in NAMES if v != "vap" and v in runs]
 def mean_of(v, key, g):
     k = [x[1][key][g] for x in runs[v] if g in x[1].get(key, {})]
     return (st.mean(x["ade"] for x in k), st.mean(x["fde"] for x in k)) if k else None
@@ -54,7 +52,7 @@ if "vap" in runs:
     for key, title in (("by_phase", "phase"), ("by_class", "class"), ("by_manoeuvre", "manoeuvre")):
         if not cv.get(key):
             continue
-        extra = "".join(f" {label[v]} |" for v in others)
+        extra = "".join(f" {NAMES[v].removeprefix('KI-GAN ')} |" for v in others)
         print(f"\n| {title} | agents | CV minADE / minFDE | CA | KI-GAN (VAP-Net), mean of seeds | vs CA (ADE / FDE) |{extra}")
         print("| --- | ---: | --- | --- | --- | --- |" + " --- |" * len(others))
         for g, c in cv[key].items():

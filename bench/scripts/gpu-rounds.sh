@@ -15,12 +15,12 @@
 # GPU_NAMES are train-recipes.sh recipes with its defaults (medium model, batch 64);
 # TAB12 / TAB18 are its `tab-<variant>-<seed>` runs on 12 / 18 predicted frames.
 # TRAIN_S is how long this call trains, in seconds; R1_STEPS / R2_STEPS the two rounds'
-# budgets (1,200 / 300); TAB_THREADS the CPU threads of each Tables run (1). State lives
-# under WORK (kept on a warm machine; unpacked from SEED on a fresh one).
+# budgets (1,200 / 300). Each Tables run gets one CPU thread (two ran no faster). State
+# lives under WORK (kept on a warm machine; unpacked from SEED on a fresh one).
 set -uo pipefail
 : "${BIN:=cache/gpu-train}" "${DATA:=cache/devdata}" "${WORK:=cache/remote}" "${SEED:=cache/gpu-seed}"
 : "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
-: "${TAB_THREADS:=1}" "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
+: "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
 S=bench/scripts/train-recipes.sh
 t0=$(date +%s)
 mkdir -p "$WORK" "$OUT"
@@ -59,7 +59,7 @@ tab_rounds() { # HORIZON NAMES...
   local r1="$WORK/runs$h" r2="$WORK/fin$h" init="$WORK/init$h" todo=() second=() n
   for n in "$@"; do [ "$(step_of "$r1" "$n")" -ge "$R1_STEPS" ] || todo+=("$n"); done
   [ "${#todo[@]}" -gt 0 ] &&
-    env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS="$TAB_THREADS" BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
+    env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
       MINUTES="$(left_min)" RUNS="$r1" OUT="$WORK/out$h" \
       ARGS="--small --max-steps $R1_STEPS --checkpoint-every $((R1_STEPS / 6)) --validate-checkpoints" bash $S "${todo[@]}"
   mkdir -p "$init"
@@ -70,7 +70,7 @@ tab_rounds() { # HORIZON NAMES...
     second+=("$n")
   done
   [ "${#second[@]}" -gt 0 ] || return 0
-  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS="$TAB_THREADS" BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
+  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
     MINUTES="$(left_min)" RUNS="$r2" OUT="$WORK/fout$h" INIT_FROM="$init" \
     ARGS="--lr-g 1e-4 --lr-d 1e-4 --max-steps $R2_STEPS --checkpoint-every $((R2_STEPS / 3)) --validate-checkpoints" bash $S "${second[@]}"
 }
