@@ -15,7 +15,9 @@
 # GPU_NAMES are train-recipes.sh recipes with its defaults (medium model, batch 64);
 # TAB12 / TAB18 are its `tab-<variant>-<seed>` runs on 12 / 18 predicted frames.
 # TRAIN_S is how long this call trains, in seconds; R1_STEPS / R2_STEPS the two rounds'
-# budgets (1,200 / 300). Each Tables run gets one CPU thread (two ran no faster). State
+# budgets (1,200 / 300). GPU_FINISH_MIN > 0 ends the GPU recipes' round that many
+# minutes early and spends them on train-recipes.sh's finishing round (<name>-fin, from
+# the best checkpoint at a tenth of the rates). Each Tables run gets one CPU thread (two ran no faster). State
 # lives under WORK (kept on a warm machine; unpacked from SEED on a fresh one).
 set -uo pipefail
 : "${BIN:=cache/gpu-train}" "${DATA:=cache/devdata}" "${WORK:=cache/remote}" "${SEED:=cache/gpu-seed}"
@@ -46,7 +48,8 @@ left_min() { python3 -c "print(max(0.2, ($TRAIN_S - ($(date +%s) - $t0)) / 60))"
 COMMON=(BIN="$BIN" DATA="$DATA" PACK=0 RESUME=1)
 if [ -n "$GPU_NAMES" ]; then
   # shellcheck disable=SC2086
-  env "${COMMON[@]}" DEVICE=cuda PARALLEL=0 MINUTES="$(left_min)" RUNS="$WORK/gpu" OUT="$WORK/gpu-out" \
+  env "${COMMON[@]}" DEVICE=cuda PARALLEL=0 RUNS="$WORK/gpu" OUT="$WORK/gpu-out" \
+    MINUTES="$(python3 -c "print(max(0.2, $(left_min) - ${GPU_FINISH_MIN:-0}))")" FINISH_MIN="${GPU_FINISH_MIN:-0}" \
     bash $S $GPU_NAMES > "$WORK/gpu.out" 2>&1 &
 fi
 step_of() { # RUNS NAME: the step of the run's latest checkpoint, 0 if none

@@ -29,7 +29,7 @@ use crate::ipc::{
 use crate::reject::{Reason, Rejecter};
 
 /// Settings of the assemble stage.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AssembleConfig {
     /// Observed frames per window (at most [`MAX_OBS`]).
     pub obs_len: usize,
@@ -37,6 +37,17 @@ pub struct AssembleConfig {
     pub stride: u32,
     pub prefix: String,
     pub delivery: Delivery,
+}
+
+impl Default for AssembleConfig {
+    fn default() -> Self {
+        AssembleConfig {
+            obs_len: 12,
+            stride: 1,
+            prefix: ipc::default_prefix(),
+            delivery: Delivery::Lossy,
+        }
+    }
 }
 
 /// Why assemble failed.

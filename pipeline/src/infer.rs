@@ -258,7 +258,7 @@ impl Forecaster for ConstantVelocity {
 }
 
 /// Settings of the infer stage.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct InferConfig {
     pub k: usize,
     pub pred_len: usize,

@@ -88,7 +88,7 @@ pub fn default_prefix() -> String {
 }
 
 /// Delivery guarantee of a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Delivery {
     /// A full subscriber buffer drops the sample for that subscriber (counted).

@@ -35,9 +35,12 @@ use std::rc::Rc;
 
 use kigan_wire::msg::Frame;
 
-use crate::ipc::{self, FRAMES, Inlet, IpcError, Names, ReadyListener, Stage, stop};
-use crate::metrics::{MetricsReport, StageEntry};
-use crate::replay::{self, ReplayError, ResumePoint, Speed};
+use crate::assemble::AssembleConfig;
+use crate::infer::InferConfig;
+use crate::ipc::{self, Delivery, FRAMES, Inlet, IpcError, Names, ReadyListener, Stage, stop};
+use crate::metrics::{MetricsConfig, MetricsReport, StageEntry};
+use crate::plan::{PLAN_VERSION, PlanError, RunPlan};
+use crate::replay::{self, ReplayConfig, ReplayError, ResumePoint, Speed};
 
 /// What the launcher does with a stage that dies (or exits non-zero) before the run is
 /// over.
@@ -272,30 +275,34 @@ pub struct TrainSpec {
     pub grace: Duration,
 }
 
+/// The stages' own defaults ([`InferConfig`], [`AssembleConfig`], [`MetricsConfig`]),
+/// where a setting is theirs.
 impl Default for RunConfig {
     fn default() -> Self {
+        let infer = InferConfig::default();
+        let assemble = AssembleConfig::default();
         RunConfig {
             data: PathBuf::new(),
             lossless: false,
-            serve_stale: false,
-            speed: Speed::Factor(1.0),
+            serve_stale: infer.serve_stale,
+            speed: Speed::default(),
             looped: false,
             report: None,
-            k: 20,
-            pred_len: 12,
-            max_batch: 16,
+            k: infer.k,
+            pred_len: infer.pred_len,
+            max_batch: infer.max_batch,
             obs_len: None,
-            stride: 1,
+            stride: assemble.stride,
             prefix: None,
-            rolling_s: 5.0,
+            rolling_s: MetricsConfig::default().rolling_s,
             startup_timeout: Duration::from_secs(60),
             grace: Duration::from_secs(5),
             exe: None,
             checkpoint: None,
-            device: "cpu".into(),
-            gpu_matmul: kigan_model::MatmulPrecision::Exact,
-            seed: 0,
-            promote: crate::infer::reload::Promote::BestVal,
+            device: infer.device,
+            gpu_matmul: infer.matmul,
+            seed: infer.seed,
+            promote: infer.promote,
             train: None,
             restart: Restart::Never,
             restart_budget: 5,
@@ -327,6 +334,8 @@ pub enum LaunchError {
     },
     #[error("run: {0}")]
     Ipc(#[from] IpcError),
+    #[error(transparent)]
+    Plan(#[from] PlanError),
     #[error(
         "run: --restart on-failure needs live delivery: a restarted infer cannot receive again the windows its predecessor held, which --lossless promises to answer"
     )]
@@ -440,6 +449,27 @@ impl Child {
 pub use crate::process::Usage;
 use crate::process::{send_signal, try_reap};
 
+/// The run's plan file, removed when the run is over.
+struct PlanFile(PathBuf);
+
+impl PlanFile {
+    fn write(plan: &RunPlan) -> Result<PlanFile, PlanError> {
+        let path = std::env::temp_dir().join(format!(
+            "kigan-plan-{}-{}.json",
+            std::process::id(),
+            kigan_wire::msg::now_ns()
+        ));
+        plan.write(&path)?;
+        Ok(PlanFile(path))
+    }
+}
+
+impl Drop for PlanFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
 /// The launcher.
 #[derive(Debug)]
 pub struct Launcher {
@@ -541,83 +571,55 @@ impl Launcher {
         };
         let _ = std::fs::remove_file(&report_path);
 
-        let common = |extra: &[String]| {
-            let mut v = vec!["--prefix".to_string(), prefix.clone()];
-            v.extend_from_slice(extra);
-            v
+        // Every stage's settings, decided here once and read by each child from one file.
+        let delivery = Delivery::from_flag(cfg.lossless);
+        let plan = RunPlan {
+            version: PLAN_VERSION,
+            replay: ReplayConfig {
+                data: cfg.data.clone(),
+                speed: cfg.speed,
+                looped: cfg.looped,
+                prefix: prefix.clone(),
+                delivery,
+                resume_after: None,
+            },
+            assemble: AssembleConfig {
+                obs_len: obs,
+                stride: cfg.stride,
+                prefix: prefix.clone(),
+                delivery,
+            },
+            infer: InferConfig {
+                k: cfg.k,
+                pred_len: cfg.pred_len,
+                max_batch: cfg.max_batch,
+                device: cfg.device.clone(),
+                dt_s,
+                prefix: prefix.clone(),
+                delivery,
+                checkpoint: cfg.checkpoint.clone(),
+                obs_len: obs,
+                seed: cfg.seed,
+                matmul: cfg.gpu_matmul,
+                serve_stale: cfg.serve_stale,
+                promote: cfg.promote,
+                ..InferConfig::default()
+            },
+            metrics: MetricsConfig {
+                prefix: prefix.clone(),
+                report: Some(report_path.clone()),
+                rolling_s: cfg.rolling_s,
+                dt_s,
+                ..MetricsConfig::default()
+            },
         };
-        let lossless: Vec<String> = if cfg.lossless {
-            vec!["--lossless".into()]
-        } else {
-            vec![]
-        };
-        let checkpoint: Vec<String> = match &cfg.checkpoint {
-            Some(p) => vec!["--checkpoint".into(), p.display().to_string()],
-            None => vec![],
-        };
+        let plan_file = PlanFile::write(&plan)?;
+        let plan_args = vec!["--plan".to_string(), plan_file.0.display().to_string()];
         let mut children: Vec<Child> = Vec::new();
         let start_order = [
-            (
-                Stage::Metrics,
-                common(&[
-                    "--report".into(),
-                    report_path.display().to_string(),
-                    "--rolling-s".into(),
-                    cfg.rolling_s.to_string(),
-                    "--dt-s".into(),
-                    dt_s.to_string(),
-                ]),
-            ),
-            (
-                Stage::Infer,
-                common(
-                    &[
-                        vec![
-                            "--k".into(),
-                            cfg.k.to_string(),
-                            "--pred".into(),
-                            cfg.pred_len.to_string(),
-                            "--max-batch".into(),
-                            cfg.max_batch.to_string(),
-                            "--dt-s".into(),
-                            dt_s.to_string(),
-                            "--obs".into(),
-                            obs.to_string(),
-                            "--device".into(),
-                            cfg.device.clone(),
-                            "--gpu-matmul".into(),
-                            cfg.gpu_matmul.to_string(),
-                            "--seed".into(),
-                            cfg.seed.to_string(),
-                            "--promote".into(),
-                            cfg.promote.to_string(),
-                        ],
-                        checkpoint.clone(),
-                        lossless.clone(),
-                        if cfg.serve_stale {
-                            vec!["--serve-stale".into()]
-                        } else {
-                            Vec::new()
-                        },
-                    ]
-                    .concat(),
-                ),
-            ),
-            (
-                Stage::Assemble,
-                common(
-                    &[
-                        vec![
-                            "--obs".into(),
-                            obs.to_string(),
-                            "--stride".into(),
-                            cfg.stride.to_string(),
-                        ],
-                        lossless.clone(),
-                    ]
-                    .concat(),
-                ),
-            ),
+            (Stage::Metrics, plan_args.clone()),
+            (Stage::Infer, plan_args.clone()),
+            (Stage::Assemble, plan_args.clone()),
         ];
 
         let mut sup = Supervisor {
@@ -683,16 +685,7 @@ impl Launcher {
             }
         }
         if !sup.busy() {
-            let mut args = common(&[
-                "--data".into(),
-                cfg.data.display().to_string(),
-                "--speed".into(),
-                cfg.speed.to_string(),
-            ]);
-            if cfg.looped {
-                args.push("--loop".into());
-            }
-            args.extend(lossless.clone());
+            let args = plan_args.clone();
             if let Some(t) = &cfg.train {
                 let (texe, mut targs) = match &t.exe {
                     Some(p) => (p.clone(), vec![]),

@@ -11,6 +11,7 @@ pub mod inspect;
 pub mod ipc;
 pub mod launcher;
 pub mod metrics;
+pub mod plan;
 pub mod plot;
 pub mod process;
 pub mod reject;

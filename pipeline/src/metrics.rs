@@ -49,7 +49,7 @@ use crate::ipc::{
 use crate::reject::Rejecter;
 
 /// Settings of the metrics stage.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MetricsConfig {
     pub prefix: String,
     /// Where to write the final report (JSON); printed to stdout when `None`.

@@ -35,18 +35,28 @@ pub enum Speed {
     Max,
 }
 
+/// Real time.
+impl Default for Speed {
+    fn default() -> Self {
+        Speed::Factor(1.0)
+    }
+}
+
+/// Why a speed was not understood.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("invalid speed {0:?}: expected a positive factor (1, 2.5, 10x) or \"max\"")]
+pub struct SpeedParseError(String);
+
 impl FromStr for Speed {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Speed, String> {
+    type Err = SpeedParseError;
+    fn from_str(s: &str) -> Result<Speed, SpeedParseError> {
         if s.trim().eq_ignore_ascii_case("max") {
             return Ok(Speed::Max);
         }
         let t = s.trim().trim_end_matches(['x', 'X']);
         match t.parse::<f64>() {
             Ok(v) if v.is_finite() && v > 0.0 => Ok(Speed::Factor(v)),
-            _ => Err(format!(
-                "invalid speed {s:?}: expected a positive factor (1, 2.5, 10x) or \"max\""
-            )),
+            _ => Err(SpeedParseError(s.to_string())),
         }
     }
 }
@@ -61,7 +71,7 @@ impl std::fmt::Display for Speed {
 }
 
 /// Settings of the replay stage.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ReplayConfig {
     pub data: PathBuf,
     pub speed: Speed,

@@ -106,6 +106,37 @@ fn inspect_on_a_missing_path_fails_cleanly() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/recording"));
 }
 
+/// A stage given a run plan that is not one fails before it opens a service, naming the
+/// file and the line; a plan does not mix with the flags it replaces.
+#[test]
+fn a_stage_refuses_a_bad_plan_naming_file_and_line() {
+    let d = tempfile::tempdir().unwrap();
+    let plan = d.path().join("plan.json");
+    std::fs::write(&plan, "{\n  \"version\": 1,\n  \"replay\": [\n").unwrap();
+    for stage in ["replay", "assemble", "infer", "metrics"] {
+        let out = Command::new(bin("kigan"))
+            .arg(stage)
+            .arg("--plan")
+            .arg(&plan)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{stage}: {err}");
+        assert!(
+            err.contains("plan.json") && err.contains("line 4"),
+            "{stage}: {err}"
+        );
+    }
+    let out = Command::new(bin("kigan"))
+        .args(["replay", "--speed", "2", "--plan"])
+        .arg(&plan)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("cannot be used with"), "{err}");
+}
+
 /// A copy of the real data folder `rel` (under the data root) in a temporary folder, or
 /// `None` after printing why the calling test skips.
 fn real_copy(test: &str, rel: &str) -> Option<(tempfile::TempDir, PathBuf)> {

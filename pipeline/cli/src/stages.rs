@@ -1,5 +1,8 @@
 //! The pipeline subcommands (`replay`, `assemble`, `infer`, `metrics`, `run`, `clean`):
 //! argument parsing and exit codes only; the work is done by the library stage types.
+//! A stage started by `kigan run` gets its settings from the run's plan (`--plan FILE`,
+//! [`RunPlan`]) and no other flag; started by hand it takes flags, whose defaults are
+//! the stage configurations' `Default` values.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -17,6 +20,7 @@ use kigan_pipeline::launcher::{
     Launcher, RunConfig, RunStatus, TrainSpec, TrainStart, train_start,
 };
 use kigan_pipeline::metrics::{Metrics, MetricsConfig};
+use kigan_pipeline::plan::RunPlan;
 use kigan_pipeline::replay::{Replay, ReplayConfig, Speed};
 use kigan_pipeline::stdout;
 
@@ -36,11 +40,14 @@ impl Common {
 
 #[derive(Args, Debug)]
 pub struct ReplayArgs {
+    /// Every setting from this run plan (written by `kigan run`) instead of flags.
+    #[arg(long, conflicts_with_all = ["data", "speed", "looped", "lossless", "prefix"])]
+    plan: Option<PathBuf>,
     /// A SinD recording folder or an ETH/UCY file/folder.
-    #[arg(long)]
-    data: PathBuf,
+    #[arg(long, required_unless_present = "plan")]
+    data: Option<PathBuf>,
     /// N× real time (1 = real time) or "max".
-    #[arg(long, default_value = "1")]
+    #[arg(long, default_value_t = Speed::default())]
     speed: Speed,
     /// Replay again and again (each pass gets the next recording id).
     #[arg(long = "loop")]
@@ -58,11 +65,14 @@ pub struct ReplayArgs {
 
 #[derive(Args, Debug)]
 pub struct AssembleArgs {
+    /// Every setting from this run plan (written by `kigan run`) instead of flags.
+    #[arg(long, conflicts_with_all = ["obs", "stride", "lossless", "prefix"])]
+    plan: Option<PathBuf>,
     /// Observed frames per window.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = AssembleConfig::default().obs_len)]
     obs: usize,
     /// Emit windows at anchors divisible by this.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = AssembleConfig::default().stride)]
     stride: u32,
     /// Block on full subscriber buffers instead of dropping windows.
     #[arg(long)]
@@ -71,22 +81,43 @@ pub struct AssembleArgs {
     common: Common,
 }
 
+/// Every infer flag but `--plan`.
+const INFER_FLAGS: [&str; 14] = [
+    "k",
+    "pred",
+    "max_batch",
+    "device",
+    "dt_s",
+    "lossless",
+    "serve_stale",
+    "checkpoint",
+    "obs",
+    "seed",
+    "rescan_s",
+    "gpu_matmul",
+    "promote",
+    "prefix",
+];
+
 #[derive(Args, Debug)]
 pub struct InferArgs {
+    /// Every setting from this run plan (written by `kigan run`) instead of flags.
+    #[arg(long, conflicts_with_all = INFER_FLAGS)]
+    plan: Option<PathBuf>,
     /// Samples per agent.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = InferConfig::default().k)]
     k: usize,
     /// Predicted frames.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = InferConfig::default().pred_len)]
     pred: usize,
     /// Most windows per batch.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = InferConfig::default().max_batch)]
     max_batch: usize,
     /// Where the model runs: cpu (ndarray) or cuda (a build with --features cuda).
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value_t = InferConfig::default().device)]
     device: String,
     /// Seconds per data frame (default: SinD's 0.1001 s).
-    #[arg(long, default_value_t = kigan_data::dataset::SIND_DT_S)]
+    #[arg(long, default_value_t = InferConfig::default().dt_s)]
     dt_s: f64,
     /// Block on full subscriber buffers instead of dropping predictions.
     #[arg(long)]
@@ -102,22 +133,22 @@ pub struct InferArgs {
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Observed frames of the windows (must match the checkpoint's).
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = InferConfig::default().obs_len)]
     obs: usize,
     /// Noise seed of the model's samples.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = InferConfig::default().seed)]
     seed: u64,
     /// Seconds between rescans of the checkpoint folder (announcements wake it at once).
-    #[arg(long, default_value_t = 2.0)]
+    #[arg(long, default_value_t = InferConfig::default().rescan.as_secs_f64())]
     rescan_s: f64,
     /// Matrix products on the GPU: exact (f32-accurate) or native (Burn's TF32
     /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
-    #[arg(long, default_value = "exact")]
+    #[arg(long, default_value_t = InferConfig::default().matmul)]
     gpu_matmul: kigan_model::MatmulPrecision,
     /// Which newer checkpoints replace the serving model: best-val (only one whose
     /// validation minADE in meta.json is no worse than the serving one's) or latest
     /// (every one).
-    #[arg(long, default_value = "best-val")]
+    #[arg(long, default_value_t = InferConfig::default().promote)]
     promote: Promote,
     #[command(flatten)]
     common: Common,
@@ -125,18 +156,21 @@ pub struct InferArgs {
 
 #[derive(Args, Debug)]
 pub struct MetricsArgs {
+    /// Every setting from this run plan (written by `kigan run`) instead of flags.
+    #[arg(long, conflicts_with_all = ["report", "frame_buffer", "rolling_s", "dt_s", "prefix"])]
+    plan: Option<PathBuf>,
     /// Write the final report here (JSON) instead of printing it.
     #[arg(long)]
     report: Option<PathBuf>,
     /// Ground-truth frames kept for the join.
-    #[arg(long, default_value_t = 4096)]
+    #[arg(long, default_value_t = MetricsConfig::default().frame_buffer)]
     frame_buffer: usize,
     /// Seconds between rolling accuracy lines on stderr (0 = none).
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = MetricsConfig::default().rolling_s)]
     rolling_s: f64,
     /// Seconds per data frame, for the shadow constant-velocity score (default: SinD's
     /// 0.1001 s; give infer's value).
-    #[arg(long, default_value_t = kigan_data::dataset::SIND_DT_S)]
+    #[arg(long, default_value_t = MetricsConfig::default().dt_s)]
     dt_s: f64,
     #[command(flatten)]
     common: Common,
@@ -165,7 +199,7 @@ pub struct RunArgs {
     no_model: bool,
     /// Which newer checkpoints replace the serving model: best-val (only one whose
     /// validation minADE is no worse than the serving one's) or latest (every one).
-    #[arg(long, default_value = "best-val")]
+    #[arg(long, default_value_t = RunConfig::default().promote)]
     promote: Promote,
     /// Also run kigan-train, writing into --checkpoint (default: <cache>/main/checkpoints,
     /// emptied first) and announcing each checkpoint to the infer stage. A --checkpoint
@@ -191,14 +225,14 @@ pub struct RunArgs {
     #[arg(long)]
     cache: Option<PathBuf>,
     /// Where the model runs (infer and trainer): cpu or cuda.
-    #[arg(long, default_value = "cpu")]
+    #[arg(long, default_value_t = RunConfig::default().device)]
     device: String,
     /// Matrix products on the GPU: exact (f32-accurate) or native (Burn's TF32
     /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
-    #[arg(long, default_value = "exact")]
+    #[arg(long, default_value_t = RunConfig::default().gpu_matmul)]
     gpu_matmul: kigan_model::MatmulPrecision,
     /// Noise seed of the model's samples.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = RunConfig::default().seed)]
     seed: u64,
     /// Lossless delivery: backpressure reaches replay, nothing is dropped.
     #[arg(long)]
@@ -209,7 +243,7 @@ pub struct RunArgs {
     #[arg(long)]
     serve_stale: bool,
     /// N× real time (1 = real time) or "max".
-    #[arg(long, default_value = "1")]
+    #[arg(long, default_value_t = RunConfig::default().speed)]
     speed: Speed,
     /// Replay the recording again and again (stop with Ctrl-C).
     #[arg(long = "loop")]
@@ -218,25 +252,25 @@ pub struct RunArgs {
     #[arg(long)]
     report: Option<PathBuf>,
     /// Samples per agent.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = RunConfig::default().k)]
     k: usize,
     /// Predicted frames.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = RunConfig::default().pred_len)]
     pred: usize,
     /// Most windows per inference batch.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = RunConfig::default().max_batch)]
     max_batch: usize,
     /// Observed frames (default: 12 for SinD, 8 for ETH/UCY).
     #[arg(long)]
     obs: Option<usize>,
     /// Window stride.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = RunConfig::default().stride)]
     stride: u32,
     /// Seconds between metrics' rolling lines (0 = none).
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = RunConfig::default().rolling_s)]
     rolling_s: f64,
     /// Seconds between SIGTERM and SIGKILL when stopping the stages.
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = RunConfig::default().grace.as_secs_f64())]
     grace_s: f64,
     /// Service prefix (default: $KIGAN_PREFIX, else kigan/<launcher pid>).
     #[arg(long)]
@@ -249,11 +283,11 @@ pub struct RunArgs {
     #[arg(long)]
     restart: Option<kigan_pipeline::launcher::Restart>,
     /// Restarts allowed per stage over the run.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = RunConfig::default().restart_budget)]
     restart_budget: u32,
     /// Milliseconds before a stage's first restart; doubled for each later one (at most
     /// 10 s).
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = RunConfig::default().restart_backoff.as_millis() as u64)]
     restart_backoff_ms: u64,
 }
 
@@ -304,24 +338,33 @@ fn code(e: ipc::Ending) -> ExitCode {
 }
 
 pub fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
-    let cfg = ReplayConfig {
-        data: a.data,
-        speed: a.speed,
-        looped: a.looped,
-        prefix: a.common.prefix(),
-        delivery: Delivery::from_flag(a.lossless),
-        resume_after: a.resume_after,
+    let cfg = match &a.plan {
+        Some(p) => ReplayConfig {
+            resume_after: a.resume_after,
+            ..RunPlan::read(p)?.replay
+        },
+        None => ReplayConfig {
+            data: a.data.expect("clap requires --data without --plan"),
+            speed: a.speed,
+            looped: a.looped,
+            prefix: a.common.prefix(),
+            delivery: Delivery::from_flag(a.lossless),
+            resume_after: a.resume_after,
+        },
     };
     let s = Replay::new(cfg)?.run()?;
     Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
 }
 
 pub fn assemble(a: AssembleArgs) -> anyhow::Result<ExitCode> {
-    let cfg = AssembleConfig {
-        obs_len: a.obs,
-        stride: a.stride,
-        prefix: a.common.prefix(),
-        delivery: Delivery::from_flag(a.lossless),
+    let cfg = match &a.plan {
+        Some(p) => RunPlan::read(p)?.assemble,
+        None => AssembleConfig {
+            obs_len: a.obs,
+            stride: a.stride,
+            prefix: a.common.prefix(),
+            delivery: Delivery::from_flag(a.lossless),
+        },
     };
     let s = Assemble::new(cfg)?.run()?;
     Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
@@ -331,21 +374,24 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
     // A long-running inference process: keep freed memory in the heap instead of
     // returning (and re-faulting) it on every forward call.
     kigan_model::nn::tune_allocator();
-    let cfg = InferConfig {
-        k: a.k,
-        pred_len: a.pred,
-        max_batch: a.max_batch,
-        device: a.device,
-        dt_s: a.dt_s,
-        prefix: a.common.prefix(),
-        delivery: Delivery::from_flag(a.lossless),
-        checkpoint: a.checkpoint,
-        obs_len: a.obs,
-        seed: a.seed,
-        rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
-        matmul: a.gpu_matmul,
-        serve_stale: a.serve_stale,
-        promote: a.promote,
+    let cfg = match &a.plan {
+        Some(p) => RunPlan::read(p)?.infer,
+        None => InferConfig {
+            k: a.k,
+            pred_len: a.pred,
+            max_batch: a.max_batch,
+            device: a.device,
+            dt_s: a.dt_s,
+            prefix: a.common.prefix(),
+            delivery: Delivery::from_flag(a.lossless),
+            checkpoint: a.checkpoint,
+            obs_len: a.obs,
+            seed: a.seed,
+            rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
+            matmul: a.gpu_matmul,
+            serve_stale: a.serve_stale,
+            promote: a.promote,
+        },
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
@@ -353,12 +399,15 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
-    let cfg = MetricsConfig {
-        prefix: a.common.prefix(),
-        report: a.report,
-        frame_buffer: a.frame_buffer,
-        rolling_s: a.rolling_s,
-        dt_s: a.dt_s,
+    let cfg = match &a.plan {
+        Some(p) => RunPlan::read(p)?.metrics,
+        None => MetricsConfig {
+            prefix: a.common.prefix(),
+            report: a.report,
+            frame_buffer: a.frame_buffer,
+            rolling_s: a.rolling_s,
+            dt_s: a.dt_s,
+        },
     };
     let (_, ending) = Metrics::new(cfg)?.run()?;
     Ok(code(ending))
