@@ -1,7 +1,9 @@
 //! The trainer: a tiny model overfits a small set (ADE well below constant velocity),
 //! resume continues exactly as an uninterrupted run, checkpoints round-trip, and
-//! `kigan-train` writes a final checkpoint on Ctrl-C with `latest` pointing at it, and
-//! a second one pointed at the same folder meanwhile refuses.
+//! `kigan-train` writes a final checkpoint on Ctrl-C with `latest` pointing at it, a
+//! second one pointed at the same folder meanwhile refuses, and one that cannot write
+//! (a full disk) stops with an error naming the folder and leaves every earlier
+//! checkpoint and pointer as it was.
 
 use std::process::Command;
 use std::sync::Arc;
@@ -446,4 +448,107 @@ fn ctrl_c_writes_a_final_checkpoint_and_latest_points_at_it() {
     );
     assert!(meta.has_optimizer);
     load_model::<NdArray>(&path, &Default::default()).unwrap();
+}
+
+/// The bytes of every file under `root` except the lock, by relative path.
+fn snapshot(root: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.file_name().is_some_and(|n| n != ".lock") {
+                let rel = p.strip_prefix(root).unwrap().display().to_string();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// A trainer resumed on a disk with no room for a checkpoint (its file-size limit below
+/// a model file: writes fail with EFBIG as they do with ENOSPC) stops with an error
+/// that names the checkpoint folder, and the folder is byte for byte what it was: every
+/// earlier checkpoint, `latest`, `best`, the loss log, no half-written version.
+#[test]
+fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
+    use std::os::unix::process::CommandExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = write_arc_recording(tmp.path(), 6, 120);
+    let out = tmp.path().join("ckpt");
+    let args = |c: &mut Command| {
+        c.arg("--data").arg(&rec).arg("--out").arg(&out).args([
+            "--small",
+            "--obs",
+            "8",
+            "--pred",
+            "8",
+            "--batch",
+            "2",
+            "--k",
+            "2",
+            "--no-progress",
+            "--val-windows",
+            "8",
+            "--checkpoint-every",
+            "3",
+            "--validate-checkpoints",
+        ]);
+    };
+    let mut first = Command::new(bin("kigan-train"));
+    args(&mut first);
+    let ok = first.args(["--max-steps", "6"]).output().unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let before = snapshot(&out);
+    assert!(
+        before.contains_key("latest") && before.contains_key("best"),
+        "{:?}: {}",
+        before.keys().collect::<Vec<_>>(),
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let model = before
+        .iter()
+        .find(|(k, _)| k.ends_with("model.mpk"))
+        .map(|(_, v)| v.len())
+        .unwrap();
+
+    let mut full = Command::new(bin("kigan-train"));
+    args(&mut full);
+    full.args(["--resume", "--max-steps", "12"]);
+    let limit = (model / 2) as libc::rlim_t;
+    // SAFETY: runs in the forked child before exec and only calls setrlimit(2) and
+    // signal(2), both async-signal-safe; nothing is allocated or locked.
+    unsafe {
+        full.pre_exec(move || {
+            let r = libc::rlimit {
+                rlim_cur: limit,
+                rlim_max: limit,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &r) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // A write past the limit then fails with EFBIG instead of killing.
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let failed = full.output().unwrap();
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert_eq!(failed.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains(&out.display().to_string()) && err.contains("File too large"),
+        "{err}"
+    );
+    assert_eq!(
+        snapshot(&out).keys().collect::<Vec<_>>(),
+        before.keys().collect::<Vec<_>>(),
+        "{err}"
+    );
+    assert!(snapshot(&out) == before, "a file changed: {err}");
 }

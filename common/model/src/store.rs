@@ -546,17 +546,24 @@ impl CheckpointDir {
             std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
         }
         std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
-        fill(&tmp).map_err(|source| CkptDirError::Write {
-            path: tmp.clone(),
-            source,
-        })?;
-        let meta_json = serde_json::to_vec_pretty(meta).map_err(|e| CkptDirError::Meta {
-            path: tmp.clone(),
-            message: e.to_string(),
-        })?;
-        let mp = tmp.join(META);
-        std::fs::write(&mp, meta_json).map_err(io(&mp))?;
-        fsync_tree(&tmp)?;
+        let filled = (|| {
+            fill(&tmp).map_err(|source| CkptDirError::Write {
+                path: tmp.clone(),
+                source,
+            })?;
+            let meta_json = serde_json::to_vec_pretty(meta).map_err(|e| CkptDirError::Meta {
+                path: tmp.clone(),
+                message: e.to_string(),
+            })?;
+            let mp = tmp.join(META);
+            std::fs::write(&mp, meta_json).map_err(io(&mp))?;
+            fsync_tree(&tmp)
+        })();
+        if let Err(e) = filled {
+            // A full disk should not stay fuller by the half-written files.
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
         let dst = self.root.join(&name);
         if dst.exists() {
             std::fs::remove_dir_all(&dst).map_err(io(&dst))?;
@@ -775,6 +782,12 @@ mod tests {
             vec![1],
             "the half-written one is not a checkpoint"
         );
+        let left: Vec<_> = std::fs::read_dir(d.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .filter(|n| n.to_string_lossy().starts_with(".tmp-"))
+            .collect();
+        assert!(left.is_empty(), "half-written files left behind: {left:?}");
     }
 
     #[test]
