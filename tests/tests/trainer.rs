@@ -389,27 +389,8 @@ fn ctrl_c_writes_a_final_checkpoint_and_latest_points_at_it() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 6, 60);
     let out = tmp.path().join("ckpt");
-    let mut child = Command::new(bin("kigan-train"))
-        .arg("--data")
-        .arg(&rec)
-        .arg("--out")
-        .arg(&out)
-        .args([
-            "--small",
-            "--obs",
-            "8",
-            "--pred",
-            "8",
-            "--batch",
-            "2",
-            "--k",
-            "2",
-            "--epochs",
-            "100000",
-            "--no-progress",
-            "--val-windows",
-            "8",
-        ])
+    let mut child = tiny_trainer(&rec, &out)
+        .args(["--epochs", "100000"])
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -450,6 +431,27 @@ fn ctrl_c_writes_a_final_checkpoint_and_latest_points_at_it() {
     load_model::<NdArray>(&path, &Default::default()).unwrap();
 }
 
+/// `kigan-train` on the recording `rec` into `out` with the tiny settings of these
+/// tests (small model, 8/8 frames, batch 2, K = 2, 8 validation windows).
+fn tiny_trainer(rec: &std::path::Path, out: &std::path::Path) -> Command {
+    let mut c = Command::new(bin("kigan-train"));
+    c.arg("--data").arg(rec).arg("--out").arg(out).args([
+        "--small",
+        "--obs",
+        "8",
+        "--pred",
+        "8",
+        "--batch",
+        "2",
+        "--k",
+        "2",
+        "--no-progress",
+        "--val-windows",
+        "8",
+    ]);
+    c
+}
+
 /// The bytes of every file under `root` except the lock, by relative path.
 fn snapshot(root: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
     let mut out = std::collections::BTreeMap::new();
@@ -478,28 +480,12 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 6, 120);
     let out = tmp.path().join("ckpt");
-    let args = |c: &mut Command| {
-        c.arg("--data").arg(&rec).arg("--out").arg(&out).args([
-            "--small",
-            "--obs",
-            "8",
-            "--pred",
-            "8",
-            "--batch",
-            "2",
-            "--k",
-            "2",
-            "--no-progress",
-            "--val-windows",
-            "8",
-            "--checkpoint-every",
-            "3",
-            "--validate-checkpoints",
-        ]);
-    };
-    let mut first = Command::new(bin("kigan-train"));
-    args(&mut first);
-    let ok = first.args(["--max-steps", "6"]).output().unwrap();
+    let args = ["--checkpoint-every", "3", "--validate-checkpoints"];
+    let ok = tiny_trainer(&rec, &out)
+        .args(args)
+        .args(["--max-steps", "6"])
+        .output()
+        .unwrap();
     assert!(
         ok.status.success(),
         "{}",
@@ -518,9 +504,8 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
         .map(|(_, v)| v.len())
         .unwrap();
 
-    let mut full = Command::new(bin("kigan-train"));
-    args(&mut full);
-    full.args(["--resume", "--max-steps", "12"]);
+    let mut full = tiny_trainer(&rec, &out);
+    full.args(args).args(["--resume", "--max-steps", "12"]);
     let limit = (model / 2) as libc::rlim_t;
     // SAFETY: runs in the forked child before exec and only calls setrlimit(2) and
     // signal(2), both async-signal-safe; nothing is allocated or locked.
