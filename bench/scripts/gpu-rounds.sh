@@ -17,8 +17,9 @@
 # TRAIN_S is how long this call trains, in seconds; R1_STEPS / R2_STEPS the two rounds'
 # budgets (1,200 / 300). GPU_FINISH_MIN > 0 ends the GPU recipes' round that many
 # minutes early and spends them on train-recipes.sh's finishing round (<name>-fin, from
-# the best checkpoint at a tenth of the rates). Each Tables run gets one CPU thread (two ran no faster). State
-# lives under WORK (kept on a warm machine; unpacked from SEED on a fresh one).
+# the best checkpoint at a tenth of the rates). Each Tables run gets one CPU thread
+# (two ran no faster). State lives under WORK (kept on a warm machine; unpacked from
+# SEED on a fresh one).
 set -uo pipefail
 : "${BIN:=cache/gpu-train}" "${DATA:=cache/devdata}" "${WORK:=cache/remote}" "${SEED:=cache/gpu-seed}"
 : "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
@@ -43,13 +44,14 @@ K="$BIN/kigan"
 [ -d "$SYNTH/drone-s1" ] || { "$K" synth --out "$SYNTH/drone-s1" --seed 1 --minutes 20 --realism drone &&
   "$K" synth --out "$SYNTH/drone-s3" --seed 3 --minutes 5 --realism drone; } > "$OUT/synth.log" 2>&1
 mkdir -p "$SYNTH/s1" "$SYNTH/s3"   # the idealised recordings are not used here
-left_min() { python3 -c "print(max(0.2, ($TRAIN_S - ($(date +%s) - $t0)) / 60))"; }
+# Minutes left of this call's TRAIN_S, less RESERVE minutes (the first argument).
+left_min() { python3 -c "print(max(0.2, ($TRAIN_S - ($(date +%s) - $t0)) / 60 - ${1:-0}))"; }
 
 COMMON=(BIN="$BIN" DATA="$DATA" PACK=0 RESUME=1)
 if [ -n "$GPU_NAMES" ]; then
   # shellcheck disable=SC2086
   env "${COMMON[@]}" DEVICE=cuda PARALLEL=0 RUNS="$WORK/gpu" OUT="$WORK/gpu-out" \
-    MINUTES="$(python3 -c "print(max(0.2, $(left_min) - ${GPU_FINISH_MIN:-0}))")" FINISH_MIN="${GPU_FINISH_MIN:-0}" \
+    MINUTES="$(left_min "${GPU_FINISH_MIN:-0}")" FINISH_MIN="${GPU_FINISH_MIN:-0}" \
     bash $S $GPU_NAMES > "$WORK/gpu.out" 2>&1 &
 fi
 step_of() { # RUNS NAME: the step of the run's latest checkpoint, 0 if none

@@ -449,16 +449,21 @@ impl Child {
 pub use crate::process::Usage;
 use crate::process::{send_signal, try_reap};
 
+/// A file of this run in the temporary folder: `kigan-<what>-<pid>-<ns>.json`.
+fn run_temp_file(what: &str) -> PathBuf {
+    std::env::temp_dir().join(format!(
+        "kigan-{what}-{}-{}.json",
+        std::process::id(),
+        kigan_wire::msg::now_ns()
+    ))
+}
+
 /// The run's plan file, removed when the run is over.
 struct PlanFile(PathBuf);
 
 impl PlanFile {
     fn write(plan: &RunPlan) -> Result<PlanFile, PlanError> {
-        let path = std::env::temp_dir().join(format!(
-            "kigan-plan-{}-{}.json",
-            std::process::id(),
-            kigan_wire::msg::now_ns()
-        ));
+        let path = run_temp_file("plan");
         plan.write(&path)?;
         Ok(PlanFile(path))
     }
@@ -560,14 +565,7 @@ impl Launcher {
 
         let (report_path, temp_report) = match &cfg.report {
             Some(p) => (p.clone(), false),
-            None => (
-                std::env::temp_dir().join(format!(
-                    "kigan-report-{}-{}.json",
-                    std::process::id(),
-                    kigan_wire::msg::now_ns()
-                )),
-                true,
-            ),
+            None => (run_temp_file("report"), true),
         };
         let _ = std::fs::remove_file(&report_path);
 

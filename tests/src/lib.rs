@@ -120,3 +120,23 @@ pub fn write_arc_recording(dir: &Path, agents: usize, frames: usize) -> PathBuf 
     .unwrap();
     rec
 }
+
+/// Every file under `root` with its bytes, by path relative to `root`, sorted: two
+/// folders compare equal when they hold the same files with the same contents.
+pub fn tree_bytes(root: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().display().to_string();
+                out.push((rel, std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}

@@ -127,14 +127,23 @@ fn a_stage_refuses_a_bad_plan_naming_file_and_line() {
             "{stage}: {err}"
         );
     }
-    let out = Command::new(bin("kigan"))
-        .args(["replay", "--speed", "2", "--plan"])
-        .arg(&plan)
-        .output()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("cannot be used with"), "{err}");
+    for flags in [
+        &["replay", "--speed", "2"][..],
+        &["assemble", "--obs", "8"],
+        &["infer", "--k", "3"],
+        &["metrics", "--rolling-s", "1"],
+        &["infer", "--prefix", "p"],
+    ] {
+        let out = Command::new(bin("kigan"))
+            .args(flags)
+            .arg("--plan")
+            .arg(&plan)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{flags:?}: {err}");
+        assert!(err.contains("cannot be used with"), "{flags:?}: {err}");
+    }
 }
 
 /// A copy of the real data folder `rel` (under the data root) in a temporary folder, or

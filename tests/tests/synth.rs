@@ -21,7 +21,7 @@ use kigan_synth::{
     ReactionTime, Realism, SpeedNoise, SynthConfig, SynthError, SynthSummary, TrackingNoise,
     Wander, class_limits, frame_timestamp_ms,
 };
-use kigan_tests::data_or_skip;
+use kigan_tests::{data_or_skip, tree_bytes};
 
 fn generate(cfg: &SynthConfig) -> (tempfile::TempDir, SynthSummary, Recording) {
     let dir = tempfile::tempdir().unwrap();
@@ -419,22 +419,6 @@ fn pedestrians_step_onto_crosswalks_on_their_phase() {
     assert!(entries > 30, "{entries}");
 }
 
-/// Every file of a folder with its bytes, sorted by name.
-fn files(d: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(d)
-        .unwrap()
-        .map(|e| {
-            let p = e.unwrap().path();
-            (
-                p.file_name().unwrap().to_string_lossy().into_owned(),
-                std::fs::read(&p).unwrap(),
-            )
-        })
-        .collect();
-    v.sort();
-    v
-}
-
 #[test]
 fn same_seed_same_bytes_other_seed_other_bytes() {
     let (a, b, c) = (
@@ -445,7 +429,11 @@ fn same_seed_same_bytes_other_seed_other_bytes() {
     synth::generate(&cfg(42, 3.0), a.path()).unwrap();
     synth::generate(&cfg(42, 3.0), b.path()).unwrap();
     synth::generate(&cfg(43, 3.0), c.path()).unwrap();
-    let (fa, fb, fc) = (files(a.path()), files(b.path()), files(c.path()));
+    let (fa, fb, fc) = (
+        tree_bytes(a.path()),
+        tree_bytes(b.path()),
+        tree_bytes(c.path()),
+    );
     assert_eq!(fa.len(), 6);
     assert!(fa == fb, "same seed, different files");
     let veh = |f: &[(String, Vec<u8>)]| {
@@ -888,7 +876,7 @@ fn drone_profile_is_deterministic_and_off_is_the_default() {
     synth::generate(&with_realism(42, 2.0, Realism::drone()), dirs[1].path()).unwrap();
     synth::generate(&with_realism(42, 2.0, Realism::off()), dirs[2].path()).unwrap();
     synth::generate(&cfg(42, 2.0), dirs[3].path()).unwrap();
-    let f: Vec<_> = dirs.iter().map(|d| files(d.path())).collect();
+    let f: Vec<_> = dirs.iter().map(|d| tree_bytes(d.path())).collect();
     assert!(f[0] == f[1], "same seed, different drone files");
     assert!(f[2] == f[3], "realism off is not the default output");
     assert!(f[0] != f[2], "drone profile changed nothing");

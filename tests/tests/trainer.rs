@@ -14,7 +14,7 @@ use kigan_data::dataset::Dataset;
 use kigan_model::eval::{EvalConfig, dataset_windows, evaluate_windows};
 use kigan_model::store::{BEST, CheckpointDir, LATEST, Selection};
 use kigan_model::{ConstantVelocity, KiGanConfig, KiGanPredictor, load_model};
-use kigan_tests::{bin, write_arc_recording};
+use kigan_tests::{bin, tree_bytes, write_arc_recording};
 use kigan_trainer::data::DataSpec;
 use kigan_trainer::gan::TrainConfig;
 use kigan_trainer::{CpuBackend, RunOptions, run};
@@ -452,24 +452,6 @@ fn tiny_trainer(rec: &std::path::Path, out: &std::path::Path) -> Command {
     c
 }
 
-/// The bytes of every file under `root` except the lock, by relative path.
-fn snapshot(root: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
-    let mut out = std::collections::BTreeMap::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else if p.file_name().is_some_and(|n| n != ".lock") {
-                let rel = p.strip_prefix(root).unwrap().display().to_string();
-                out.insert(rel, std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
-}
-
 /// A trainer resumed on a disk with no room for a checkpoint (its file-size limit below
 /// a model file: writes fail with EFBIG as they do with ENOSPC) stops with an error
 /// that names the checkpoint folder, and the folder is byte for byte what it was: every
@@ -491,11 +473,14 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
         "{}",
         String::from_utf8_lossy(&ok.stderr)
     );
-    let before = snapshot(&out);
+    let before = tree_bytes(&out);
+    let names = |t: &[(String, Vec<u8>)]| t.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
     assert!(
-        before.contains_key("latest") && before.contains_key("best"),
+        ["latest", "best"]
+            .iter()
+            .all(|p| names(&before).iter().any(|n| n == p)),
         "{:?}: {}",
-        before.keys().collect::<Vec<_>>(),
+        names(&before),
         String::from_utf8_lossy(&ok.stderr)
     );
     let model = before
@@ -530,10 +515,7 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
         err.contains(&out.display().to_string()) && err.contains("File too large"),
         "{err}"
     );
-    assert_eq!(
-        snapshot(&out).keys().collect::<Vec<_>>(),
-        before.keys().collect::<Vec<_>>(),
-        "{err}"
-    );
-    assert!(snapshot(&out) == before, "a file changed: {err}");
+    let after = tree_bytes(&out);
+    assert_eq!(names(&after), names(&before), "{err}");
+    assert!(after == before, "a file changed: {err}");
 }

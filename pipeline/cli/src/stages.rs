@@ -40,9 +40,23 @@ impl Common {
 
 #[derive(Args, Debug)]
 pub struct ReplayArgs {
-    /// Every setting from this run plan (written by `kigan run`) instead of flags.
-    #[arg(long, conflicts_with_all = ["data", "speed", "looped", "lossless", "prefix"])]
+    /// Every setting from this run plan (written by `kigan run`) instead of the flags
+    /// below, which it refuses.
+    #[arg(long, conflicts_with_all = ["ReplayFlags", "Common"])]
     plan: Option<PathBuf>,
+    #[command(flatten)]
+    flags: ReplayFlags,
+    /// Start right after frame FRAME of pass PASS (the frame's recording id), paced from
+    /// there, as `PASS:FRAME` (how `kigan run` restarts a replay that died).
+    #[arg(long)]
+    resume_after: Option<kigan_pipeline::replay::ResumePoint>,
+    #[command(flatten)]
+    common: Common,
+}
+
+/// The replay settings a run plan carries (their clap group is what `--plan` refuses).
+#[derive(Args, Debug)]
+pub struct ReplayFlags {
     /// A SinD recording folder or an ETH/UCY file/folder.
     #[arg(long, required_unless_present = "plan")]
     data: Option<PathBuf>,
@@ -55,19 +69,23 @@ pub struct ReplayArgs {
     /// Block on full subscriber buffers instead of dropping frames.
     #[arg(long)]
     lossless: bool,
-    /// Start right after frame FRAME of pass PASS (the frame's recording id), paced from
-    /// there, as `PASS:FRAME` (how `kigan run` restarts a replay that died).
-    #[arg(long)]
-    resume_after: Option<kigan_pipeline::replay::ResumePoint>,
-    #[command(flatten)]
-    common: Common,
 }
 
 #[derive(Args, Debug)]
 pub struct AssembleArgs {
-    /// Every setting from this run plan (written by `kigan run`) instead of flags.
-    #[arg(long, conflicts_with_all = ["obs", "stride", "lossless", "prefix"])]
+    /// Every setting from this run plan (written by `kigan run`) instead of the flags
+    /// below, which it refuses.
+    #[arg(long, conflicts_with_all = ["AssembleFlags", "Common"])]
     plan: Option<PathBuf>,
+    #[command(flatten)]
+    flags: AssembleFlags,
+    #[command(flatten)]
+    common: Common,
+}
+
+/// The assemble settings a run plan carries.
+#[derive(Args, Debug)]
+pub struct AssembleFlags {
     /// Observed frames per window.
     #[arg(long, default_value_t = AssembleConfig::default().obs_len)]
     obs: usize,
@@ -77,33 +95,23 @@ pub struct AssembleArgs {
     /// Block on full subscriber buffers instead of dropping windows.
     #[arg(long)]
     lossless: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct InferArgs {
+    /// Every setting from this run plan (written by `kigan run`) instead of the flags
+    /// below, which it refuses.
+    #[arg(long, conflicts_with_all = ["InferFlags", "Common"])]
+    plan: Option<PathBuf>,
+    #[command(flatten)]
+    flags: InferFlags,
     #[command(flatten)]
     common: Common,
 }
 
-/// Every infer flag but `--plan`.
-const INFER_FLAGS: [&str; 14] = [
-    "k",
-    "pred",
-    "max_batch",
-    "device",
-    "dt_s",
-    "lossless",
-    "serve_stale",
-    "checkpoint",
-    "obs",
-    "seed",
-    "rescan_s",
-    "gpu_matmul",
-    "promote",
-    "prefix",
-];
-
+/// The infer settings a run plan carries.
 #[derive(Args, Debug)]
-pub struct InferArgs {
-    /// Every setting from this run plan (written by `kigan run`) instead of flags.
-    #[arg(long, conflicts_with_all = INFER_FLAGS)]
-    plan: Option<PathBuf>,
+pub struct InferFlags {
     /// Samples per agent.
     #[arg(long, default_value_t = InferConfig::default().k)]
     k: usize,
@@ -150,15 +158,23 @@ pub struct InferArgs {
     /// (every one).
     #[arg(long, default_value_t = InferConfig::default().promote)]
     promote: Promote,
-    #[command(flatten)]
-    common: Common,
 }
 
 #[derive(Args, Debug)]
 pub struct MetricsArgs {
-    /// Every setting from this run plan (written by `kigan run`) instead of flags.
-    #[arg(long, conflicts_with_all = ["report", "frame_buffer", "rolling_s", "dt_s", "prefix"])]
+    /// Every setting from this run plan (written by `kigan run`) instead of the flags
+    /// below, which it refuses.
+    #[arg(long, conflicts_with_all = ["MetricsFlags", "Common"])]
     plan: Option<PathBuf>,
+    #[command(flatten)]
+    flags: MetricsFlags,
+    #[command(flatten)]
+    common: Common,
+}
+
+/// The metrics settings a run plan carries.
+#[derive(Args, Debug)]
+pub struct MetricsFlags {
     /// Write the final report here (JSON) instead of printing it.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -172,8 +188,6 @@ pub struct MetricsArgs {
     /// 0.1001 s; give infer's value).
     #[arg(long, default_value_t = MetricsConfig::default().dt_s)]
     dt_s: f64,
-    #[command(flatten)]
-    common: Common,
 }
 
 #[derive(Args, Debug)]
@@ -338,19 +352,20 @@ fn code(e: ipc::Ending) -> ExitCode {
 }
 
 pub fn replay(a: ReplayArgs) -> anyhow::Result<ExitCode> {
-    let cfg = match &a.plan {
-        Some(p) => ReplayConfig {
-            resume_after: a.resume_after,
-            ..RunPlan::read(p)?.replay
-        },
-        None => ReplayConfig {
-            data: a.data.expect("clap requires --data without --plan"),
-            speed: a.speed,
-            looped: a.looped,
-            prefix: a.common.prefix(),
-            delivery: Delivery::from_flag(a.lossless),
-            resume_after: a.resume_after,
-        },
+    let f = a.flags;
+    let cfg = ReplayConfig {
+        resume_after: a.resume_after,
+        ..match &a.plan {
+            Some(p) => RunPlan::read(p)?.replay,
+            None => ReplayConfig {
+                data: f.data.expect("clap requires --data without --plan"),
+                speed: f.speed,
+                looped: f.looped,
+                prefix: a.common.prefix(),
+                delivery: Delivery::from_flag(f.lossless),
+                resume_after: None,
+            },
+        }
     };
     let s = Replay::new(cfg)?.run()?;
     Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
@@ -360,10 +375,10 @@ pub fn assemble(a: AssembleArgs) -> anyhow::Result<ExitCode> {
     let cfg = match &a.plan {
         Some(p) => RunPlan::read(p)?.assemble,
         None => AssembleConfig {
-            obs_len: a.obs,
-            stride: a.stride,
+            obs_len: a.flags.obs,
+            stride: a.flags.stride,
             prefix: a.common.prefix(),
-            delivery: Delivery::from_flag(a.lossless),
+            delivery: Delivery::from_flag(a.flags.lossless),
         },
     };
     let s = Assemble::new(cfg)?.run()?;
@@ -376,22 +391,25 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
     kigan_model::nn::tune_allocator();
     let cfg = match &a.plan {
         Some(p) => RunPlan::read(p)?.infer,
-        None => InferConfig {
-            k: a.k,
-            pred_len: a.pred,
-            max_batch: a.max_batch,
-            device: a.device,
-            dt_s: a.dt_s,
-            prefix: a.common.prefix(),
-            delivery: Delivery::from_flag(a.lossless),
-            checkpoint: a.checkpoint,
-            obs_len: a.obs,
-            seed: a.seed,
-            rescan: std::time::Duration::from_secs_f64(a.rescan_s.max(0.05)),
-            matmul: a.gpu_matmul,
-            serve_stale: a.serve_stale,
-            promote: a.promote,
-        },
+        None => {
+            let f = a.flags;
+            InferConfig {
+                k: f.k,
+                pred_len: f.pred,
+                max_batch: f.max_batch,
+                device: f.device,
+                dt_s: f.dt_s,
+                prefix: a.common.prefix(),
+                delivery: Delivery::from_flag(f.lossless),
+                checkpoint: f.checkpoint,
+                obs_len: f.obs,
+                seed: f.seed,
+                rescan: std::time::Duration::from_secs_f64(f.rescan_s.max(0.05)),
+                matmul: f.gpu_matmul,
+                serve_stale: f.serve_stale,
+                promote: f.promote,
+            }
+        }
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
@@ -403,10 +421,10 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
         Some(p) => RunPlan::read(p)?.metrics,
         None => MetricsConfig {
             prefix: a.common.prefix(),
-            report: a.report,
-            frame_buffer: a.frame_buffer,
-            rolling_s: a.rolling_s,
-            dt_s: a.dt_s,
+            report: a.flags.report,
+            frame_buffer: a.flags.frame_buffer,
+            rolling_s: a.flags.rolling_s,
+            dt_s: a.flags.dt_s,
         },
     };
     let (_, ending) = Metrics::new(cfg)?.run()?;
