@@ -82,6 +82,12 @@ recipe() {
   case "$1" in
     synth-vehicles)      echo "$VEH" ;;
     synth-vehicles-p18)  echo "$VEH --pred 18" ;;
+    # For sites whose roads run another way than the generated intersection's: every
+    # training scene turned by a random angle, checkpoints ranked by the mean
+    # validation at four turns (run with INIT_FROM: a fine-tuning of synth-vehicles).
+    synth-vehicles-rot)      echo "$VEH --augment rotate --val-rotate 0,15,30,45 --lr-g 3e-4 --lr-d 1.5e-4" ;;
+    synth-vehicles-rot-slow) echo "$VEH --augment rotate --val-rotate 0,15,30,45 --lr-g 1e-4 --lr-d 5e-5" ;;
+    synth-vehicles-p18-rot)  echo "$VEH --pred 18 --augment rotate --val-rotate 0,15,30,45 --lr-g 3e-4 --lr-d 1.5e-4" ;;
     synth-smooth)        echo "$VEH_SMOOTH" ;;
     synth-smooth-p18)    echo "$VEH_SMOOTH --pred 18" ;;
     sind-pedestrians)    echo "--data $CQ $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 4" ;;

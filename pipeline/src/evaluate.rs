@@ -149,6 +149,8 @@ pub struct EvalOptions {
     pub batch: usize,
     pub seed: u64,
     pub protocol: Protocol,
+    /// Every scene turned and zoomed before scoring ([`EvalConfig::transform`]).
+    pub transform: Option<kigan_model::SceneTransform>,
     /// Run checkpoints on the GPU (a build with `--features cuda`).
     pub cuda: bool,
     /// Matrix-product precision on the GPU.
@@ -277,6 +279,7 @@ pub fn run_eval(
         batch,
         seed,
         protocol,
+        transform,
         ..
     } = *o;
     let (windows, dt, name) = load_windows(data, obs, pred, stride, protocol)?;
@@ -287,6 +290,7 @@ pub fn run_eval(
         k,
         batch,
         dt_s: Some(dt),
+        transform,
     };
     let mut out = Vec::new();
     for s in subjects {

@@ -136,6 +136,7 @@ fn eval_config(obs_len: usize, pred_len: usize) -> EvalConfig {
         k: 20,
         batch: 32,
         dt_s: None,
+        transform: None,
     }
 }
 

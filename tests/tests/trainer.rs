@@ -74,6 +74,7 @@ fn ade_of(ckpt: &std::path::Path, rec: &std::path::Path, k: usize) -> (f64, f64)
         k,
         batch: 16,
         dt_s: None,
+        transform: None,
     };
     let (model, mcfg) = load_model::<NdArray>(ckpt, &Default::default()).unwrap();
     let p = KiGanPredictor::<NdArray> {

@@ -184,6 +184,15 @@ pub struct TrainArgs {
     /// also zoomed by a random factor in [0.8, 1.25]).
     #[arg(long, value_enum, default_value_t = AugmentArg::None)]
     augment: AugmentArg,
+    /// Validate at each of these turns of every window (degrees, comma-separated) and
+    /// rank checkpoints by the mean, e.g. 0,15,30,45 for a model meant for any site.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "DEG,…",
+        allow_negative_numbers = true
+    )]
+    val_rotate: Vec<f32>,
     /// The discriminator's input: displacements and their changes scaled by the
     /// data's means, or raw displacements in metres.
     #[arg(long, value_enum, default_value_t = DiscArg::Scaled)]
@@ -315,6 +324,9 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
 
 /// Runs a training job; exit code 130 when interrupted (after the final checkpoint).
 pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
+    if let Some(bad) = a.val_rotate.iter().find(|d| !d.is_finite()) {
+        anyhow::bail!("--val-rotate: {bad} is not an angle in degrees");
+    }
     let eth = match &a.eth_scene {
         Some(scene) => {
             let root = match &a.eth_root {
@@ -372,6 +384,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 AugmentArg::Rotate => Augment::Rotate,
                 AugmentArg::RotateScale => Augment::RotateScale,
             },
+            val_rotate: a.val_rotate.clone(),
             disc_input: match a.disc_input {
                 DiscArg::Scaled => DiscInput::Scaled,
                 DiscArg::Raw => DiscInput::Raw,

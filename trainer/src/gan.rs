@@ -32,6 +32,7 @@ use kigan_model::{
 };
 
 use kigan_model::store::{CheckpointDir, CheckpointMeta, Selection, StepLosses, Validation};
+use kigan_model::transform::{SceneTransform, ZOOM, transform_scenes};
 
 /// How gradients are clipped before the optimizer step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
@@ -63,17 +64,6 @@ pub enum Augment {
     /// or slower, and another recording's metres are calibrated differently. Agent
     /// sizes are kept.
     RotateScale,
-}
-
-/// The largest zoom of [`Augment::RotateScale`] (and the inverse, the smallest).
-pub const ZOOM: f32 = 1.25;
-
-/// One training scene's augmentation: turned by `angle` (radians) and zoomed by
-/// `scale` about the mean last observed position of its real agents.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SceneTransform {
-    pub angle: f32,
-    pub scale: f32,
 }
 
 /// What the discriminator reads.
@@ -127,6 +117,10 @@ pub struct TrainConfig {
     pub clip_mode: ClipMode,
     /// Training-scene augmentation.
     pub augment: Augment,
+    /// Validation turns every window by each of these angles (degrees) and scores the
+    /// mean: a model meant for sites whose roads run any way is ranked by how it does
+    /// at all of them. Empty: as recorded.
+    pub val_rotate: Vec<f32>,
     /// Halve both learning rates after this many validations in a row without a new
     /// best validation minADE (0 = constant rates).
     pub lr_patience: usize,
@@ -167,6 +161,7 @@ impl Default for TrainConfig {
             loss_space: LossSpace::Position,
             clip_mode: ClipMode::Global,
             augment: Augment::None,
+            val_rotate: Vec::new(),
             lr_patience: 0,
             lr_half_life: 0,
             early_stop: 0,
@@ -293,60 +288,6 @@ pub fn clip_global_norm<B: AutodiffBackend, M: AutodiffModule<B>>(
 pub struct DeviceBatch<B: AutodiffBackend> {
     pub scene: SceneBatch<B>,
     pub truth: Tensor<B, 4>,
-}
-
-/// Turns and zooms every scene of a host batch and its ground truth by its own
-/// [`SceneTransform`], about the mean last observed position of its real agents:
-/// positions, velocities, accelerations and future positions alike.
-pub fn transform_scenes(
-    host: &mut HostBatch,
-    truth: &mut [f32],
-    pred_len: usize,
-    transforms: &[SceneTransform],
-) {
-    let (a, t) = (host.agents, host.obs_len);
-    for (b, tr) in transforms.iter().enumerate().take(host.scenes) {
-        let (sin, cos) = tr.angle.sin_cos();
-        let (sin, cos) = (sin * tr.scale, cos * tr.scale);
-        let rot = |x: f32, y: f32| (cos * x - sin * y, sin * x + cos * y);
-        let (mut cx, mut cy, mut n) = (0.0f32, 0.0f32, 0.0f32);
-        for ai in 0..a {
-            if host.mask[b * a + ai] > 0.0 {
-                let i = ((b * a + ai) * t + t - 1) * 2;
-                cx += host.obs_xy[i];
-                cy += host.obs_xy[i + 1];
-                n += 1.0;
-            }
-        }
-        let (cx, cy) = if n > 0.0 {
-            (cx / n, cy / n)
-        } else {
-            (0.0, 0.0)
-        };
-        for ai in 0..a {
-            if host.mask[b * a + ai] == 0.0 {
-                continue;
-            }
-            for ti in 0..t {
-                let i = ((b * a + ai) * t + ti) * 2;
-                let (x, y) = rot(host.obs_xy[i] - cx, host.obs_xy[i + 1] - cy);
-                host.obs_xy[i] = x + cx;
-                host.obs_xy[i + 1] = y + cy;
-                let m = ((b * a + ai) * t + ti) * 4;
-                for off in [0, 2] {
-                    let (x, y) = rot(host.obs_motion[m + off], host.obs_motion[m + off + 1]);
-                    host.obs_motion[m + off] = x;
-                    host.obs_motion[m + off + 1] = y;
-                }
-            }
-            for s in 0..pred_len {
-                let i = ((b * a + ai) * pred_len + s) * 2;
-                let (x, y) = rot(truth[i] - cx, truth[i + 1] - cy);
-                truth[i] = x + cx;
-                truth[i + 1] = y + cy;
-            }
-        }
-    }
 }
 
 /// Packs windows into a device batch; `transforms` (one per window) turns and zooms
@@ -715,25 +656,41 @@ impl<B: AutodiffBackend> GanTrainer<B> {
             seed: self.cfg.seed,
             obs_len: self.model_cfg.obs_len,
         };
-        let r = evaluate_windows(
-            &predictor,
-            &subset,
-            &EvalConfig {
-                obs_len: self.model_cfg.obs_len,
-                pred_len: self.model_cfg.pred_len,
-                stride: 1,
-                k: self.cfg.k_val,
-                batch: self.cfg.batch,
-                dt_s: None,
-            },
-            "validation",
-        )
-        .ok()?;
+        let angles: &[f32] = if self.cfg.val_rotate.is_empty() {
+            &[0.0]
+        } else {
+            &self.cfg.val_rotate
+        };
+        let mut sum = [0.0f64; 4];
+        for &deg in angles {
+            let r = evaluate_windows(
+                &predictor,
+                &subset,
+                &EvalConfig {
+                    obs_len: self.model_cfg.obs_len,
+                    pred_len: self.model_cfg.pred_len,
+                    stride: 1,
+                    k: self.cfg.k_val,
+                    batch: self.cfg.batch,
+                    dt_s: None,
+                    transform: (deg != 0.0).then(|| SceneTransform {
+                        angle: deg.to_radians(),
+                        scale: 1.0,
+                    }),
+                },
+                "validation",
+            )
+            .ok()?;
+            for (acc, v) in sum.iter_mut().zip([r.ade, r.fde, r.scene_ade, r.scene_fde]) {
+                *acc += v;
+            }
+        }
+        let n = angles.len() as f64;
         Some(Validation {
-            ade: r.ade,
-            fde: r.fde,
-            scene_ade: r.scene_ade,
-            scene_fde: r.scene_fde,
+            ade: sum[0] / n,
+            fde: sum[1] / n,
+            scene_ade: sum[2] / n,
+            scene_fde: sum[3] / n,
         })
     }
 
@@ -978,90 +935,76 @@ mod tests {
         assert!((norm_of(&mut unclipped) - after).abs() < 1e-6 * after.max(1.0));
     }
 
-    /// One scene of two walkers, two observed frames and one future one each.
-    fn two_walkers() -> (HostBatch, Vec<f32>) {
-        let host = HostBatch {
-            scenes: 1,
-            agents: 2,
-            obs_len: 2,
-            obs_xy: vec![0.0, 0.0, 1.0, 0.0, 5.0, 5.0, 5.0, 6.0],
-            obs_motion: vec![
-                10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 0.0, 10.0, 0.0, 0.0, 0.0, 10.0, 0.0, 2.0,
-            ],
-            class: vec![0, 0],
-            size: vec![1.0; 4],
-            phase: vec![0, 0],
-            mask: vec![1.0, 1.0],
-            noise_keys: vec![0],
-        };
-        (host, vec![2.0, 0.0, 5.0, 7.0])
-    }
-
-    /// Rotating a scene keeps its shape: pairwise distances, speeds and the distance
-    /// of every future point to the last observed position are unchanged.
+    /// Validation at several turns of the windows is the mean of the evaluations at
+    /// each turn (scored as `kigan eval --rotate` scores them); no turn is the
+    /// windows as recorded.
     #[test]
-    fn rotation_is_rigid() {
-        let (mut host, mut truth) = two_walkers();
-        let before = (host.clone(), truth.clone());
-        let turn = SceneTransform {
-            angle: 1.0,
-            scale: 1.0,
+    fn validation_at_turns_is_the_mean_over_them() {
+        use kigan_data::AgentClass;
+        use kigan_data::window::{AgentState, Assembler, FrameData, WindowConfig};
+        // Two cars crossing at right angles, 3 observed and 2 future frames.
+        let frames: Vec<FrameData> = (0..8u32)
+            .map(|f| {
+                let t = f as f32;
+                let car = |id, x: f32, y: f32, vx, vy| AgentState {
+                    id,
+                    class: AgentClass::Car,
+                    x,
+                    y,
+                    vx,
+                    vy,
+                    ax: 0.0,
+                    ay: 0.0,
+                    length: 4.0,
+                    width: 2.0,
+                };
+                FrameData {
+                    frame: f,
+                    timestamp_ms: f64::from(f) * 100.0,
+                    phase: 1,
+                    agents: vec![
+                        car(1, t, 0.2 * t * t, 10.0, 4.0 * t),
+                        car(2, 3.0, 8.0 - 1.5 * t, 0.0, -15.0),
+                    ],
+                }
+            })
+            .collect();
+        let wc = WindowConfig {
+            obs_len: 3,
+            pred_len: 2,
+            stride: 1,
+            with_future: true,
+            ..WindowConfig::default()
         };
-        transform_scenes(&mut host, &mut truth, 1, &[turn]);
-        let d = |p: &[f32], i: usize, j: usize| {
-            ((p[2 * i] - p[2 * j]).powi(2) + (p[2 * i + 1] - p[2 * j + 1]).powi(2)).sqrt()
+        let windows = Assembler::run_all(wc, &frames).unwrap().0;
+        assert!(windows.len() >= 2);
+        let mut mc = KiGanConfig::small();
+        mc.obs_len = 3;
+        mc.pred_len = 2;
+        let trainer = |val_rotate: Vec<f32>| {
+            let cfg = TrainConfig {
+                k_val: 4,
+                val_rotate,
+                ..TrainConfig::default()
+            };
+            GanTrainer::<AB>::new(mc.clone(), cfg, None, Default::default()).unwrap()
         };
-        assert!((d(&host.obs_xy, 1, 3) - d(&before.0.obs_xy, 1, 3)).abs() < 1e-5);
-        let speed = |m: &[f32], r: usize| (m[4 * r].powi(2) + m[4 * r + 1].powi(2)).sqrt();
-        for r in 0..4 {
-            assert!((speed(&host.obs_motion, r) - speed(&before.0.obs_motion, r)).abs() < 1e-5);
-        }
-        let to_future = |xy: &[f32], f: &[f32], ag: usize| {
-            let i = (ag * 2 + 1) * 2;
-            ((xy[i] - f[2 * ag]).powi(2) + (xy[i + 1] - f[2 * ag + 1]).powi(2)).sqrt()
-        };
-        for ag in 0..2 {
-            let (a, b) = (
-                to_future(&host.obs_xy, &truth, ag),
-                to_future(&before.0.obs_xy, &before.1, ag),
-            );
-            assert!((a - b).abs() < 1e-5);
-        }
+        let plain = trainer(Vec::new()).validate(&windows).unwrap();
+        let at = |deg: f32| trainer(vec![deg]).validate(&windows).unwrap();
+        let (a0, a40) = (at(0.0), at(40.0));
+        assert_eq!(plain, a0, "a turn of 0 is the windows as recorded");
         assert!(
-            (host.obs_xy[2] - before.0.obs_xy[2]).abs() > 0.1,
-            "it did rotate"
+            (a40.ade - a0.ade).abs() > 1e-6,
+            "the model is not rotation-invariant"
         );
-    }
-
-    /// A zoom by 2 without a turn doubles every offset from the centre (the mean last
-    /// observed position), every velocity and acceleration, and every future offset.
-    #[test]
-    fn zoom_scales_about_the_centre() {
-        let (mut host, mut truth) = two_walkers();
-        let before = (host.clone(), truth.clone());
-        let zoom = SceneTransform {
-            angle: 0.0,
-            scale: 2.0,
-        };
-        transform_scenes(&mut host, &mut truth, 1, &[zoom]);
-        // Centre: the last observed positions (1,0) and (5,6) → (3,3).
-        let c = [3.0f32, 3.0];
-        for (got, was) in host.obs_xy.chunks(2).zip(before.0.obs_xy.chunks(2)) {
-            for d in 0..2 {
-                assert!(
-                    (got[d] - c[d] - 2.0 * (was[d] - c[d])).abs() < 1e-5,
-                    "{got:?} {was:?}"
-                );
-            }
+        let both = trainer(vec![0.0, 40.0]).validate(&windows).unwrap();
+        for (m, x, y) in [
+            (both.ade, a0.ade, a40.ade),
+            (both.fde, a0.fde, a40.fde),
+            (both.scene_ade, a0.scene_ade, a40.scene_ade),
+            (both.scene_fde, a0.scene_fde, a40.scene_fde),
+        ] {
+            assert!((m - (x + y) / 2.0).abs() < 1e-9, "{m} vs {x}, {y}");
         }
-        for (got, was) in truth.chunks(2).zip(before.1.chunks(2)) {
-            for d in 0..2 {
-                assert!((got[d] - c[d] - 2.0 * (was[d] - c[d])).abs() < 1e-5);
-            }
-        }
-        for (got, was) in host.obs_motion.iter().zip(&before.0.obs_motion) {
-            assert!((got - 2.0 * was).abs() < 1e-5);
-        }
-        assert_eq!(host.size, before.0.size, "sizes are kept");
     }
 }

@@ -11,6 +11,7 @@
 
 use std::collections::BTreeMap;
 
+use crate::transform::{SceneTransform, transform_scenes};
 use crate::{
     AgentTrack, HostBatch, HostPrediction, HostScene, PredictError, Predictor, ade_fde, scene_key,
 };
@@ -158,6 +159,10 @@ pub struct EvalConfig {
     /// Seconds per frame; with it the report also breaks the agents down by
     /// [`Manoeuvre`] (which needs speeds in m/s).
     pub dt_s: Option<f64>,
+    /// Every scene turned and zoomed by this before it is forecast and scored (with
+    /// its truth): how a model fares on a site whose roads run another way or whose
+    /// road users move faster. `None`: as recorded.
+    pub transform: Option<SceneTransform>,
 }
 
 /// All windows of a dataset with their futures (stride as configured).
@@ -252,19 +257,23 @@ pub fn evaluate_windows(
     let p = cfg.pred_len;
     for chunk in windows.chunks(cfg.batch.max(1)) {
         let scenes: Vec<HostScene> = chunk.iter().map(window_to_scene).collect();
-        let batch =
+        let mut batch =
             HostBatch::from_scenes(&scenes, cfg.obs_len).map_err(|e| EvalError::Predict {
                 name: predictor.name().to_string(),
                 source: e.into(),
             })?;
+        let refs: Vec<&SceneWindow> = chunk.iter().collect();
+        let mut truth = windows_truth(&refs, batch.agents, p);
+        if let Some(tr) = cfg.transform {
+            let all = vec![tr; batch.scenes];
+            transform_scenes(&mut batch, &mut truth, p, &all);
+        }
         let pred = predictor
             .predict(&batch, cfg.k)
             .map_err(|source| EvalError::Predict {
                 name: predictor.name().to_string(),
                 source,
             })?;
-        let refs: Vec<&SceneWindow> = chunk.iter().collect();
-        let truth = windows_truth(&refs, batch.agents, p);
         score_batch(&pred, &truth, chunk, batch.agents, p, &mut |w, ag, e| {
             all.add(e[0], e[1], e[2], e[3]);
             by_class
@@ -487,20 +496,19 @@ mod tests {
             pred_len: 2,
             dt: 0.1,
         };
-        let r = evaluate_windows(
-            &cv,
-            &windows,
-            &EvalConfig {
+        let eval = |transform| {
+            let cfg = EvalConfig {
                 obs_len: 2,
                 pred_len: 2,
                 stride: 1,
                 k: 3,
                 batch: 2,
                 dt_s: Some(0.1),
-            },
-            "hand",
-        )
-        .unwrap();
+                transform,
+            };
+            evaluate_windows(&cv, &windows, &cfg, "hand").unwrap()
+        };
+        let r = eval(None);
         // anchor 1: predicts 2, 3; truth 2, 3 → 0, 0.
         // anchor 2: predicts 3, 4; truth 3, 3 → errors 0, 1 → ADE 0.5, FDE 1.
         // anchor 3: predicts 4, 5; truth 3, 3 → errors 1, 2 → ADE 1.5, FDE 2.
@@ -521,5 +529,20 @@ mod tests {
         assert_eq!(r.by_manoeuvre["stopping"].agents, 1);
         assert!((r.by_manoeuvre["stopping"].fde - 2.0).abs() < 1e-6);
         assert_eq!(r.by_manoeuvre.len(), 2);
+        // CV turns with the scene: turned, the same errors; zoomed by 2, twice them.
+        for (angle, scale) in [(0.7f32, 1.0f32), (0.0, 2.0), (-2.0, 2.0)] {
+            let t = eval(Some(SceneTransform { angle, scale }));
+            let s = f64::from(scale);
+            assert!(
+                (t.ade - s * r.ade).abs() < 1e-5,
+                "{angle} {scale}: {}",
+                t.ade
+            );
+            assert!(
+                (t.fde - s * r.fde).abs() < 1e-5,
+                "{angle} {scale}: {}",
+                t.fde
+            );
+        }
     }
 }

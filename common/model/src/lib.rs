@@ -35,6 +35,7 @@ pub mod nn;
 pub mod pooling;
 pub mod precision;
 pub mod store;
+pub mod transform;
 
 pub use agreement::{Agreement, AgreementError, backend_agreement};
 pub use baseline::{
@@ -54,6 +55,7 @@ pub use loss::{
     mean_of_k, min_ade_fde, sample_errors, variety_loss, variety_loss_with,
 };
 pub use precision::{MatmulPrecision, matmul_precision, set_matmul_precision};
+pub use transform::{SceneTransform, ZOOM, transform_scenes};
 
 /// Burn's backends draw initial weights from one generator per process, which
 /// `Backend::seed` resets. Whoever seeds and initialises networks — the trainer's fresh

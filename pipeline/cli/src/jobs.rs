@@ -8,6 +8,7 @@ use anyhow::bail;
 use clap::Args;
 
 use kigan_data::DatasetKind;
+use kigan_model::SceneTransform;
 use kigan_model::eval::EvalReport;
 use kigan_pipeline::evaluate::{
     EvalData, EvalOptions, Protocol, Subject, run_eval, variant_subjects, variants_markdown,
@@ -75,6 +76,21 @@ pub struct EvalArgs {
     /// vap/, sgan/, slstm/, none/); printed with the change against `vap`.
     #[arg(long, value_name = "ROOT")]
     pub pooling: Option<PathBuf>,
+    /// Turn every scene by this many degrees (counter-clockwise, about its agents' mean
+    /// last observed position) before it is forecast and scored: a probe of how a
+    /// model fares where the roads run another way. CV and CA score the same.
+    #[arg(
+        long,
+        value_name = "DEG",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub rotate: f32,
+    /// Zoom every scene about the same centre by this factor (positions, velocities,
+    /// accelerations and the truth; agent sizes kept): road users faster or slower than
+    /// the training data's. CV's and CA's errors scale by it.
+    #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
+    pub zoom: f32,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -136,6 +152,10 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
             batch: a.batch,
             seed: a.seed,
             protocol: a.protocol,
+            transform: (a.rotate != 0.0 || a.zoom != 1.0).then(|| SceneTransform {
+                angle: a.rotate.to_radians(),
+                scale: a.zoom,
+            }),
             cuda: match a.device.as_str() {
                 "cpu" => false,
                 "cuda" => true,
