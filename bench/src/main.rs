@@ -6,6 +6,7 @@ mod e2e;
 mod fuzz_cmd;
 mod infer;
 mod ipc;
+mod soak;
 
 /// Benchmarks of the KI-GAN stack.
 #[derive(Debug, Parser)]
@@ -25,6 +26,9 @@ enum Command {
     E2e(Box<e2e::E2eArgs>),
     /// Mutation fuzzing of the payloads, the data readers and checkpoint loading.
     Fuzz(fuzz_cmd::FuzzArgs),
+    /// The pipeline live for a long time with a hot-reloading trainer and stages
+    /// killed on a schedule: memory, open files and shared memory per second.
+    Soak(soak::SoakArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,5 +37,6 @@ fn main() -> anyhow::Result<()> {
         Command::Ipc(args) => ipc::run(&args),
         Command::E2e(args) => e2e::run(&args),
         Command::Fuzz(args) => fuzz_cmd::run(&args),
+        Command::Soak(args) => soak::run(&args),
     }
 }

@@ -656,10 +656,15 @@ impl Scorer {
     }
 
     /// Scores every pending prediction whose future is complete (or, with `ended`,
-    /// will never be).
+    /// will never be). A recording (a replay pass) is over once a frame of a later one
+    /// has arrived (`kigan run --loop` numbers its passes up): the frames its pending
+    /// predictions still wait for will not come, so they are resolved then, not kept
+    /// until the end of the stream.
     pub fn resolve(&mut self, ended: bool) {
         let pending = std::mem::take(&mut self.pending);
+        let latest_recording = self.newest.keys().copied().max();
         for p in pending {
+            let ended = ended || latest_recording.is_some_and(|r| r > p.recording);
             let newest = self.newest.get(&p.recording).copied();
             let mut future: Vec<Option<&HashMap<u32, [f32; 4]>>> = Vec::with_capacity(p.pred_len);
             let mut ready = true;
@@ -1178,8 +1183,9 @@ mod tests {
         assert!(r.by_class.contains_key("pedestrian"));
     }
 
-    #[test]
-    fn end_of_stream_resolves_the_rest() {
+    /// A scorer holding one prediction of agent 0 at anchor 10 (K = 1, 3 frames ahead)
+    /// of recording 0, with frame 11 received.
+    fn one_pending() -> Scorer {
         let mut s = Scorer::new(100, 0.1);
         let mut p: Box<Prediction> = bytemuck::zeroed_box();
         p.header = Header::new(0, 0, 10, 1, 1000.0);
@@ -1189,12 +1195,38 @@ mod tests {
         s.prediction(&p, 1);
         s.frame(&frame(11, &[(0, 0.0, 0.0)]), 2);
         s.resolve(false);
+        s
+    }
+
+    #[test]
+    fn end_of_stream_resolves_the_rest() {
+        let mut s = one_pending();
         assert_eq!(s.pending(), 1);
         s.resolve(true);
         assert_eq!(s.pending(), 0);
         let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
         assert_eq!((r.scored, r.unscorable, r.windows_unscorable), (0, 1, 1));
         assert_eq!(r.ade, None);
+    }
+
+    /// A prediction near the end of one replay pass waits for frames that never come;
+    /// the first frame of the next pass (the next `recording` id) resolves it, so a
+    /// looping run does not pile up predictions pass after pass.
+    #[test]
+    fn the_next_pass_resolves_the_last_ones() {
+        let mut s = one_pending();
+        assert_eq!(
+            s.pending(),
+            1,
+            "frames 12 and 13 of this pass may still come"
+        );
+        let mut next = frame(0, &[(0, 0.0, 0.0)]);
+        next.header.recording = 1;
+        s.frame(&next, 3);
+        s.resolve(false);
+        assert_eq!(s.pending(), 0);
+        let r = s.report(true, "t", (0, 0), &BTreeMap::new(), &[]);
+        assert_eq!((r.scored, r.unscorable), (0, 1));
     }
 
     /// A frame whose agents move at constant velocity `(vx, vy)` from `(x0, y0)` at

@@ -557,3 +557,78 @@ mod tests {
         assert_eq!(tick_label(0.0), "0");
     }
 }
+
+/// One panel of [`plot_time_series`]: named series of (minutes, value) points.
+#[derive(Debug, Clone)]
+pub struct SeriesPanel {
+    pub title: String,
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// Panels of time series stacked in one PNG (a soak run's memory, open files and
+/// shared-memory entries per process against minutes), each from zero to its largest
+/// value; a series is drawn in its own colour and named in the legend.
+pub fn plot_time_series(
+    panels: &[SeriesPanel],
+    out: &Path,
+    width: u32,
+    height: u32,
+) -> Result<(), PlotError> {
+    let draw_err = |source: DrawError| PlotError::Draw {
+        out: out.to_path_buf(),
+        source,
+    };
+    let fonts = register_font();
+    let root = BitMapBackend::new(out, (width, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let areas = root.split_evenly((panels.len().max(1), 1));
+    for (area, panel) in areas.iter().zip(panels) {
+        let pts = || panel.series.iter().flat_map(|(_, p)| p.iter());
+        let t_max = pts().map(|p| p.0).fold(1e-3, f64::max);
+        let y_max = pts()
+            .map(|p| p.1)
+            .filter(|v| v.is_finite())
+            .fold(1e-3, f64::max);
+        let mut builder = ChartBuilder::on(area);
+        builder
+            .margin(12)
+            .x_label_area_size(30)
+            .y_label_area_size(60);
+        if fonts {
+            builder.caption(&panel.title, ("sans-serif", 16));
+        }
+        let mut chart = builder
+            .build_cartesian_2d(0.0..t_max, 0.0..y_max * 1.1)
+            .map_err(draw_err)?;
+        chart
+            .configure_mesh()
+            .x_desc("minutes")
+            .y_label_formatter(&|v| tick_label(*v))
+            .draw()
+            .map_err(draw_err)?;
+        for (i, (name, points)) in panel.series.iter().enumerate() {
+            let colour = Palette99::pick(i).to_rgba();
+            let s = chart
+                .draw_series(LineSeries::new(
+                    points.iter().copied(),
+                    colour.stroke_width(2),
+                ))
+                .map_err(draw_err)?;
+            if fonts {
+                s.label(name.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 16, y)], colour.stroke_width(2))
+                });
+            }
+        }
+        if fonts {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .draw()
+                .map_err(draw_err)?;
+        }
+    }
+    root.present().map_err(draw_err)?;
+    Ok(())
+}

@@ -1318,7 +1318,7 @@ fn tracks_wander_and_carry_smoothed_tracking_noise() {
 fn realism_is_validated_and_parsed() {
     assert_eq!("drone".parse::<Realism>().unwrap(), Realism::drone());
     assert!("off".parse::<Realism>().unwrap().is_off());
-    let e = "realistic".parse::<Realism>().unwrap_err();
+    let e = "realistic".parse::<Realism>().unwrap_err().to_string();
     assert!(e.contains("off") && e.contains("drone"), "{e}");
     let dir = tempfile::tempdir().unwrap();
     let cases: [(Realism, &str); 6] = [

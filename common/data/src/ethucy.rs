@@ -137,7 +137,7 @@ impl EthFile {
                     return Err(cell(k, column, "non-finite number (NaN or infinity)"));
                 }
                 check_range(v, -limits::POSITION_M, limits::POSITION_M, "position", "m")
-                    .map_err(|reason| cell(k, column, &reason))?;
+                    .map_err(|reason| cell(k, column, &reason.to_string()))?;
                 Ok(v)
             };
             let x = num(2, "x")?;

@@ -803,7 +803,7 @@ pub fn read_recording_meta(path: &Path) -> Result<RecordingMeta, SindError> {
             .filter(|v: &f64| v.is_finite())
             .ok_or_else(|| r.error(c_dur, "expected a duration in seconds such as 1201.6s"))?;
         check_range(duration_s, 0.0, limits::DURATION_S, "duration", "s")
-            .map_err(|reason| r.error(c_dur, reason))?;
+            .map_err(|reason| r.error(c_dur, reason.to_string()))?;
         let mut class_counts = Vec::new();
         for (c, cls) in &class_cols {
             class_counts.push((*cls, r.u32(*c)?));

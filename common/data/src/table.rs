@@ -326,16 +326,22 @@ impl Row<'_> {
         col: usize,
         lo: f64,
         hi: f64,
-        what: &str,
-        unit: &str,
+        what: &'static str,
+        unit: &'static str,
     ) -> Result<f64, TableError> {
         let v = self.f64(col)?;
-        check_range(v, lo, hi, what, unit).map_err(|reason| self.error(col, reason))?;
+        check_range(v, lo, hi, what, unit).map_err(|reason| self.error(col, reason.to_string()))?;
         Ok(v)
     }
 
     /// A finite number of magnitude at most `max` ([`Row::f64_in`] over `-max..=max`).
-    pub fn f64_abs(&self, col: usize, max: f64, what: &str, unit: &str) -> Result<f64, TableError> {
+    pub fn f64_abs(
+        &self,
+        col: usize,
+        max: f64,
+        what: &'static str,
+        unit: &'static str,
+    ) -> Result<f64, TableError> {
         self.f64_in(col, -max, max, what, unit)
     }
 
@@ -352,13 +358,28 @@ impl Row<'_> {
     }
 }
 
-/// `Ok` when `lo <= v <= hi`, else the reason for a cell error.
-pub fn check_range(v: f64, lo: f64, hi: f64, what: &str, unit: &str) -> Result<(), String> {
+/// A value outside its physical range: the reason of a cell error.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{what} out of range (expected {lo} to {hi} {unit})")]
+pub struct OutOfRange {
+    /// What the value is ("size", "frame rate").
+    pub what: &'static str,
+    pub lo: f64,
+    pub hi: f64,
+    pub unit: &'static str,
+}
+
+/// `Ok` when `lo <= v <= hi`.
+pub fn check_range(
+    v: f64,
+    lo: f64,
+    hi: f64,
+    what: &'static str,
+    unit: &'static str,
+) -> Result<(), OutOfRange> {
     if (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(format!(
-            "{what} out of range (expected {lo} to {hi} {unit})"
-        ))
+        Err(OutOfRange { what, lo, hi, unit })
     }
 }

@@ -351,18 +351,24 @@ impl Realism {
     }
 }
 
+/// A realism profile name that is not one of [`REALISM_PROFILES`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown realism profile {given:?} (expected one of: {})", REALISM_PROFILES.join(", "))]
+pub struct UnknownRealism {
+    pub given: String,
+}
+
 /// `off` or `drone`.
 impl FromStr for Realism {
-    type Err = String;
+    type Err = UnknownRealism;
 
-    fn from_str(s: &str) -> Result<Realism, String> {
+    fn from_str(s: &str) -> Result<Realism, UnknownRealism> {
         match s {
             "off" => Ok(Realism::off()),
             "drone" => Ok(Realism::drone()),
-            _ => Err(format!(
-                "unknown realism profile {s:?} (expected one of: {})",
-                REALISM_PROFILES.join(", ")
-            )),
+            _ => Err(UnknownRealism {
+                given: s.to_string(),
+            }),
         }
     }
 }
@@ -624,6 +630,7 @@ mod tests {
             "Drone"
                 .parse::<Realism>()
                 .unwrap_err()
+                .to_string()
                 .contains("off, drone")
         );
         Realism::drone().validate().unwrap();
