@@ -1272,6 +1272,19 @@ impl RunReport {
         usages: &[(String, Usage)],
         restarts: &[RestartEvent],
     ) -> RunReport {
+        // The windows lost in infer restarts are counted from sequence numbers that
+        // assume the assemble publisher and the metrics subscriber lived through the
+        // run; after a restart of either the figure means nothing, so it is withdrawn
+        // (`None`, and out of the total) rather than reported wrong.
+        if restarts
+            .iter()
+            .any(|r| matches!(r.stage, Stage::Assemble | Stage::Metrics))
+        {
+            let d = &mut metrics.dropped;
+            if let Some(lost) = d.windows_lost_in_infer_restarts.take() {
+                d.total = d.total.saturating_sub(lost);
+            }
+        }
         for stage in Stage::ALL {
             let n = restarts.iter().filter(|r| r.stage == stage).count() as u64;
             metrics
@@ -1347,6 +1360,36 @@ mod tests {
             assert_eq!(r.to_string().parse::<Restart>().unwrap(), r);
         }
         assert!("always".parse::<Restart>().is_err());
+    }
+
+    /// After a restart of assemble or metrics the lost-windows estimate is withdrawn
+    /// (its sequence-number arithmetic assumes both lived through the run); after an
+    /// infer restart alone it stays.
+    #[test]
+    fn the_lost_window_estimate_needs_assemble_and_metrics_alive() {
+        let mut m = MetricsReport::default();
+        m.dropped.total = 2_400;
+        m.dropped.windows_lost_in_infer_restarts = Some(2_381);
+        let ev = |stage| RestartEvent {
+            stage,
+            pid: 6,
+            status: "was killed by signal 9 (SIGKILL)".into(),
+            usage: None,
+            died_at_s: 1.0,
+            restarted_pid: Some(7),
+            down_s: Some(0.2),
+        };
+        let kept = RunReport::new(m.clone(), &[], &[ev(Stage::Infer)]);
+        assert_eq!(
+            kept.metrics.dropped.windows_lost_in_infer_restarts,
+            Some(2_381)
+        );
+        assert_eq!(kept.metrics.dropped.total, 2_400);
+        for other in [Stage::Assemble, Stage::Metrics] {
+            let r = RunReport::new(m.clone(), &[], &[ev(Stage::Infer), ev(other)]);
+            assert_eq!(r.metrics.dropped.windows_lost_in_infer_restarts, None);
+            assert_eq!(r.metrics.dropped.total, 19);
+        }
     }
 
     #[test]

@@ -249,7 +249,9 @@ pub struct Drops {
     /// [`MetricsReport::prediction_publishers`]). So: what was queued for or held by the
     /// dead process, and what assemble sent while no infer was subscribed. An upper bound:
     /// windows an earlier process skipped as superseded or rejected count too. 0 without
-    /// a restart; `None` without infer's report. In `total`.
+    /// a restart; `None` without infer's report, and after a restart of assemble or
+    /// metrics (the launcher withdraws it: the sequence numbers no longer line up). In
+    /// `total`.
     pub windows_lost_in_infer_restarts: Option<u64>,
 }
 

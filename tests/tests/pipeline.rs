@@ -1667,7 +1667,8 @@ fn killed_assemble_is_restarted_and_windows_go_on() {
         1,
         "infer was not restarted"
     );
-    assert_eq!(r.metrics.dropped.windows_lost_in_infer_restarts, Some(0));
+    // Its sequence numbers started afresh: the lost-windows estimate is withdrawn.
+    assert_eq!(r.metrics.dropped.windows_lost_in_infer_restarts, None);
     assert!(r.metrics.windows_scored > 0, "{r:?}");
 }
 
