@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail, ensure};
 use serde::Serialize;
 
+use crate::e2e::{command_line, default_cache, show_command, sibling_exe};
 use kigan_pipeline::cache::{self, Recipe};
 use kigan_pipeline::launcher::RunReport;
 use kigan_pipeline::plot::{SeriesPanel, plot_time_series};
@@ -370,23 +371,8 @@ pub fn run(a: &SoakArgs) -> Result<()> {
         a.kill_every_s >= 0.0,
         "--kill-every-s must be 0 or positive"
     );
-    let kigan = match &a.kigan {
-        Some(p) => p.clone(),
-        None => std::env::current_exe()
-            .context("cannot find the kigan-bench executable")?
-            .with_file_name("kigan"),
-    };
-    ensure!(
-        kigan.is_file(),
-        "kigan not found at {} (cargo build --release -p kigan -p kigan-trainer)",
-        kigan.display()
-    );
-    let cache_root = a.cache.clone().unwrap_or_else(|| {
-        Path::new(env!("CARGO_MANIFEST_DIR")).parent().map_or_else(
-            || PathBuf::from("cache/bench"),
-            |r| r.join("cache").join("bench"),
-        )
-    });
+    let kigan = sibling_exe("kigan", &a.kigan)?;
+    let cache_root = a.cache.clone().unwrap_or_else(default_cache);
     let recipe = Recipe {
         seed: 2,
         minutes: 5.0,
@@ -420,11 +406,7 @@ pub fn run(a: &SoakArgs) -> Result<()> {
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
-    let shown = std::iter::once(cmd.get_program())
-        .chain(cmd.get_args())
-        .map(|s| s.to_string_lossy().into_owned())
-        .collect::<Vec<_>>()
-        .join(" ");
+    let shown = show_command(&cmd);
     eprintln!("soak: {shown}");
     let mut child = cmd
         .spawn()
@@ -490,7 +472,7 @@ pub fn run(a: &SoakArgs) -> Result<()> {
     // Stopped by the SIGINT sent above: `kigan run` exits 128 + 2 after a clean stop.
     let exit_ok = status.success() || status.code() == Some(128 + libc::SIGINT);
     let run = RunRecord {
-        command: std::env::args().collect::<Vec<_>>().join(" "),
+        command: command_line(),
         run: shown,
         faults,
         exit_ok,

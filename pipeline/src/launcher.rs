@@ -1362,6 +1362,19 @@ mod tests {
         assert!("always".parse::<Restart>().is_err());
     }
 
+    /// Pid 6 of `stage`, SIGKILLed at 1 s and restarted as pid 7 after 0.2 s.
+    fn killed(stage: Stage) -> RestartEvent {
+        RestartEvent {
+            stage,
+            pid: 6,
+            status: "was killed by signal 9 (SIGKILL)".into(),
+            usage: None,
+            died_at_s: 1.0,
+            restarted_pid: Some(7),
+            down_s: Some(0.2),
+        }
+    }
+
     /// After a restart of assemble or metrics the lost-windows estimate is withdrawn
     /// (its sequence-number arithmetic assumes both lived through the run); after an
     /// infer restart alone it stays.
@@ -1370,15 +1383,7 @@ mod tests {
         let mut m = MetricsReport::default();
         m.dropped.total = 2_400;
         m.dropped.windows_lost_in_infer_restarts = Some(2_381);
-        let ev = |stage| RestartEvent {
-            stage,
-            pid: 6,
-            status: "was killed by signal 9 (SIGKILL)".into(),
-            usage: None,
-            died_at_s: 1.0,
-            restarted_pid: Some(7),
-            down_s: Some(0.2),
-        };
+        let ev = killed;
         let kept = RunReport::new(m.clone(), &[], &[ev(Stage::Infer)]);
         assert_eq!(
             kept.metrics.dropped.windows_lost_in_infer_restarts,
@@ -1407,15 +1412,7 @@ mod tests {
             m.stages.insert(stage.into(), entry);
         }
         let metrics = &serde_json::to_string(&m).unwrap();
-        let ev = RestartEvent {
-            stage: Stage::Infer,
-            pid: 6,
-            status: "was killed by signal 9 (SIGKILL)".into(),
-            usage: None,
-            died_at_s: 1.0,
-            restarted_pid: Some(7),
-            down_s: Some(0.2),
-        };
+        let ev = killed(Stage::Infer);
         let usage = Usage {
             pid: 7,
             user_s: 1.5,

@@ -53,6 +53,7 @@ use kigan_pipeline::replay::Speed;
 mod render;
 mod report;
 mod run;
+pub(crate) use run::{command_line, default_cache, show_command, sibling_exe};
 mod targets;
 
 use render::*;

@@ -25,14 +25,14 @@ pub(super) fn quote(a: &str) -> String {
     }
 }
 
-pub(super) fn command_line() -> String {
+pub(crate) fn command_line() -> String {
     std::env::args()
         .map(|a| quote(&a))
         .collect::<Vec<_>>()
         .join(" ")
 }
 
-pub(super) fn show_command(cmd: &Command) -> String {
+pub(crate) fn show_command(cmd: &Command) -> String {
     std::iter::once(cmd.get_program())
         .chain(cmd.get_args())
         .map(|a| quote(&a.to_string_lossy()))
@@ -81,7 +81,7 @@ pub(super) fn run_logged(mut cmd: Command, log: &Path) -> Result<()> {
     Ok(())
 }
 
-pub(super) fn sibling_exe(name: &str, given: &Option<PathBuf>) -> Result<PathBuf> {
+pub(crate) fn sibling_exe(name: &str, given: &Option<PathBuf>) -> Result<PathBuf> {
     let p = match given {
         Some(p) => p.clone(),
         None => std::env::current_exe()
@@ -103,7 +103,7 @@ pub(super) fn sibling_exe(name: &str, given: &Option<PathBuf>) -> Result<PathBuf
 }
 
 /// The workspace's cache folder for the bench.
-pub(super) fn default_cache() -> PathBuf {
+pub(crate) fn default_cache() -> PathBuf {
     let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
     match manifest.parent() {
         Some(root) if root.join("Cargo.toml").is_file() => root.join("cache").join("bench"),
