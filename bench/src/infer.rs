@@ -3,7 +3,8 @@
 //!
 //! Weights are random (initialisation), which costs exactly what trained weights cost.
 
-use std::time::Instant;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use burn::tensor::backend::Backend;
@@ -71,11 +72,30 @@ pub struct InferArgs {
     /// times the backend and then exits with an error if `max_rel` is above 1e-4.
     #[arg(long)]
     agree: bool,
-    /// Matrix products on the GPU: `exact` (f32-accurate, the TF32 split of
-    /// `kigan_model::precision`) or `native` (Burn's own, TF32 tensor cores
-    /// where its autotuner picks them). The CPU backends are exact either way.
+    /// Matrix products on the GPU: `exact` (f32-accurate: the f32 kernel of
+    /// `kigan_model::kernels`, or without it the TF32 split of `kigan_model::precision`)
+    /// or `native` (Burn's own, TF32 tensor cores where its autotuner picks them). The
+    /// CPU backends are exact either way.
     #[arg(long, default_value = "exact")]
     matmul: MatmulPrecision,
+    /// Count the kernel launches of a call (CUDA): cubecl logs every launch to this
+    /// file, and `launches_per_call` is the number logged during the timed calls
+    /// over their count. The logging costs host time: take latency from a run
+    /// without it.
+    #[arg(long, value_name = "FILE")]
+    launch_log: Option<PathBuf>,
+    /// The hand-written GPU kernels to use (`kigan_model::kernels`): the LSTM cell
+    /// update and the f32 matmul, one of them, or none (the plain tensor program).
+    #[arg(long, value_enum, default_value_t = Kernels::All)]
+    kernels: Kernels,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Kernels {
+    All,
+    None,
+    Lstm,
+    Matmul,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -224,6 +244,11 @@ fn bench<B: Backend>(
     for _ in 0..args.warmup {
         once()?;
     }
+    let launches_before = args
+        .launch_log
+        .as_deref()
+        .map(logged_launches)
+        .transpose()?;
     let mut times = Vec::with_capacity(args.iters);
     let mut cpu_times = Vec::with_capacity(args.iters);
     let mut pcpu_times = Vec::with_capacity(args.iters);
@@ -241,6 +266,13 @@ fn bench<B: Backend>(
         pcpu_times.extend(pcpu);
     }
     let iters = times.len();
+    let launches_per_call = match (&args.launch_log, launches_before) {
+        (Some(path), Some(before)) => {
+            let after = logged_launches(path)?;
+            Some(after.saturating_sub(before) as f64 / iters.max(1) as f64)
+        }
+        _ => None,
+    };
     times.sort_by(f64::total_cmp);
     cpu_times.sort_by(f64::total_cmp);
     pcpu_times.sort_by(f64::total_cmp);
@@ -278,6 +310,9 @@ fn bench<B: Backend>(
             "pairwise": format!("{:?}", config.pairwise),
             "fold_decoder": config.fold_decoder,
             "device": device_name,
+            "gpu": (args.device == DeviceKind::Cuda).then(kigan_bench::machine::gpu_name).flatten(),
+            "launches_per_call": launches_per_call,
+            "kernels": format!("{:?}", args.kernels).to_lowercase(),
             "iters": iters,
             "config": if args.small { "small" } else { "default" },
             "params": params,
@@ -305,6 +340,9 @@ fn bench<B: Backend>(
         println!(
             "p50_ms={p50:.3} p99_ms={p99:.3} mean_ms={mean:.3} thread_cpu_p50_ms={cpu} process_cpu_p50_ms={pcpu}"
         );
+        if let Some(n) = launches_per_call {
+            println!("kernel launches per call: {n:.1}");
+        }
         if let Some(b) = &breakdown {
             let parts: Vec<String> = b.iter().map(|(n, v)| format!("{n}={v:.3}")).collect();
             println!("breakdown wall_p50_ms: {}", parts.join(" "));
@@ -325,6 +363,26 @@ fn bench<B: Backend>(
         );
     }
     Ok(())
+}
+
+/// Kernel launches logged so far in cubecl's log `path` (its "Executing …" lines),
+/// once the asynchronous logger has caught up (it writes and flushes each line).
+fn logged_launches(path: &Path) -> anyhow::Result<u64> {
+    let count = || -> anyhow::Result<u64> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading the launch log {}", path.display()))?;
+        Ok(text.lines().filter(|l| l.starts_with("Executing")).count() as u64)
+    };
+    // The logger drains a channel on its own task: wait until two readings agree.
+    let mut last = count()?;
+    loop {
+        std::thread::sleep(Duration::from_millis(200));
+        let now = count()?;
+        if now == last {
+            return Ok(now);
+        }
+        last = now;
+    }
 }
 
 /// Wall p50 (ms) of each stage of a forward call, each stage timed on its own
@@ -454,6 +512,13 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
         })
         .with_fold_decoder(!args.no_fold)
         .with_cpu_threads(args.threads);
+    kigan_model::kernels::set_enabled(
+        matches!(args.kernels, Kernels::All | Kernels::Lstm),
+        matches!(args.kernels, Kernels::All | Kernels::Matmul),
+    );
+    if args.launch_log.is_some() && args.device != DeviceKind::Cuda {
+        bail!("--launch-log counts CUDA kernel launches: it needs --device cuda");
+    }
     if args.malloc_tune && !kigan_model::nn::tune_allocator() {
         bail!("--malloc-tune: mallopt refused a setting (or not glibc)");
     }
@@ -478,6 +543,18 @@ fn run_flex(_: &InferArgs, _: &KiGanConfig) -> anyhow::Result<()> {
 
 #[cfg(feature = "cuda")]
 fn run_cuda(args: &InferArgs, config: &KiGanConfig) -> anyhow::Result<()> {
+    if let Some(path) = &args.launch_log {
+        use burn_cubecl::cubecl::config::{
+            CubeClRuntimeConfig, RuntimeConfig, profiling::ProfilingLogLevel,
+        };
+        // Before the device is first used: cubecl reads its configuration once.
+        std::fs::write(path, "")
+            .with_context(|| format!("creating the launch log {}", path.display()))?;
+        let mut cubecl = CubeClRuntimeConfig::default();
+        cubecl.profiling.logger.level = ProfilingLogLevel::Minimal;
+        cubecl.profiling.logger.file = Some(path.clone());
+        CubeClRuntimeConfig::set(cubecl);
+    }
     kigan_model::set_matmul_precision::<burn::backend::Cuda>(args.matmul);
     bench::<burn::backend::Cuda>(args, config, &Default::default(), "cuda")
 }

@@ -27,3 +27,16 @@ pub fn cpu_model() -> String {
 pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(0, |n| n.get())
 }
+
+/// The name of the first GPU as `nvidia-smi` reports it (`"NVIDIA H100 80GB HBM3"`),
+/// `None` where there is no NVIDIA driver or it does not answer.
+pub fn gpu_name() -> Option<String> {
+    let out = std::process::Command::new("nvidia-smi")
+        .args(["--query-gpu=name", "--format=csv,noheader"])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()?;
+    let text = String::from_utf8(out.stdout).ok()?;
+    let name = text.lines().next()?.trim();
+    (out.status.success() && !name.is_empty()).then(|| name.to_owned())
+}

@@ -155,10 +155,12 @@ pub enum ForecastError {
 /// function behind `kigan eval --baseline cv` and the metrics stage's shadow score),
 /// so the v0 path copies no scene.
 ///
-/// `windows[i]` has passed [`Window::agents`]; `out[i]` is the zeroed prediction for
-/// it, with header, ids, classes, `k` and `pred_len` already set by the stage. The
-/// forecaster writes `out[i].positions[s][a][t]` for `s < k`, `a <` the window's agent
-/// count, `t < pred_len`: absolute (x, y) metres.
+/// `windows[i]` has passed [`Window::agents`]; `out[i]` is the prediction for it, with
+/// header, ids, classes, `k` and `pred_len` already set by the stage and every field
+/// before the positions zeroed; the positions hold what the shared-memory slot last
+/// carried. The forecaster writes every `out[i].positions[s][a][t]` for `s < k`,
+/// `a <` the window's agent count, `t < pred_len`: absolute (x, y) metres (readers
+/// read no other entry).
 pub trait Forecaster: Send {
     /// Model version (0 = constant-velocity baseline; checkpoints count up).
     fn version(&self) -> u64;
@@ -750,7 +752,9 @@ fn serve(
     let mut loans = Vec::with_capacity(batch.len());
     for s in batch {
         let w = s.payload();
-        let mut p = predictions.loan()?;
+        // Everything before the positions is zeroed; of the positions, the forecaster
+        // writes every entry the header declares valid and nothing else is read.
+        let mut p = predictions.loan_prefix_zeroed(std::mem::offset_of!(Prediction, positions))?;
         let out = p.payload_mut();
         out.header = w.header;
         out.stamps = w.stamps;

@@ -746,6 +746,30 @@ impl<T: Sequenced> Outlet<T> {
         Ok(s)
     }
 
+    /// Loans a sample whose first `prefix` bytes are zeroed and whose rest keeps what
+    /// the slot last carried: for a payload with a large array of which a header says
+    /// how much is valid (a [`Prediction`] at 12 agents and K = 20 uses 23 KB of its
+    /// 739 KB), so a producer that writes every valid entry pays for nothing else.
+    /// Readers must read only what the header declares valid.
+    pub fn loan_prefix_zeroed(&mut self, prefix: usize) -> Result<SampleMut<Ipc, T, ()>, IpcError> {
+        let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
+            service: self.name.clone(),
+            source: e.into(),
+        })?;
+        let prefix = prefix.min(size_of::<T>());
+        // SAFETY: the slot lies in the service's shared-memory data segment, which the
+        // kernel zero-fills when it is mapped and which is only ever written with whole
+        // `T` values or their fields (`T: Pod`, no padding): its bytes are initialised
+        // memory, and since every bit pattern is a valid `T`, the stale bytes beyond
+        // `prefix` are a valid `T` too; `write_bytes` stays within the payload
+        // (`prefix <= size_of::<T>()`). So `assume_init` is sound.
+        let s = unsafe {
+            std::ptr::write_bytes(s.payload_mut().as_mut_ptr().cast::<u8>(), 0, prefix);
+            s.assume_init()
+        };
+        Ok(s)
+    }
+
     /// Sends a loaned sample without waking the subscribers (see [`Outlet::wake`]),
     /// stamped with the next sequence number: numbers are given out at sending, so a
     /// loan given back unsent (a batch the forecaster failed on) leaves no gap.

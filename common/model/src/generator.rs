@@ -28,6 +28,7 @@ use super::ModelError;
 use super::batch::{HostBatch, SceneBatch};
 use super::config::{KiGanConfig, NoiseMix};
 use super::encoder::{AgentEncoder, AgentEncoderConfig, TrafficEncoder, TrafficEncoderConfig};
+use super::kernels;
 use super::nn::{
     FusedLstm, FusedLstmConfig, LstmCellState, Mlp, MlpConfig, affine, cpu_threads,
     lstm_cell_scaled, materialize, par_map, split_rows,
@@ -194,8 +195,11 @@ fn folded_rows<B: Backend>(
     let mut hiddens = Vec::with_capacity(c.steps);
     hiddens.push(state.hidden.clone());
     for _ in 1..c.steps {
-        let scaled = matmul_prepared(state.hidden.clone(), c.w_rec) + c.b_rec.clone(); // [n,4H]
-        state = lstm_cell_scaled(scaled, state.cell, c.hidden);
+        let recurrent = matmul_prepared(state.hidden.clone(), c.w_rec); // [n,4H]
+        state = match kernels::lstm_cell_sum(&recurrent, c.b_rec, &state.cell, c.hidden, true) {
+            Some(next) => next, // one launch for the bias, the activations and the update
+            None => lstm_cell_scaled(recurrent + c.b_rec.clone(), state.cell, c.hidden),
+        };
         hiddens.push(state.hidden.clone());
     }
     // One read-out for all steps: [n,P,H]·[H,2] → [n,P,2], then cumulative sum.

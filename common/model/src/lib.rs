@@ -30,6 +30,7 @@ pub mod discriminator;
 pub mod encoder;
 pub mod eval;
 pub mod generator;
+pub mod kernels;
 pub mod loss;
 pub mod nn;
 pub mod pooling;

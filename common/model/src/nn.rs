@@ -104,7 +104,16 @@ impl<B: Backend> FusedLstm<B> {
         let h = self.d_hidden;
         let (gates, cell) = match state {
             // [N,4H] + [N,H]·[H,4H]
-            Some(s) => (gates_x + matmul_prepared(s.hidden, w_h), s.cell),
+            Some(s) => {
+                let recurrent = matmul_prepared(s.hidden, w_h);
+                // One launch for the sum, the scale and the cell update where there is a kernel.
+                if let Some(next) =
+                    super::kernels::lstm_cell_sum(&gates_x, &recurrent, &s.cell, h, false)
+                {
+                    return next;
+                }
+                (gates_x + recurrent, s.cell)
+            }
             None => (gates_x, Tensor::zeros([n, h], &self.input.weight.device())),
         };
         self.gate_update(gates, cell)
@@ -182,6 +191,9 @@ pub fn lstm_cell_scaled<B: Backend>(
     cell: Tensor<B, 2>,
     h: usize,
 ) -> LstmCellState<B> {
+    if let Some(state) = super::kernels::lstm_cell(&scaled, &cell, h) {
+        return state;
+    }
     let act = clamp_for_grad(scaled).exp().add_scalar(1.0).recip(); // [N,4H]
     let i = act.clone().narrow(1, 0, h);
     let f = act.clone().narrow(1, h, h);

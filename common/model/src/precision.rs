@@ -30,6 +30,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use burn::nn::Linear;
 use burn::tensor::{Tensor, backend::Backend};
 
+use super::kernels;
+
 /// How a backend's f32 matrix products are computed by this crate's models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -38,8 +40,10 @@ pub enum MatmulPrecision {
     /// the autotuner picks them. The default for every backend not set otherwise.
     #[default]
     Native,
-    /// f32-accurate products through the hi/lo split (three times the multiply work,
-    /// one matmul launch as before, plus the split's element-wise passes).
+    /// f32-accurate products: on burn's CUDA backend one launch of an f32 kernel on the
+    /// CUDA cores ([`crate::kernels::exact_matmul`]); elsewhere, or with the kernels
+    /// off, the hi/lo split (three times the multiply work, one matmul launch as
+    /// before, plus the split's element-wise passes).
     Exact,
 }
 
@@ -53,15 +57,18 @@ impl MatmulPrecision {
     }
 }
 
+/// A matmul precision name that is none of `exact`, `f32`, `native`, `tf32`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown matmul precision '{0}' (expected exact|native; tf32 = native)")]
+pub struct UnknownPrecision(pub String);
+
 impl std::str::FromStr for MatmulPrecision {
-    type Err = String;
+    type Err = UnknownPrecision;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "native" | "tf32" => Ok(MatmulPrecision::Native),
             "exact" | "f32" => Ok(MatmulPrecision::Exact),
-            other => Err(format!(
-                "unknown matmul precision '{other}' (expected exact|native; tf32 = native)"
-            )),
+            other => Err(UnknownPrecision(other.to_string())),
         }
     }
 }
@@ -130,7 +137,9 @@ pub struct Rhs<B: Backend, const D: usize> {
 impl<B: Backend, const D: usize> Rhs<B, D> {
     /// Prepares `b` (`[..., K, N]`) for the precision set for `B`.
     pub fn new(b: Tensor<B, D>) -> Self {
-        if matmul_precision::<B>() == MatmulPrecision::Exact {
+        if matmul_precision::<B>() == MatmulPrecision::Exact
+            && !kernels::exact_matmul_available::<B>()
+        {
             let (hi, lo) = split(b);
             Rhs {
                 tensor: Tensor::cat(vec![hi.clone(), lo, hi], D - 2), // [..., 3K, N]
@@ -153,10 +162,19 @@ impl<B: Backend, const D: usize> Rhs<B, D> {
 pub fn matmul_prepared<B: Backend, const D: usize>(a: Tensor<B, D>, b: &Rhs<B, D>) -> Tensor<B, D> {
     if b.split {
         let (hi, lo) = split(a);
-        Tensor::cat(vec![hi.clone(), hi, lo], D - 1).matmul(b.tensor.clone()) // [..., M, 3K]
-    } else {
-        a.matmul(b.tensor.clone())
+        return Tensor::cat(vec![hi.clone(), hi, lo], D - 1).matmul(b.tensor.clone()); // [..., M, 3K]
     }
+    if matmul_precision::<B>() == MatmulPrecision::Exact && kernels::exact_matmul_available::<B>() {
+        // One launch on the CUDA cores; the split where the kernel declines the shapes.
+        if let Some(y) = kernels::exact_matmul(&a, &b.tensor) {
+            return y;
+        }
+        let (hi, lo) = split(a);
+        let (b_hi, b_lo) = split(b.tensor.clone());
+        let stacked = Tensor::cat(vec![b_hi.clone(), b_lo, b_hi], D - 2);
+        return Tensor::cat(vec![hi.clone(), hi, lo], D - 1).matmul(stacked);
+    }
+    a.matmul(b.tensor.clone())
 }
 
 /// `a · b` at the precision set for `B`.
