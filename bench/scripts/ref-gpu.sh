@@ -17,7 +17,7 @@
 # Knobs: CASES ("scenes:agents:k" words, default the reference's six), POOLS
 # (once every), MATMULS (exact native), KERNELS (`--kernels` values for binaries
 # that have the flag: all none lstm matmul; default "all none"), LAUNCH_CASES
-# (default: CASES), AGREE_CASES (cases also checked against ndarray with --agree,
+# (default: CASES; none: no launch counts), AGREE_CASES (cases also checked against ndarray with --agree,
 # default "1:8:1 1:32:20 64:16:1": the CPU side of a large case takes minutes), REF_S (the reference's time limit, 420 s), CASE_S (one kigan
 # case's, 60 s), SKIP_REF=1.
 set -uo pipefail
@@ -30,6 +30,7 @@ MATMULS=${MATMULS:-exact native}
 KERNELS=${KERNELS:-all none}
 AGREE_CASES=${AGREE_CASES:-1:8:1 1:32:20 64:16:1}
 LAUNCH_CASES=${LAUNCH_CASES:-$CASES}
+[ "$LAUNCH_CASES" = none ] && LAUNCH_CASES=""
 mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/gpu.txt" 2>&1
 echo "$(date +%T) $(cat "$OUT/gpu.txt")"

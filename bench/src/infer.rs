@@ -88,6 +88,10 @@ pub struct InferArgs {
     /// update and the f32 matmul, one of them, or none (the plain tensor program).
     #[arg(long, value_enum, default_value_t = Kernels::All)]
     kernels: Kernels,
+    /// VAP-Net pools over each agent's N nearest agents instead of all
+    /// (`KiGanConfig::pool_neighbours`; 0 = all).
+    #[arg(long, default_value_t = 0)]
+    neighbours: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -313,6 +317,7 @@ fn bench<B: Backend>(
             "gpu": (args.device == DeviceKind::Cuda).then(kigan_bench::machine::gpu_name).flatten(),
             "launches_per_call": launches_per_call,
             "kernels": format!("{:?}", args.kernels).to_lowercase(),
+            "neighbours": args.neighbours,
             "iters": iters,
             "config": if args.small { "small" } else { "default" },
             "params": params,
@@ -511,7 +516,8 @@ pub fn run(args: &InferArgs) -> anyhow::Result<()> {
             PairwiseMode::Factored
         })
         .with_fold_decoder(!args.no_fold)
-        .with_cpu_threads(args.threads);
+        .with_cpu_threads(args.threads)
+        .with_pool_neighbours(args.neighbours);
     kigan_model::kernels::set_enabled(
         matches!(args.kernels, Kernels::All | Kernels::Lstm),
         matches!(args.kernels, Kernels::All | Kernels::Matmul),

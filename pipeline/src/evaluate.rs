@@ -37,6 +37,12 @@ pub enum EvalCmdError {
         #[source]
         source: CheckpointError,
     },
+    #[error("kigan eval: checkpoint {path}: --neighbours: {source}")]
+    Neighbours {
+        path: PathBuf,
+        #[source]
+        source: kigan_model::ModelError,
+    },
     #[error("kigan eval: {path}: not a checkpoint (no config.json) and no `latest` pointer inside")]
     NotCheckpoint { path: PathBuf },
     #[error("kigan eval: {0}")]
@@ -83,6 +89,9 @@ pub fn describe(cfg: &KiGanConfig) -> String {
     }
     if cfg.pool_every_step {
         s.push_str(", pool every step");
+    }
+    if cfg.pool_neighbours > 0 {
+        s.push_str(&format!(", {} nearest", cfg.pool_neighbours));
     }
     s.push(')');
     s
@@ -155,6 +164,9 @@ pub struct EvalOptions {
     pub cuda: bool,
     /// Matrix-product precision on the GPU.
     pub gpu_matmul: kigan_model::MatmulPrecision,
+    /// Checkpoints pool over each agent's this many nearest agents (`None`: as
+    /// configured; see `KiGanConfig::pool_neighbours`).
+    pub neighbours: Option<usize>,
 }
 
 /// One thing to score.
@@ -167,16 +179,26 @@ pub enum Subject {
 fn eval_checkpoint<B: burn::tensor::backend::Backend>(
     dir: &Path,
     seed: u64,
+    neighbours: Option<usize>,
     windows: &[SceneWindow],
     cfg: &EvalConfig,
     name: &str,
 ) -> Result<EvalReport, EvalCmdError> {
     let device = B::Device::default();
-    let (model, mcfg) =
+    let (mut model, mut mcfg) =
         load_model::<B>(dir, &device).map_err(|source| EvalCmdError::Checkpoint {
             path: dir.to_path_buf(),
             source,
         })?;
+    if let Some(k) = neighbours {
+        model
+            .set_pool_neighbours(k)
+            .map_err(|source| EvalCmdError::Neighbours {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+        mcfg.pool_neighbours = k;
+    }
     let predictor = KiGanPredictor::<B> {
         model,
         device,
@@ -319,12 +341,19 @@ pub fn run_eval(
                     #[cfg(feature = "cuda")]
                     {
                         kigan_model::set_matmul_precision::<burn::backend::Cuda>(o.gpu_matmul);
-                        eval_checkpoint::<burn::backend::Cuda>(&dir, seed, &windows, &cfg, &name)?
+                        eval_checkpoint::<burn::backend::Cuda>(
+                            &dir,
+                            seed,
+                            o.neighbours,
+                            &windows,
+                            &cfg,
+                            &name,
+                        )?
                     }
                     #[cfg(not(feature = "cuda"))]
                     return Err(EvalCmdError::NoCuda);
                 } else {
-                    eval_checkpoint::<NdArray>(&dir, seed, &windows, &cfg, &name)?
+                    eval_checkpoint::<NdArray>(&dir, seed, o.neighbours, &windows, &cfg, &name)?
                 }
             }
         };

@@ -291,6 +291,10 @@ pub struct InferConfig {
     pub serve_stale: bool,
     /// Which newer checkpoints replace the serving model.
     pub promote: reload::Promote,
+    /// Checkpoints pool over each agent's this many nearest agents (`None`: as each
+    /// checkpoint says).
+    #[serde(default)]
+    pub neighbours: Option<usize>,
 }
 
 impl Default for InferConfig {
@@ -310,6 +314,7 @@ impl Default for InferConfig {
             matmul: MatmulPrecision::Exact,
             serve_stale: false,
             promote: reload::Promote::BestVal,
+            neighbours: None,
         }
     }
 }
@@ -448,6 +453,7 @@ impl Infer {
                 dt_s: cfg.dt_s,
                 k: cfg.k,
                 matmul: cfg.matmul,
+                neighbours: cfg.neighbours,
             };
             let mut failed = None;
             let mut serving = reload::Serving::BASELINE;

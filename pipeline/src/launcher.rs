@@ -203,6 +203,8 @@ pub struct RunConfig {
     pub device: String,
     /// Matrix-product precision of the infer stage on the GPU.
     pub gpu_matmul: kigan_model::MatmulPrecision,
+    /// The infer stage's models pool over each agent's this many nearest agents.
+    pub neighbours: Option<usize>,
     /// Noise seed of the model's samples.
     pub seed: u64,
     /// Which newer checkpoints the infer stage takes into service.
@@ -301,6 +303,7 @@ impl Default for RunConfig {
             checkpoint: None,
             device: infer.device,
             gpu_matmul: infer.matmul,
+            neighbours: infer.neighbours,
             seed: infer.seed,
             promote: infer.promote,
             train: None,
@@ -599,6 +602,7 @@ impl Launcher {
                 obs_len: obs,
                 seed: cfg.seed,
                 matmul: cfg.gpu_matmul,
+                neighbours: cfg.neighbours,
                 serve_stale: cfg.serve_stale,
                 promote: cfg.promote,
                 ..InferConfig::default()

@@ -134,6 +134,14 @@ pub struct KiGanConfig {
     /// larger scenes are pooled in chunks of query agents to bound memory.
     #[config(default = 16777216)]
     pub pool_chunk_elems: usize,
+    /// VAP-Net (factored pairwise mode) only: each agent pools over its `k` nearest
+    /// agents by last position (itself included when `pool_include_self`) instead of
+    /// every agent of the scene, so pooling costs `N·k` pairs instead of `N²`
+    /// (Social-LSTM's neighbourhood, as a count). 0 = every agent (the paper). A model
+    /// trained with all agents may be served with a neighbourhood: the pooled terms
+    /// are then those of the nearest agents only, which changes its forecasts.
+    #[config(default = 0)]
+    pub pool_neighbours: usize,
     /// Social-LSTM grid: cells per side.
     #[config(default = 4)]
     pub grid_size: usize,
@@ -283,6 +291,14 @@ impl KiGanConfig {
             if v == 0 {
                 return bad(format!("{name} must be positive"));
             }
+        }
+        if self.pool_neighbours > 0
+            && (self.pooling != Pooling::Vap || self.pairwise != PairwiseMode::Factored)
+        {
+            return bad(format!(
+                "pool_neighbours = {} needs VAP-Net pooling in factored pairwise mode (got {:?}, {:?})",
+                self.pool_neighbours, self.pooling, self.pairwise
+            ));
         }
         if self.encoder_hidden < 2 {
             return bad(

@@ -529,6 +529,16 @@ impl<B: Backend> KiGan<B> {
         }
     }
 
+    /// Pools over each agent's `k` nearest agents (0 = all), at encoding and at every
+    /// decoder step: a served neighbourhood for a model trained with any (see
+    /// [`KiGanConfig::pool_neighbours`]). A model without pooling is unchanged.
+    pub fn set_pool_neighbours(&mut self, k: usize) -> Result<(), ModelError> {
+        for pool in [&mut self.pool, &mut self.step_pool].into_iter().flatten() {
+            pool.set_neighbours(k)?;
+        }
+        Ok(())
+    }
+
     /// `encode` then `decode`.
     ///
     /// # Shapes

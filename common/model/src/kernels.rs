@@ -23,13 +23,15 @@ use burn::tensor::{Tensor, backend::Backend};
 
 use super::nn::LstmCellState;
 
-/// Whether [`lstm_cell`] may be used (process-wide; on by default).
-static LSTM_CELL: AtomicBool = AtomicBool::new(true);
-/// Whether [`exact_matmul`] may be used (process-wide; on by default).
-static EXACT_MATMUL: AtomicBool = AtomicBool::new(true);
+/// Whether [`lstm_cell`] may be used (process-wide; off unless [`set_enabled`]).
+static LSTM_CELL: AtomicBool = AtomicBool::new(false);
+/// Whether [`exact_matmul`] may be used (process-wide; off unless [`set_enabled`]).
+static EXACT_MATMUL: AtomicBool = AtomicBool::new(false);
 
 /// Turns the hand-written kernels on or off for the whole process, each on its own
-/// (for A/B measurements: off, the backend runs the plain tensor program).
+/// (off, the backend runs the plain tensor program). They are off by default: no GPU
+/// run has yet compared their forecasts with the CPU's (`kigan-bench infer --device
+/// cuda --agree` does), so only `kigan-bench infer --kernels` turns them on.
 pub fn set_enabled(lstm_cell: bool, exact_matmul: bool) {
     LSTM_CELL.store(lstm_cell, Ordering::Release);
     EXACT_MATMUL.store(exact_matmul, Ordering::Release);
@@ -357,6 +359,8 @@ mod imp {
 
     use crate::nn::LstmCellState;
 
+    // The signature of the CUDA build's, where `B` is compared with burn's `Cuda`.
+    #[allow(clippy::extra_unused_type_parameters)]
     pub(super) fn is_cuda<B: Backend>() -> bool {
         false
     }

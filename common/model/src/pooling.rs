@@ -28,7 +28,7 @@ use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax};
-use burn::tensor::{Tensor, backend::Backend};
+use burn::tensor::{IndexingUpdateOp, Int, Tensor, backend::Backend};
 
 use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource};
 use super::nn::{affine, cpu_inference, cpu_threads, materialize, par_map, split_rows};
@@ -91,6 +91,10 @@ pub struct PoolingConfig {
     /// pairwise mode only).
     #[config(default = 0)]
     pub threads: usize,
+    /// VAP-Net, factored mode: pool over the `k` nearest agents only (0 = all; see
+    /// [`KiGanConfig::pool_neighbours`]).
+    #[config(default = 0)]
+    pub neighbours: usize,
     /// Occupancy grid: cells per side.
     #[config(default = 4)]
     pub grid_size: usize,
@@ -114,6 +118,7 @@ impl PoolingConfig {
         .with_pairwise(config.pairwise)
         .with_chunk_elems(config.pool_chunk_elems)
         .with_threads(config.cpu_threads)
+        .with_neighbours(config.pool_neighbours)
         .with_grid_size(config.grid_size)
         .with_grid_cell(config.grid_cell)
     }
@@ -135,6 +140,7 @@ impl PoolingConfig {
             pairwise: self.pairwise,
             chunk_elems: self.chunk_elems,
             threads: self.threads,
+            neighbours: self.neighbours,
         };
         let net = match self.kind {
             Pooling::None => None,
@@ -177,6 +183,26 @@ pub enum PoolingNet<B: Backend> {
 }
 
 impl<B: Backend> PoolingNet<B> {
+    /// Pools over each agent's `k` nearest agents (0 = all; see
+    /// [`KiGanConfig::pool_neighbours`]). VAP-Net in factored mode only.
+    pub fn set_neighbours(&mut self, k: usize) -> Result<(), crate::ModelError> {
+        match self {
+            PoolingNet::Vap(v) if v.opts.pairwise == PairwiseMode::Factored => {
+                v.opts.neighbours = k;
+                Ok(())
+            }
+            _ if k == 0 => Ok(()),
+            other => Err(crate::ModelError::InvalidConfig(format!(
+                "a neighbourhood of {k} needs VAP-Net pooling in factored mode (this model has {})",
+                match other {
+                    PoolingNet::Vap(_) => "VAP-Net in direct mode",
+                    PoolingNet::SocialGan(_) => "Social-GAN pooling",
+                    PoolingNet::SocialLstm(_) => "Social-LSTM grid pooling",
+                }
+            ))),
+        }
+    }
+
     /// # Shapes
     /// - `input`: `pos [N,A,2]`, `vel [N,A,2]`, `hidden [N,A,D]`, `mask [N,A]`
     /// - output: `pooled [N,A,D_b]`, `attention [N,A,A]` (VAP-Net only)
@@ -200,6 +226,8 @@ pub struct PairOptions {
     pub chunk_elems: usize,
     /// Threads (0 = all, 1 = one; CPU backends only).
     pub threads: usize,
+    /// Nearest agents each agent pools over (0 = all; VAP-Net, factored mode).
+    pub neighbours: usize,
 }
 
 impl PairOptions {
@@ -439,7 +467,109 @@ fn relative_positions<B: Backend>(pos: &Tensor<B, 3>, i0: usize, c: usize) -> Te
     pos.clone().unsqueeze_dim::<4>(1) - pos.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2)
 }
 
+/// Far enough that an invalid pair sorts after every valid one (squared metres).
+const FAR_SQ: f32 = 1.0e20;
+
+/// Each agent's `k` nearest pair partners `j` by last position, valid pairs first
+/// (a sort of `|p_j − p_i|²`, invalid pairs pushed to the end); where an agent has
+/// fewer than `k` valid partners, the rest of its row are invalid pairs, which the
+/// caller masks.
+///
+/// # Shapes
+/// - `pos`: `[N, A, 2]`, `valid`: `[N, A, A]`, `k ≤ A`
+/// - output: `[N, A, k]` indices into the agent axis
+fn nearest_partners<B: Backend>(
+    pos: &Tensor<B, 3>,
+    valid: &Tensor<B, 3>,
+    k: usize,
+) -> Tensor<B, 3, Int> {
+    let [n, a, _] = pos.dims();
+    let d = pos.clone().unsqueeze_dim::<4>(1) - pos.clone().unsqueeze_dim::<4>(2); // [N,A,A,2]
+    let d2 = (d.clone() * d).sum_dim(3).reshape([n, a, a]); // [N,A,A]
+    let key = d2 + valid.clone().neg().add_scalar(1.0).mul_scalar(FAR_SQ);
+    key.argsort(2).narrow(2, 0, k) // [N,A,k]
+}
+
+/// `x[n, idx[n, i, s], :]` for the query rows of `idx`.
+///
+/// # Shapes
+/// - `x`: `[N, A, W]`, `idx`: `[N, c, k]`
+/// - output: `[N, c, k, W]`
+fn gather_partners<B: Backend>(x: &Tensor<B, 3>, idx: &Tensor<B, 3, Int>) -> Tensor<B, 4> {
+    let [n, c, k] = idx.dims();
+    let [_, _, w] = x.dims();
+    let flat = idx
+        .clone()
+        .reshape([n, c * k])
+        .unsqueeze_dim::<3>(2)
+        .expand([n, c * k, w]); // [N,c·k,W]
+    x.clone().gather(1, flat).reshape([n, c, k, w])
+}
+
+/// The per-agent terms of VAP-Net's factored pairwise computation.
+struct FactoredTerms<'a, B: Backend> {
+    /// `[N, A, E]`: attention pre-activation `att_j − att_i`.
+    att_j: &'a Tensor<B, 3>,
+    att_i: &'a Tensor<B, 3>,
+    /// `[N, A, M]`: pairwise first layer `a_j − s_i + w_ij g_j`.
+    a1: &'a Tensor<B, 3>,
+    s1: &'a Tensor<B, 3>,
+    g1: &'a Tensor<B, 3>,
+    /// `[E, 1]`.
+    w_score: &'a Tensor<B, 2>,
+}
+
 impl<B: Backend> VapNet<B> {
+    /// VAP-Net over each agent's nearest partners `idx` only: the same terms as the
+    /// all-pairs factored path, gathered for `k` partners per agent instead of
+    /// broadcast over all `A` (chunks of query agents as there, one run per thread).
+    ///
+    /// # Shapes
+    /// - `idx`: `[N, A, k]` (from [`nearest_partners`]), `valid`: `[N, A, A]`
+    /// - output: `pooled [N, A, D_b]`, `attention [N, A, A]` (zero off the partners)
+    fn pool_nearest(
+        &self,
+        idx: Tensor<B, 3, Int>,
+        valid: &Tensor<B, 3>,
+        t: FactoredTerms<'_, B>,
+        width: usize,
+        device: &B::Device,
+    ) -> PoolOutput<B> {
+        let [n, a, k] = idx.dims();
+        let valid_k = valid.clone().gather(2, idx.clone()); // [N,A,k]
+        let rows = (self.opts.chunk_elems / (n * k * width).max(1)).clamp(1, a.max(1));
+        let groups = self.opts.chunk_groups::<B>(a, rows, device);
+        let pair = &self.pair;
+        let results = par_map(groups, |group| {
+            group
+                .into_iter()
+                .map(|(i0, c)| {
+                    let idx_c = idx.clone().narrow(1, i0, c); // [N,c,k]
+                    let valid_c = valid_k.clone().narrow(1, i0, c); // [N,c,k]
+                    let pre = gather_partners(t.att_j, &idx_c)
+                        - t.att_i.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2); // [N,c,k,E]
+                    let logits = affine(relu(pre), t.w_score.clone(), None).reshape([n, c, k]);
+                    let w = masked_softmax(logits, valid_c.clone()); // [N,c,k]
+                    let pre1 = gather_partners(t.a1, &idx_c)
+                        - t.s1.clone().narrow(1, i0, c).unsqueeze_dim::<4>(2)
+                        + w.clone().unsqueeze_dim::<4>(3) * gather_partners(t.g1, &idx_c); // [N,c,k,M]
+                    (pair.finish(pre1, valid_c), w)
+                })
+                .collect::<Vec<_>>()
+        });
+        let (pooled, weights): (Vec<_>, Vec<_>) = results.into_iter().flatten().unzip();
+        let attention = Tensor::<B, 3>::zeros([n, a, a], device).scatter(
+            2,
+            idx,
+            Tensor::cat(weights, 1),
+            IndexingUpdateOp::Add,
+        ); // the partners of a row are distinct: a sort's prefix
+        PoolOutput {
+            pooled: Tensor::cat(pooled, 1),
+            attention: Some(attention),
+        }
+    }
+
     /// # Shapes
     /// - `input`: `pos [N,A,2]`, `vel [N,A,2]`, `hidden [N,A,D]`, `mask [N,A]`
     /// - output: `pooled [N,A,D_b]`, `attention [N,A,A]`
@@ -490,9 +620,22 @@ impl<B: Backend> VapNet<B> {
                     (q_c + u, q)
                 };
                 let device = pos.device();
+                let kn = self.opts.neighbours;
+                let nearest = (kn > 0 && kn < a).then(|| nearest_partners(&pos, &valid, kn));
                 let (a1, s1, g1) = self.pair.factored_terms(&self.spatial, pos, hidden);
                 let w_score = self.att_score.weight.val(); // [E,1]
                 let pair = &self.pair;
+                if let Some(idx) = nearest {
+                    let terms = FactoredTerms {
+                        att_j: &att_j,
+                        att_i: &att_i,
+                        a1: &a1,
+                        s1: &s1,
+                        g1: &g1,
+                        w_score: &w_score,
+                    };
+                    return self.pool_nearest(idx, &valid, terms, m.max(db).max(e), &device);
+                }
                 // Chunks of query agents are independent: one run of them per thread.
                 let groups = self.opts.chunk_groups::<B>(a, rows, &device);
                 let results = par_map(groups, |group| {
@@ -626,7 +769,7 @@ impl<B: Backend> GridPool<B> {
         let index = cx * (g as f64) + cy; // [N,A,A], integer-valued
         // One-hot over G² cells: relu(1 − |index − k|) is 1 at k = index and 0 at every
         // other integer k.
-        let cells = Tensor::<B, 1, burn::tensor::Int>::arange(0..(g * g) as i64, &device)
+        let cells = Tensor::<B, 1, Int>::arange(0..(g * g) as i64, &device)
             .float()
             .reshape([1, 1, 1, g * g]);
         let onehot = (index.unsqueeze_dim::<4>(3) - cells)
@@ -759,6 +902,112 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    fn with_neighbours(m: &PoolingNet<B>, k: usize, chunk_elems: usize) -> PoolingNet<B> {
+        let mut m = m.clone();
+        if let PoolingNet::Vap(v) = &mut m {
+            v.opts.neighbours = k;
+            v.opts.chunk_elems = chunk_elems;
+        }
+        m
+    }
+
+    /// With at least as many partners as an agent has valid ones, the neighbourhood
+    /// is the whole scene: the all-pairs result, padding slots and a lone agent
+    /// included, chunked or not, with and without self.
+    #[test]
+    fn nearest_covering_every_partner_is_all_pairs() {
+        let dev = Default::default();
+        for include_self in [true, false] {
+            let all = cfg(Pooling::Vap)
+                .with_include_self(include_self)
+                .init::<B>(&dev)
+                .expect("pooling");
+            // Scene 1: 4 real agents of 5; scene 2: one real agent.
+            let mut input = scene(&dev, 2, 5, 6);
+            input.mask = mask_2x5(&dev, [1., 1., 0., 1., 1., 0., 0., 1., 0., 0.]);
+            let x = all.forward(input.clone());
+            for chunk in [usize::MAX / 2, 1] {
+                let y = with_neighbours(&all, 4, chunk).forward(input.clone());
+                let real = input.mask.clone().unsqueeze_dim::<3>(2);
+                let diff = max_abs_diff(x.pooled.clone() * real.clone(), y.pooled * real.clone());
+                assert!(diff < 1e-5, "self={include_self} chunk={chunk}: {diff}");
+                let (p, q) = (x.attention.clone().expect("vap"), y.attention.expect("vap"));
+                assert!(max_abs_diff(p * real.clone(), q * real) < 1e-6);
+            }
+        }
+    }
+
+    /// Each agent's result is the all-pairs pooling of the sub-scene made of it and its
+    /// `k − 1` nearest agents (host brute force), and the attention is zero off them.
+    #[test]
+    fn nearest_equals_pooling_the_sub_scene_of_the_nearest() {
+        let dev = Default::default();
+        let (a, k, d) = (7usize, 3usize, 6usize);
+        let all = cfg(Pooling::Vap).init::<B>(&dev).expect("pooling");
+        let near = with_neighbours(&all, k, usize::MAX / 2);
+        let input = scene(&dev, 1, a, d);
+        let out = near.forward(input.clone());
+        let pos: Vec<f32> = input.pos.to_data().to_vec().expect("f32");
+        let pooled: Vec<f32> = out.pooled.to_data().to_vec().expect("f32");
+        let att: Vec<f32> = out.attention.expect("vap").to_data().to_vec().expect("f32");
+        let db = pooled.len() / a;
+        for i in 0..a {
+            let d2 = |j: usize| {
+                (pos[2 * j] - pos[2 * i]).powi(2) + (pos[2 * j + 1] - pos[2 * i + 1]).powi(2)
+            };
+            let mut order: Vec<usize> = (0..a).collect();
+            order.sort_by(|&x, &y| d2(x).total_cmp(&d2(y)));
+            let mut keep = order[..k].to_vec();
+            assert_eq!(keep[0], i, "an agent is its own nearest");
+            keep.sort_unstable();
+            for j in 0..a {
+                if !keep.contains(&j) {
+                    assert_eq!(att[i * a + j], 0.0, "attention of {i} on far agent {j}");
+                }
+            }
+            let ids = Tensor::<B, 1, Int>::from_data(
+                TensorData::new(keep.iter().map(|&j| j as i64).collect::<Vec<_>>(), [k]),
+                &dev,
+            );
+            let sub = PoolInput {
+                pos: input.pos.clone().select(1, ids.clone()),
+                vel: input.vel.clone().select(1, ids.clone()),
+                hidden: input.hidden.clone().select(1, ids),
+                mask: Tensor::ones([1, k], &dev),
+            };
+            let row = keep.iter().position(|&j| j == i).expect("kept");
+            let want: Vec<f32> = all.forward(sub).pooled.to_data().to_vec().expect("f32");
+            for f in 0..db {
+                let (x, y) = (pooled[i * db + f], want[row * db + f]);
+                assert!((x - y).abs() < 1e-5, "agent {i} feature {f}: {x} vs {y}");
+            }
+        }
+    }
+
+    /// A neighbourhood is VAP-Net's (factored) alone: asked of another pooling it is an
+    /// error, in the configuration and on a built module; 0 (all agents) always goes.
+    #[test]
+    fn neighbourhoods_are_for_factored_vap_net_only() {
+        let dev = Default::default();
+        let mut sgan = cfg(Pooling::SocialGan).init::<B>(&dev).expect("pooling");
+        assert!(sgan.set_neighbours(0).is_ok());
+        let err = sgan
+            .set_neighbours(8)
+            .expect_err("Social-GAN has no neighbourhood");
+        assert!(err.to_string().contains("Social-GAN"), "{err}");
+        let mut vap = cfg(Pooling::Vap).init::<B>(&dev).expect("pooling");
+        assert!(vap.set_neighbours(8).is_ok());
+        let model = KiGanConfig::new().with_pool_neighbours(8);
+        assert!(model.validate().is_ok());
+        for bad in [
+            model.clone().with_pooling(Pooling::SocialGan),
+            model.clone().with_pairwise(PairwiseMode::Direct),
+        ] {
+            let err = bad.validate().expect_err("not factored VAP-Net");
+            assert!(err.to_string().contains("pool_neighbours"), "{err}");
         }
     }
 

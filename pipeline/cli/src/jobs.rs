@@ -91,6 +91,10 @@ pub struct EvalArgs {
     /// the training data's. CV's and CA's errors scale by it.
     #[arg(long, value_name = "FACTOR", default_value_t = 1.0)]
     pub zoom: f32,
+    /// Checkpoints pool over each agent's N nearest agents (itself included) instead
+    /// of the whole scene: pooling cost N·A instead of A² per scene (VAP-Net models).
+    #[arg(long, value_name = "N")]
+    pub neighbours: Option<usize>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -162,6 +166,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
                 d => bail!("kigan eval: --device {d}: cpu or cuda"),
             },
             gpu_matmul: a.gpu_matmul,
+            neighbours: a.neighbours,
         },
     )?;
     if a.json {

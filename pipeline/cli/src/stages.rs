@@ -153,6 +153,10 @@ pub struct InferFlags {
     /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
     #[arg(long, default_value_t = InferConfig::default().matmul)]
     gpu_matmul: kigan_model::MatmulPrecision,
+    /// Models pool over each agent's N nearest agents (itself included) instead of
+    /// the whole scene: pooling cost N·A instead of A² (VAP-Net checkpoints).
+    #[arg(long, value_name = "N")]
+    neighbours: Option<usize>,
     /// Which newer checkpoints replace the serving model: best-val (only one whose
     /// validation minADE in meta.json is no worse than the serving one's) or latest
     /// (every one).
@@ -245,6 +249,10 @@ pub struct RunArgs {
     /// tensor-core kernels; faster, ~1e-3 relative off the CPU's forecasts).
     #[arg(long, default_value_t = RunConfig::default().gpu_matmul)]
     gpu_matmul: kigan_model::MatmulPrecision,
+    /// Models pool over each agent's N nearest agents (itself included) instead of
+    /// the whole scene: pooling cost N·A instead of A² (VAP-Net checkpoints).
+    #[arg(long, value_name = "N")]
+    neighbours: Option<usize>,
     /// Noise seed of the model's samples.
     #[arg(long, default_value_t = RunConfig::default().seed)]
     seed: u64,
@@ -408,6 +416,7 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
                 matmul: f.gpu_matmul,
                 serve_stale: f.serve_stale,
                 promote: f.promote,
+                neighbours: f.neighbours,
             }
         }
     };
@@ -615,6 +624,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         checkpoint,
         device: a.device,
         gpu_matmul: a.gpu_matmul,
+        neighbours: a.neighbours,
         seed: a.seed,
         promote: a.promote,
         train: train_spec,

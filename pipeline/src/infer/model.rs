@@ -40,6 +40,9 @@ pub struct ModelSpec {
     pub k: usize,
     /// Matrix-product precision on the GPU (see `kigan_model::precision`).
     pub matmul: kigan_model::MatmulPrecision,
+    /// Pool over each agent's this many nearest agents (`None`: as the checkpoint
+    /// says; see `KiGanConfig::pool_neighbours`).
+    pub neighbours: Option<usize>,
 }
 
 /// Why a checkpoint was not taken into service.
@@ -68,6 +71,12 @@ pub enum LoadError {
         agents: usize,
         #[source]
         source: PredictError,
+    },
+    #[error("checkpoint {path}: --neighbours: {source}")]
+    Neighbours {
+        path: PathBuf,
+        #[source]
+        source: kigan_model::ModelError,
     },
     #[error("checkpoint {path}: the warm-up forecast is not finite")]
     NotFinite { path: PathBuf },
@@ -148,11 +157,19 @@ impl<B: Backend> ModelForecaster<B> {
     /// Loads checkpoint `c`, checks it against `spec` and runs one warm-up forecast.
     pub fn load(c: &Candidate, spec: &ModelSpec, device: B::Device) -> Result<Self, LoadError> {
         let path = c.dir.clone();
-        let (model, cfg) =
+        let (mut model, cfg) =
             load_model::<B>(&path, &device).map_err(|source| LoadError::Weights {
                 path: path.clone(),
                 source,
             })?;
+        if let Some(k) = spec.neighbours {
+            model
+                .set_pool_neighbours(k)
+                .map_err(|source| LoadError::Neighbours {
+                    path: path.clone(),
+                    source,
+                })?;
+        }
         let mismatch = |what, model: String, stage: String| LoadError::Mismatch {
             path: path.clone(),
             what,
@@ -430,6 +447,7 @@ mod tests {
             dt_s: 0.1,
             k: 4,
             matmul: Default::default(),
+            neighbours: None,
         };
         let c = candidate(&dir).expect("readable").expect("a checkpoint");
         let mut plain = ModelForecaster::<NdArray>::load(&c, &spec, dev).expect("loads");
@@ -475,5 +493,58 @@ mod tests {
         assert_eq!(agent_bucket(9), 16);
         assert_eq!(agent_bucket(64), 64);
         assert_eq!(agent_bucket(65), 128);
+    }
+
+    /// A served neighbourhood reaches the model (a VAP-Net checkpoint forecasts
+    /// otherwise with 2 nearest than with all 9 agents) and one asked of a model without
+    /// VAP-Net is a load error naming the checkpoint.
+    #[test]
+    fn a_served_neighbourhood_reaches_the_model() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let (obs, pred) = (6, 5);
+        let dev = Default::default();
+        let spec = |dir: &std::path::Path, neighbours| ModelSpec {
+            source: dir.to_path_buf(),
+            device: "cpu".into(),
+            seed: 3,
+            obs_len: obs,
+            pred_len: pred,
+            dt_s: 0.1,
+            k: 2,
+            matmul: Default::default(),
+            neighbours,
+        };
+        let base = KiGanConfig::small()
+            .with_obs_len(obs)
+            .with_pred_len(pred)
+            .with_dt(0.1);
+        let vap = tmp.path().join("vap");
+        save_model(&vap, &base.init::<NdArray>(&dev).expect("config"), &base).expect("save");
+        let c = candidate(&vap).expect("readable").expect("a checkpoint");
+        let w = window(100, 9, obs);
+        let run = |neighbours| {
+            let mut f =
+                ModelForecaster::<NdArray>::load(&c, &spec(&vap, neighbours), dev).expect("loads");
+            let mut out: Box<Prediction> = bytemuck::zeroed_box();
+            f.predict(&[w.as_ref()], 2, pred, &mut [out.as_mut()])
+                .expect("predicts");
+            out.positions[0][0][pred - 1]
+        };
+        let (all, near, every) = (run(None), run(Some(2)), run(Some(9)));
+        assert_eq!(all, every, "9 nearest of 9 agents are all of them");
+        assert_ne!(all, near, "2 nearest change the pooled terms");
+
+        let sgan_cfg = base.clone().with_pooling(kigan_model::Pooling::SocialGan);
+        let sgan = tmp.path().join("sgan");
+        let model = sgan_cfg.init::<NdArray>(&dev).expect("config");
+        save_model(&sgan, &model, &sgan_cfg).expect("save");
+        let c = candidate(&sgan).expect("readable").expect("a checkpoint");
+        match ModelForecaster::<NdArray>::load(&c, &spec(&sgan, Some(4)), dev) {
+            Err(e @ LoadError::Neighbours { .. }) => {
+                assert!(e.to_string().contains("sgan"), "{e}")
+            }
+            Err(e) => panic!("another error: {e}"),
+            Ok(_) => panic!("Social-GAN pooling took a neighbourhood"),
+        }
     }
 }
