@@ -67,7 +67,13 @@ pub fn lstm_cell<B: Backend>(
     if !lstm_cell_available::<B>() {
         return None;
     }
-    imp::lstm_cell(scaled, cell, h)
+    #[cfg(all(feature = "cuda", not(feature = "cuda-fusion")))]
+    return imp::launch_lstm(scaled, None, cell, h, true);
+    #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
+    {
+        let _ = (scaled, cell, h);
+        None
+    }
 }
 
 /// [`lstm_cell`] of the gate pre-activations `a + b` in one launch, where `b` is
@@ -88,7 +94,13 @@ pub fn lstm_cell_sum<B: Backend>(
     if !lstm_cell_available::<B>() {
         return None;
     }
-    imp::lstm_cell_sum(a, b, cell, h, scaled)
+    #[cfg(all(feature = "cuda", not(feature = "cuda-fusion")))]
+    return imp::launch_lstm(a, Some(b), cell, h, scaled);
+    #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
+    {
+        let _ = (a, b, cell, h, scaled);
+        None
+    }
 }
 
 /// `a · b` with f32 accuracy in one launch (no TF32 rounding of the operands).
@@ -104,7 +116,13 @@ pub fn exact_matmul<B: Backend, const D: usize>(
     if !exact_matmul_available::<B>() {
         return None;
     }
-    imp::exact_matmul(a, b)
+    #[cfg(all(feature = "cuda", not(feature = "cuda-fusion")))]
+    return imp::exact_matmul(a, b);
+    #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
+    {
+        let _ = (a, b);
+        None
+    }
 }
 
 /// Moves a value to type `U` when `T` is `U` (the same type under two names, as a
@@ -160,43 +178,19 @@ mod imp {
         Tensor::from_primitive(TensorPrimitive::Float(p))
     }
 
-    /// One thread per `(row, unit)` of the `[N, H]` state; `gates` is `[N, 4H]`, all
-    /// contiguous, f32.
+    /// One thread per `(row, unit)` of the `[N, H]` state: the cell update of the gate
+    /// pre-activations `a` (`[N, 4H]`), plus `b` when `has_b` (`[N, 4H]`, or one
+    /// broadcast row `[1, 4H]` when `b_row`), times the gate scale (−1 for i, f, o; −2
+    /// for g) unless `scaled`; all contiguous, f32.
     #[cube(launch)]
-    fn lstm_cell_kernel<F: Float>(
-        gates: &Array<F>,
-        cell: &Array<F>,
-        hidden_out: &mut Array<F>,
-        cell_out: &mut Array<F>,
-        #[comptime] h: usize,
-    ) {
-        let idx = ABSOLUTE_POS;
-        if idx < cell.len() {
-            let row = idx / h;
-            let base = row * 4 * h + (idx - row * h);
-            let one = F::new(1.0);
-            let two = F::new(2.0);
-            let i = one / (one + F::exp(gates[base]));
-            let f = one / (one + F::exp(gates[base + h]));
-            let o = one / (one + F::exp(gates[base + 2 * h]));
-            let g = two * (one / (one + F::exp(gates[base + 3 * h]))) - one;
-            let c = f * cell[idx] + i * g;
-            let t = two * (one / (one + F::exp(F::new(-2.0) * c))) - one;
-            cell_out[idx] = c;
-            hidden_out[idx] = o * t;
-        }
-    }
-
-    /// [`lstm_cell_kernel`] of `a + b` (`b` one broadcast row when `b_row`), times
-    /// the gate scale (−1 for i, f, o; −2 for g) unless `scaled`.
-    #[cube(launch)]
-    fn lstm_sum_kernel<F: Float>(
+    fn lstm_kernel<F: Float>(
         a: &Array<F>,
         b: &Array<F>,
         cell: &Array<F>,
         hidden_out: &mut Array<F>,
         cell_out: &mut Array<F>,
         #[comptime] h: usize,
+        #[comptime] has_b: bool,
         #[comptime] b_row: bool,
         #[comptime] scaled: bool,
     ) {
@@ -210,10 +204,26 @@ mod imp {
             let two = F::new(2.0);
             let s_ifo = if scaled { one } else { F::new(-1.0) };
             let s_g = if scaled { one } else { F::new(-2.0) };
-            let i = one / (one + F::exp(s_ifo * (a[base] + b[bbase])));
-            let f = one / (one + F::exp(s_ifo * (a[base + h] + b[bbase + h])));
-            let o = one / (one + F::exp(s_ifo * (a[base + 2 * h] + b[bbase + 2 * h])));
-            let g = two * (one / (one + F::exp(s_g * (a[base + 3 * h] + b[bbase + 3 * h])))) - one;
+            let pi = if has_b { a[base] + b[bbase] } else { a[base] };
+            let pf = if has_b {
+                a[base + h] + b[bbase + h]
+            } else {
+                a[base + h]
+            };
+            let po = if has_b {
+                a[base + 2 * h] + b[bbase + 2 * h]
+            } else {
+                a[base + 2 * h]
+            };
+            let pg = if has_b {
+                a[base + 3 * h] + b[bbase + 3 * h]
+            } else {
+                a[base + 3 * h]
+            };
+            let i = one / (one + F::exp(s_ifo * pi));
+            let f = one / (one + F::exp(s_ifo * pf));
+            let o = one / (one + F::exp(s_ifo * po));
+            let g = two * (one / (one + F::exp(s_g * pg))) - one;
             let c = f * cell[idx] + i * g;
             let t = two * (one / (one + F::exp(F::new(-2.0) * c))) - one;
             cell_out[idx] = c;
@@ -221,15 +231,34 @@ mod imp {
         }
     }
 
-    /// Two `[N, H]` outputs like `cell` and the launch geometry for one thread each.
-    fn state_outputs(
-        cell: &CubeTensor<CudaRuntime>,
-    ) -> (
-        CubeTensor<CudaRuntime>,
-        CubeTensor<CudaRuntime>,
-        CubeCount,
-        CubeDim,
-    ) {
+    /// [`lstm_kernel`] on `a (+ b)` and `cell`, checked: `a` `[N, 4H]`, `b` the same or
+    /// `[1, 4H]`, `cell` `[N, H]`; `None` for any other shapes or another backend.
+    pub(super) fn launch_lstm<B: Backend>(
+        a: &Tensor<B, 2>,
+        b: Option<&Tensor<B, 2>>,
+        cell: &Tensor<B, 2>,
+        h: usize,
+        scaled: bool,
+    ) -> Option<LstmCellState<B>> {
+        let a = cast::<_, Tensor<Cuda, 2>>(a.clone()).ok()?;
+        let b = match b {
+            Some(b) => Some(cast::<_, Tensor<Cuda, 2>>(b.clone()).ok()?),
+            None => None,
+        };
+        let cell = cast::<_, Tensor<Cuda, 2>>(cell.clone()).ok()?;
+        let [n, w] = a.dims();
+        let b_rows = b.as_ref().map(|b| b.dims());
+        if w != 4 * h || cell.dims() != [n, h] || n * h == 0 {
+            return None;
+        }
+        if let Some([bn, bw]) = b_rows
+            && (bw != w || (bn != n && bn != 1))
+        {
+            return None;
+        }
+        let a = into_contiguous(primitive(a));
+        let b = b.map(|b| into_contiguous(primitive(b)));
+        let cell = into_contiguous(primitive(cell));
         let client = cell.client.clone();
         let shape = cell.meta.shape().clone();
         let hidden_out = empty_device_dtype(
@@ -242,83 +271,27 @@ mod imp {
         let units = cell.meta.num_elements();
         let cube_dim = CubeDim::new(&client, units);
         let cube_count = calculate_cube_count_elemwise(&client, units, cube_dim);
-        (hidden_out, cell_out, cube_count, cube_dim)
-    }
-
-    fn state_back<B: Backend>(
-        hidden: CubeTensor<CudaRuntime>,
-        cell: CubeTensor<CudaRuntime>,
-    ) -> Option<LstmCellState<B>> {
-        Some(LstmCellState {
-            hidden: cast::<Tensor<Cuda, 2>, Tensor<B, 2>>(tensor(hidden)).ok()?,
-            cell: cast::<Tensor<Cuda, 2>, Tensor<B, 2>>(tensor(cell)).ok()?,
-        })
-    }
-
-    pub(super) fn lstm_cell_sum<B: Backend>(
-        a: &Tensor<B, 2>,
-        b: &Tensor<B, 2>,
-        cell: &Tensor<B, 2>,
-        h: usize,
-        scaled: bool,
-    ) -> Option<LstmCellState<B>> {
-        let a = cast::<_, Tensor<Cuda, 2>>(a.clone()).ok()?;
-        let b = cast::<_, Tensor<Cuda, 2>>(b.clone()).ok()?;
-        let cell = cast::<_, Tensor<Cuda, 2>>(cell.clone()).ok()?;
-        let [n, w] = a.dims();
-        let [bn, bw] = b.dims();
-        if w != 4 * h || bw != w || (bn != n && bn != 1) || cell.dims() != [n, h] || n * h == 0 {
-            return None;
-        }
-        let (a, b, cell) = (
-            into_contiguous(primitive(a)),
-            into_contiguous(primitive(b)),
-            into_contiguous(primitive(cell)),
-        );
-        let (hidden_out, cell_out, cube_count, cube_dim) = state_outputs(&cell);
-        let client = cell.client.clone();
-        lstm_sum_kernel::launch::<f32, CudaRuntime>(
+        let b_row = matches!(b_rows, Some([1, _])) && n != 1;
+        let has_b = b.is_some();
+        lstm_kernel::launch::<f32, CudaRuntime>(
             &client,
             cube_count,
             cube_dim,
-            a.into_array_arg(),
-            b.into_array_arg(),
+            a.clone().into_array_arg(),
+            // Without `b` the kernel never reads its second input.
+            b.unwrap_or(a).into_array_arg(),
             cell.into_array_arg(),
             hidden_out.clone().into_array_arg(),
             cell_out.clone().into_array_arg(),
             h,
-            bn == 1 && n != 1,
+            has_b,
+            b_row,
             scaled,
         );
-        state_back(hidden_out, cell_out)
-    }
-
-    pub(super) fn lstm_cell<B: Backend>(
-        scaled: &Tensor<B, 2>,
-        cell: &Tensor<B, 2>,
-        h: usize,
-    ) -> Option<LstmCellState<B>> {
-        let scaled = cast::<_, Tensor<Cuda, 2>>(scaled.clone()).ok()?;
-        let cell = cast::<_, Tensor<Cuda, 2>>(cell.clone()).ok()?;
-        let [n, w] = scaled.dims();
-        if w != 4 * h || cell.dims() != [n, h] || n * h == 0 {
-            return None;
-        }
-        let gates = into_contiguous(primitive(scaled));
-        let cell = into_contiguous(primitive(cell));
-        let (hidden_out, cell_out, cube_count, cube_dim) = state_outputs(&cell);
-        let client = cell.client.clone();
-        lstm_cell_kernel::launch::<f32, CudaRuntime>(
-            &client,
-            cube_count,
-            cube_dim,
-            gates.into_array_arg(),
-            cell.into_array_arg(),
-            hidden_out.clone().into_array_arg(),
-            cell_out.clone().into_array_arg(),
-            h,
-        );
-        state_back(hidden_out, cell_out)
+        Some(LstmCellState {
+            hidden: cast::<Tensor<Cuda, 2>, Tensor<B, 2>>(tensor(hidden_out)).ok()?,
+            cell: cast::<Tensor<Cuda, 2>, Tensor<B, 2>>(tensor(cell_out)).ok()?,
+        })
     }
 
     pub(super) fn exact_matmul<B: Backend, const D: usize>(
@@ -355,39 +328,12 @@ mod imp {
 #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
 mod imp {
     //! No kernels in this build: every backend takes its tensor program.
-    use burn::tensor::{Tensor, backend::Backend};
-
-    use crate::nn::LstmCellState;
+    use burn::tensor::backend::Backend;
 
     // The signature of the CUDA build's, where `B` is compared with burn's `Cuda`.
     #[allow(clippy::extra_unused_type_parameters)]
     pub(super) fn is_cuda<B: Backend>() -> bool {
         false
-    }
-
-    pub(super) fn lstm_cell<B: Backend>(
-        _: &Tensor<B, 2>,
-        _: &Tensor<B, 2>,
-        _: usize,
-    ) -> Option<LstmCellState<B>> {
-        None
-    }
-
-    pub(super) fn lstm_cell_sum<B: Backend>(
-        _: &Tensor<B, 2>,
-        _: &Tensor<B, 2>,
-        _: &Tensor<B, 2>,
-        _: usize,
-        _: bool,
-    ) -> Option<LstmCellState<B>> {
-        None
-    }
-
-    pub(super) fn exact_matmul<B: Backend, const D: usize>(
-        _: &Tensor<B, D>,
-        _: &Tensor<B, D>,
-    ) -> Option<Tensor<B, D>> {
-        None
     }
 }
 

@@ -503,7 +503,7 @@ mod tests {
         let tmp = tempfile::tempdir().expect("tempdir");
         let (obs, pred) = (6, 5);
         let dev = Default::default();
-        let spec = |dir: &std::path::Path, neighbours| ModelSpec {
+        let spec = |dir: &Path, neighbours| ModelSpec {
             source: dir.to_path_buf(),
             device: "cpu".into(),
             seed: 3,
