@@ -75,6 +75,10 @@ pub struct KiGan<B: Backend> {
 
 /// Fewest decoder rows (samples × agents) worth a thread of their own.
 const MIN_ROWS_PER_THREAD: usize = 32;
+/// Fewest agent rows (scenes × agents) for which the trajectory, motion and traffic
+/// encoders run on threads of their own (below it one thread is faster; see the pooling's
+/// `MIN_QUERIES_PER_THREAD`).
+const MIN_ROWS_FOR_THREADED_ENCODERS: usize = 16;
 
 /// Everything the decoder needs about a batch of scenes, independent of the noise.
 #[derive(Debug, Clone)]
@@ -274,7 +278,12 @@ impl<B: Backend> KiGan<B> {
     ///   `attention [B,A,A]`
     pub fn encode(&self, batch: &SceneBatch<B>) -> EncodedScene<B> {
         let (b, a, _) = batch.dims();
-        let threads = cpu_threads::<B>(self.cpu_threads, &batch.mask.device());
+        // The encoders run side by side only where they have rows enough to pay for it.
+        let threads = if b * a < MIN_ROWS_FOR_THREADED_ENCODERS {
+            1
+        } else {
+            cpu_threads::<B>(self.cpu_threads, &batch.mask.device())
+        };
         let disp = batch.displacements(); // [B,A,T-1,2]
         let [_, _, l, _] = disp.dims();
         let last_disp = disp.clone().narrow(2, l - 1, 1).reshape([b, a, 2]);

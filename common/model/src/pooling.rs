@@ -215,6 +215,12 @@ impl<B: Backend> PoolingNet<B> {
     }
 }
 
+/// Fewest query rows (scenes × query agents) worth a worker thread: below it a second
+/// thread costs more than it saves (2-core box, 8 agents, K = 1: 6.1 ms on one thread
+/// against 6.7 ms on two pooling once, 37.9 against 42.8 ms pooling every step; 16
+/// agents every step: 82 against 64 ms; `kigan-bench infer --threads 1|2`).
+const MIN_QUERIES_PER_THREAD: usize = 8;
+
 /// Shared non-parameter options of the pairwise poolings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PairOptions {
@@ -231,15 +237,19 @@ pub struct PairOptions {
 }
 
 impl PairOptions {
-    /// The query-agent chunks `(i0, c)` of a pooling call over `a` agents with at most
-    /// `rows` per chunk, grouped into one contiguous run of chunks per thread.
+    /// The query-agent chunks `(i0, c)` of a pooling call over `n` scenes of `a` agents
+    /// with at most `rows` per chunk, grouped into one contiguous run of chunks per
+    /// thread; at least [`MIN_QUERIES_PER_THREAD`] query rows (`n · c`) a thread.
     fn chunk_groups<B: Backend>(
         &self,
+        n: usize,
         a: usize,
         rows: usize,
         device: &B::Device,
     ) -> Vec<Vec<(usize, usize)>> {
-        let threads = cpu_threads::<B>(self.threads, device).min(a.max(1));
+        let threads = cpu_threads::<B>(self.threads, device)
+            .min(a.max(1))
+            .min((n * a / MIN_QUERIES_PER_THREAD).max(1));
         let rows = if threads > 1 {
             rows.min(a.div_ceil(threads))
         } else {
@@ -538,7 +548,7 @@ impl<B: Backend> VapNet<B> {
         let [n, a, k] = idx.dims();
         let valid_k = valid.clone().gather(2, idx.clone()); // [N,A,k]
         let rows = (self.opts.chunk_elems / (n * k * width).max(1)).clamp(1, a.max(1));
-        let groups = self.opts.chunk_groups::<B>(a, rows, device);
+        let groups = self.opts.chunk_groups::<B>(n, a, rows, device);
         let pair = &self.pair;
         let results = par_map(groups, |group| {
             group
@@ -637,7 +647,7 @@ impl<B: Backend> VapNet<B> {
                     return self.pool_nearest(idx, &valid, terms, m.max(db).max(e), &device);
                 }
                 // Chunks of query agents are independent: one run of them per thread.
-                let groups = self.opts.chunk_groups::<B>(a, rows, &device);
+                let groups = self.opts.chunk_groups::<B>(n, a, rows, &device);
                 let results = par_map(groups, |group| {
                     group
                         .into_iter()
@@ -715,7 +725,7 @@ impl<B: Backend> PoolHiddenNet<B> {
                 let (a1, s1, g1) = self.pair.factored_terms(&self.spatial, pos, hidden);
                 let aj = (a1 + g1).unsqueeze_dim::<4>(1); // [N,1,A,M]
                 let pair = &self.pair;
-                let groups = self.opts.chunk_groups::<B>(a, rows, &device);
+                let groups = self.opts.chunk_groups::<B>(n, a, rows, &device);
                 let results = par_map(groups, |group| {
                     group
                         .into_iter()
