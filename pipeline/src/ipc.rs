@@ -733,17 +733,7 @@ impl<T: Sequenced> Outlet<T> {
 
     /// Loans a sample, zeroed in place (no large value ever crosses the stack).
     pub fn loan(&mut self) -> Result<SampleMut<Ipc, T, ()>, IpcError> {
-        let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
-            service: self.name.clone(),
-            source: e.into(),
-        })?;
-        // SAFETY: `T: Pod`, so all-zero bytes are a valid `T`, and `write_bytes` (count 1)
-        // initialises every byte of the payload: `assume_init` is sound.
-        let s = unsafe {
-            std::ptr::write_bytes(s.payload_mut().as_mut_ptr(), 0, 1);
-            s.assume_init()
-        };
-        Ok(s)
+        self.loan_prefix_zeroed(size_of::<T>())
     }
 
     /// Loans a sample whose first `prefix` bytes are zeroed and whose rest keeps what
@@ -757,12 +747,12 @@ impl<T: Sequenced> Outlet<T> {
             source: e.into(),
         })?;
         let prefix = prefix.min(size_of::<T>());
-        // SAFETY: the slot lies in the service's shared-memory data segment, which the
-        // kernel zero-fills when it is mapped and which is only ever written with whole
-        // `T` values or their fields (`T: Pod`, no padding): its bytes are initialised
-        // memory, and since every bit pattern is a valid `T`, the stale bytes beyond
-        // `prefix` are a valid `T` too; `write_bytes` stays within the payload
-        // (`prefix <= size_of::<T>()`). So `assume_init` is sound.
+        // SAFETY: `write_bytes` stays within the payload (`prefix <= size_of::<T>()`), and
+        // all-zero bytes are valid for any `T: Pod`. The bytes beyond `prefix` (none when
+        // `prefix` is the whole payload) lie in the service's shared-memory data segment,
+        // which the kernel zero-fills when it is mapped and which is only ever written with
+        // whole `T` values or their fields (`T: Pod`, no padding): they are initialised
+        // memory, and every bit pattern is a valid `T`. So `assume_init` is sound.
         let s = unsafe {
             std::ptr::write_bytes(s.payload_mut().as_mut_ptr().cast::<u8>(), 0, prefix);
             s.assume_init()

@@ -126,30 +126,58 @@ pub fn split<B: Backend, const D: usize>(x: Tensor<B, D>) -> (Tensor<B, D>, Tens
     (hi, lo)
 }
 
+/// How [`matmul_prepared`] computes a product with a prepared operand, decided once in
+/// [`Rhs::new`] (not on every call).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Product {
+    /// The backend's own matmul.
+    Native,
+    /// The hi/lo split: the operand is stored stacked as `[b_hi; b_lo; b_hi]`.
+    Split,
+    /// The f32 kernel of [`kernels::exact_matmul`] (the split where it declines).
+    Kernel,
+}
+
 /// A right-hand matmul operand, prepared once for [`matmul_prepared`] (in
-/// [`MatmulPrecision::Exact`], stacked as `[b_hi; b_lo; b_hi]` along the inner axis).
+/// [`MatmulPrecision::Exact`] without the f32 kernel, stacked as `[b_hi; b_lo; b_hi]`
+/// along the inner axis).
 #[derive(Debug, Clone)]
 pub struct Rhs<B: Backend, const D: usize> {
     tensor: Tensor<B, D>,
-    split: bool,
+    product: Product,
+}
+
+/// `[b_hi; b_lo; b_hi]` along the inner axis of `b` (`[..., K, N]` → `[..., 3K, N]`).
+fn stacked_rhs<B: Backend, const D: usize>(b: Tensor<B, D>) -> Tensor<B, D> {
+    let (hi, lo) = split(b);
+    Tensor::cat(vec![hi.clone(), lo, hi], D - 2)
+}
+
+/// `[a_hi, a_hi, a_lo] · stacked` (`a`: `[..., M, K]`, `stacked` from [`stacked_rhs`]).
+fn split_product<B: Backend, const D: usize>(
+    a: Tensor<B, D>,
+    stacked: Tensor<B, D>,
+) -> Tensor<B, D> {
+    let (hi, lo) = split(a);
+    Tensor::cat(vec![hi.clone(), hi, lo], D - 1).matmul(stacked) // [..., M, 3K]·[..., 3K, N]
 }
 
 impl<B: Backend, const D: usize> Rhs<B, D> {
     /// Prepares `b` (`[..., K, N]`) for the precision set for `B`.
     pub fn new(b: Tensor<B, D>) -> Self {
-        if matmul_precision::<B>() == MatmulPrecision::Exact
-            && !kernels::exact_matmul_available::<B>()
-        {
-            let (hi, lo) = split(b);
-            Rhs {
-                tensor: Tensor::cat(vec![hi.clone(), lo, hi], D - 2), // [..., 3K, N]
-                split: true,
-            }
-        } else {
-            Rhs {
+        match matmul_precision::<B>() {
+            MatmulPrecision::Native => Rhs {
                 tensor: b,
-                split: false,
-            }
+                product: Product::Native,
+            },
+            MatmulPrecision::Exact if kernels::exact_matmul_available::<B>() => Rhs {
+                tensor: b,
+                product: Product::Kernel,
+            },
+            MatmulPrecision::Exact => Rhs {
+                tensor: stacked_rhs(b),
+                product: Product::Split,
+            },
         }
     }
 }
@@ -160,21 +188,13 @@ impl<B: Backend, const D: usize> Rhs<B, D> {
 /// - `a`: `[..., M, K]`, `b`: `[..., K, N]` (broadcast as Burn's `matmul`)
 /// - output: `[..., M, N]`
 pub fn matmul_prepared<B: Backend, const D: usize>(a: Tensor<B, D>, b: &Rhs<B, D>) -> Tensor<B, D> {
-    if b.split {
-        let (hi, lo) = split(a);
-        return Tensor::cat(vec![hi.clone(), hi, lo], D - 1).matmul(b.tensor.clone()); // [..., M, 3K]
-    }
-    if matmul_precision::<B>() == MatmulPrecision::Exact && kernels::exact_matmul_available::<B>() {
+    match b.product {
+        Product::Native => a.matmul(b.tensor.clone()),
+        Product::Split => split_product(a, b.tensor.clone()),
         // One launch on the CUDA cores; the split where the kernel declines the shapes.
-        if let Some(y) = kernels::exact_matmul(&a, &b.tensor) {
-            return y;
-        }
-        let (hi, lo) = split(a);
-        let (b_hi, b_lo) = split(b.tensor.clone());
-        let stacked = Tensor::cat(vec![b_hi.clone(), b_lo, b_hi], D - 2);
-        return Tensor::cat(vec![hi.clone(), hi, lo], D - 1).matmul(stacked);
+        Product::Kernel => kernels::exact_matmul(&a, &b.tensor)
+            .unwrap_or_else(|| split_product(a, stacked_rhs(b.tensor.clone()))),
     }
-    a.matmul(b.tensor.clone())
 }
 
 /// `a · b` at the precision set for `B`.
