@@ -23,15 +23,17 @@ use burn::tensor::{Tensor, backend::Backend};
 
 use super::nn::LstmCellState;
 
-/// Whether [`lstm_cell`] may be used (process-wide; off unless [`set_enabled`]).
-static LSTM_CELL: AtomicBool = AtomicBool::new(false);
-/// Whether [`exact_matmul`] may be used (process-wide; off unless [`set_enabled`]).
-static EXACT_MATMUL: AtomicBool = AtomicBool::new(false);
+/// Whether [`lstm_cell`] may be used (process-wide; on unless [`set_enabled`] says not).
+static LSTM_CELL: AtomicBool = AtomicBool::new(true);
+/// Whether [`exact_matmul`] may be used (process-wide; on unless [`set_enabled`] says not).
+static EXACT_MATMUL: AtomicBool = AtomicBool::new(true);
 
 /// Turns the hand-written kernels on or off for the whole process, each on its own
-/// (off, the backend runs the plain tensor program). They are off by default: no GPU
-/// run has yet compared their forecasts with the CPU's (`kigan-bench infer --device
-/// cuda --agree` does), so only `kigan-bench infer --kernels` turns them on.
+/// (off, the backend runs the plain tensor program). Both are on by default: on an
+/// H200 their forecasts matched the CPU's within 8.5e-7 (relative; `kigan-bench infer
+/// --device cuda --agree`, `bench/results/infer-gpu-ref.md`) and they cut the launches
+/// of an 8-agent forward from about 2,000 to 241; `kigan-bench infer --kernels none`
+/// measures the plain program beside them.
 pub fn set_enabled(lstm_cell: bool, exact_matmul: bool) {
     LSTM_CELL.store(lstm_cell, Ordering::Release);
     EXACT_MATMUL.store(exact_matmul, Ordering::Release);
