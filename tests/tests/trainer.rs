@@ -337,7 +337,8 @@ fn best_is_the_lowest_score_of_the_selection() {
 }
 
 /// `--init-from` starts from a checkpoint's weights, records that checkpoint's round
-/// in its history, and refuses one whose window lengths differ from the data's.
+/// in its history, refuses one that observes another number of frames than the data,
+/// and takes the data's horizon when it forecasts another one.
 #[test]
 fn init_from_fine_tunes_and_checks_window_lengths() {
     let tmp = tempfile::tempdir().unwrap();
@@ -379,10 +380,31 @@ fn init_from_fine_tunes_and_checks_window_lengths() {
     assert_eq!(ft_meta.history[0].step, src_meta.step);
     assert_eq!(ft_meta.rounds().len(), 2);
     let mut bad = opts(&rec, &tmp.path().join("bad"), 1, 1);
-    bad.data.pred_len = 6;
-    bad.init_from = Some(src_ckpt);
+    bad.data.obs_len += 2;
+    bad.init_from = Some(src_ckpt.clone());
     let e = run::<CpuBackend>(&bad, Default::default(), stop(), &mut |_, _| {}).unwrap_err();
     assert!(e.to_string().contains("--init-from"), "{e}");
+    let mut longer = opts(&rec, &tmp.path().join("longer"), 1, 1);
+    longer.data.pred_len += 2;
+    longer.init_from = Some(src_ckpt.clone());
+    longer.train.lr_g = 0.0;
+    longer.train.lr_d = 0.0;
+    run::<CpuBackend>(&longer, Default::default(), stop(), &mut |_, _| {}).unwrap();
+    let long_ckpt = CheckpointDir::open(tmp.path().join("longer"))
+        .unwrap()
+        .pointer(LATEST)
+        .unwrap()
+        .unwrap()
+        .1;
+    let (long_model, long_cfg) = load_model::<CpuBackend>(&long_ckpt, &Default::default()).unwrap();
+    assert_eq!(long_cfg.pred_len, o.data.pred_len + 2);
+    assert_eq!(long_model.pred_len, o.data.pred_len + 2);
+    // With zero learning rates the weights are the source's.
+    let (src_model, _) = load_model::<CpuBackend>(&src_ckpt, &Default::default()).unwrap();
+    assert_eq!(
+        src_model.dec_out.weight.val().into_data(),
+        long_model.dec_out.weight.val().into_data()
+    );
 }
 
 #[test]

@@ -164,7 +164,8 @@ pub struct TrainArgs {
     #[arg(long)]
     resume: bool,
     /// Start from the weights of this checkpoint folder (fine-tuning, fresh optimizers;
-    /// its model configuration is used). Ignored with --resume when OUT has a checkpoint.
+    /// its model configuration is used, with the data's horizon: a 12/12 model may start
+    /// a 12/18 training). Ignored with --resume when OUT has a checkpoint.
     #[arg(long, value_name = "CKPT")]
     init_from: Option<PathBuf>,
     /// Stop after this many minutes of training (0 = no limit), with a final checkpoint.

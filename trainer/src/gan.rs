@@ -421,7 +421,9 @@ impl<B: AutodiffBackend> GanTrainer<B> {
 
     /// Networks initialised from the weights of a checkpoint folder (fine-tuning): the
     /// generator and, when the folder has one, the discriminator; fresh optimizers,
-    /// step and epoch 0. The checkpoint's window lengths must be `obs_len`/`pred_len`.
+    /// step and epoch 0. The checkpoint must observe `obs_len` frames; it may forecast
+    /// another horizon than `pred_len` (no weight depends on it: the decoder's rollout
+    /// just runs longer or shorter), so a 12/12 model can start a 12/18 training.
     pub fn init_from(
         ckpt: &Path,
         cfg: TrainConfig,
@@ -435,14 +437,16 @@ impl<B: AutodiffBackend> GanTrainer<B> {
         };
         let _init = kigan_model::init_lock();
         B::seed(&device, cfg.seed);
-        let (generator, model_cfg) =
+        let (mut generator, mut model_cfg) =
             load_model::<B>(ckpt, &device).map_err(|e| err(e.to_string()))?;
-        if (model_cfg.obs_len, model_cfg.pred_len) != (obs_len, pred_len) {
+        if model_cfg.obs_len != obs_len {
             return Err(err(format!(
-                "the model forecasts {} from {} frames, the data asks for {pred_len} from {obs_len}",
-                model_cfg.pred_len, model_cfg.obs_len
+                "the model observes {} frames, the data {obs_len}",
+                model_cfg.obs_len
             )));
         }
+        model_cfg.pred_len = pred_len;
+        generator.pred_len = pred_len;
         let (discriminator, disc_cfg) = match load_discriminator::<B>(ckpt, &device) {
             Ok(d) => d,
             Err(e) => {

@@ -26,7 +26,7 @@ fn main() -> ExitCode {
     match train_main(Cli::parse().args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", kigan_data::report::report(e.as_ref()));
             ExitCode::FAILURE
         }
     }

@@ -8,6 +8,7 @@ pub mod agent;
 pub mod dataset;
 pub mod ethucy;
 pub mod manoeuvre;
+pub mod report;
 pub mod signal;
 pub mod sind;
 pub mod table;

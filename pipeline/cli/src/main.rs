@@ -143,7 +143,7 @@ fn main() -> ExitCode {
         // The reader of stdout has gone (`kigan eval … | head`): nothing is wrong.
         Err(e) if stdout::is_closed(e.as_ref()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", kigan_data::report::report(e.as_ref()));
             ExitCode::FAILURE
         }
     }
