@@ -18,7 +18,8 @@
 # them), CPU_BIN a `kigan-train` built without (or its tarball); DATA a copy of
 # ../shared/data's eth_ucy/ and the SinD pedestrian recordings. Knobs: GPU_MIN and
 # FINISH_MIN (the card's two rounds, 4.3 and 1.9 minutes), CPU_MIN (the CPU runs'
-# share of the call, 8.6), ETH (the ETH/UCY recipes; empty: none), ETH_ARGS, PED, PED_MIN (7).
+# share of the call, 8.6), ETH (the ETH/UCY recipes; empty: none), ETH_ARGS, ETH_AUGMENT
+# (their --augment; default PED_AUGMENT's, rotate), PED, PED_MIN (7).
 # Results under $OUT: results.tar.xz (every run's summary, log, loss curve and best
 # checkpoint without optimizer state; nvidia-smi and load samples) and state.tar.xz
 # (the latest checkpoint of every ETH/UCY run, optimizer included: SEED of the next call).
@@ -47,6 +48,7 @@ p1=
 if [ -n "$ETH" ]; then
   # shellcheck disable=SC2086
   env "${C[@]}" ARGS="$ETH_ARGS" MINUTES="$CPU_MIN" RESUME=1 RUNS="$W/e" OUT="$W/e-out" \
+    PED_AUGMENT="${ETH_AUGMENT:-${PED_AUGMENT:-rotate}}" \
     bash $S $ETH > "$W/e.out" 2>&1 & p1=$!
 fi
 p2=

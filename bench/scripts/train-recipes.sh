@@ -88,6 +88,10 @@ recipe() {
     synth-vehicles-rot)      echo "$VEH --augment rotate --val-rotate 0,15,30,45 --lr-g 3e-4 --lr-d 1.5e-4" ;;
     synth-vehicles-rot-slow) echo "$VEH --augment rotate --val-rotate 0,15,30,45 --lr-g 1e-4 --lr-d 5e-5" ;;
     synth-vehicles-p18-rot)  echo "$VEH --pred 18 --augment rotate --val-rotate 0,15,30,45 --lr-g 3e-4 --lr-d 1.5e-4" ;;
+    # The 12/18 vehicles started from the shipped 12/12 model (no weight depends on the
+    # horizon), fine-tuned at the rates and turns that made it.
+    # (its starting point: start_of below).
+    synth-vehicles-p18-ft)   echo "$VEH --pred 18 --augment rotate --val-rotate 0,15,30,45 --lr-g 3e-4 --lr-d 1.5e-4" ;;
     synth-smooth)        echo "$VEH_SMOOTH" ;;
     synth-smooth-p18)    echo "$VEH_SMOOTH --pred 18" ;;
     sind-pedestrians)    echo "--data $CQ $CC --val-fraction 0.2 $PED --val-windows 0 --epochs-per-checkpoint 4" ;;
@@ -120,6 +124,14 @@ recipe() {
     *) return 1 ;;
   esac
 }
+# The checkpoint a recipe's first round starts from (empty: fresh weights); INIT_FROM
+# overrides it for every run.
+start_of() {
+  if [ -n "${INIT_FROM:-}" ]; then echo "$INIT_FROM/$1"; return; fi
+  case "$1" in
+    synth-vehicles-p18-ft) echo "${MODELS:-models}/synth-vehicles" ;;
+  esac
+}
 SHIP="synth-vehicles sind-pedestrians sind-ped-from-cq sind-ped-from-cc eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2"
 EXTRA="synth-vehicles-p18"
 AB="ab-base ab-variety-agent ab-displacement ab-clip-per-tensor ab-no-adversary ab-lr-decay ab-cv-residual"
@@ -149,7 +161,7 @@ for n in "${names[@]}"; do
   args=$(recipe "$n") || { echo "unknown recipe $n"; continue; }
   extra=""
   [ "${RESUME:-0}" = 1 ] && [ -f "$RUNS/$n/latest" ] && extra="--resume"
-  [ -n "${INIT_FROM:-}" ] && extra="$extra --init-from $INIT_FROM/$n"
+  start=$(start_of "$n"); [ -n "$start" ] && extra="$extra --init-from $start"
   while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
   # shellcheck disable=SC2086
   ( RAYON_NUM_THREADS=${threads:-${RAYON_NUM_THREADS:-}} RUST_LOG=info "$KT" $args --device $dev $COMMON --out "$RUNS/$n" $extra > "$RUNS/$n.json" 2> "$RUNS/$n.log"; \
