@@ -12,8 +12,8 @@ use kigan_data::ethucy;
 use kigan_data::window::SceneWindow;
 use kigan_model::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows};
 use kigan_model::{
-    CheckpointError, ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling,
-    Predictor, load_model,
+    ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling, Predictor,
+    ServedModelError, load_served,
 };
 
 /// Why an evaluation command failed.
@@ -35,13 +35,7 @@ pub enum EvalCmdError {
     Checkpoint {
         path: PathBuf,
         #[source]
-        source: CheckpointError,
-    },
-    #[error("kigan eval: checkpoint {path}: --neighbours: {source}")]
-    Neighbours {
-        path: PathBuf,
-        #[source]
-        source: kigan_model::ModelError,
+        source: ServedModelError,
     },
     #[error("kigan eval: {path}: not a checkpoint (no config.json) and no `latest` pointer inside")]
     NotCheckpoint { path: PathBuf },
@@ -185,20 +179,11 @@ fn eval_checkpoint<B: burn::tensor::backend::Backend>(
     name: &str,
 ) -> Result<EvalReport, EvalCmdError> {
     let device = B::Device::default();
-    let (mut model, mut mcfg) =
-        load_model::<B>(dir, &device).map_err(|source| EvalCmdError::Checkpoint {
+    let (model, mcfg) =
+        load_served::<B>(dir, neighbours, &device).map_err(|source| EvalCmdError::Checkpoint {
             path: dir.to_path_buf(),
             source,
         })?;
-    if let Some(k) = neighbours {
-        model
-            .set_pool_neighbours(k)
-            .map_err(|source| EvalCmdError::Neighbours {
-                path: dir.to_path_buf(),
-                source,
-            })?;
-        mcfg.pool_neighbours = k;
-    }
     let predictor = KiGanPredictor::<B> {
         model,
         device,

@@ -423,6 +423,36 @@ pub fn load_model<B: Backend>(
     Ok((model, config))
 }
 
+/// Why a checkpoint could not be loaded to serve it ([`load_served`]).
+#[derive(Debug, thiserror::Error)]
+pub enum ServedModelError {
+    /// The checkpoint itself (files, configuration, weights).
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// The neighbourhood asked for does not fit the model's pooling.
+    #[error("--neighbours: {0}")]
+    Neighbours(#[source] ModelError),
+}
+
+/// Loads the generator of `dir` as the evaluation and the infer stage serve it: with
+/// `neighbours`, VAP-Net pools over each agent's that many nearest agents
+/// ([`KiGan::set_pool_neighbours`]) and the configuration returned says so; `None`
+/// serves it as trained.
+pub fn load_served<B: Backend>(
+    dir: impl AsRef<Path>,
+    neighbours: Option<usize>,
+    device: &B::Device,
+) -> Result<(KiGan<B>, KiGanConfig), ServedModelError> {
+    let (mut model, mut config) = load_model::<B>(dir, device)?;
+    if let Some(k) = neighbours {
+        model
+            .set_pool_neighbours(k)
+            .map_err(ServedModelError::Neighbours)?;
+        config.pool_neighbours = k;
+    }
+    Ok((model, config))
+}
+
 /// Writes `discriminator.config.json`, `discriminator.mpk` and
 /// `discriminator.manifest.json` into `dir`.
 pub fn save_discriminator<B: Backend>(

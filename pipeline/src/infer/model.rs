@@ -13,8 +13,8 @@ use burn::tensor::backend::Backend;
 use kigan_data::AgentClass;
 use kigan_model::store::{CkptDirError, LATEST, META};
 use kigan_model::{
-    AgentTrack, CheckpointError, HostBatch, HostScene, KiGanPredictor, PredictError, Predictor,
-    load_model, scene_key,
+    AgentTrack, HostBatch, HostScene, KiGanPredictor, PredictError, Predictor, ServedModelError,
+    load_served, scene_key,
 };
 use kigan_wire::msg::{MAX_K, Prediction, Window};
 
@@ -52,7 +52,7 @@ pub enum LoadError {
     Weights {
         path: PathBuf,
         #[source]
-        source: CheckpointError,
+        source: ServedModelError,
     },
     #[error("checkpoint folder {0}")]
     Dir(#[from] CkptDirError),
@@ -71,12 +71,6 @@ pub enum LoadError {
         agents: usize,
         #[source]
         source: PredictError,
-    },
-    #[error("checkpoint {path}: --neighbours: {source}")]
-    Neighbours {
-        path: PathBuf,
-        #[source]
-        source: kigan_model::ModelError,
     },
     #[error("checkpoint {path}: the warm-up forecast is not finite")]
     NotFinite { path: PathBuf },
@@ -157,19 +151,12 @@ impl<B: Backend> ModelForecaster<B> {
     /// Loads checkpoint `c`, checks it against `spec` and runs one warm-up forecast.
     pub fn load(c: &Candidate, spec: &ModelSpec, device: B::Device) -> Result<Self, LoadError> {
         let path = c.dir.clone();
-        let (mut model, cfg) =
-            load_model::<B>(&path, &device).map_err(|source| LoadError::Weights {
+        let (model, cfg) = load_served::<B>(&path, spec.neighbours, &device).map_err(|source| {
+            LoadError::Weights {
                 path: path.clone(),
                 source,
-            })?;
-        if let Some(k) = spec.neighbours {
-            model
-                .set_pool_neighbours(k)
-                .map_err(|source| LoadError::Neighbours {
-                    path: path.clone(),
-                    source,
-                })?;
-        }
+            }
+        })?;
         let mismatch = |what, model: String, stage: String| LoadError::Mismatch {
             path: path.clone(),
             what,
@@ -540,7 +527,12 @@ mod tests {
         save_model(&sgan, &model, &sgan_cfg).expect("save");
         let c = candidate(&sgan).expect("readable").expect("a checkpoint");
         match ModelForecaster::<NdArray>::load(&c, &spec(&sgan, Some(4)), dev) {
-            Err(e @ LoadError::Neighbours { .. }) => {
+            Err(
+                e @ LoadError::Weights {
+                    source: ServedModelError::Neighbours(_),
+                    ..
+                },
+            ) => {
                 assert!(e.to_string().contains("sgan"), "{e}")
             }
             Err(e) => panic!("another error: {e}"),
