@@ -69,13 +69,7 @@ pub fn lstm_cell<B: Backend>(
     if !lstm_cell_available::<B>() {
         return None;
     }
-    #[cfg(all(feature = "cuda", not(feature = "cuda-fusion")))]
-    return imp::launch_lstm(scaled, None, cell, h, true);
-    #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
-    {
-        let _ = (scaled, cell, h);
-        None
-    }
+    imp::launch_lstm(scaled, None, cell, h, true)
 }
 
 /// [`lstm_cell`] of the gate pre-activations `a + b` in one launch, where `b` is
@@ -96,13 +90,7 @@ pub fn lstm_cell_sum<B: Backend>(
     if !lstm_cell_available::<B>() {
         return None;
     }
-    #[cfg(all(feature = "cuda", not(feature = "cuda-fusion")))]
-    return imp::launch_lstm(a, Some(b), cell, h, scaled);
-    #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
-    {
-        let _ = (a, b, cell, h, scaled);
-        None
-    }
+    imp::launch_lstm(a, Some(b), cell, h, scaled)
 }
 
 /// `a · b` with f32 accuracy in one launch (no TF32 rounding of the operands).
@@ -118,13 +106,7 @@ pub fn exact_matmul<B: Backend, const D: usize>(
     if !exact_matmul_available::<B>() {
         return None;
     }
-    #[cfg(all(feature = "cuda", not(feature = "cuda-fusion")))]
-    return imp::exact_matmul(a, b);
-    #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
-    {
-        let _ = (a, b);
-        None
-    }
+    imp::exact_matmul(a, b)
 }
 
 /// Moves a value to type `U` when `T` is `U` (the same type under two names, as a
@@ -329,13 +311,33 @@ mod imp {
 
 #[cfg(not(all(feature = "cuda", not(feature = "cuda-fusion"))))]
 mod imp {
-    //! No kernels in this build: every backend takes its tensor program.
-    use burn::tensor::backend::Backend;
+    //! No kernels in this build: every backend takes its tensor program (the callers
+    //! ask [`is_cuda`] first, so the launchers below are never reached).
+    use burn::tensor::{Tensor, backend::Backend};
+
+    use crate::nn::LstmCellState;
 
     // The signature of the CUDA build's, where `B` is compared with burn's `Cuda`.
     #[allow(clippy::extra_unused_type_parameters)]
     pub(super) fn is_cuda<B: Backend>() -> bool {
         false
+    }
+
+    pub(super) fn launch_lstm<B: Backend>(
+        _: &Tensor<B, 2>,
+        _: Option<&Tensor<B, 2>>,
+        _: &Tensor<B, 2>,
+        _: usize,
+        _: bool,
+    ) -> Option<LstmCellState<B>> {
+        None
+    }
+
+    pub(super) fn exact_matmul<B: Backend, const D: usize>(
+        _: &Tensor<B, D>,
+        _: &Tensor<B, D>,
+    ) -> Option<Tensor<B, D>> {
+        None
     }
 }
 

@@ -494,7 +494,7 @@ fn nearest_partners<B: Backend>(
     k: usize,
 ) -> Tensor<B, 3, Int> {
     let [n, a, _] = pos.dims();
-    let d = pos.clone().unsqueeze_dim::<4>(1) - pos.clone().unsqueeze_dim::<4>(2); // [N,A,A,2]
+    let d = relative_positions(pos, 0, a); // [N,A,A,2]
     let d2 = (d.clone() * d).sum_dim(3).reshape([n, a, a]); // [N,A,A]
     let key = d2 + valid.clone().neg().add_scalar(1.0).mul_scalar(FAR_SQ);
     key.argsort(2).narrow(2, 0, k) // [N,A,k]
