@@ -19,7 +19,9 @@
 # ../shared/data's eth_ucy/ and the SinD pedestrian recordings. Knobs: GPU_MIN and
 # FINISH_MIN (the card's two rounds, 4.3 and 1.9 minutes), CPU_MIN (the CPU runs'
 # share of the call, 8.6), ETH (the ETH/UCY recipes; empty: none), ETH_ARGS, ETH_AUGMENT
-# (their --augment; default PED_AUGMENT's, rotate), PED, PED_MIN (7).
+# (their --augment; default PED_AUGMENT's, rotate), PED, PED_MIN (7), PED_ARGS (--small).
+# INIT_FROM (a folder with one checkpoint folder per recipe name) starts every run from
+# those weights instead of fresh ones (train-recipes.sh).
 # Results under $OUT: results.tar.xz (every run's summary, log, loss curve and best
 # checkpoint without optimizer state; nvidia-smi and load samples) and state.tar.xz
 # (the latest checkpoint of every ETH/UCY run, optimizer included: SEED of the next call).
@@ -54,7 +56,7 @@ fi
 p2=
 if [ -n "$PED" ]; then
   # shellcheck disable=SC2086
-  env "${C[@]}" ARGS="--small" MINUTES="$PED_MIN" RUNS="$W/p" OUT="$W/p-out" \
+  env "${C[@]}" ARGS="${PED_ARGS:---small}" MINUTES="$PED_MIN" RUNS="$W/p" OUT="$W/p-out" \
     bash $S $PED > "$W/p.out" 2>&1 & p2=$!
 fi
 BIN="$W/gbin" DATA="$DATA" SYNTH="$W/synth" RUNS="$W/g" OUT="$W/g-out" MINUTES="$GPU_MIN" \

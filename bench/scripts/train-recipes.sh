@@ -183,7 +183,8 @@ if [ "${FINISH_MIN:-0}" != 0 ]; then
   for n in "${first[@]}"; do
     names+=("$n")
     [ -f "$RUNS/$n/best" ] || continue
-    args=$(recipe "$n")
+    # The round's own rates replace any the recipe names.
+    args=$(recipe "$n" | sed -E 's/--lr-[gd] [^ ]+//g')
     names+=("$n-fin")
     while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
     # shellcheck disable=SC2086

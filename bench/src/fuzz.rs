@@ -143,9 +143,9 @@ pub fn run(target: Target, cfg: &FuzzConfig) -> Result<TargetReport, FuzzError> 
         report.cases += 1;
         report.slowest_s = report.slowest_s.max(dt.as_secs_f64());
         match result {
-            Ok(true) => report.accepted += 1,
-            Ok(false) => report.rejected += 1,
-            Err(what) => report.panics.push(Failure {
+            Verdict::Accepted => report.accepted += 1,
+            Verdict::Rejected => report.rejected += 1,
+            Verdict::Panicked(what) => report.panics.push(Failure {
                 seed,
                 input: input.clone(),
                 what,
@@ -165,16 +165,28 @@ pub fn run(target: Target, cfg: &FuzzConfig) -> Result<TargetReport, FuzzError> 
     outcome.map(|()| report)
 }
 
-/// `Ok(true)`: accepted, `Ok(false)`: rejected with an error, `Err`: the panic message.
-type Verdict = Result<bool, String>;
+/// What a reader made of one case.
+#[derive(Debug, Clone, PartialEq)]
+enum Verdict {
+    Accepted,
+    /// Rejected with an error (the reader's job on bad input).
+    Rejected,
+    /// The finding: the reader panicked, with this message.
+    Panicked(String),
+}
 
+/// Runs a reader that says whether it accepted its input, catching a panic.
 fn guarded(f: impl FnOnce() -> bool) -> Verdict {
-    catch_unwind(AssertUnwindSafe(f)).map_err(|p| {
-        p.downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| p.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "panic without a message".into())
-    })
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(true) => Verdict::Accepted,
+        Ok(false) => Verdict::Rejected,
+        Err(p) => Verdict::Panicked(
+            p.downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| p.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "panic without a message".into()),
+        ),
+    }
 }
 
 /// The inputs of a target, copied where a case may mutate them.

@@ -154,6 +154,10 @@ pub struct TrainArgs {
     /// --config sets `cv_residual` (chosen by an A/B, `bench/results/training.md`).
     #[arg(long, value_enum)]
     decoder: Option<DecoderArg>,
+    /// Observed displacements the correcting decoder's constant velocity averages
+    /// (`KiGanConfig::cv_anchor`; 1 = the last one). Default: the configuration's.
+    #[arg(long, value_name = "FRAMES")]
+    cv_anchor: Option<usize>,
     /// Who shares a noise vector (`KiGanConfig::noise_mix`). Default: per scene, unless
     /// --config sets `noise_mix` (chosen by an A/B, `bench/results/training.md`).
     #[arg(long, value_enum)]
@@ -319,6 +323,9 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
         Some(d) => c.cv_residual = d == DecoderArg::CvResidual,
         None if residual_set => {}
         None => c.cv_residual = true,
+    }
+    if let Some(n) = a.cv_anchor {
+        c.cv_anchor = n;
     }
     Ok(c)
 }
@@ -542,6 +549,13 @@ mod tests {
         assert!(!c.cv_residual && c.embedding_dim == 8);
         assert!(config(&["--config", silent]).cv_residual);
         assert!(config(&["--config", named, "--decoder", "cv-residual"]).cv_residual);
+    }
+
+    /// The anchor is the last displacement unless the flag says how many to average.
+    #[test]
+    fn cv_anchor_is_the_last_displacement_unless_set() {
+        assert_eq!(config(&[]).cv_anchor, 1);
+        assert_eq!(config(&["--cv-anchor", "4"]).cv_anchor, 4);
     }
 
     /// Noise per scene unless the flag or a configuration file that names `noise_mix`

@@ -150,12 +150,21 @@ pub struct E2eArgs {
     out: Option<PathBuf>,
 }
 
-fn parse_density(s: &str) -> Result<f64, String> {
+/// A command-line value the e2e bench cannot use (what clap prints after the flag).
+#[derive(Debug, thiserror::Error)]
+enum ArgError {
+    #[error("invalid density {0:?}: expected a positive multiple of SinD density")]
+    Density(String),
+    #[error("invalid CPU list {list:?}: {why} (expected e.g. 0,1 or 0-3,6)")]
+    Cores { list: String, why: String },
+    #[error("empty --model")]
+    EmptyModel,
+}
+
+fn parse_density(s: &str) -> Result<f64, ArgError> {
     match s.trim().parse::<f64>() {
         Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
-        _ => Err(format!(
-            "invalid density {s:?}: expected a positive multiple of SinD density"
-        )),
+        _ => Err(ArgError::Density(s.to_string())),
     }
 }
 
@@ -170,8 +179,11 @@ impl std::fmt::Display for Cores {
     }
 }
 
-fn parse_cores(s: &str) -> Result<Cores, String> {
-    let bad = |why: &str| format!("invalid CPU list {s:?}: {why} (expected e.g. 0,1 or 0-3,6)");
+fn parse_cores(s: &str) -> Result<Cores, ArgError> {
+    let bad = |why: &str| ArgError::Cores {
+        list: s.to_string(),
+        why: why.to_string(),
+    };
     let mut v = Vec::new();
     for part in s.split(',') {
         let part = part.trim();
@@ -215,9 +227,9 @@ enum Model {
     Checkpoint(PathBuf),
 }
 
-fn parse_model(s: &str) -> Result<Model, String> {
+fn parse_model(s: &str) -> Result<Model, ArgError> {
     Ok(match s.trim() {
-        "" => return Err("empty --model".into()),
+        "" => return Err(ArgError::EmptyModel),
         "cv" => Model::Cv,
         "untrained-full" => Model::UntrainedFull,
         "untrained-small" => Model::UntrainedSmall,

@@ -167,6 +167,12 @@ pub struct KiGanConfig {
     /// the centimetre. Off in older checkpoints.
     #[config(default = false)]
     pub cv_residual: bool,
+    /// Observed frames the constant-velocity part of [`Self::cv_residual`] averages:
+    /// `d_T` becomes `(p_T − p_{T−n}) / n`, the mean of the last `n` displacements. 1
+    /// (the last displacement, older checkpoints) suits smooth tracks; a walker tracked
+    /// at 10 Hz sways with each step, which a longer mean does not extrapolate.
+    #[config(default = 1)]
+    pub cv_anchor: usize,
     /// Table 3 ablation: traffic-signal encoder on/off.
     #[config(default = true)]
     pub use_traffic: bool,
@@ -182,6 +188,14 @@ impl Default for KiGanConfig {
     fn default() -> Self {
         Self::new()
     }
+}
+
+/// Whether a pooling can be limited to each agent's nearest neighbours
+/// ([`KiGanConfig::pool_neighbours`]): VAP-Net in factored mode only, the one whose
+/// pairwise terms are gathered per agent. The rule for a configuration and for a built
+/// model alike.
+pub fn neighbourhood_supported(pooling: Pooling, pairwise: PairwiseMode) -> bool {
+    pooling == Pooling::Vap && pairwise == PairwiseMode::Factored
 }
 
 /// Parses `v` as a `T` in which any top-level field may be missing (it takes its value
@@ -271,6 +285,13 @@ impl KiGanConfig {
         if self.obs_len < 2 {
             return bad(format!("obs_len must be at least 2 (got {})", self.obs_len));
         }
+        if self.cv_anchor < 1 || self.cv_anchor + 1 > self.obs_len {
+            return bad(format!(
+                "cv_anchor must be between 1 and obs_len − 1 = {} (got {})",
+                self.obs_len.saturating_sub(1),
+                self.cv_anchor
+            ));
+        }
         if self.pred_len < 1 {
             return bad("pred_len must be at least 1".into());
         }
@@ -292,9 +313,7 @@ impl KiGanConfig {
                 return bad(format!("{name} must be positive"));
             }
         }
-        if self.pool_neighbours > 0
-            && (self.pooling != Pooling::Vap || self.pairwise != PairwiseMode::Factored)
-        {
+        if self.pool_neighbours > 0 && !neighbourhood_supported(self.pooling, self.pairwise) {
             return bad(format!(
                 "pool_neighbours = {} needs VAP-Net pooling in factored pairwise mode (got {:?}, {:?})",
                 self.pool_neighbours, self.pooling, self.pairwise
@@ -318,5 +337,22 @@ impl KiGanConfig {
             ));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The constant-velocity anchor averages between one and all observed displacements.
+    #[test]
+    fn cv_anchor_must_fit_the_observation() {
+        let c = KiGanConfig::small().with_obs_len(8);
+        assert!(c.clone().with_cv_anchor(1).validate().is_ok());
+        assert!(c.clone().with_cv_anchor(7).validate().is_ok());
+        for bad in [0, 8] {
+            let e = c.clone().with_cv_anchor(bad).validate().unwrap_err();
+            assert!(e.to_string().contains("cv_anchor"), "{e}");
+        }
     }
 }

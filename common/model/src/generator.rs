@@ -69,6 +69,8 @@ pub struct KiGan<B: Backend> {
     pub fold_decoder: bool,
     /// [`KiGanConfig::cv_residual`]: the decoder's output corrects constant velocity.
     pub cv_residual: bool,
+    /// [`KiGanConfig::cv_anchor`]: observed displacements the constant velocity averages.
+    pub cv_anchor: usize,
     /// [`KiGanConfig::cpu_threads`]: 0 = as many as the process may use, 1 = one.
     pub cpu_threads: usize,
 }
@@ -89,6 +91,9 @@ pub struct EncodedScene<B: Backend> {
     pub last_pos: Tensor<B, 3>,
     /// `[B, A, 2]` last observed displacements.
     pub last_disp: Tensor<B, 3>,
+    /// `[B, A, 2]` the displacement constant velocity extrapolates: the mean of the last
+    /// `cv_anchor` observed ones (`last_disp` when that is 1).
+    pub cv_disp: Tensor<B, 3>,
     /// `[B, A]` agent mask.
     pub mask: Tensor<B, 2>,
     /// `[B, A, A]` VAP-Net attention of the initial pooling, if any.
@@ -148,6 +153,7 @@ impl KiGanConfig {
             dt: self.dt,
             fold_decoder: self.fold_decoder,
             cv_residual: self.cv_residual,
+            cv_anchor: self.cv_anchor,
             cpu_threads: self.cpu_threads,
         }))
     }
@@ -287,6 +293,16 @@ impl<B: Backend> KiGan<B> {
         let disp = batch.displacements(); // [B,A,T-1,2]
         let [_, _, l, _] = disp.dims();
         let last_disp = disp.clone().narrow(2, l - 1, 1).reshape([b, a, 2]);
+        let n = self.cv_anchor.clamp(1, l);
+        let cv_disp = if n == 1 {
+            last_disp.clone()
+        } else {
+            disp.clone()
+                .narrow(2, l - n, n)
+                .sum_dim(2)
+                .reshape([b, a, 2])
+                / n as f32
+        }; // [B,A,2]
         let encode_agents = |disp| {
             self.encoder.forward_threaded(
                 disp,
@@ -337,6 +353,7 @@ impl<B: Backend> KiGan<B> {
             context,
             last_pos,
             last_disp,
+            cv_disp,
             mask: batch.mask.clone(),
             attention,
         }
@@ -464,11 +481,11 @@ impl<B: Backend> KiGan<B> {
                 Tensor::cat(parts, 0)
             }; // [N,P,2]
             if self.cv_residual {
-                // + t·d_T for t = 1..=P.
+                // + t·d̄ for t = 1..=P (d̄: the mean of the last `cv_anchor` displacements).
                 let steps = Tensor::<B, 1, Int>::arange(1..p as i64 + 1, &device)
                     .float()
                     .reshape([1, p, 1]); // [1,P,1]
-                abs = abs + rep(&encoded.last_disp).unsqueeze_dim::<3>(1) * steps; // [N,P,2]
+                abs = abs + rep(&encoded.cv_disp).unsqueeze_dim::<3>(1) * steps; // [N,P,2]
             }
             return Ok(self.finish(abs, encoded, k));
         }
@@ -486,7 +503,7 @@ impl<B: Backend> KiGan<B> {
         let mut pos = pos;
         let mut disp = rep(&encoded.last_disp); // [N,2]
         // The constant-velocity part of each step (zero unless `cv_residual`).
-        let cv_step = self.cv_residual.then(|| disp.clone()); // [N,2]
+        let cv_step = self.cv_residual.then(|| rep(&encoded.cv_disp)); // [N,2]
         let mut positions = Vec::with_capacity(p);
         let step_mask = encoded
             .mask
@@ -912,9 +929,9 @@ pub(crate) mod tests {
     }
 
     /// With `cv_residual` the decoder's output corrects constant velocity: the same
-    /// weights give the plain forecast plus `t·d_T` (folded and unfolded alike), and a
-    /// read-out of zero gives constant velocity itself, `p_T + t·(p_T − p_{T−1})`,
-    /// computed here by hand from the batch.
+    /// weights give the plain forecast plus `t·d̄` (folded and unfolded alike), and a
+    /// read-out of zero gives constant velocity itself, `p_T + t·(p_T − p_{T−n})/n`,
+    /// computed here by hand from the batch, for anchors of `n` = 1 and 3 frames.
     #[test]
     fn cv_residual_adds_constant_velocity() {
         let dev = Default::default();
@@ -926,28 +943,29 @@ pub(crate) mod tests {
         let noise = || noise_tensor(host_noise(shape, 4), shape);
         let plain = cfg.init::<B>(&dev).expect("valid config");
         let run = |m: &KiGan<B>| to_vec(m.forward(&batch, noise()).expect("fwd").positions);
-        // The CV step t·d_T of slot (b, a), step t (1-based), coordinate c.
-        let cv = |slot: usize, t: usize, c: usize| {
+        // The CV step t·d̄ of slot (b, a), step t (1-based), coordinate c, anchor n.
+        let cv = |slot: usize, t: usize, c: usize, n: usize| {
             let last = (slot * obs + obs - 1) * 2 + c;
-            let d = host.obs_xy[last] - host.obs_xy[last - 2];
+            let d = (host.obs_xy[last] - host.obs_xy[last - 2 * n]) / n as f32;
             (host.obs_xy[last], t as f32 * d)
         };
-        for fold in [true, false] {
+        for (fold, n) in [(true, 1), (false, 1), (true, 3), (false, 3)] {
             let mut base = plain.clone();
             base.fold_decoder = fold;
             let mut residual = base.clone();
             residual.cv_residual = true;
+            residual.cv_anchor = n;
             let (x, y) = (run(&base), run(&residual));
             for (i, (x, y)) in x.iter().zip(&y).enumerate() {
                 let (c, t, slot) = (i % 2, i / 2 % pred + 1, i / (2 * pred) % 6);
                 let want = if host.mask[slot] == 1.0 {
-                    cv(slot, t, c).1
+                    cv(slot, t, c, n).1
                 } else {
                     0.0
                 };
                 assert!(
                     (y - x - want).abs() < 1e-4 * (1.0 + x.abs()),
-                    "fold {fold} {i}: {y} − {x} ≠ {want}"
+                    "fold {fold} anchor {n} {i}: {y} − {x} ≠ {want}"
                 );
             }
             // Zero read-out: exactly constant velocity.
@@ -958,14 +976,14 @@ pub(crate) mod tests {
             for (i, y) in run(&zero).iter().enumerate() {
                 let (c, t, slot) = (i % 2, i / 2 % pred + 1, i / (2 * pred) % 6);
                 let want = if host.mask[slot] == 1.0 {
-                    let (p, d) = cv(slot, t, c);
+                    let (p, d) = cv(slot, t, c, n);
                     p + d
                 } else {
                     0.0
                 };
                 assert!(
                     (y - want).abs() < 1e-4 * (1.0 + want.abs()),
-                    "fold {fold} {i}: {y} ≠ CV {want}"
+                    "fold {fold} anchor {n} {i}: {y} ≠ CV {want}"
                 );
             }
         }

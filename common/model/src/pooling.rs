@@ -30,7 +30,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{IndexingUpdateOp, Int, Tensor, backend::Backend};
 
-use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource};
+use super::config::{KiGanConfig, PairwiseMode, Pooling, VelocitySource, neighbourhood_supported};
 use super::nn::{affine, cpu_inference, cpu_threads, materialize, par_map, split_rows};
 use super::precision::{linear, matmul};
 
@@ -186,19 +186,29 @@ impl<B: Backend> PoolingNet<B> {
     /// Pools over each agent's `k` nearest agents (0 = all; see
     /// [`KiGanConfig::pool_neighbours`]). VAP-Net in factored mode only.
     pub fn set_neighbours(&mut self, k: usize) -> Result<(), crate::ModelError> {
+        // What the configuration rule needs to know of a built pooling (the grid and
+        // Social-GAN poolings have no factored form).
+        let (pooling, pairwise, name) = match self {
+            PoolingNet::Vap(v) => (Pooling::Vap, v.opts.pairwise, "VAP-Net in direct mode"),
+            PoolingNet::SocialGan(_) => (
+                Pooling::SocialGan,
+                PairwiseMode::Direct,
+                "Social-GAN pooling",
+            ),
+            PoolingNet::SocialLstm(_) => (
+                Pooling::SocialLstm,
+                PairwiseMode::Direct,
+                "Social-LSTM grid pooling",
+            ),
+        };
         match self {
-            PoolingNet::Vap(v) if v.opts.pairwise == PairwiseMode::Factored => {
+            PoolingNet::Vap(v) if neighbourhood_supported(pooling, pairwise) => {
                 v.opts.neighbours = k;
                 Ok(())
             }
             _ if k == 0 => Ok(()),
-            other => Err(crate::ModelError::InvalidConfig(format!(
-                "a neighbourhood of {k} needs VAP-Net pooling in factored mode (this model has {})",
-                match other {
-                    PoolingNet::Vap(_) => "VAP-Net in direct mode",
-                    PoolingNet::SocialGan(_) => "Social-GAN pooling",
-                    PoolingNet::SocialLstm(_) => "Social-LSTM grid pooling",
-                }
+            _ => Err(crate::ModelError::InvalidConfig(format!(
+                "a neighbourhood of {k} needs VAP-Net pooling in factored mode (this model has {name})"
             ))),
         }
     }
