@@ -13,7 +13,7 @@ use kigan_data::window::SceneWindow;
 use kigan_model::eval::{EvalConfig, EvalReport, dataset_windows, evaluate_windows, live_windows};
 use kigan_model::{
     ConstantAcceleration, ConstantVelocity, KiGanConfig, KiGanPredictor, Pooling, Predictor,
-    ServedModelError, load_served,
+    ServeOverrides, ServedModelError, load_served,
 };
 
 /// Why an evaluation command failed.
@@ -158,9 +158,9 @@ pub struct EvalOptions {
     pub cuda: bool,
     /// Matrix-product precision on the GPU.
     pub gpu_matmul: kigan_model::MatmulPrecision,
-    /// Checkpoints pool over each agent's this many nearest agents (`None`: as
-    /// configured; see `KiGanConfig::pool_neighbours`).
-    pub neighbours: Option<usize>,
+    /// How checkpoints are served where it differs from their configuration (a
+    /// neighbourhood, a noise scale).
+    pub serve: ServeOverrides,
 }
 
 /// One thing to score.
@@ -173,14 +173,14 @@ pub enum Subject {
 fn eval_checkpoint<B: burn::tensor::backend::Backend>(
     dir: &Path,
     seed: u64,
-    neighbours: Option<usize>,
+    serve: ServeOverrides,
     windows: &[SceneWindow],
     cfg: &EvalConfig,
     name: &str,
 ) -> Result<EvalReport, EvalCmdError> {
     let device = B::Device::default();
     let (model, mcfg) =
-        load_served::<B>(dir, neighbours, &device).map_err(|source| EvalCmdError::Checkpoint {
+        load_served::<B>(dir, serve, &device).map_err(|source| EvalCmdError::Checkpoint {
             path: dir.to_path_buf(),
             source,
         })?;
@@ -327,18 +327,13 @@ pub fn run_eval(
                     {
                         kigan_model::set_matmul_precision::<burn::backend::Cuda>(o.gpu_matmul);
                         eval_checkpoint::<burn::backend::Cuda>(
-                            &dir,
-                            seed,
-                            o.neighbours,
-                            &windows,
-                            &cfg,
-                            &name,
+                            &dir, seed, o.serve, &windows, &cfg, &name,
                         )?
                     }
                     #[cfg(not(feature = "cuda"))]
                     return Err(EvalCmdError::NoCuda);
                 } else {
-                    eval_checkpoint::<NdArray>(&dir, seed, o.neighbours, &windows, &cfg, &name)?
+                    eval_checkpoint::<NdArray>(&dir, seed, o.serve, &windows, &cfg, &name)?
                 }
             }
         };

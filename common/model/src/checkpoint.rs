@@ -432,23 +432,41 @@ pub enum ServedModelError {
     /// The neighbourhood asked for does not fit the model's pooling.
     #[error("--neighbours: {0}")]
     Neighbours(#[source] ModelError),
+    /// The noise scale asked for is not a standard deviation.
+    #[error("--noise-scale: {0}")]
+    NoiseScale(#[source] ModelError),
 }
 
-/// Loads the generator of `dir` as the evaluation and the infer stage serve it: with
-/// `neighbours`, VAP-Net pools over each agent's that many nearest agents
-/// ([`KiGan::set_pool_neighbours`]) and the configuration returned says so; `None`
-/// serves it as trained.
+/// How a checkpoint is served where that differs from how it was trained or
+/// configured (`kigan eval|run|infer --neighbours`, `kigan eval --noise-scale`); the
+/// default serves it as it is.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ServeOverrides {
+    /// VAP-Net pools over each agent's that many nearest agents
+    /// ([`KiGan::set_pool_neighbours`]).
+    pub neighbours: Option<usize>,
+    /// The noise's standard deviation ([`KiGanConfig::noise_scale`]).
+    pub noise_scale: Option<f64>,
+}
+
+/// Loads the generator of `dir` as the evaluation and the infer stage serve it, with
+/// `overrides` applied to the model and to the configuration returned.
 pub fn load_served<B: Backend>(
     dir: impl AsRef<Path>,
-    neighbours: Option<usize>,
+    overrides: ServeOverrides,
     device: &B::Device,
 ) -> Result<(KiGan<B>, KiGanConfig), ServedModelError> {
     let (mut model, mut config) = load_model::<B>(dir, device)?;
-    if let Some(k) = neighbours {
+    if let Some(k) = overrides.neighbours {
         model
             .set_pool_neighbours(k)
             .map_err(ServedModelError::Neighbours)?;
         config.pool_neighbours = k;
+    }
+    if let Some(s) = overrides.noise_scale {
+        config.noise_scale = s;
+        config.validate().map_err(ServedModelError::NoiseScale)?;
+        model.noise_scale = s as f32;
     }
     Ok((model, config))
 }

@@ -173,6 +173,12 @@ pub struct KiGanConfig {
     /// at 10 Hz sways with each step, which a longer mean does not extrapolate.
     #[config(default = 1)]
     pub cv_anchor: usize,
+    /// Standard deviation of the noise `z` the model samples with (1 = as trained).
+    /// Below 1 the `K` samples gather near the model's mode: fewer far-off samples for
+    /// the best-of-K minimum per agent, more coherent scenes for the minimum per scene
+    /// (one sample index for all agents). A serving setting, chosen on validation data.
+    #[config(default = 1.0)]
+    pub noise_scale: f64,
     /// Table 3 ablation: traffic-signal encoder on/off.
     #[config(default = true)]
     pub use_traffic: bool,
@@ -285,6 +291,12 @@ impl KiGanConfig {
         if self.obs_len < 2 {
             return bad(format!("obs_len must be at least 2 (got {})", self.obs_len));
         }
+        if !(self.noise_scale.is_finite() && self.noise_scale >= 0.0) {
+            return bad(format!(
+                "noise_scale must be a finite number ≥ 0 (got {})",
+                self.noise_scale
+            ));
+        }
         if self.cv_anchor < 1 || self.cv_anchor + 1 > self.obs_len {
             return bad(format!(
                 "cv_anchor must be between 1 and obs_len − 1 = {} (got {})",
@@ -353,6 +365,19 @@ mod tests {
         for bad in [0, 8] {
             let e = c.clone().with_cv_anchor(bad).validate().unwrap_err();
             assert!(e.to_string().contains("cv_anchor"), "{e}");
+        }
+    }
+
+    /// The noise scale is a finite standard deviation, 0 (the mode alone) included.
+    #[test]
+    fn noise_scale_must_be_finite_and_not_negative() {
+        let c = KiGanConfig::small();
+        for ok in [0.0, 0.5, 1.0, 2.0] {
+            assert!(c.clone().with_noise_scale(ok).validate().is_ok(), "{ok}");
+        }
+        for bad in [-0.1, f64::NAN, f64::INFINITY] {
+            let e = c.clone().with_noise_scale(bad).validate().unwrap_err();
+            assert!(e.to_string().contains("noise_scale"), "{e}");
         }
     }
 }

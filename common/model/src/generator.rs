@@ -71,6 +71,8 @@ pub struct KiGan<B: Backend> {
     pub cv_residual: bool,
     /// [`KiGanConfig::cv_anchor`]: observed displacements the constant velocity averages.
     pub cv_anchor: usize,
+    /// [`KiGanConfig::noise_scale`]: the noise's standard deviation in [`KiGan::decode`].
+    pub noise_scale: f32,
     /// [`KiGanConfig::cpu_threads`]: 0 = as many as the process may use, 1 = one.
     pub cpu_threads: usize,
 }
@@ -154,6 +156,7 @@ impl KiGanConfig {
             fold_decoder: self.fold_decoder,
             cv_residual: self.cv_residual,
             cv_anchor: self.cv_anchor,
+            noise_scale: self.noise_scale as f32,
             cpu_threads: self.cpu_threads,
         }))
     }
@@ -389,7 +392,14 @@ impl<B: Backend> KiGan<B> {
                 .expand([k, b, a, d])
                 .reshape([n, d]) // [N,d]
         };
-        let noise_flat = (z > 0).then(|| noise.reshape([n, z])); // [N,Z]
+        let noise_flat = (z > 0).then(|| {
+            let nf = noise.reshape([n, z]); // [N,Z]
+            if self.noise_scale == 1.0 {
+                nf
+            } else {
+                nf * self.noise_scale
+            }
+        });
         let device = encoded.context.device();
         let pos = rep(&encoded.last_pos); // [N,2]
 
@@ -984,6 +994,58 @@ pub(crate) mod tests {
                 assert!(
                     (y - want).abs() < 1e-4 * (1.0 + want.abs()),
                     "fold {fold} anchor {n} {i}: {y} ≠ CV {want}"
+                );
+            }
+        }
+    }
+
+    /// A noise scale `s` is the same as noise `s·z` at scale 1 (folded and unfolded);
+    /// at 0 every sample is the same.
+    #[test]
+    fn noise_scale_multiplies_the_noise() {
+        let dev = Default::default();
+        let cfg = test_config();
+        let host = synthetic_batch(&[3, 2], 3, cfg.obs_len, 5);
+        let batch = SceneBatch::from_host(&host, &dev).expect("batch");
+        let shape = [3, 2, 3, cfg.noise_dim];
+        let z = host_noise(shape, 8);
+        let plain = cfg.init::<B>(&dev).expect("valid config");
+        for fold in [true, false] {
+            let mut one = plain.clone();
+            one.fold_decoder = fold;
+            let mut scaled = one.clone();
+            scaled.noise_scale = 1.5;
+            let zs: Vec<f32> = z.iter().map(|v| v * 1.5).collect();
+            let want = to_vec(
+                one.forward(&batch, noise_tensor(zs, shape))
+                    .expect("fwd")
+                    .positions,
+            );
+            let got = to_vec(
+                scaled
+                    .forward(&batch, noise_tensor(z.clone(), shape))
+                    .expect("fwd")
+                    .positions,
+            );
+            for (x, y) in want.iter().zip(&got) {
+                assert!(
+                    (x - y).abs() < 1e-5 * (1.0 + x.abs()),
+                    "fold {fold}: {x} vs {y}"
+                );
+            }
+            scaled.noise_scale = 0.0;
+            let out = to_vec(
+                scaled
+                    .forward(&batch, noise_tensor(z.clone(), shape))
+                    .expect("fwd")
+                    .positions,
+            );
+            let per_sample = out.len() / shape[0];
+            for k in 1..shape[0] {
+                assert_eq!(
+                    out[..per_sample],
+                    out[k * per_sample..(k + 1) * per_sample],
+                    "fold {fold}"
                 );
             }
         }

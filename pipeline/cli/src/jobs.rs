@@ -95,6 +95,11 @@ pub struct EvalArgs {
     /// of the whole scene: pooling cost N·A instead of A² per scene (VAP-Net models).
     #[arg(long, value_name = "N")]
     pub neighbours: Option<usize>,
+    /// Checkpoints sample their noise with this standard deviation instead of their
+    /// configuration's `noise_scale` (1 as trained; below 1 the K samples gather near
+    /// the model's mode).
+    #[arg(long, value_name = "STD")]
+    pub noise_scale: Option<f64>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -166,7 +171,10 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
                 d => bail!("kigan eval: --device {d}: cpu or cuda"),
             },
             gpu_matmul: a.gpu_matmul,
-            neighbours: a.neighbours,
+            serve: kigan_model::ServeOverrides {
+                neighbours: a.neighbours,
+                noise_scale: a.noise_scale,
+            },
         },
     )?;
     if a.json {

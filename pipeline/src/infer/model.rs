@@ -13,8 +13,8 @@ use burn::tensor::backend::Backend;
 use kigan_data::AgentClass;
 use kigan_model::store::{CkptDirError, LATEST, META};
 use kigan_model::{
-    AgentTrack, HostBatch, HostScene, KiGanPredictor, PredictError, Predictor, ServedModelError,
-    load_served, scene_key,
+    AgentTrack, HostBatch, HostScene, KiGanPredictor, PredictError, Predictor, ServeOverrides,
+    ServedModelError, load_served, scene_key,
 };
 use kigan_wire::msg::{MAX_K, Prediction, Window};
 
@@ -151,11 +151,17 @@ impl<B: Backend> ModelForecaster<B> {
     /// Loads checkpoint `c`, checks it against `spec` and runs one warm-up forecast.
     pub fn load(c: &Candidate, spec: &ModelSpec, device: B::Device) -> Result<Self, LoadError> {
         let path = c.dir.clone();
-        let (model, cfg) = load_served::<B>(&path, spec.neighbours, &device).map_err(|source| {
-            LoadError::Weights {
-                path: path.clone(),
-                source,
-            }
+        let (model, cfg) = load_served::<B>(
+            &path,
+            ServeOverrides {
+                neighbours: spec.neighbours,
+                noise_scale: None,
+            },
+            &device,
+        )
+        .map_err(|source| LoadError::Weights {
+            path: path.clone(),
+            source,
         })?;
         let mismatch = |what, model: String, stage: String| LoadError::Mismatch {
             path: path.clone(),
