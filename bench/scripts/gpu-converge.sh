@@ -29,7 +29,7 @@ set -uo pipefail
 : "${GPU_BIN:=cache/gpu-train}" "${CPU_BIN:=cache/cpu-bins}" "${DATA:=cache/devdata}"
 : "${OUT:=/tmp/gpu-converge-out}" "${VEH:=synth-vehicles}" "${SEED:=}"
 : "${GPU_MIN:=4.3}" "${FINISH_MIN:=1.9}" "${CPU_MIN:=8.6}" "${PED_MIN:=7}" "${PED:=}"
-: "${ETH-eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2}"
+: "${ETH=eth-ucy-eth eth-ucy-hotel eth-ucy-univ eth-ucy-zara1 eth-ucy-zara2}"
 : "${ETH_ARGS:=--small --noise-mix scene --max-steps 1800 --lr-half-life 600 --seed 7}"
 W=$(mktemp -d); S=bench/scripts/train-recipes.sh
 mkdir -p "$W/gbin" "$W/cbin" "$W/synth/s1" "$W/no/s1" "$W/no/drone-s1" "$W/g" "$W/e" "$W/p" "$OUT"
