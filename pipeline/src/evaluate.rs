@@ -59,7 +59,7 @@ pub fn resolve_checkpoint(path: &Path, prefer_best: bool) -> Result<PathBuf, Eva
         })
 }
 
-/// A row label describing a model configuration (pooling and ablations).
+/// A row label describing a model configuration (pooling, ablations, how it is served).
 pub fn describe(cfg: &KiGanConfig) -> String {
     let pooling = match cfg.pooling {
         Pooling::Vap => "VAP-Net",
@@ -86,6 +86,9 @@ pub fn describe(cfg: &KiGanConfig) -> String {
     }
     if cfg.pool_neighbours > 0 {
         s.push_str(&format!(", {} nearest", cfg.pool_neighbours));
+    }
+    if cfg.noise_scale != 1.0 {
+        s.push_str(&format!(", noise ×{}", cfg.noise_scale));
     }
     s.push(')');
     s
