@@ -49,8 +49,7 @@ for x in $scales; do
         *) data=("$cc"); other=("$cq") ;;
       esac
       rm -rf "$T/m" "$T/o"; cp -r "models/$m" "$T/m"
-      python3 -c "
-import json,sys; p=sys.argv[1]; c=json.load(open(p)); c['noise_scale']=float(sys.argv[2]); json.dump(c,open(p,'w'),indent=2)" "$T/m/config.json" "$x"
+      bash "$(dirname "$0")/set-noise-scale.sh" "$T/m" "$x" > /dev/null
       "$B/kigan-train" --data "${data[@]}" --val-fraction 0.2 --val-windows 0 --init-from "$T/m" \
         --lr-g 0 --lr-d 0 --max-steps 1 --device cpu --k 20 --batch 32 --no-progress --json \
         --out "$T/o" > "$T/o.json" 2> /dev/null

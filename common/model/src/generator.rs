@@ -94,7 +94,8 @@ pub struct EncodedScene<B: Backend> {
     /// `[B, A, 2]` last observed displacements.
     pub last_disp: Tensor<B, 3>,
     /// `[B, A, 2]` the displacement constant velocity extrapolates: the mean of the last
-    /// `cv_anchor` observed ones (`last_disp` when that is 1).
+    /// `cv_anchor` observed ones (`last_disp` when that is 1 or the decoder does not
+    /// correct constant velocity).
     pub cv_disp: Tensor<B, 3>,
     /// `[B, A]` agent mask.
     pub mask: Tensor<B, 2>,
@@ -296,8 +297,9 @@ impl<B: Backend> KiGan<B> {
         let disp = batch.displacements(); // [B,A,T-1,2]
         let [_, _, l, _] = disp.dims();
         let last_disp = disp.clone().narrow(2, l - 1, 1).reshape([b, a, 2]);
+        // Only the correcting decoder extrapolates it.
         let n = self.cv_anchor.clamp(1, l);
-        let cv_disp = if n == 1 {
+        let cv_disp = if n == 1 || !self.cv_residual {
             last_disp.clone()
         } else {
             disp.clone()

@@ -186,29 +186,19 @@ impl<B: Backend> PoolingNet<B> {
     /// Pools over each agent's `k` nearest agents (0 = all; see
     /// [`KiGanConfig::pool_neighbours`]). VAP-Net in factored mode only.
     pub fn set_neighbours(&mut self, k: usize) -> Result<(), crate::ModelError> {
-        // What the configuration rule needs to know of a built pooling (the grid and
-        // Social-GAN poolings have no factored form).
-        let (pooling, pairwise, name) = match self {
-            PoolingNet::Vap(v) => (Pooling::Vap, v.opts.pairwise, "VAP-Net in direct mode"),
-            PoolingNet::SocialGan(_) => (
-                Pooling::SocialGan,
-                PairwiseMode::Direct,
-                "Social-GAN pooling",
-            ),
-            PoolingNet::SocialLstm(_) => (
-                Pooling::SocialLstm,
-                PairwiseMode::Direct,
-                "Social-LSTM grid pooling",
-            ),
-        };
         match self {
-            PoolingNet::Vap(v) if neighbourhood_supported(pooling, pairwise) => {
+            PoolingNet::Vap(v) if neighbourhood_supported(Pooling::Vap, v.opts.pairwise) => {
                 v.opts.neighbours = k;
                 Ok(())
             }
             _ if k == 0 => Ok(()),
-            _ => Err(crate::ModelError::InvalidConfig(format!(
-                "a neighbourhood of {k} needs VAP-Net pooling in factored mode (this model has {name})"
+            other => Err(crate::ModelError::InvalidConfig(format!(
+                "a neighbourhood of {k} needs VAP-Net pooling in factored mode (this model has {})",
+                match other {
+                    PoolingNet::Vap(_) => "VAP-Net in direct mode",
+                    PoolingNet::SocialGan(_) => "Social-GAN pooling",
+                    PoolingNet::SocialLstm(_) => "Social-LSTM grid pooling",
+                }
             ))),
         }
     }

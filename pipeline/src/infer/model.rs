@@ -155,7 +155,7 @@ impl<B: Backend> ModelForecaster<B> {
             &path,
             ServeOverrides {
                 neighbours: spec.neighbours,
-                noise_scale: None,
+                ..ServeOverrides::default()
             },
             &device,
         )
