@@ -11,22 +11,31 @@
 //! is written straight into a loaned [`Window`] and published. A change of the
 //! `recording` id (a new `--loop` pass) restarts the assembler, since frame numbers
 //! start over. The end of stream is forwarded after the stage report.
+//!
+//! Under resending delivery ([`AssembleConfig::resend`]: a lossless run whose infer
+//! stage may be restarted) every window is also kept in [`Unanswered`] until metrics
+//! acknowledges it on `<prefix>/acks`; when a new infer process announces itself on
+//! `<prefix>/ready`, assemble sends it every window not yet acknowledged, end of stream
+//! included, and it exits only once all of them are.
+
+use std::cell::{Cell, RefCell};
 
 use kigan_data::AgentClass;
 use kigan_data::window::{
     AgentState, Assembler, FrameData, MAX_AGENTS, SceneWindow, WindowConfig, WindowError,
 };
 use kigan_wire::msg::{
-    Frame, LAYOUT_VERSION, MAX_OBS, MsgError, Window, WindowAgentRecord, now_ns,
+    Ack, Frame, LAYOUT_VERSION, MAX_OBS, MsgError, Window, WindowAgentRecord, now_ns,
 };
 
 use iceoryx2::prelude::CallbackProgression;
 
 use crate::ipc::{
-    self, Delivery, Ending, FRAMES, Inlet, IpcError, LINGER, Names, Outlet, STATS, Stage,
-    StageReport, WINDOWS, Wake,
+    self, ACKS, Delivery, Ending, FRAMES, Inlet, IpcError, LINGER, Names, Outlet, ReadyListener,
+    STATS, Stage, StageReport, WINDOWS, Wake,
 };
 use crate::reject::{Reason, Rejecter};
+use crate::resend::{self, Unanswered};
 
 /// Settings of the assemble stage.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -37,6 +46,11 @@ pub struct AssembleConfig {
     pub stride: u32,
     pub prefix: String,
     pub delivery: Delivery,
+    /// Keep every window until metrics acknowledges it, and send the unacknowledged
+    /// ones again to a restarted infer (lossless delivery only; metrics must
+    /// acknowledge, `MetricsConfig::acks`).
+    #[serde(default)]
+    pub resend: bool,
 }
 
 impl Default for AssembleConfig {
@@ -46,6 +60,7 @@ impl Default for AssembleConfig {
             stride: 1,
             prefix: ipc::default_prefix(),
             delivery: Delivery::Lossy,
+            resend: false,
         }
     }
 }
@@ -55,6 +70,8 @@ impl Default for AssembleConfig {
 pub enum AssembleError {
     #[error("assemble: --obs {0} is out of range (2..={MAX_OBS})")]
     ObsLen(usize),
+    #[error("assemble: resending needs lossless delivery (--lossless)")]
+    ResendLossy,
     #[error("assemble: {0}")]
     Config(#[from] WindowError),
     #[error("assemble: {0}")]
@@ -83,6 +100,60 @@ pub struct Assemble {
     frames: Inlet<Frame>,
     windows: Outlet<Window>,
     stats: Outlet<StageReport>,
+    resending: Option<Resending>,
+}
+
+/// Assemble's side of resending delivery.
+#[derive(Debug)]
+struct Resending {
+    acks: Inlet<Ack>,
+    /// Announcements of stages on `<prefix>/ready`: a new infer process is one.
+    ready: ReadyListener,
+    // Behind cells: the waitset borrows the listeners above for the whole run.
+    unanswered: RefCell<Unanswered<Window>>,
+    /// Acknowledgements with another layout version (logged once).
+    bad_acks: Cell<u64>,
+}
+
+impl Resending {
+    /// Takes the acknowledgements received, and sends every unacknowledged window again
+    /// if a new infer process announced itself. Returns the windows sent again.
+    fn serve(&self, windows: &Outlet<Window>) -> Result<u64, IpcError> {
+        self.acks.clear_wakeups()?;
+        let mut unanswered = self.unanswered.borrow_mut();
+        let mut below = unanswered.answered_below();
+        while let Some(s) = self.acks.receive()? {
+            let a = s.payload();
+            if let Err(e) = a.check() {
+                if self.bad_acks.get() == 0 {
+                    tracing::warn!(service = self.acks.name(), error = %e, "assemble: acknowledgement ignored");
+                }
+                self.bad_acks.set(self.bad_acks.get() + 1);
+                continue;
+            }
+            below = below.max(a.answered_below);
+        }
+        unanswered.acknowledge(below);
+        if !self.ready.take()?.contains(&Stage::Infer) || unanswered.is_empty() {
+            return Ok(0);
+        }
+        // The new process has subscribed; make sure it has attached before the burst.
+        windows.connect(ipc::CONNECT_TIMEOUT)?;
+        let mut n = 0;
+        for w in unanswered.iter() {
+            windows.resend_quiet(w)?;
+            // Woken per window: the burst may be longer than its buffer, and a sleeping
+            // infer would never make room.
+            windows.wake()?;
+            n += 1;
+        }
+        tracing::info!(
+            windows = n,
+            first_seq = unanswered.iter().next().map(|w| w.header.seq),
+            "assemble: a new infer process joined; sent it every window not yet answered"
+        );
+        Ok(n)
+    }
 }
 
 /// Converts a frame payload to the assembler's input (reusing `out`'s buffer) after
@@ -147,12 +218,54 @@ pub fn fill_window(w: &mut Window, sw: &SceneWindow, recording: u32, replay_ns: 
     }
 }
 
+/// Waits for the next wake-up (an acknowledgement, a new infer, frames, a stop) and
+/// serves the acknowledgements and resends; frames that arrive meanwhile stay queued.
+fn wait_for_acks(
+    ws: &iceoryx2::prelude::WaitSet<ipc::Ipc>,
+    r: &Resending,
+    windows: &Outlet<Window>,
+    frames: &Inlet<Frame>,
+) -> Result<u64, IpcError> {
+    if let Wake::Stop(s) = ipc::wait_once(ws, None, |_| CallbackProgression::Continue)? {
+        return Err(IpcError::Stopped(s, windows.name().to_string()));
+    }
+    // Consumed so that the wait blocks again; the frames themselves are read later.
+    frames.clear_wakeups()?;
+    r.serve(windows)
+}
+
+/// Serves acknowledgements and resends until every kept window is answered; returns
+/// the stop signal if a stop came first.
+fn drain_unanswered(
+    ws: &iceoryx2::prelude::WaitSet<ipc::Ipc>,
+    r: &Resending,
+    windows: &Outlet<Window>,
+    frames: &Inlet<Frame>,
+    report: &mut StageReport,
+) -> Result<Option<i32>, IpcError> {
+    if let Some(s) = ipc::stop::requested() {
+        return Ok(Some(s));
+    }
+    report.resent += r.serve(windows)?;
+    while !r.unanswered.borrow().is_empty() {
+        match wait_for_acks(ws, r, windows, frames) {
+            Ok(n) => report.resent += n,
+            Err(IpcError::Stopped(s, _)) => return Ok(Some(s)),
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(None)
+}
+
 impl Assemble {
     /// Opens the frames subscriber and the windows and stats publishers, then announces
     /// readiness.
     pub fn new(cfg: AssembleConfig) -> Result<Assemble, AssembleError> {
         if cfg.obs_len < 2 || cfg.obs_len > MAX_OBS {
             return Err(AssembleError::ObsLen(cfg.obs_len));
+        }
+        if cfg.resend && cfg.delivery != Delivery::Lossless {
+            return Err(AssembleError::ResendLossy);
         }
         let wcfg = WindowConfig {
             obs_len: cfg.obs_len,
@@ -168,6 +281,16 @@ impl Assemble {
         let frames = Inlet::<Frame>::open(&node, &names, &FRAMES)?;
         let windows = Outlet::<Window>::open(&node, &names, &WINDOWS, cfg.delivery)?;
         let stats = Outlet::<StageReport>::open(&node, &names, &STATS, Delivery::Lossless)?;
+        let resending = if cfg.resend {
+            Some(Resending {
+                acks: Inlet::<Ack>::open(&node, &names, &ACKS)?,
+                ready: ReadyListener::open(&node, &names)?,
+                unanswered: RefCell::new(Unanswered::new(resend::DEFAULT_CAPACITY)),
+                bad_acks: Cell::new(0),
+            })
+        } else {
+            None
+        };
         windows.connect(ipc::CONNECT_TIMEOUT)?;
         stats.connect(ipc::CONNECT_TIMEOUT)?;
         ipc::announce_ready(&node, &names, Stage::Assemble)?;
@@ -178,6 +301,7 @@ impl Assemble {
             frames,
             windows,
             stats,
+            resending,
         })
     }
 
@@ -192,6 +316,15 @@ impl Assemble {
         let _g2 = ws
             .attach_notification(&stop_waker)
             .map_err(|e| IpcError::WaitSet(e.into()))?;
+        let mut _g3 = Vec::new();
+        if let Some(r) = &self.resending {
+            for l in [r.acks.listener(), r.ready.listener()] {
+                _g3.push(
+                    ws.attach_notification(l)
+                        .map_err(|e| IpcError::WaitSet(e.into()))?,
+                );
+            }
+        }
         let mut assembler = Assembler::new(self.wcfg)?;
         let mut recording: Option<u32> = None;
         let mut fd = FrameData::default();
@@ -212,6 +345,16 @@ impl Assemble {
                 break;
             }
             self.frames.clear_wakeups()?;
+            if let Some(r) = &self.resending {
+                match r.serve(&self.windows) {
+                    Ok(n) => report.resent += n,
+                    Err(IpcError::Stopped(s, _)) => {
+                        stopped = Some(s);
+                        break;
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            }
             while let Some(sample) = self.frames.receive()? {
                 let frame = sample.payload();
                 if frame.end_of_stream != 0 {
@@ -256,9 +399,26 @@ impl Assemble {
                     continue;
                 }
                 for sw in &out {
+                    if let Some(r) = &self.resending {
+                        // Backpressure: no more windows out than can be sent again.
+                        while r.unanswered.borrow().is_full() {
+                            match wait_for_acks(&ws, r, &self.windows, &self.frames) {
+                                Ok(n) => report.resent += n,
+                                Err(IpcError::Stopped(s, _)) => {
+                                    stopped = Some(s);
+                                    break 'outer;
+                                }
+                                Err(e) => return Err(e.into()),
+                            }
+                        }
+                    }
                     let mut w = self.windows.loan()?;
                     fill_window(w.payload_mut(), sw, rec, replay_ns);
                     w.payload_mut().stamps.assemble_ns = now_ns();
+                    if let Some(r) = &self.resending {
+                        w.payload_mut().header.seq = self.windows.next_seq();
+                        r.unanswered.borrow_mut().keep(w.payload());
+                    }
                     match self.windows.send(w) {
                         Ok(_) => report.published += 1,
                         Err(IpcError::Stopped(s, _)) => {
@@ -270,6 +430,16 @@ impl Assemble {
                 }
             }
         }
+        self.frames.finish()?;
+        if let Some(r) = &self.resending
+            && stopped.is_none()
+        {
+            // The end of stream goes out only once every window is answered, so that it
+            // can never overtake one sent again to a restarted infer (which would then
+            // stop before answering it).
+            let w = drain_unanswered(&ws, r, &self.windows, &self.frames, &mut report);
+            stopped = stopped.or(w?);
+        }
         let st = assembler.stats();
         report.dropped = self.frames.dropped();
         report.joined_after = self.frames.joined_after();
@@ -279,7 +449,6 @@ impl Assemble {
         report.extra = st.overflow_windows;
         report.complete = u32::from(eos);
         report.ended_ns = now_ns();
-        self.frames.finish()?;
         if let Err(e) = self.stats.send_value(&report) {
             tracing::warn!(error = %e, "assemble: cannot publish the stage report");
         }
@@ -290,6 +459,12 @@ impl Assemble {
             p.header.recording = recording.unwrap_or(0);
             p.end_of_stream = 1;
             p.stamps.assemble_ns = now_ns();
+            if let Some(r) = &self.resending
+                && stopped.is_none()
+            {
+                p.header.seq = self.windows.next_seq();
+                r.unanswered.borrow_mut().keep(p);
+            }
         }
         match self.windows.send(w) {
             Ok(_) => {}
@@ -297,6 +472,15 @@ impl Assemble {
                 tracing::debug!(error = %e, "assemble: end of stream not delivered after stop")
             }
             Err(e) => return Err(e.into()),
+        }
+        if let Some(r) = &self.resending
+            && stopped.is_none()
+        {
+            // The end of stream too must be answered before the data segment may go:
+            // a restarted infer may still need it.
+            let w = drain_unanswered(&ws, r, &self.windows, &self.frames, &mut report);
+            stopped = stopped.or(w?);
+            r.acks.finish()?;
         }
         if stopped.is_none() {
             self.windows.finish(&self.node, LINGER)?;

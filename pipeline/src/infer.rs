@@ -295,6 +295,11 @@ pub struct InferConfig {
     /// checkpoint says).
     #[serde(default)]
     pub neighbours: Option<usize>,
+    /// Under resending delivery (a lossless run with restarts): every window gets an
+    /// answer, one with no agents for a window passed over (rejected, or in a batch the
+    /// forecaster failed on), so that metrics can acknowledge each one.
+    #[serde(default)]
+    pub resend: bool,
 }
 
 impl Default for InferConfig {
@@ -315,6 +320,7 @@ impl Default for InferConfig {
             serve_stale: false,
             promote: reload::Promote::BestVal,
             neighbours: None,
+            resend: false,
         }
     }
 }
@@ -538,7 +544,8 @@ impl Infer {
             max_batch = self.cfg.max_batch,
             "infer starting"
         );
-        let mut eos: Option<u32> = None;
+        // The end of stream's recording and sequence number.
+        let mut eos: Option<(u32, u64)> = None;
         let mut stopped = None;
         let mut rejecter = Rejecter::new("infer", "window");
         let mut batch = Vec::with_capacity(self.cfg.max_batch);
@@ -559,7 +566,7 @@ impl Infer {
                     };
                     let w = sample.payload();
                     if w.end_of_stream != 0 {
-                        eos = Some(w.header.recording);
+                        eos = Some((w.header.recording, w.header.seq));
                         break;
                     }
                     report.received += 1;
@@ -573,14 +580,27 @@ impl Infer {
                                 });
                             }
                         }
-                        Err(e) => rejecter.reject(
-                            &mut report,
-                            e.reason(),
-                            1,
-                            self.windows.name(),
-                            &w.header,
-                            &e,
-                        ),
+                        Err(e) => {
+                            rejecter.reject(
+                                &mut report,
+                                e.reason(),
+                                1,
+                                self.windows.name(),
+                                &w.header,
+                                &e,
+                            );
+                            if self.cfg.resend {
+                                let v = self.forecaster.version();
+                                match pass_over(&mut self.predictions, w, v) {
+                                    Ok(()) => self.predictions.wake()?,
+                                    Err(IpcError::Stopped(s, _)) => {
+                                        stopped = Some(s);
+                                        break 'outer;
+                                    }
+                                    Err(e) => return Err(e.into()),
+                                }
+                            }
+                        }
                     }
                 }
                 if batch.is_empty() {
@@ -606,14 +626,30 @@ impl Infer {
                     }
                     // Every window passed its checks, yet the forecaster failed: the
                     // batch is not answered, the stage goes on with the next one.
-                    Err(InferError::Forecast(e)) => rejecter.reject(
-                        &mut report,
-                        Reason::ForecastFailed,
-                        batch.len() as u64,
-                        self.windows.name(),
-                        &batch[0].payload().header,
-                        &e,
-                    ),
+                    Err(InferError::Forecast(e)) => {
+                        rejecter.reject(
+                            &mut report,
+                            Reason::ForecastFailed,
+                            batch.len() as u64,
+                            self.windows.name(),
+                            &batch[0].payload().header,
+                            &e,
+                        );
+                        if self.cfg.resend {
+                            let v = self.forecaster.version();
+                            for s in &batch {
+                                match pass_over(&mut self.predictions, s.payload(), v) {
+                                    Ok(()) => {}
+                                    Err(IpcError::Stopped(s, _)) => {
+                                        stopped = Some(s);
+                                        break 'outer;
+                                    }
+                                    Err(e) => return Err(e.into()),
+                                }
+                            }
+                            self.predictions.wake()?;
+                        }
+                    }
                     Err(e) => return Err(e),
                 }
                 if eos.is_some() {
@@ -642,7 +678,8 @@ impl Infer {
         {
             let p = p.payload_mut();
             p.header.layout_version = LAYOUT_VERSION;
-            p.header.recording = eos.unwrap_or(0);
+            p.header.recording = eos.map_or(0, |(r, _)| r);
+            p.window_seq = eos.map_or(0, |(_, s)| s);
             p.model_version = self.forecaster.version();
             ipc::mark_prediction_eos(p);
             p.stamps.infer_end_ns = now_ns();
@@ -679,6 +716,28 @@ impl Infer {
         tracing::info!(?summary, "infer done");
         Ok(summary)
     }
+}
+
+/// Answers `w` with no forecast (see [`ipc::mark_prediction_passed_over`]), without
+/// waking metrics.
+fn pass_over(
+    predictions: &mut Outlet<Prediction>,
+    w: &Window,
+    version: u64,
+) -> Result<(), IpcError> {
+    let mut p = predictions.loan_prefix_zeroed(std::mem::offset_of!(Prediction, positions))?;
+    let out = p.payload_mut();
+    out.header = w.header;
+    out.header.layout_version = LAYOUT_VERSION;
+    out.stamps = w.stamps;
+    out.stamps.infer_start_ns = now_ns();
+    out.stamps.infer_end_ns = out.stamps.infer_start_ns;
+    out.model_version = version;
+    out.window_seq = w.header.seq;
+    out.part = w.part;
+    ipc::mark_prediction_passed_over(out);
+    predictions.send_quiet(p)?;
+    Ok(())
 }
 
 /// Swaps in what the loader thread has ready (called between batches) and counts what
@@ -766,6 +825,7 @@ fn serve(
         out.stamps = w.stamps;
         out.stamps.infer_start_ns = start_ns;
         out.model_version = version;
+        out.window_seq = w.header.seq;
         out.k = k as u16;
         out.pred_len = pred_len as u16;
         out.part = w.part;

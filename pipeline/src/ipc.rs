@@ -13,7 +13,7 @@
 //!   an event service `<name>/done` on which its subscribers announce that they have
 //!   consumed the stream. `<prefix>/ready` carries "subscribed" notices to the launcher.
 //!   The prefix defaults to `$KIGAN_PREFIX`, else `kigan/<pid>`.
-//! * **QoS.** No service overflows (`enable_safe_overflow(false)`): a full subscriber
+//! * **QoS.** No data service overflows (`enable_safe_overflow(false)`): a full subscriber
 //!   buffer is the publisher's problem, settled per sample by a backpressure handler.
 //!   [`Delivery::Lossy`] (the default) discards the sample for that subscriber, so a slow
 //!   stage never stalls replay; [`Delivery::Lossless`] retries until delivered, so
@@ -29,6 +29,14 @@
 //!   [`Prediction`] marks it with `parts == 0 && agent_count == 0` (a real prediction
 //!   has at least one part) — see [`Sequenced::is_eos`]. An end-of-stream payload is a
 //!   marker only and carries no data.
+//! * **Resending.** A lossless run with restarts (`kigan run --lossless --restart
+//!   on-failure`) adds `<prefix>/acks`, metrics → assemble: cumulative acknowledgements
+//!   of the windows answered ([`Ack`]). Assemble keeps a copy of every window not yet
+//!   acknowledged and, when a new infer process announces itself on `<prefix>/ready`,
+//!   sends those again with their own sequence numbers ([`Outlet::resend_quiet`]);
+//!   metrics scores each window once ([`Prediction::window_seq`]). Acknowledgements are
+//!   the one channel that overflows ([`ChannelSpec::overflow`]): a later one supersedes
+//!   an earlier one, so a full buffer gives up its oldest and the newest always arrives.
 //! * **Shutdown.** A consumer that has seen the end of stream drops its subscriber and
 //!   notifies `<name>/done`; the producer waits ([`Outlet::finish`]) until no subscriber
 //!   is left before it exits, so it never tears down a segment that is still being read.
@@ -56,7 +64,7 @@ use iceoryx2::sample_mut::SampleMut;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
-use kigan_wire::msg::{Frame, Prediction, Window};
+use kigan_wire::msg::{Ack, Frame, Prediction, Window};
 
 /// The iceoryx2 service flavour of the pipeline (inter-process, shared memory).
 pub type Ipc = ipc::Service;
@@ -69,7 +77,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 6;
+pub const REPORT_VERSION: u32 = 7;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -186,6 +194,9 @@ pub struct ChannelSpec {
     pub loaned: usize,
     pub max_publishers: usize,
     pub max_subscribers: usize,
+    /// A full subscriber buffer drops its oldest sample for the new one (iceoryx2's
+    /// safe overflow): only for payloads a later one supersedes.
+    pub overflow: bool,
 }
 
 /// `<prefix>/frames`: replay → assemble, metrics. 10 KB payloads.
@@ -196,6 +207,7 @@ pub const FRAMES: ChannelSpec = ChannelSpec {
     loaned: 2,
     max_publishers: 2,
     max_subscribers: 4,
+    overflow: false,
 };
 
 /// `<prefix>/windows`: assemble → infer. 78 KB payloads; infer borrows a whole batch.
@@ -206,6 +218,7 @@ pub const WINDOWS: ChannelSpec = ChannelSpec {
     loaned: 2,
     max_publishers: 2,
     max_subscribers: 4,
+    overflow: false,
 };
 
 /// `<prefix>/predictions`: infer → metrics. 739 KB payloads; infer loans a whole batch.
@@ -216,6 +229,7 @@ pub const PREDICTIONS: ChannelSpec = ChannelSpec {
     loaned: MAX_BATCH,
     max_publishers: 2,
     max_subscribers: 3,
+    overflow: false,
 };
 
 /// `<prefix>/stats`: every stage's [`StageReport`] → metrics.
@@ -226,6 +240,20 @@ pub const STATS: ChannelSpec = ChannelSpec {
     loaned: 2,
     max_publishers: 8,
     max_subscribers: 4,
+    overflow: false,
+};
+
+/// `<prefix>/acks`: metrics → assemble, only under resending delivery (see the module
+/// documentation). 32-byte payloads. Cumulative, so the one channel that overflows: the
+/// newest acknowledgement always gets in, and metrics never waits on assemble.
+pub const ACKS: ChannelSpec = ChannelSpec {
+    name: "acks",
+    buffer: 16,
+    borrowed: 2,
+    loaned: 2,
+    max_publishers: 2,
+    max_subscribers: 2,
+    overflow: true,
 };
 
 /// Service names of one run.
@@ -410,7 +438,7 @@ fn pubsub_service<T: Debug + ZeroCopySend + 'static>(
 ) -> Result<PubSubFactory<Ipc, T, ()>, IpcError> {
     node.service_builder(&service_name(name)?)
         .publish_subscribe::<T>()
-        .enable_safe_overflow(false)
+        .enable_safe_overflow(spec.overflow)
         .history_size(0)
         .subscriber_max_buffer_size(spec.buffer)
         .subscriber_max_borrowed_samples(spec.borrowed)
@@ -462,11 +490,36 @@ impl Sequenced for Prediction {
     }
 }
 
+impl Sequenced for Ack {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+    fn set_seq(&mut self, seq: u64) {
+        self.seq = seq;
+    }
+    fn is_eos(&self) -> bool {
+        self.end_of_stream != 0
+    }
+}
+
 /// Marks `p` as the prediction end-of-stream marker.
 pub fn mark_prediction_eos(p: &mut Prediction) {
     p.parts = 0;
     p.part = 0;
     p.header.agent_count = 0;
+}
+
+/// Marks `p` as an answer without a forecast: a window infer passed over (rejected,
+/// or in a batch the forecaster failed on), answered under resending delivery so that
+/// metrics can acknowledge it. One part, no agents (an end of stream has no parts).
+pub fn mark_prediction_passed_over(p: &mut Prediction) {
+    p.parts = p.parts.max(1);
+    p.header.agent_count = 0;
+}
+
+/// Whether `p` answers a window without a forecast ([`mark_prediction_passed_over`]).
+pub fn is_passed_over(p: &Prediction) -> bool {
+    p.parts != 0 && p.header.agent_count == 0
 }
 
 /// Counters and timing of one stage, published on `<prefix>/stats` before the stage
@@ -515,6 +568,10 @@ pub struct StageReport {
     /// there from the start; for a stage the launcher restarted, what its predecessors
     /// took or what was lost in between (see `Inlet::joined_after`).
     pub joined_after: u64,
+    /// Assemble, under resending delivery: windows sent again to a restarted infer
+    /// process (up to the stage report, which assemble publishes before its end of
+    /// stream).
+    pub resent: u64,
     /// The rejected payloads by what was wrong with them.
     pub rejected_by: Rejections,
 }
@@ -781,6 +838,36 @@ impl<T: Sequenced> Outlet<T> {
         }
         r.map_err(|e| match stop::requested() {
             Some(s) => IpcError::Stopped(s, self.name.clone()),
+            None => IpcError::Send {
+                service: self.name.clone(),
+                source: e.into(),
+            },
+        })
+    }
+
+    /// The sequence number the next sample sent will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq.get()
+    }
+
+    /// Sends a copy of `value` again, with the sequence number it carries (sent before),
+    /// without waking the subscribers (under lossless delivery a burst longer than a
+    /// subscriber's buffer must wake it as it goes) and without giving out a new number: for a
+    /// restarted consumer that joins mid-stream, which then sees one contiguous run of
+    /// numbers. Returns the number of subscribers it reached.
+    pub fn resend_quiet(&self, value: &T) -> Result<usize, IpcError> {
+        let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
+            service: self.name.clone(),
+            source: e.into(),
+        })?;
+        // SAFETY: `T: Pod`; copying every byte of a valid `T` into the payload initialises
+        // it completely, so `assume_init` is sound.
+        let s = unsafe {
+            std::ptr::copy_nonoverlapping(value, s.payload_mut().as_mut_ptr(), 1);
+            s.assume_init()
+        };
+        s.send().map_err(|e| match stop::requested() {
+            Some(sig) => IpcError::Stopped(sig, self.name.clone()),
             None => IpcError::Send {
                 service: self.name.clone(),
                 source: e.into(),

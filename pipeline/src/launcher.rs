@@ -65,9 +65,12 @@ use crate::replay::{self, ReplayConfig, ReplayError, ResumePoint, Speed};
 ///   replay gets `--resume-after PASS:FRAME` and is paced from there), so nothing is sent
 ///   twice; frames the dead replay would have published during the gap are published
 ///   late, not lost. Once replay has sent its end of stream it is not restarted;
-/// * lossless delivery promises every window an answer, and a restarted infer cannot
-///   receive again what its predecessor held: `--lossless` runs take
-///   [`Restart::Never`], and asking for both is an error ([`LaunchError::RestartLossless`]).
+/// * under lossless delivery (`--lossless`) only infer is restarted, and it loses
+///   nothing: assemble keeps every window metrics has not acknowledged and sends them
+///   again to the new infer, and metrics scores each window once (resending delivery,
+///   [`crate::resend`]). Replay, assemble and metrics hold what a new process cannot get
+///   back (the frames queued, the windows not yet answered, the scores), so their death
+///   fails a lossless run as under [`Restart::Never`].
 ///
 /// A stage that dies before replay has started (while the consumers subscribe) or after a
 /// stop was requested fails the run under either policy; so does the trainer, as before
@@ -339,10 +342,6 @@ pub enum LaunchError {
     Ipc(#[from] IpcError),
     #[error(transparent)]
     Plan(#[from] PlanError),
-    #[error(
-        "run: --restart on-failure needs live delivery: a restarted infer cannot receive again the windows its predecessor held, which --lossless promises to answer"
-    )]
-    RestartLossless,
     #[error("run: cannot read the metrics report {path}: {source}")]
     Report {
         path: PathBuf,
@@ -533,9 +532,6 @@ impl Launcher {
     /// Runs the pipeline to the end (or until it fails or is stopped).
     pub fn run(&self) -> Result<RunOutcome, LaunchError> {
         let cfg = &self.cfg;
-        if cfg.lossless && cfg.restart == Restart::OnFailure {
-            return Err(LaunchError::RestartLossless);
-        }
         stop::install_child_notices().map_err(IpcError::from)?;
         let ds = replay::load(&cfg.data)?;
         let (obs_default, _) = ds.default_obs_pred();
@@ -574,6 +570,8 @@ impl Launcher {
 
         // Every stage's settings, decided here once and read by each child from one file.
         let delivery = Delivery::from_flag(cfg.lossless);
+        // Lossless with restarts: a restarted infer gets every unanswered window again.
+        let resend = cfg.lossless && cfg.restart == Restart::OnFailure;
         let plan = RunPlan {
             version: PLAN_VERSION,
             replay: ReplayConfig {
@@ -589,6 +587,7 @@ impl Launcher {
                 stride: cfg.stride,
                 prefix: prefix.clone(),
                 delivery,
+                resend,
             },
             infer: InferConfig {
                 k: cfg.k,
@@ -605,6 +604,7 @@ impl Launcher {
                 neighbours: cfg.neighbours,
                 serve_stale: cfg.serve_stale,
                 promote: cfg.promote,
+                resend,
                 ..InferConfig::default()
             },
             metrics: MetricsConfig {
@@ -612,6 +612,7 @@ impl Launcher {
                 report: Some(report_path.clone()),
                 rolling_s: cfg.rolling_s,
                 dt_s,
+                acks: resend,
                 ..MetricsConfig::default()
             },
         };
@@ -636,6 +637,7 @@ impl Launcher {
             exe: exe.clone(),
             stage_args: start_order.to_vec(),
             restart: cfg.restart,
+            lossless: cfg.lossless,
             restart_budget: cfg.restart_budget,
             restart_backoff: cfg.restart_backoff,
             started: None,
@@ -728,7 +730,8 @@ impl Launcher {
                 let c = spawn(&texe, None, &targs)?;
                 sup.children.push(c);
             }
-            if cfg.restart == Restart::OnFailure {
+            // Replay is restarted only under live delivery (below: `NoRestart::Lossless`).
+            if cfg.restart == Restart::OnFailure && !cfg.lossless {
                 sup.frames = Some(Rc::new(FrameWatch {
                     inlet: Inlet::open(&node, &names, &FRAMES)?,
                     last: Cell::new(None),
@@ -832,6 +835,8 @@ enum NoRestart {
     BudgetUsed(u32),
     /// A stage it reads from has ended, and with it the end of stream.
     UpstreamEnded(Stage),
+    /// Under lossless delivery only infer is restarted.
+    Lossless(Stage),
 }
 
 impl std::fmt::Display for NoRestart {
@@ -853,6 +858,16 @@ impl std::fmt::Display for NoRestart {
                 "replay is not restarted (it had sent its end of stream already)"
             ),
             NoRestart::BudgetUsed(n) => write!(f, "its restart budget ({n}) is used up"),
+            NoRestart::Lossless(stage) => write!(
+                f,
+                "under --lossless only infer is restarted ({stage} holds {} a new process cannot get back)",
+                match stage {
+                    Stage::Replay => "the frames queued for assemble and metrics",
+                    Stage::Assemble => "the windows not yet answered",
+                    Stage::Metrics => "the scores so far",
+                    Stage::Infer => "nothing",
+                }
+            ),
             NoRestart::UpstreamEnded(up) => write!(
                 f,
                 "it is not restarted because {up} has ended (its end of stream is gone)"
@@ -875,6 +890,8 @@ struct Supervisor<'a> {
     exe: PathBuf,
     stage_args: Vec<(Stage, Vec<String>)>,
     restart: Restart,
+    /// Lossless delivery: only infer may restart.
+    lossless: bool,
     restart_budget: u32,
     restart_backoff: Duration,
     /// When replay was started (restarts are possible from then on).
@@ -1028,6 +1045,9 @@ impl Supervisor<'_> {
         // has seen it: a stage that ends then is not restarted.
         if stop::requested().is_some() {
             return Err(NoRestart::StopRequested);
+        }
+        if self.lossless && stage != Stage::Infer {
+            return Err(NoRestart::Lossless(stage));
         }
         if stage == Stage::Replay {
             match &self.frames {

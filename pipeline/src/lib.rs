@@ -16,4 +16,5 @@ pub mod plot;
 pub mod process;
 pub mod reject;
 pub mod replay;
+pub mod resend;
 pub mod stdout;

@@ -40,13 +40,14 @@ use iceoryx2::prelude::CallbackProgression;
 use kigan_data::AgentClass;
 use kigan_data::dataset::SIND_DT_S;
 use kigan_model::baseline::constant_velocity_step;
-use kigan_wire::msg::{Frame, Prediction, now_ns};
+use kigan_wire::msg::{Ack, Frame, LAYOUT_VERSION, Prediction, now_ns};
 
 use crate::ipc::{
-    self, Ending, FRAMES, Inlet, IpcError, Names, PREDICTIONS, Rejections, STATS, Stage,
-    StageReport, Wake,
+    self, ACKS, Delivery, Ending, FRAMES, Inlet, IpcError, LINGER, Names, Outlet, PREDICTIONS,
+    Rejections, STATS, Stage, StageReport, Wake,
 };
 use crate::reject::Rejecter;
+use crate::resend::Answers;
 
 /// Settings of the metrics stage.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -61,6 +62,11 @@ pub struct MetricsConfig {
     /// Seconds per data frame (the shadow constant-velocity forecast's step; the same
     /// value the infer stage gets).
     pub dt_s: f64,
+    /// Acknowledge the windows answered on `<prefix>/acks` and score each window once
+    /// (resending delivery: a lossless run whose infer may be restarted; assemble
+    /// resends, `AssembleConfig::resend`).
+    #[serde(default)]
+    pub acks: bool,
 }
 
 impl Default for MetricsConfig {
@@ -71,6 +77,7 @@ impl Default for MetricsConfig {
             frame_buffer: 4096,
             rolling_s: 5.0,
             dt_s: SIND_DT_S,
+            acks: false,
         }
     }
 }
@@ -332,6 +339,9 @@ pub struct StageAccount {
     /// Input payloads sent before this process received its first one (non-zero for a
     /// restarted stage; see `ipc::Inlet::joined_after`).
     pub joined_after: u64,
+    /// Assemble: windows sent again to a restarted infer (resending delivery).
+    #[serde(default)]
+    pub resent: u64,
     pub wall_s: f64,
 }
 
@@ -365,6 +375,7 @@ impl From<&StageReport> for StageAccount {
             reload_skipped: r.reload_skipped,
             superseded: r.superseded,
             joined_after: r.joined_after,
+            resent: r.resent,
             wall_s: r.ended_ns.saturating_sub(r.started_ns) as f64 * 1e-9,
         }
     }
@@ -414,6 +425,13 @@ pub struct MetricsReport {
     pub prediction_publishers: Vec<u64>,
     /// What this metrics process joined after (see [`JoinedAfter`]).
     pub joined_after: JoinedAfter,
+    /// Under resending delivery: predictions of windows answered before (by an infer
+    /// process that died, and then again by the one restarted after it), not scored
+    /// twice; and windows infer answered without a forecast (it rejected them).
+    #[serde(default)]
+    pub duplicates: u64,
+    #[serde(default)]
+    pub passed_over: u64,
     pub rolling: Vec<Rolling>,
 }
 
@@ -899,6 +917,8 @@ impl Scorer {
                 .collect(),
             prediction_publishers: Vec::new(),
             joined_after: JoinedAfter::default(),
+            duplicates: 0,
+            passed_over: 0,
             rolling: rolling.to_vec(),
         }
     }
@@ -917,7 +937,8 @@ pub struct Metrics {
     frames: Inlet<Frame>,
     predictions: Inlet<Prediction>,
     stats: Inlet<StageReport>,
-    _node: iceoryx2::prelude::Node<ipc::Ipc>,
+    acks: Option<Outlet<Ack>>,
+    node: iceoryx2::prelude::Node<ipc::Ipc>,
 }
 
 impl std::fmt::Debug for Metrics {
@@ -941,18 +962,28 @@ impl Metrics {
         let frames = Inlet::<Frame>::open(&node, &names, &FRAMES)?;
         let predictions = Inlet::<Prediction>::open(&node, &names, &PREDICTIONS)?;
         let stats = Inlet::<StageReport>::open(&node, &names, &STATS)?;
+        // The channel overflows (a full buffer gives up its oldest acknowledgement), so
+        // the delivery setting never comes into play: metrics never waits on assemble.
+        let acks = if cfg.acks {
+            let a = Outlet::<Ack>::open(&node, &names, &ACKS, Delivery::Lossy)?;
+            a.connect(ipc::CONNECT_TIMEOUT)?;
+            Some(a)
+        } else {
+            None
+        };
         ipc::announce_ready(&node, &names, Stage::Metrics)?;
         Ok(Metrics {
             cfg,
             frames,
             predictions,
             stats,
-            _node: node,
+            acks,
+            node,
         })
     }
 
     /// Runs until both inputs ended (or a stop request), then writes the report.
-    pub fn run(self) -> Result<(MetricsReport, Ending), MetricsError> {
+    pub fn run(mut self) -> Result<(MetricsReport, Ending), MetricsError> {
         let ws = ipc::waitset()?;
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
         let attach = |e: iceoryx2::waitset::WaitSetAttachmentError| IpcError::WaitSet(e.into());
@@ -982,6 +1013,9 @@ impl Metrics {
         let (mut frames_eos, mut preds_eos) = (false, false);
         let mut stopped = None;
         let (mut frames_dropped, mut preds_dropped) = (0, 0);
+        let mut answers = Answers::default();
+        let mut acked_below = 0;
+        let (mut duplicates, mut passed_over, mut answered) = (0u64, 0u64, 0u64);
         tracing::info!(
             frames = self.frames.name(),
             predictions = self.predictions.name(),
@@ -1019,11 +1053,43 @@ impl Metrics {
             if !preds_eos {
                 while let Some(s) = self.predictions.receive()? {
                     let now = now_ns();
-                    if ipc::Sequenced::is_eos(s.payload()) {
+                    let p = s.payload();
+                    if self.acks.is_some() {
+                        if !answers.record(p.window_seq) {
+                            duplicates += 1;
+                            continue;
+                        }
+                        answered += 1;
+                        if ipc::is_passed_over(p) {
+                            passed_over += 1;
+                            continue;
+                        }
+                    }
+                    if ipc::Sequenced::is_eos(p) {
                         preds_eos = true;
                         break;
                     }
-                    scorer.prediction(s.payload(), now);
+                    scorer.prediction(p, now);
+                }
+                if let Some(acks) = &mut self.acks
+                    && (answers.answered_below() > acked_below || preds_eos)
+                {
+                    acked_below = answers.answered_below();
+                    let ack = Ack {
+                        layout_version: LAYOUT_VERSION,
+                        end_of_stream: u32::from(preds_eos),
+                        seq: 0,
+                        answered_below: acked_below,
+                        answered,
+                    };
+                    match acks.send_value(&ack) {
+                        Ok(_) => {}
+                        Err(IpcError::Stopped(s, _)) => {
+                            stopped = Some(s);
+                            break;
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
                 }
                 if preds_eos {
                     preds_dropped = self.predictions.dropped();
@@ -1076,14 +1142,20 @@ impl Metrics {
             &rolling,
         );
         report.prediction_publishers = self.predictions.publisher_spans();
+        report.duplicates = duplicates;
+        report.passed_over = passed_over;
         report.joined_after = JoinedAfter {
             frames: self.frames.joined_after(),
             predictions: self.predictions.joined_after(),
         };
-        let lost = windows_lost_in_infer_restarts(
-            stages.get(&Stage::Infer),
-            &report.prediction_publishers,
-        );
+        let lost = if self.acks.is_some() {
+            // Exact: what assemble published that no infer process answered.
+            report
+                .windows
+                .map(|w| w.saturating_sub(report.predictions + passed_over))
+        } else {
+            windows_lost_in_infer_restarts(stages.get(&Stage::Infer), &report.prediction_publishers)
+        };
         report.dropped.windows_lost_in_infer_restarts = lost;
         report.dropped.total += lost.unwrap_or(0);
         let json = serde_json::to_string_pretty(&report)?;
@@ -1097,6 +1169,13 @@ impl Metrics {
             None => crate::stdout::println(&json).map_err(MetricsError::from),
         };
         self.stats.finish()?;
+        if let Some(acks) = &self.acks
+            && stopped.is_none()
+        {
+            // Until assemble has read the last acknowledgement (it is sent again every
+            // second meanwhile).
+            acks.finish(&self.node, LINGER)?;
+        }
         written?;
         let ending = match stopped {
             Some(s) => Ending::Stopped(s),

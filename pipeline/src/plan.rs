@@ -137,7 +137,8 @@ mod tests {
                 obs_len: 8,
                 stride: 2,
                 prefix: "kigan/7".into(),
-                delivery: Delivery::Lossy,
+                delivery: Delivery::Lossless,
+                resend: true,
             },
             infer: InferConfig {
                 k: 5,

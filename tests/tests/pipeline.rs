@@ -1790,20 +1790,130 @@ fn restart_never_stops_a_live_run() {
     assert!(!log.contains("restarting it"), "{log}");
 }
 
-/// `--lossless` with `--restart on-failure` is refused before anything starts.
+/// `--lossless --restart on-failure`: infer is stopped (SIGSTOP, so that windows pile up
+/// unanswered) and then killed; the launcher starts a new infer, assemble sends it every
+/// window metrics has not acknowledged, and the run ends with every window answered
+/// exactly once: windows = predictions = scored + unscorable, nothing lost.
 #[test]
-fn lossless_refuses_restarts() {
+fn killed_infer_in_a_lossless_run_loses_no_window() {
     let dir = tempfile::tempdir().unwrap();
-    let data = generated_recording(dir.path(), 23, 0.1);
-    let mut cmd = Command::new(bin("kigan"));
-    cmd.arg("run")
-        .args(["--lossless", "--restart", "on-failure", "--data"])
-        .arg(&data);
-    let out = run_guarded(cmd, "kigan run --lossless --restart on-failure");
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("--restart on-failure needs live delivery"),
-        "{err}"
+    let data = generated_recording(dir.path(), 24, 0.5);
+    let prefix = Prefix::new("lossless-restart");
+    let report = dir.path().join("r.json");
+    let mut run = launch(
+        &[
+            "--lossless",
+            "--restart",
+            "on-failure",
+            "--speed",
+            "2",
+            "--rolling-s",
+            "1",
+            "--grace-s",
+            "3",
+            "--prefix",
+            &prefix.0,
+            "--report",
+            report.to_str().unwrap(),
+        ],
+        &data,
     );
+    let guard = watchdog(run.child.id(), "kigan run (lossless, kill infer)".into());
+    let started = run
+        .wait_for_line("started infer (pid")
+        .expect("launcher started infer");
+    let pid = pid_in(&started);
+    run.wait_for_line("started replay (pid")
+        .expect("launcher started replay");
+    wait_for_predictions(&mut run);
+    signal(pid, libc::SIGSTOP);
+    std::thread::sleep(Duration::from_millis(1500));
+    signal(pid, libc::SIGKILL);
+    let restarted = run
+        .wait_for_line("started infer (pid")
+        .expect("launcher restarted infer");
+    assert_ne!(pid_in(&restarted), pid);
+    let (status, log) = run.finish();
+    drop(guard);
+    assert!(status.success(), "the run failed ({status}):\n{log}");
+    assert!(
+        prefix.leftovers().is_empty(),
+        "the run left services behind: {:?}",
+        prefix.leftovers()
+    );
+    let r = report_of(&report);
+    let m = &r.metrics;
+    assert!(m.complete, "{r:?}");
+    assert_eq!(m.stages["infer"].restarts, Some(1), "{:?}", m.stages);
+    assert_eq!(
+        m.prediction_publishers.len(),
+        2,
+        "{:?}",
+        m.prediction_publishers
+    );
+    let windows = windows_of(&r);
+    assert!(windows > 100, "{windows} windows");
+    let assemble = account(&r, "assemble");
+    assert!(
+        assemble.resent > 0,
+        "the stopped infer left windows unanswered: {assemble:?}"
+    );
+    assert_eq!(m.passed_over, 0, "{r:?}");
+    assert_eq!(m.predictions, windows, "every window answered once: {r:?}");
+    assert_eq!(m.windows_scored + m.windows_unscorable, windows, "{r:?}");
+    assert_eq!(m.agent_predictions, assemble.agents, "{r:?}");
+    assert_eq!(
+        m.dropped.windows_lost_in_infer_restarts,
+        Some(0),
+        "{:?}",
+        m.dropped
+    );
+    assert_eq!(m.dropped.total, 0, "{:?}", m.dropped);
+    eprintln!(
+        "lossless restart: {windows} windows, {} resent, {} duplicates not scored twice",
+        assemble.resent, m.duplicates
+    );
+}
+
+/// Under `--lossless` only infer is restarted: a killed assemble fails the run, and the
+/// launcher says why.
+#[test]
+fn a_lossless_run_restarts_only_infer() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 23, 0.5);
+    let prefix = Prefix::new("lossless-assemble");
+    let mut run = launch(
+        &[
+            "--lossless",
+            "--restart",
+            "on-failure",
+            "--speed",
+            "1",
+            "--rolling-s",
+            "0",
+            "--grace-s",
+            "3",
+            "--prefix",
+            &prefix.0,
+        ],
+        &data,
+    );
+    let guard = watchdog(run.child.id(), "kigan run (lossless, kill assemble)".into());
+    let started = run
+        .wait_for_line("started assemble (pid")
+        .expect("launcher started assemble");
+    let pid = pid_in(&started);
+    run.wait_for_line("started replay (pid")
+        .expect("launcher started replay");
+    signal(pid, libc::SIGKILL);
+    let (status, log) = run.finish();
+    drop(guard);
+    assert!(!status.success(), "the run succeeded:\n{log}");
+    assert!(
+        log.contains(&format!(
+            "stage assemble (pid {pid}) was killed by signal 9 (SIGKILL); under --lossless only infer is restarted"
+        )),
+        "{log}"
+    );
+    assert!(!log.contains("restarting it"), "{log}");
 }

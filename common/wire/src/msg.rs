@@ -15,7 +15,8 @@
 //! | --- | --- | --- |
 //! | [`Frame`] | [`MAX_AGENTS`] agents | 10,312 B |
 //! | [`Window`] | [`MAX_AGENTS`] agents × [`MAX_OBS`] steps | 77,912 B |
-//! | [`Prediction`] | [`MAX_K`] × [`MAX_PRED`] × [`MAX_AGENTS`] positions | 738,640 B |
+//! | [`Prediction`] | [`MAX_K`] × [`MAX_PRED`] × [`MAX_AGENTS`] positions | 738,648 B |
+//! | [`Ack`] | one cumulative acknowledgement | 32 B |
 
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
@@ -26,7 +27,7 @@ use kigan_data::signal::phase;
 pub use kigan_data::window::MAX_AGENTS;
 
 /// Bumped whenever a payload layout changes.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 /// Observed steps a [`Window`] can carry (the paper's 12).
 pub const MAX_OBS: usize = 12;
 /// Predicted steps a [`Prediction`] can carry (the paper's longest horizon, 18).
@@ -384,6 +385,10 @@ pub struct Prediction {
     pub stamps: Stamps,
     /// Checkpoint version that produced it (0 = the constant-velocity baseline).
     pub model_version: u64,
+    /// The sequence number of the window it answers (on `<prefix>/windows`): what
+    /// metrics acknowledges under resending delivery, and how it tells a window answered
+    /// twice (by an infer process and by the one restarted after it) from a new one.
+    pub window_seq: u64,
     pub k: u16,
     pub pred_len: u16,
     pub part: u16,
@@ -431,6 +436,39 @@ impl Prediction {
     }
 }
 
+/// Metrics → assemble, under lossless delivery with restarts: every window whose
+/// sequence number is below `answered_below` has been answered (or passed over by infer:
+/// rejected, or in a batch the forecaster failed on), so assemble may forget it. An
+/// acknowledgement is cumulative, so a later one makes up for one lost; the one sent
+/// after the windows' end of stream was answered has `end_of_stream` set.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Pod, Zeroable, ZeroCopySend)]
+#[type_name("kigan::Ack")]
+pub struct Ack {
+    pub layout_version: u32,
+    /// 1 on the acknowledgement of the windows' end of stream (the last one).
+    pub end_of_stream: u32,
+    /// Monotonic sequence number of the acknowledgement on its service.
+    pub seq: u64,
+    /// Every window with a smaller sequence number is answered.
+    pub answered_below: u64,
+    /// Windows answered so far, each counted once.
+    pub answered: u64,
+}
+
+impl Ack {
+    /// Checks the layout version.
+    pub fn check(&self) -> Result<(), MsgError> {
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(MsgError::Layout {
+                found: self.layout_version,
+                expected: LAYOUT_VERSION,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// Nanoseconds since the Unix epoch (the clock of [`Stamps`]; shared by every process
 /// on the box).
 pub fn now_ns() -> u64 {
@@ -449,7 +487,8 @@ mod tests {
         assert_eq!(size_of::<AgentRecord>(), 40);
         assert_eq!(size_of::<Frame>(), 10_312);
         assert_eq!(size_of::<Window>(), 77_912);
-        assert_eq!(size_of::<Prediction>(), 738_640);
+        assert_eq!(size_of::<Prediction>(), 738_648);
+        assert_eq!(size_of::<Ack>(), 32);
     }
 
     #[test]
@@ -516,7 +555,7 @@ mod tests {
         size.agents[0].width = f32::NEG_INFINITY;
         assert_eq!(size.validate().unwrap_err().reason(), Reason::NonFinite);
         let mut layout = good_window();
-        layout.header.layout_version = 2;
+        layout.header.layout_version = LAYOUT_VERSION + 1;
         assert_eq!(
             layout.validate().unwrap_err().reason(),
             Reason::LayoutVersion

@@ -95,6 +95,11 @@ pub struct AssembleFlags {
     /// Block on full subscriber buffers instead of dropping windows.
     #[arg(long)]
     lossless: bool,
+    /// Resending delivery (needs --lossless; metrics and infer take --resend too): keep
+    /// every window until metrics acknowledges it, and send the unacknowledged ones
+    /// again to an infer process that announces itself later.
+    #[arg(long)]
+    resend: bool,
 }
 
 #[derive(Args, Debug)]
@@ -130,6 +135,10 @@ pub struct InferFlags {
     /// Block on full subscriber buffers instead of dropping predictions.
     #[arg(long)]
     lossless: bool,
+    /// Resending delivery (see `kigan assemble --resend`): answer every window, a
+    /// rejected one with an empty prediction, so that metrics can acknowledge it.
+    #[arg(long)]
+    resend: bool,
     /// Live delivery: forecast every window received, also those a newer window of the
     /// same recording has overtaken (default: a stage that falls behind forecasts the
     /// newest frame only and counts the others as superseded).
@@ -192,6 +201,10 @@ pub struct MetricsFlags {
     /// 0.1001 s; give infer's value).
     #[arg(long, default_value_t = MetricsConfig::default().dt_s)]
     dt_s: f64,
+    /// Resending delivery (see `kigan assemble --resend`): acknowledge the windows
+    /// answered and score each window once.
+    #[arg(long)]
+    resend: bool,
 }
 
 #[derive(Args, Debug)]
@@ -299,9 +312,9 @@ pub struct RunArgs {
     prefix: Option<String>,
     /// What happens when a stage dies mid-run: on-failure starts it again (backoff,
     /// --restart-budget per stage; replay resumes after its last frame) while the others
-    /// keep running; never stops every stage and fails the run. Default: on-failure,
-    /// never with --lossless (a restarted infer cannot get back the windows its
-    /// predecessor held).
+    /// keep running; never stops every stage and fails the run. With --lossless only
+    /// infer is restarted, and assemble sends it again every window metrics has not
+    /// acknowledged, so nothing is lost. Default: on-failure, never with --lossless.
     #[arg(long)]
     restart: Option<kigan_pipeline::launcher::Restart>,
     /// Restarts allowed per stage over the run.
@@ -387,6 +400,7 @@ pub fn assemble(a: AssembleArgs) -> anyhow::Result<ExitCode> {
             stride: a.flags.stride,
             prefix: a.common.prefix(),
             delivery: Delivery::from_flag(a.flags.lossless),
+            resend: a.flags.resend,
         },
     };
     let s = Assemble::new(cfg)?.run()?;
@@ -417,6 +431,7 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
                 serve_stale: f.serve_stale,
                 promote: f.promote,
                 neighbours: f.neighbours,
+                resend: f.resend,
             }
         }
     };
@@ -434,6 +449,7 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
             frame_buffer: a.flags.frame_buffer,
             rolling_s: a.flags.rolling_s,
             dt_s: a.flags.dt_s,
+            acks: a.flags.resend,
         },
     };
     let (_, ending) = Metrics::new(cfg)?.run()?;
