@@ -6,6 +6,7 @@
 #
 #   bash bench/scripts/noise-scale.sh MODEL "1.0 1.15 1.3 1.5"
 #
+# MODELS: the folder of the models (default models/, a copy with candidates to compare).
 # MODEL: eth-ucy-{eth,hotel,univ,zara1,zara2} (validation: every val/ file but the
 # held-out scene's; test: the held-out scene's), synth-vehicles / synth-vehicles-p18
 # (validation: drone seed 3 at turns of 0, 15, 30, 45 degrees, every second window, the
@@ -17,6 +18,7 @@
 set -euo pipefail
 m=$1; scales=$2
 D=${KIGAN_DATA:-../shared/data}; S=${SYNTH:-cache/data-synth}; B=${BIN:-target/release}
+M=${MODELS:-models}
 . "$(dirname "$0")/eth-val.sh"
 # Mean of kigan eval --json's per-agent and per-scene minADE over the lines on stdin.
 mean() { python3 -c "
@@ -29,16 +31,16 @@ for x in $scales; do
   case "$m" in
     eth-ucy-*)
       s=${m#eth-ucy-}; val_files "$s"
-      v=$(eval_json "models/$m" --data "${files[@]}" --noise-scale "$x" | mean)
-      t=$(eval_json "models/$m" --eth-scene "$s" --eth-root "$E" --noise-scale "$x" |
+      v=$(eval_json "$M/$m" --data "${files[@]}" --noise-scale "$x" | mean)
+      t=$(eval_json "$M/$m" --eth-scene "$s" --eth-root "$E" --noise-scale "$x" |
         fields '{ade:.3f} / {fde:.3f} | {scene_ade:.3f} / {scene_fde:.3f}') ;;
     synth-vehicles*)
       p=(); [ "$m" = synth-vehicles-p18 ] && p=(--pred 18)
       v=$(for r in 0 15 30 45; do
-        eval_json "models/$m" --data "$S/drone-s3" "${p[@]}" --stride 2 --rotate "$r" --noise-scale "$x"
+        eval_json "$M/$m" --data "$S/drone-s3" "${p[@]}" --stride 2 --rotate "$r" --noise-scale "$x"
       done | mean)
       t=$(for r in 0 45; do
-        eval_json "models/$m" --data "$S/drone-s2" "${p[@]}" --rotate "$r" --noise-scale "$x" |
+        eval_json "$M/$m" --data "$S/drone-s2" "${p[@]}" --rotate "$r" --noise-scale "$x" |
           fields '{ade:.3f} / {fde:.3f} | {scene_ade:.3f} / {scene_fde:.3f}'
       done | paste -sd' ' | sed 's/ \([0-9.]* \/ [0-9.]* |\)/ · \1/') ;;
     sind-*)
@@ -48,7 +50,7 @@ for x in $scales; do
         sind-ped-from-cq) data=("$cq"); other=("$cc") ;;
         *) data=("$cc"); other=("$cq") ;;
       esac
-      rm -rf "$T/m" "$T/o"; cp -r "models/$m" "$T/m"
+      rm -rf "$T/m" "$T/o"; cp -r "$M/$m" "$T/m"
       bash "$(dirname "$0")/set-noise-scale.sh" "$T/m" "$x" > /dev/null
       "$B/kigan-train" --data "${data[@]}" --val-fraction 0.2 --val-windows 0 --init-from "$T/m" \
         --lr-g 0 --lr-d 0 --max-steps 1 --device cpu --k 20 --batch 32 --no-progress --json \
@@ -58,7 +60,7 @@ import json,sys; v=json.load(open(sys.argv[1]))['val']
 a=v['ade']; c=v['scene_ade']
 print(f'{a:.4f} / {c:.4f} ({a+c:.4f})')" "$T/o.json")
       if [ "${#other[@]}" -gt 0 ]; then
-        t=$(eval_json "models/$m" --data "${other[@]}" --noise-scale "$x" |
+        t=$(eval_json "$M/$m" --data "${other[@]}" --noise-scale "$x" |
           fields '{ade:.3f} / {fde:.3f} | {scene_ade:.3f} / {scene_fde:.3f}')
       else t="–"; fi ;;
     *) echo "noise-scale.sh: unknown model $m" >&2; exit 2 ;;

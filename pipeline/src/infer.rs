@@ -546,6 +546,7 @@ impl Infer {
         );
         // The end of stream's recording and sequence number.
         let mut eos: Option<(u32, u64)> = None;
+        let mut source = None;
         let mut stopped = None;
         let mut rejecter = Rejecter::new("infer", "window");
         let mut batch = Vec::with_capacity(self.cfg.max_batch);
@@ -565,6 +566,27 @@ impl Infer {
                         break;
                     };
                     let w = sample.payload();
+                    if self.cfg.resend {
+                        // Acknowledgements go by sequence number: only the producer's
+                        // windows may be answered (the first publisher heard from).
+                        let from = sample.header().publisher_id();
+                        match &source {
+                            None => source = Some(from),
+                            Some(s) if *s != from => {
+                                report.received += 1;
+                                rejecter.reject(
+                                    &mut report,
+                                    Reason::ForeignPublisher,
+                                    1,
+                                    self.windows.name(),
+                                    &w.header,
+                                    &"a window from a second publisher under resending delivery",
+                                );
+                                continue;
+                            }
+                            Some(_) => {}
+                        }
+                    }
                     if w.end_of_stream != 0 {
                         eos = Some((w.header.recording, w.header.seq));
                         break;

@@ -77,7 +77,7 @@ pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
 pub const MAX_BATCH: usize = 32;
 
 /// Version of the [`StageReport`] layout.
-pub const REPORT_VERSION: u32 = 7;
+pub const REPORT_VERSION: u32 = 8;
 
 const EVENT_DATA: EventId = EventId::new(0);
 const EVENT_DONE: EventId = EventId::new(1);
@@ -612,6 +612,10 @@ pub struct Rejections {
     pub duplicate_agent: u64,
     /// Infer: windows of a batch the forecaster failed on (after every check passed).
     pub forecast_failed: u64,
+    /// Infer, under resending delivery: windows from a publisher other than the first
+    /// one it heard from (assemble).
+    #[serde(default)]
+    pub foreign_publisher: u64,
 }
 
 impl Rejections {
@@ -628,6 +632,7 @@ impl Rejections {
             R::OutOfOrder => &mut self.out_of_order,
             R::DuplicateAgent => &mut self.duplicate_agent,
             R::ForecastFailed => &mut self.forecast_failed,
+            R::ForeignPublisher => &mut self.foreign_publisher,
         }
     }
 
@@ -642,6 +647,7 @@ impl Rejections {
             + self.out_of_order
             + self.duplicate_agent
             + self.forecast_failed
+            + self.foreign_publisher
     }
 }
 

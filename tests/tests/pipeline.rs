@@ -791,6 +791,84 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
     }
 }
 
+/// Under resending delivery (`--lossless --restart on-failure`) windows are acknowledged
+/// by sequence number, so infer answers only the first publisher it heard from
+/// (assemble): a rogue publisher's windows, good ones and a NaN one alike, are rejected
+/// as `foreign_publisher`, and every window of assemble is still answered once.
+#[test]
+fn a_second_window_publisher_is_refused_under_resending_delivery() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = write_arc_recording(dir.path(), 6, 150);
+    let (obs, pred) = (12, 12);
+    let cfg = WindowConfig {
+        obs_len: obs,
+        pred_len: pred,
+        stride: 1,
+        max_agents: MAX_AGENTS,
+        with_future: true,
+    };
+    let ds = Dataset::load(&data).unwrap();
+    let (offline, _) = Assembler::run_all(cfg, &ds.frames).expect("offline windows");
+    let good = &offline[offline.len() / 3];
+    let (scorable, _, _) = offline_cv(&data, obs, pred);
+    let prefix = Prefix::new("rogue-resend");
+    let report = dir.path().join("r.json");
+    let mut run = launch(
+        &[
+            "--lossless",
+            "--restart",
+            "on-failure",
+            "--speed",
+            "1",
+            "--rolling-s",
+            "1",
+            "--prefix",
+            &prefix.0,
+            "--report",
+            report.to_str().unwrap(),
+        ],
+        &data,
+    );
+    let guard = watchdog(run.child.id(), "kigan run (rogue, resend)".into());
+    run.wait_for_line("started replay (pid")
+        .expect("launcher started replay");
+    wait_for_predictions(&mut run);
+    let names = Names::new(&prefix.0);
+    let node = ipc::node("kigan-test-rogue-resend").unwrap();
+    let mut windows = Outlet::<Window>::open(&node, &names, &WINDOWS, Delivery::Lossless).unwrap();
+    assert_eq!(windows.connect(Duration::from_secs(60)).unwrap(), 1);
+    for poison in [false, true, false] {
+        let mut s = windows.loan().unwrap();
+        fill_window(s.payload_mut(), good, 0, kigan_wire::msg::now_ns());
+        if poison {
+            s.payload_mut().agents[0].obs[5][1] = f32::NAN;
+        }
+        windows.send(s).unwrap();
+    }
+    let (status, log) = run.finish();
+    drop(guard);
+    drop(windows);
+    assert!(status.success(), "kigan run failed:\n{log}");
+    let r = report_of(&report);
+    let m = &r.metrics;
+    let infer = account(&r, "infer");
+    assert!(m.complete, "{r:?}");
+    assert_eq!(infer.rejected, 3, "{infer:?}");
+    assert_eq!(infer.rejected_by.foreign_publisher, 3, "{infer:?}");
+    let assembled = windows_of(&r);
+    assert_eq!(infer.received, assembled + 3, "{infer:?}");
+    assert_eq!(m.predictions, assembled, "{r:?}");
+    assert_eq!(m.scored, scorable, "{r:?}");
+    assert_eq!(m.duplicates, 0, "{r:?}");
+    assert_eq!(m.dropped.total, 0, "{:?}", m.dropped);
+    assert_eq!(
+        log.matches("rejected_by.foreign_publisher, not logged")
+            .count(),
+        1,
+        "logged once:\n{log}"
+    );
+}
+
 // ---------------------------------------------------------------------------------
 // KI-GAN checkpoints in the live pipeline: served from the first window, hot-reloaded
 // mid-run, a broken one ignored.

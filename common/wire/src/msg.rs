@@ -93,11 +93,14 @@ pub enum Reason {
     DuplicateAgent,
     /// A batch the forecaster failed on after every check passed.
     ForecastFailed,
+    /// Under resending delivery: a window from a publisher other than the stage's
+    /// producer (whose sequence numbers would be taken for the producer's).
+    ForeignPublisher,
 }
 
 impl Reason {
     /// Every reason, in counter order.
-    pub const ALL: [Reason; 9] = [
+    pub const ALL: [Reason; 10] = [
         Reason::LayoutVersion,
         Reason::OverCapacity,
         Reason::NonFinite,
@@ -107,6 +110,7 @@ impl Reason {
         Reason::OutOfOrder,
         Reason::DuplicateAgent,
         Reason::ForecastFailed,
+        Reason::ForeignPublisher,
     ];
 
     /// The counter's name in the report.
@@ -121,6 +125,7 @@ impl Reason {
             Reason::OutOfOrder => "out_of_order",
             Reason::DuplicateAgent => "duplicate_agent",
             Reason::ForecastFailed => "forecast_failed",
+            Reason::ForeignPublisher => "foreign_publisher",
         }
     }
 }
