@@ -445,18 +445,24 @@ fn pid_in(line: &str) -> u32 {
 
 /// SIGKILLs the infer stage of `run` once replay has started, then waits for the run
 /// to end (under a watchdog): its exit status, its log and the killed pid.
-fn kill_infer_once_replay_runs(mut run: Launched, what: &str) -> (ExitStatus, String, u32) {
+fn kill_infer_once_replay_runs(run: Launched, what: &str) -> (ExitStatus, String, u32) {
+    kill_once_replay_runs(run, "infer", what)
+}
+
+/// SIGKILLs `stage` once replay has started; returns how the launcher ended, its log and
+/// the killed pid.
+fn kill_once_replay_runs(mut run: Launched, stage: &str, what: &str) -> (ExitStatus, String, u32) {
     let watchdog_guard = watchdog(run.child.id(), format!("kigan run ({what})"));
-    let infer = run
-        .wait_for_line("started infer (pid")
-        .expect("launcher started infer");
-    let infer_pid = pid_in(&infer);
+    let started = run
+        .wait_for_line(&format!("started {stage} (pid"))
+        .expect("launcher started the stage");
+    let pid = pid_in(&started);
     run.wait_for_line("started replay (pid")
         .expect("launcher started replay");
-    signal(infer_pid, libc::SIGKILL);
+    signal(pid, libc::SIGKILL);
     let (status, log) = run.finish();
     drop(watchdog_guard);
-    (status, log, infer_pid)
+    (status, log, pid)
 }
 
 #[test]
@@ -675,17 +681,10 @@ fn oversized_window_is_rejected_by_infer() {
     drop(windows);
 }
 
-/// A rogue publisher (this test process) sends into a running pipeline's window service
-/// a window with a NaN position, one with a phase code outside KI-GAN's table and then a
-/// good window of the same recording (a copy of one assemble also sends). Infer must
-/// reject and count the first two — each reason logged once — and go on: the good one
-/// is forecast and scored, and so is every window assemble sends after them.
-#[test]
-fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = write_arc_recording(dir.path(), 6, 150);
-    let ds = Dataset::load(&data).unwrap();
-    let ckpt = write_checkpoint(&dir.path().join("ckpt"), 1, ds.dt_s, false);
+/// The arc recording of the poison tests (6 agents, 150 frames), a good window of it (a
+/// copy of one assemble also sends) and how many agent-windows of it CV can score.
+fn poison_recording(dir: &Path) -> (PathBuf, SceneWindow, u64) {
+    let data = write_arc_recording(dir, 6, 150);
     let (obs, pred) = (12, 12);
     let cfg = WindowConfig {
         obs_len: obs,
@@ -694,9 +693,71 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
         max_agents: MAX_AGENTS,
         with_future: true,
     };
+    let ds = Dataset::load(&data).unwrap();
     let (offline, _) = Assembler::run_all(cfg, &ds.frames).expect("offline windows");
-    let good = &offline[offline.len() / 3];
+    let good = offline[offline.len() / 3].clone();
     let (scorable, _, _) = offline_cv(&data, obs, pred);
+    (data, good, scorable)
+}
+
+/// A rogue publisher (this test process) on the window service of a running pipeline,
+/// connected to its infer.
+fn rogue_windows(prefix: &str) -> (iceoryx2::prelude::Node<ipc::Ipc>, Outlet<Window>) {
+    let names = Names::new(prefix);
+    let node = ipc::node("kigan-test-rogue").unwrap();
+    let windows = Outlet::<Window>::open(&node, &names, &WINDOWS, Delivery::Lossless).unwrap();
+    assert_eq!(
+        windows.connect(Duration::from_secs(60)).unwrap(),
+        1,
+        "{prefix}: infer is subscribed"
+    );
+    (node, windows)
+}
+
+/// Sends a copy of `good`, spoilt by `poison` if given.
+fn send_copy(windows: &mut Outlet<Window>, good: &SceneWindow, poison: Option<fn(&mut Window)>) {
+    let mut s = windows.loan().unwrap();
+    fill_window(s.payload_mut(), good, 0, kigan_wire::msg::now_ns());
+    if let Some(p) = poison {
+        p(s.payload_mut());
+    }
+    windows.send(s).unwrap();
+}
+
+/// Waits for a run a rogue publisher sent into: it must end with exit status 0 and a
+/// complete report. Returns the report and the launcher's log.
+fn finish_rogue(
+    run: Launched,
+    guard: mpsc::Sender<()>,
+    windows: Outlet<Window>,
+    report: &Path,
+    what: &str,
+) -> (RunReport, String) {
+    let (status, log) = run.finish();
+    drop(guard);
+    drop(windows);
+    assert!(status.success(), "{what}: kigan run failed:\n{log}");
+    let r = report_of(report);
+    assert!(r.metrics.complete, "{what}: {r:?}");
+    (r, log)
+}
+
+fn nan_position(w: &mut Window) {
+    w.agents[0].obs[5][1] = f32::NAN;
+}
+
+/// A rogue publisher (this test process) sends into a running pipeline's window service
+/// a window with a NaN position, one with a phase code outside KI-GAN's table and then a
+/// good window of the same recording (a copy of one assemble also sends). Infer must
+/// reject and count the first two — each reason logged once — and go on: the good one
+/// is forecast and scored, and so is every window assemble sends after them.
+#[test]
+fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, good, scorable) = poison_recording(dir.path());
+    let good = &good;
+    let dt_s = Dataset::load(&data).unwrap().dt_s;
+    let ckpt = write_checkpoint(&dir.path().join("ckpt"), 1, dt_s, false);
     for (path, model) in [("cv", None), ("ki-gan", Some(&ckpt))] {
         let prefix = Prefix::new(&format!("poison-{path}"));
         let report = dir.path().join(format!("r-{path}.json"));
@@ -719,41 +780,17 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
         run.wait_for_line("started replay (pid")
             .expect("launcher started replay");
 
-        let names = Names::new(&prefix.0);
-        let node = ipc::node("kigan-test-rogue").unwrap();
-        let mut windows =
-            Outlet::<Window>::open(&node, &names, &WINDOWS, Delivery::Lossless).unwrap();
-        assert_eq!(
-            windows.connect(Duration::from_secs(60)).unwrap(),
-            1,
-            "{path}: infer is subscribed"
-        );
-        let send = |windows: &mut Outlet<Window>, poison: Option<fn(&mut Window)>| {
-            let mut s = windows.loan().unwrap();
-            fill_window(s.payload_mut(), good, 0, kigan_wire::msg::now_ns());
-            if let Some(p) = poison {
-                p(s.payload_mut());
-            }
-            windows.send(s).unwrap();
-        };
-        fn nan_position(w: &mut Window) {
-            w.agents[0].obs[5][1] = f32::NAN;
-        }
+        let (_node, mut windows) = rogue_windows(&prefix.0);
         fn phase_out_of_range(w: &mut Window) {
             w.phases[3] = 9;
         }
-        send(&mut windows, Some(nan_position));
-        send(&mut windows, Some(phase_out_of_range));
-        send(&mut windows, None);
+        send_copy(&mut windows, good, Some(nan_position));
+        send_copy(&mut windows, good, Some(phase_out_of_range));
+        send_copy(&mut windows, good, None);
 
-        let (status, log) = run.finish();
-        drop(guard);
-        drop(windows);
-        assert!(status.success(), "{path}: kigan run failed:\n{log}");
-        let r = report_of(&report);
+        let (r, log) = finish_rogue(run, guard, windows, &report, path);
         let m = &r.metrics;
         let infer = account(&r, "infer");
-        assert!(m.complete, "{path}: {r:?}");
         assert_eq!(infer.rejected, 2, "{path}: {infer:?}");
         assert_eq!(infer.rejected_by.non_finite, 1, "{path}: {infer:?}");
         assert_eq!(infer.rejected_by.phase_code, 1, "{path}: {infer:?}");
@@ -798,19 +835,7 @@ fn poison_windows_are_rejected_and_the_pipeline_keeps_serving() {
 #[test]
 fn a_second_window_publisher_is_refused_under_resending_delivery() {
     let dir = tempfile::tempdir().unwrap();
-    let data = write_arc_recording(dir.path(), 6, 150);
-    let (obs, pred) = (12, 12);
-    let cfg = WindowConfig {
-        obs_len: obs,
-        pred_len: pred,
-        stride: 1,
-        max_agents: MAX_AGENTS,
-        with_future: true,
-    };
-    let ds = Dataset::load(&data).unwrap();
-    let (offline, _) = Assembler::run_all(cfg, &ds.frames).expect("offline windows");
-    let good = &offline[offline.len() / 3];
-    let (scorable, _, _) = offline_cv(&data, obs, pred);
+    let (data, good, scorable) = poison_recording(dir.path());
     let prefix = Prefix::new("rogue-resend");
     let report = dir.path().join("r.json");
     let mut run = launch(
@@ -833,26 +858,13 @@ fn a_second_window_publisher_is_refused_under_resending_delivery() {
     run.wait_for_line("started replay (pid")
         .expect("launcher started replay");
     wait_for_predictions(&mut run);
-    let names = Names::new(&prefix.0);
-    let node = ipc::node("kigan-test-rogue-resend").unwrap();
-    let mut windows = Outlet::<Window>::open(&node, &names, &WINDOWS, Delivery::Lossless).unwrap();
-    assert_eq!(windows.connect(Duration::from_secs(60)).unwrap(), 1);
-    for poison in [false, true, false] {
-        let mut s = windows.loan().unwrap();
-        fill_window(s.payload_mut(), good, 0, kigan_wire::msg::now_ns());
-        if poison {
-            s.payload_mut().agents[0].obs[5][1] = f32::NAN;
-        }
-        windows.send(s).unwrap();
-    }
-    let (status, log) = run.finish();
-    drop(guard);
-    drop(windows);
-    assert!(status.success(), "kigan run failed:\n{log}");
-    let r = report_of(&report);
+    let (_node, mut windows) = rogue_windows(&prefix.0);
+    send_copy(&mut windows, &good, None);
+    send_copy(&mut windows, &good, Some(nan_position));
+    send_copy(&mut windows, &good, None);
+    let (r, log) = finish_rogue(run, guard, windows, &report, "resend");
     let m = &r.metrics;
     let infer = account(&r, "infer");
-    assert!(m.complete, "{r:?}");
     assert_eq!(infer.rejected, 3, "{infer:?}");
     assert_eq!(infer.rejected_by.foreign_publisher, 3, "{infer:?}");
     let assembled = windows_of(&r);
@@ -1603,25 +1615,37 @@ fn wait_for_predictions(run: &mut Launched) {
 /// time, with the CV baseline; `stage` is killed with SIGKILL once predictions flow.
 /// Returns the report, the killed pid and the launcher's log.
 fn run_and_kill(stage: &str) -> (RunReport, u32, String) {
+    run_and_kill_with(&[], 21, stage, false)
+}
+
+/// [`run_and_kill`] with `extra` flags, the recording of `seed`, and (`stop_first`) the
+/// stage stopped with SIGSTOP for 1.5 s before it is killed, so that its input piles up
+/// unanswered. Checks what every such run must show: exit status 0, the launcher's
+/// restart line, no services left, one restart of `stage` and none of the others.
+fn run_and_kill_with(
+    extra: &[&str],
+    seed: u64,
+    stage: &str,
+    stop_first: bool,
+) -> (RunReport, u32, String) {
     let dir = tempfile::tempdir().unwrap();
-    let data = generated_recording(dir.path(), 21, 0.5);
-    let prefix = Prefix::new(&format!("restart-{stage}"));
+    let data = generated_recording(dir.path(), seed, 0.5);
+    let prefix = Prefix::new(&format!("restart-{stage}-{seed}"));
     let report = dir.path().join("r.json");
-    let mut run = launch(
-        &[
-            "--speed",
-            "2",
-            "--rolling-s",
-            "1",
-            "--grace-s",
-            "3",
-            "--prefix",
-            &prefix.0,
-            "--report",
-            report.to_str().unwrap(),
-        ],
-        &data,
-    );
+    let mut args = extra.to_vec();
+    args.extend([
+        "--speed",
+        "2",
+        "--rolling-s",
+        "1",
+        "--grace-s",
+        "3",
+        "--prefix",
+        &prefix.0,
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    let mut run = launch(&args, &data);
     let watchdog_guard = watchdog(run.child.id(), format!("kigan run (kill {stage})"));
     let started = run
         .wait_for_line(&format!("started {stage} (pid"))
@@ -1632,6 +1656,10 @@ fn run_and_kill(stage: &str) -> (RunReport, u32, String) {
             .expect("launcher started replay");
     }
     wait_for_predictions(&mut run);
+    if stop_first {
+        signal(pid, libc::SIGSTOP);
+        std::thread::sleep(Duration::from_millis(1500));
+    }
     signal(pid, libc::SIGKILL);
     let restarted = run
         .wait_for_line(&format!("started {stage} (pid"))
@@ -1839,33 +1867,38 @@ fn a_consumer_that_joins_after_the_end_of_stream_still_gets_it() {
 /// Under `--restart never` a live run still stops at the first dead stage.
 #[test]
 fn restart_never_stops_a_live_run() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = generated_recording(dir.path(), 22, 0.5);
-    let prefix = Prefix::new("restart-never");
-    let run = launch(
-        &[
-            "--restart",
-            "never",
-            "--speed",
-            "1",
-            "--rolling-s",
-            "0",
-            "--grace-s",
-            "3",
-            "--prefix",
-            &prefix.0,
-        ],
-        &data,
-    );
-    let (status, log, infer_pid) = kill_infer_once_replay_runs(run, "restart never");
-    assert!(!status.success(), "the run succeeded:\n{log}");
+    let (log, pid) = killed_stage_fails_the_run(&["--restart", "never"], 22, "infer");
     assert!(
         log.contains(&format!(
-            "stage infer (pid {infer_pid}) was killed by signal 9 (SIGKILL); stopping the other stages"
+            "stage infer (pid {pid}) was killed by signal 9 (SIGKILL); stopping the other stages"
         )),
         "{log}"
     );
+}
+
+/// A real-time run over a short generated recording (seed `seed`) with `flags`, in which
+/// `stage` is SIGKILLed once replay has started: the run must fail without restarting
+/// it. Returns the launcher's log and the killed pid.
+fn killed_stage_fails_the_run(flags: &[&str], seed: u64, stage: &str) -> (String, u32) {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), seed, 0.5);
+    let prefix = Prefix::new(&format!("no-restart-{stage}-{seed}"));
+    let mut args = flags.to_vec();
+    args.extend([
+        "--speed",
+        "1",
+        "--rolling-s",
+        "0",
+        "--grace-s",
+        "3",
+        "--prefix",
+        &prefix.0,
+    ]);
+    let run = launch(&args, &data);
+    let (status, log, pid) = kill_once_replay_runs(run, stage, &format!("kill {stage}"));
+    assert!(!status.success(), "the run succeeded:\n{log}");
     assert!(!log.contains("restarting it"), "{log}");
+    (log, pid)
 }
 
 /// `--lossless --restart on-failure`: infer is stopped (SIGSTOP, so that windows pile up
@@ -1874,55 +1907,13 @@ fn restart_never_stops_a_live_run() {
 /// exactly once: windows = predictions = scored + unscorable, nothing lost.
 #[test]
 fn killed_infer_in_a_lossless_run_loses_no_window() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = generated_recording(dir.path(), 24, 0.5);
-    let prefix = Prefix::new("lossless-restart");
-    let report = dir.path().join("r.json");
-    let mut run = launch(
-        &[
-            "--lossless",
-            "--restart",
-            "on-failure",
-            "--speed",
-            "2",
-            "--rolling-s",
-            "1",
-            "--grace-s",
-            "3",
-            "--prefix",
-            &prefix.0,
-            "--report",
-            report.to_str().unwrap(),
-        ],
-        &data,
+    let (r, _, _) = run_and_kill_with(
+        &["--lossless", "--restart", "on-failure"],
+        24,
+        "infer",
+        true,
     );
-    let guard = watchdog(run.child.id(), "kigan run (lossless, kill infer)".into());
-    let started = run
-        .wait_for_line("started infer (pid")
-        .expect("launcher started infer");
-    let pid = pid_in(&started);
-    run.wait_for_line("started replay (pid")
-        .expect("launcher started replay");
-    wait_for_predictions(&mut run);
-    signal(pid, libc::SIGSTOP);
-    std::thread::sleep(Duration::from_millis(1500));
-    signal(pid, libc::SIGKILL);
-    let restarted = run
-        .wait_for_line("started infer (pid")
-        .expect("launcher restarted infer");
-    assert_ne!(pid_in(&restarted), pid);
-    let (status, log) = run.finish();
-    drop(guard);
-    assert!(status.success(), "the run failed ({status}):\n{log}");
-    assert!(
-        prefix.leftovers().is_empty(),
-        "the run left services behind: {:?}",
-        prefix.leftovers()
-    );
-    let r = report_of(&report);
     let m = &r.metrics;
-    assert!(m.complete, "{r:?}");
-    assert_eq!(m.stages["infer"].restarts, Some(1), "{:?}", m.stages);
     assert_eq!(
         m.prediction_publishers.len(),
         2,
@@ -1957,41 +1948,12 @@ fn killed_infer_in_a_lossless_run_loses_no_window() {
 /// launcher says why.
 #[test]
 fn a_lossless_run_restarts_only_infer() {
-    let dir = tempfile::tempdir().unwrap();
-    let data = generated_recording(dir.path(), 23, 0.5);
-    let prefix = Prefix::new("lossless-assemble");
-    let mut run = launch(
-        &[
-            "--lossless",
-            "--restart",
-            "on-failure",
-            "--speed",
-            "1",
-            "--rolling-s",
-            "0",
-            "--grace-s",
-            "3",
-            "--prefix",
-            &prefix.0,
-        ],
-        &data,
-    );
-    let guard = watchdog(run.child.id(), "kigan run (lossless, kill assemble)".into());
-    let started = run
-        .wait_for_line("started assemble (pid")
-        .expect("launcher started assemble");
-    let pid = pid_in(&started);
-    run.wait_for_line("started replay (pid")
-        .expect("launcher started replay");
-    signal(pid, libc::SIGKILL);
-    let (status, log) = run.finish();
-    drop(guard);
-    assert!(!status.success(), "the run succeeded:\n{log}");
+    let flags = ["--lossless", "--restart", "on-failure"];
+    let (log, pid) = killed_stage_fails_the_run(&flags, 23, "assemble");
     assert!(
         log.contains(&format!(
             "stage assemble (pid {pid}) was killed by signal 9 (SIGKILL); under --lossless only infer is restarted"
         )),
         "{log}"
     );
-    assert!(!log.contains("restarting it"), "{log}");
 }
