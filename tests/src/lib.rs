@@ -34,44 +34,60 @@ pub fn bad_corpus() -> PathBuf {
     workspace_root().join("tests").join("data").join("bad")
 }
 
+/// Why the workspace binaries could not be built for the tests.
+#[derive(Debug, thiserror::Error)]
+pub enum BuildError {
+    #[error("cannot locate the test executable: {0}")]
+    Exe(#[source] std::io::Error),
+    #[error("cannot run cargo build: {0}")]
+    Spawn(#[source] std::io::Error),
+    #[error("cargo build --bins --tests failed:\n{stderr}")]
+    Failed { stderr: String },
+    #[error("cannot locate the target folder above {0}")]
+    TargetDir(PathBuf),
+}
+
 /// Path of a workspace binary (`kigan`, `kigan-train`, `kigan-bench`), built on first
 /// use with the same profile and feature set as the tests, so a test never runs a stale
 /// binary.
+///
+/// # Panics
+/// If the binaries cannot be built ([`BuildError`]): no test can run without them.
 pub fn bin(name: &str) -> PathBuf {
-    static BUILT: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    let dir = BUILT
-        .get_or_init(|| {
-            let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-            let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-            // `--tests` makes cargo resolve features with the dev-dependencies, as the
-            // `cargo test` that runs us did: without it the bins get another feature set
-            // and a fresh clone rebuilds burn and everything under it (7 min in CI).
-            let mut args = vec!["build", "--bins", "--tests", "--workspace"];
-            if exe.components().any(|c| c.as_os_str() == "release") {
-                args.push("--release");
-            }
-            let out = Command::new(cargo)
-                .current_dir(workspace_root())
-                .args(&args)
-                .output()
-                .map_err(|e| format!("cannot run cargo build: {e}"))?;
-            if !out.status.success() {
-                return Err(format!(
-                    "cargo build --bins --tests failed:\n{}",
-                    String::from_utf8_lossy(&out.stderr)
-                ));
-            }
-            // target/<profile>/deps/<test> → target/<profile>
-            let dir = exe
-                .parent()
-                .and_then(|p| p.parent())
-                .ok_or("cannot locate target dir")?
-                .to_path_buf();
-            Ok(dir)
-        })
-        .as_ref()
-        .unwrap_or_else(|e| panic!("{e}"));
-    dir.join(name)
+    static BUILT: OnceLock<Result<PathBuf, BuildError>> = OnceLock::new();
+    match BUILT.get_or_init(build_bins) {
+        Ok(dir) => dir.join(name),
+        Err(e) => panic!("{e}"),
+    }
+}
+
+/// Builds every workspace binary as the running `cargo test` would; returns the target
+/// folder of this profile.
+fn build_bins() -> Result<PathBuf, BuildError> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let exe = std::env::current_exe().map_err(BuildError::Exe)?;
+    // `--tests` makes cargo resolve features with the dev-dependencies, as the
+    // `cargo test` that runs us did: without it the bins get another feature set
+    // and a fresh clone rebuilds burn and everything under it (7 min in CI).
+    let mut args = vec!["build", "--bins", "--tests", "--workspace"];
+    if exe.components().any(|c| c.as_os_str() == "release") {
+        args.push("--release");
+    }
+    let out = Command::new(cargo)
+        .current_dir(workspace_root())
+        .args(&args)
+        .output()
+        .map_err(BuildError::Spawn)?;
+    if !out.status.success() {
+        return Err(BuildError::Failed {
+            stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+        });
+    }
+    // target/<profile>/deps/<test> → target/<profile>
+    exe.parent()
+        .and_then(|p| p.parent())
+        .map(Path::to_path_buf)
+        .ok_or(BuildError::TargetDir(exe.clone()))
 }
 
 /// Writes a small SinD-format recording (`Veh_smoothed_tracks.csv` + a constant
