@@ -460,6 +460,7 @@ impl Infer {
                 k: cfg.k,
                 matmul: cfg.matmul,
                 neighbours: cfg.neighbours,
+                max_batch: cfg.max_batch,
             };
             let mut failed = None;
             let mut serving = reload::Serving::BASELINE;

@@ -43,6 +43,9 @@ pub struct ModelSpec {
     /// Pool over each agent's this many nearest agents (`None`: as the checkpoint
     /// says; see `KiGanConfig::pool_neighbours`).
     pub neighbours: Option<usize>,
+    /// The most windows the stage forecasts in one batch (the scene counts warmed up on
+    /// a GPU, see [`ModelForecaster::with_shape_buckets`]).
+    pub max_batch: usize,
 }
 
 /// Why a checkpoint was not taken into service.
@@ -122,6 +125,9 @@ pub fn is_single(source: &Path) -> bool {
 const MIN_AGENT_BUCKET: usize = 8;
 /// Agent widths warmed up at load on a GPU (wider scenes compile on first use).
 const WARM_AGENT_BUCKETS: usize = 64;
+/// Agent widths warmed up for batches of several scenes (a batch's width is its widest
+/// scene's; wider batches compile on first use).
+const WARM_BATCH_AGENT_BUCKETS: usize = 32;
 
 /// The padded width for `n`: the next power of two, at least [`MIN_AGENT_BUCKET`].
 pub fn agent_bucket(n: usize) -> usize {
@@ -234,29 +240,38 @@ impl<B: Backend> ModelForecaster<B> {
     }
 
     /// Pads every batch to a power-of-two number of scenes and of agents (at least
-    /// [`MIN_AGENT_BUCKET`]) and runs one forecast per agent width up to
-    /// [`WARM_AGENT_BUCKETS`] now.
+    /// [`MIN_AGENT_BUCKET`]) and runs one forecast per shape bucket now: one scene at
+    /// every agent width up to [`WARM_AGENT_BUCKETS`], and every power-of-two scene
+    /// count up to `spec.max_batch` at the widths up to [`WARM_BATCH_AGENT_BUCKETS`].
     ///
     /// For a GPU backend: Burn/cubecl compile (and autotune) kernels for every new
     /// tensor shape, which stalled the first batch of each new agent count by up to
-    /// 2.7 s on an H100. With buckets, a scene's agent count only picks one of a few
-    /// shapes, all compiled here, off the hot path. Forecasts do not change (padding
-    /// invariance and keyed noise; tested). On a CPU padding is pure extra work, so
-    /// only the GPU path asks for this.
+    /// 2.7 s on an H100, and the first batch of each new scene count when a queue is
+    /// drained several windows at a time (an infer p99 of 1.9 s at max speed). With
+    /// buckets, a batch only picks one of a few shapes, all compiled here, off the hot
+    /// path. Forecasts do not change (padding invariance and keyed noise; tested). On a
+    /// CPU padding is pure extra work, so only the GPU path asks for this.
     pub fn with_shape_buckets(mut self, spec: &ModelSpec) -> Result<Self, LoadError> {
         self.shape_buckets = true;
         let k = spec.k.clamp(1, MAX_K);
+        let most_scenes = spec.max_batch.max(1).next_power_of_two();
+        let mut shapes = Vec::new();
         let mut width = MIN_AGENT_BUCKET;
         while width <= WARM_AGENT_BUCKETS {
-            let mut warm = HostBatch::zeroed(1, width, spec.obs_len);
-            for a in 0..width {
-                for t in 0..spec.obs_len {
-                    let i = a * spec.obs_len + t;
-                    warm.obs_xy[i * 2] = t as f32 * 0.5 + a as f32 * 3.0;
-                    warm.obs_motion[i * 4] = 5.0;
-                }
-                warm.mask[a] = 1.0;
+            shapes.push((1, width));
+            width *= 2;
+        }
+        let mut scenes = 2;
+        while scenes <= most_scenes {
+            let mut width = MIN_AGENT_BUCKET;
+            while width <= WARM_BATCH_AGENT_BUCKETS {
+                shapes.push((scenes, width));
+                width *= 2;
             }
+            scenes *= 2;
+        }
+        for (scenes, width) in shapes {
+            let warm = warm_batch(scenes, width, spec.obs_len);
             self.predictor
                 .predict(&warm, k)
                 .map_err(|source| LoadError::Warmup {
@@ -264,10 +279,23 @@ impl<B: Backend> ModelForecaster<B> {
                     agents: width,
                     source,
                 })?;
-            width *= 2;
         }
         Ok(self)
     }
+}
+
+/// A batch of `scenes` full scenes of `width` agents walking apart, for a warm-up.
+fn warm_batch(scenes: usize, width: usize, obs_len: usize) -> HostBatch {
+    let mut warm = HostBatch::zeroed(scenes, width, obs_len);
+    for a in 0..scenes * width {
+        for t in 0..obs_len {
+            let i = a * obs_len + t;
+            warm.obs_xy[i * 2] = t as f32 * 0.5 + (a % width) as f32 * 3.0;
+            warm.obs_motion[i * 4] = 5.0;
+        }
+        warm.mask[a] = 1.0;
+    }
+    warm
 }
 
 /// Loads `c` on the device `spec` names.
@@ -441,6 +469,7 @@ mod tests {
             k: 4,
             matmul: Default::default(),
             neighbours: None,
+            max_batch: 4,
         };
         let c = candidate(&dir).expect("readable").expect("a checkpoint");
         let mut plain = ModelForecaster::<NdArray>::load(&c, &spec, dev).expect("loads");
@@ -506,6 +535,7 @@ mod tests {
             k: 2,
             matmul: Default::default(),
             neighbours,
+            max_batch: 1,
         };
         let base = KiGanConfig::small()
             .with_obs_len(obs)
