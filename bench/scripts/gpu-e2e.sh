@@ -10,10 +10,11 @@
 #   BIN=cache/gpu-e2e OUT=$OUT bash bench/scripts/gpu-e2e.sh
 #
 # BIN holds `kigan` built with --features cuda (or a tarball of it). Knobs: MODEL
-# (models/synth-vehicles), MAX_S / LIVE_S (time limits of a max-speed / real-time run).
+# (models/synth-vehicles), MAX_S / LIVE_S (time limits of a max-speed / real-time run),
+# RUNS (which of cuda-max cpu-max cuda-1x to run; default all three).
 set -uo pipefail
 : "${BIN:=cache/gpu-e2e}" "${OUT:=/tmp/gpu-e2e-out}" "${MODEL:=models/synth-vehicles}"
-: "${MAX_S:=200}" "${LIVE_S:=100}"
+: "${MAX_S:=200}" "${LIVE_S:=100}" "${RUNS:=cuda-max cpu-max cuda-1x}"
 W=$(mktemp -d); mkdir -p "$OUT" "$W/bin"
 if ls "$BIN"/*.tar.xz > /dev/null 2>&1; then
   for f in "$BIN"/*.tar.xz; do tar -C "$W/bin" -xJf "$f"; done
@@ -29,15 +30,18 @@ step data
 "$K" synth --out "$W/test" --seed 2 --minutes 5 --realism drone > /dev/null
 "$K" synth --out "$W/live" --seed 2 --minutes 1 --realism drone > /dev/null
 for dev in cuda cpu; do
+  [[ " $RUNS " == *" $dev-max "* ]] || continue
   step "max speed, lossless, $dev"
   timeout "$MAX_S" "$K" run --device "$dev" --data "$W/test" --checkpoint "$MODEL" --lossless \
     --speed max --rolling-s 0 --report "$OUT/e2e-$dev-max.json" > /dev/null
   echo "exit $?"
 done
-step "real time, cuda"
-timeout "$LIVE_S" "$K" run --device cuda --data "$W/live" --checkpoint "$MODEL" --speed 1 \
-  --rolling-s 10 --report "$OUT/e2e-cuda-1x.json" > /dev/null
-echo "exit $?"
+if [[ " $RUNS " == *" cuda-1x "* ]]; then
+  step "real time, cuda"
+  timeout "$LIVE_S" "$K" run --device cuda --data "$W/live" --checkpoint "$MODEL" --speed 1 \
+    --rolling-s 10 --report "$OUT/e2e-cuda-1x.json" > /dev/null
+  echo "exit $?"
+fi
 python3 - "$OUT" <<'PY'
 import json, sys, os
 out = sys.argv[1]
