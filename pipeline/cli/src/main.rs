@@ -58,6 +58,7 @@ enum Cmd {
     /// Run the whole pipeline (replay, assemble, infer, metrics as separate processes).
     Run(stages::RunArgs),
     /// Train KI-GAN and write checkpoints (the same as the `kigan-train` binary).
+    #[command(args_override_self = true)]
     Train(kigan_trainer::cli::TrainArgs),
     /// Copy a checkpoint folder with the generator's weights at another precision.
     Convert(convert::ConvertArgs),
