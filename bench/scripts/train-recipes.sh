@@ -183,14 +183,13 @@ if [ "${FINISH_MIN:-0}" != 0 ]; then
   for n in "${first[@]}"; do
     names+=("$n")
     [ -f "$RUNS/$n/best" ] || continue
-    # The round's own rates replace any the recipe or ARGS name (the trainer takes a
-    # flag once).
-    args=$(recipe "$n" | sed -E 's/--lr-[gd] [^ ]+//g')
-    fbase=$(echo "$BASE" | sed -E 's/--lr-[gd] [^ ]+//g')
+    # The round's own rates come last, so they replace any the recipe or ARGS name (a
+    # flag given twice takes its last value; kigan-train built before ab100d9 refuses it).
+    args=$(recipe "$n")
     names+=("$n-fin")
     while [ "$PARALLEL" -gt 0 ] && [ "$(jobs -r | wc -l)" -ge "$PARALLEL" ]; do sleep 5; done
     # shellcheck disable=SC2086
-    ( RUST_LOG=info "$KT" $args --device $DEVICE $fbase --max-minutes "$FINISH_MIN" \
+    ( RUST_LOG=info "$KT" $args --device $DEVICE $BASE --max-minutes "$FINISH_MIN" \
         --lr-g "${FINISH_LR_G:-1e-4}" --lr-d "${FINISH_LR_D:-5e-5}" \
         --init-from "$RUNS/$n/$(cat "$RUNS/$n/best")" --out "$RUNS/$n-fin" \
         > "$RUNS/$n-fin.json" 2> "$RUNS/$n-fin.log"; echo "$(date +%T) $n-fin exit $?" ) &

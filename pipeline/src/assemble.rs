@@ -116,6 +116,12 @@ struct Resending {
 }
 
 impl Resending {
+    /// Gives `w` the sequence number it is about to be sent with and keeps a copy.
+    fn keep(&self, windows: &Outlet<Window>, w: &mut Window) {
+        w.header.seq = windows.next_seq();
+        self.unanswered.borrow_mut().keep(w);
+    }
+
     /// Takes the acknowledgements received, and sends every unacknowledged window again
     /// if a new infer process announced itself. Returns the windows sent again.
     fn serve(&self, windows: &Outlet<Window>) -> Result<u64, IpcError> {
@@ -141,10 +147,7 @@ impl Resending {
         windows.connect(ipc::CONNECT_TIMEOUT)?;
         let mut n = 0;
         for w in unanswered.iter() {
-            windows.resend_quiet(w)?;
-            // Woken per window: the burst may be longer than its buffer, and a sleeping
-            // infer would never make room.
-            windows.wake()?;
+            windows.resend(w)?;
             n += 1;
         }
         tracing::info!(
@@ -416,8 +419,7 @@ impl Assemble {
                     fill_window(w.payload_mut(), sw, rec, replay_ns);
                     w.payload_mut().stamps.assemble_ns = now_ns();
                     if let Some(r) = &self.resending {
-                        w.payload_mut().header.seq = self.windows.next_seq();
-                        r.unanswered.borrow_mut().keep(w.payload());
+                        r.keep(&self.windows, w.payload_mut());
                     }
                     match self.windows.send(w) {
                         Ok(_) => report.published += 1,
@@ -462,8 +464,7 @@ impl Assemble {
             if let Some(r) = &self.resending
                 && stopped.is_none()
             {
-                p.header.seq = self.windows.next_seq();
-                r.unanswered.borrow_mut().keep(p);
+                r.keep(&self.windows, p);
             }
         }
         match self.windows.send(w) {

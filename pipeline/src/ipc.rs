@@ -33,7 +33,7 @@
 //!   on-failure`) adds `<prefix>/acks`, metrics → assemble: cumulative acknowledgements
 //!   of the windows answered ([`Ack`]). Assemble keeps a copy of every window not yet
 //!   acknowledged and, when a new infer process announces itself on `<prefix>/ready`,
-//!   sends those again with their own sequence numbers ([`Outlet::resend_quiet`]);
+//!   sends those again with their own sequence numbers ([`Outlet::resend`]);
 //!   metrics scores each window once ([`Prediction::window_seq`]). Acknowledgements are
 //!   the one channel that overflows ([`ChannelSpec::overflow`]): a later one supersedes
 //!   an earlier one, so a full buffer gives up its oldest and the newest always arrives.
@@ -244,7 +244,7 @@ pub const STATS: ChannelSpec = ChannelSpec {
 };
 
 /// `<prefix>/acks`: metrics → assemble, only under resending delivery (see the module
-/// documentation). 32-byte payloads. Cumulative, so the one channel that overflows: the
+/// documentation). 24-byte payloads. Cumulative, so the one channel that overflows: the
 /// newest acknowledgement always gets in, and metrics never waits on assemble.
 pub const ACKS: ChannelSpec = ChannelSpec {
     name: "acks",
@@ -857,11 +857,12 @@ impl<T: Sequenced> Outlet<T> {
     }
 
     /// Sends a copy of `value` again, with the sequence number it carries (sent before),
-    /// without waking the subscribers (under lossless delivery a burst longer than a
-    /// subscriber's buffer must wake it as it goes) and without giving out a new number: for a
-    /// restarted consumer that joins mid-stream, which then sees one contiguous run of
-    /// numbers. Returns the number of subscribers it reached.
-    pub fn resend_quiet(&self, value: &T) -> Result<usize, IpcError> {
+    /// without giving out a new number, and wakes the subscribers: for a restarted
+    /// consumer that joins mid-stream, which then sees one contiguous run of numbers, and
+    /// for the end of stream repeated while lingering. Woken per sample, so a lossless
+    /// burst longer than a subscriber's buffer cannot stall on a sleeping consumer.
+    /// Returns the number of subscribers it reached.
+    pub fn resend(&self, value: &T) -> Result<usize, IpcError> {
         let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
             service: self.name.clone(),
             source: e.into(),
@@ -872,13 +873,15 @@ impl<T: Sequenced> Outlet<T> {
             std::ptr::copy_nonoverlapping(value, s.payload_mut().as_mut_ptr(), 1);
             s.assume_init()
         };
-        s.send().map_err(|e| match stop::requested() {
+        let n = s.send().map_err(|e| match stop::requested() {
             Some(sig) => IpcError::Stopped(sig, self.name.clone()),
             None => IpcError::Send {
                 service: self.name.clone(),
                 source: e.into(),
             },
-        })
+        })?;
+        self.wake()?;
+        Ok(n)
     }
 
     /// Wakes the subscribers.
@@ -1043,25 +1046,10 @@ impl<T: Sequenced> Outlet<T> {
     /// Sends the copy of the end of stream again (same sequence number; a full
     /// subscriber buffer drops it under lossy delivery) and wakes the subscribers.
     fn repeat_eos(&self) -> Result<(), IpcError> {
-        let eos = self.eos.borrow();
-        let Some(eos) = eos.as_ref() else {
-            return Ok(());
-        };
-        let mut s = self.publisher.loan_uninit().map_err(|e| IpcError::Loan {
-            service: self.name.clone(),
-            source: e.into(),
-        })?;
-        // SAFETY: `T: Pod`; copying every byte of a valid `T` into the payload initialises
-        // it completely, so `assume_init` is sound.
-        let s = unsafe {
-            std::ptr::copy_nonoverlapping(eos.as_ref(), s.payload_mut().as_mut_ptr(), 1);
-            s.assume_init()
-        };
-        s.send().map_err(|e| IpcError::Send {
-            service: self.name.clone(),
-            source: e.into(),
-        })?;
-        self.wake()
+        match self.eos.borrow().as_ref() {
+            Some(eos) => self.resend(eos).map(|_| ()),
+            None => Ok(()),
+        }
     }
 }
 

@@ -1015,7 +1015,7 @@ impl Metrics {
         let (mut frames_dropped, mut preds_dropped) = (0, 0);
         let mut answers = Answers::default();
         let mut acked_below = 0;
-        let (mut duplicates, mut passed_over, mut answered) = (0u64, 0u64, 0u64);
+        let (mut duplicates, mut passed_over) = (0u64, 0u64);
         tracing::info!(
             frames = self.frames.name(),
             predictions = self.predictions.name(),
@@ -1059,7 +1059,6 @@ impl Metrics {
                             duplicates += 1;
                             continue;
                         }
-                        answered += 1;
                         if ipc::is_passed_over(p) {
                             passed_over += 1;
                             continue;
@@ -1080,7 +1079,6 @@ impl Metrics {
                         end_of_stream: u32::from(preds_eos),
                         seq: 0,
                         answered_below: acked_below,
-                        answered,
                     };
                     match acks.send_value(&ack) {
                         Ok(_) => {}

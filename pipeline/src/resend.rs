@@ -6,7 +6,7 @@
 //!
 //! A pure component: the assemble stage copies each window in before sending it,
 //! feeds it the acknowledgements it receives, and, when a new infer announces itself,
-//! sends [`Unanswered::iter`] again with [`crate::ipc::Outlet::resend_quiet`]. The bound
+//! sends [`Unanswered::iter`] again with [`crate::ipc::Outlet::resend`]. The bound
 //! ([`Unanswered::is_full`]) is backpressure: assemble waits for acknowledgements
 //! before it publishes more.
 //!

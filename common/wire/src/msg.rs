@@ -16,7 +16,7 @@
 //! | [`Frame`] | [`MAX_AGENTS`] agents | 10,312 B |
 //! | [`Window`] | [`MAX_AGENTS`] agents × [`MAX_OBS`] steps | 77,912 B |
 //! | [`Prediction`] | [`MAX_K`] × [`MAX_PRED`] × [`MAX_AGENTS`] positions | 738,648 B |
-//! | [`Ack`] | one cumulative acknowledgement | 32 B |
+//! | [`Ack`] | one cumulative acknowledgement | 24 B |
 
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::prelude::ZeroCopySend;
@@ -457,8 +457,6 @@ pub struct Ack {
     pub seq: u64,
     /// Every window with a smaller sequence number is answered.
     pub answered_below: u64,
-    /// Windows answered so far, each counted once.
-    pub answered: u64,
 }
 
 impl Ack {
@@ -493,7 +491,7 @@ mod tests {
         assert_eq!(size_of::<Frame>(), 10_312);
         assert_eq!(size_of::<Window>(), 77_912);
         assert_eq!(size_of::<Prediction>(), 738_648);
-        assert_eq!(size_of::<Ack>(), 32);
+        assert_eq!(size_of::<Ack>(), 24);
     }
 
     #[test]
