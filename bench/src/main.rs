@@ -7,6 +7,7 @@ mod fuzz_cmd;
 mod infer;
 mod ipc;
 mod soak;
+mod soak_faults;
 
 /// Benchmarks of the KI-GAN stack.
 #[derive(Debug, Parser)]

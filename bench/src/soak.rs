@@ -20,6 +20,7 @@ use anyhow::{Context, Result, bail, ensure};
 use serde::Serialize;
 
 use crate::e2e::{command_line, default_cache, show_command, sibling_exe};
+use crate::soak_faults as inject;
 use kigan_pipeline::cache::{self, Recipe};
 use kigan_pipeline::launcher::RunReport;
 use kigan_pipeline::plot::{SeriesPanel, plot_time_series};
@@ -34,11 +35,19 @@ pub struct SoakArgs {
     /// Traffic density of the generated recording (multiple of SinD Tianjin's).
     #[arg(long, default_value_t = 3.0)]
     pub density: f64,
-    /// SIGKILL one stage every this many seconds, in turn infer, assemble, metrics,
-    /// replay (0: no faults). None is killed in the last 3 minutes, so the run ends on
-    /// settled processes.
-    #[arg(long, default_value_t = 240.0)]
-    pub kill_every_s: f64,
+    /// One fault every this many seconds, in the turn of [`SCHEDULE`]: a SIGKILL of
+    /// infer, a truncated checkpoint, a SIGKILL of assemble, a rogue publisher, of
+    /// metrics, the checkpoint folder read-only for `--read-only-s`, of replay (0: no
+    /// faults). None starts in the last 3 minutes, so the run ends on settled processes.
+    #[arg(long, alias = "kill-every-s", default_value_t = 200.0)]
+    pub fault_every_s: f64,
+    /// Seconds the checkpoint folder stays read-only.
+    #[arg(long, default_value_t = 90.0)]
+    pub read_only_s: f64,
+    /// After the live run, a lossless one (`--lossless --restart on-failure`) over the
+    /// recording at this speed, its infer SIGKILLed twice: nothing may be lost (0: none).
+    #[arg(long, default_value_t = 2.0)]
+    pub lossless_speed: f64,
     /// Seconds of warm-up: the memory reference is the minute after it. The default
     /// covers the metrics stage's ground-truth buffer filling (4,096 frames, 410 s at
     /// SinD's 10 Hz).
@@ -65,6 +74,16 @@ pub const ROLES: [&str; 6] = [
 ];
 /// The stages killed in turn.
 const KILLED: [&str; 4] = ["infer", "assemble", "metrics", "replay"];
+/// The faults in turn: every kill, with the other faults between them.
+pub const SCHEDULE: [&str; 7] = [
+    "infer",
+    inject::TRUNCATED,
+    "assemble",
+    inject::ROGUE,
+    "metrics",
+    inject::READ_ONLY,
+    "replay",
+];
 
 /// What `/proc/<pid>/stat` says that a soak needs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -349,12 +368,56 @@ pub fn summarise(samples: &[Sample], warmup_s: f64, quiet: &dyn Fn(f64) -> bool)
     }
 }
 
-/// A kill of the schedule.
+/// A fault of the schedule: a kill (`stage` names the stage) or one of
+/// [`inject`]'s (`stage` names the fault).
 #[derive(Debug, Clone, Serialize, serde::Deserialize)]
 struct Fault {
     t: f64,
     stage: String,
+    /// The killed process; for the other faults the process that must survive it.
     pid: i32,
+    /// What was done (the truncated checkpoint's version, ...) or why it could not be.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    detail: Option<String>,
+    /// For the other faults: the log lines that show the pipeline saw it, and whether
+    /// the process that had to survive it was the same 20 s later.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    logged: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    survived: Option<bool>,
+}
+
+/// Starts `kigan run` on `rec` serving (and training into) `ckpt` under `prefix` with
+/// `extra` flags, its report to `report` and its output to `log`. Returns the child and
+/// its command line.
+fn start_run(
+    kigan: &Path,
+    rec: &Path,
+    ckpt: &Path,
+    prefix: &str,
+    extra: &[&str],
+    report: &Path,
+    log: &Path,
+) -> Result<(std::process::Child, String)> {
+    let out = File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
+    let mut cmd = Command::new(kigan);
+    cmd.arg("run")
+        .arg("--data")
+        .arg(rec)
+        .arg("--checkpoint")
+        .arg(ckpt)
+        .args(["--prefix", prefix])
+        .args(extra)
+        .arg("--report")
+        .arg(report)
+        .stdin(Stdio::null())
+        .stdout(out.try_clone()?)
+        .stderr(out);
+    let shown = show_command(&cmd);
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("cannot start `{shown}`"))?;
+    Ok((child, shown))
 }
 
 /// The soak: generate (or reuse) the recording, start `kigan run` live with a trainer,
@@ -368,8 +431,8 @@ pub fn run(a: &SoakArgs) -> Result<()> {
         "--minutes must be positive"
     );
     ensure!(
-        a.kill_every_s >= 0.0,
-        "--kill-every-s must be 0 or positive"
+        a.fault_every_s >= 0.0,
+        "--fault-every-s must be 0 or positive"
     );
     let kigan = sibling_exe("kigan", &a.kigan)?;
     let cache_root = a.cache.clone().unwrap_or_else(default_cache);
@@ -391,26 +454,22 @@ pub fn run(a: &SoakArgs) -> Result<()> {
     let report_path = a.out.join("report.json");
     let _ = std::fs::remove_file(&report_path);
     let log_path = a.out.join("run.log");
-    let log =
-        File::create(&log_path).with_context(|| format!("cannot create {}", log_path.display()))?;
-    let mut cmd = Command::new(&kigan);
-    cmd.arg("run")
-        .arg("--data")
-        .arg(&rec)
-        .arg("--checkpoint")
-        .arg(&ckpt)
-        .args(["--train", "--promote", "latest", "--loop", "--speed", "1"])
-        .args(["--restart", "on-failure", "--restart-budget", "20"])
-        .arg("--report")
-        .arg(&report_path)
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log);
-    let shown = show_command(&cmd);
+    let prefix = format!("kigan-soak/{}", std::process::id());
+    let live = [
+        "--train",
+        "--promote",
+        "latest",
+        "--loop",
+        "--speed",
+        "1",
+        "--restart",
+        "on-failure",
+        "--restart-budget",
+        "20",
+    ];
+    let (mut child, shown) =
+        start_run(&kigan, &rec, &ckpt, &prefix, &live, &report_path, &log_path)?;
     eprintln!("soak: {shown}");
-    let mut child = cmd
-        .spawn()
-        .with_context(|| format!("cannot start `{shown}`"))?;
     let root = child.id() as i32;
     // SAFETY: sysconf has no preconditions; it only reads a system constant.
     let tick_hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
@@ -419,11 +478,12 @@ pub fn run(a: &SoakArgs) -> Result<()> {
     let mut samples_file = File::create(a.out.join("samples.jsonl"))?;
     let mut samples = Vec::new();
     let mut faults: Vec<Fault> = Vec::new();
-    let mut next_kill = if a.kill_every_s > 0.0 {
-        a.kill_every_s
+    let mut next_fault = if a.fault_every_s > 0.0 {
+        a.fault_every_s
     } else {
         f64::INFINITY
     };
+    let mut read_only: Option<(inject::ReadOnly, f64)> = None;
     let mut exited_early = None;
     let mut shm_before = shm_names();
     while t0.elapsed().as_secs_f64() < total {
@@ -434,22 +494,51 @@ pub fn run(a: &SoakArgs) -> Result<()> {
         }
         let t = t0.elapsed().as_secs_f64();
         let s = sample(root, t, tick_hz, &mut shm_before);
-        if t >= next_kill && t < total - 180.0 {
-            let stage = KILLED[faults.len() % KILLED.len()];
-            if let Some(p) = s.procs.iter().find(|p| p.role == stage) {
-                send_signal(p.pid, libc::SIGKILL);
-                eprintln!("soak: {t:.0} s: SIGKILL {stage} (pid {})", p.pid);
-                faults.push(Fault {
-                    t,
-                    stage: stage.to_string(),
-                    pid: p.pid,
-                });
+        if read_only.as_ref().is_some_and(|(_, until)| t >= *until) {
+            read_only = None;
+            eprintln!("soak: {t:.0} s: {} writable again", ckpt.display());
+        }
+        if t >= next_fault && t < total - 180.0 {
+            let stage = SCHEDULE[faults.len() % SCHEDULE.len()];
+            let pid_of = |role: &str| s.procs.iter().find(|p| p.role == role).map(|p| p.pid);
+            let mut fault = Fault {
+                t,
+                stage: stage.to_string(),
+                pid: 0,
+                detail: None,
+                logged: None,
+                survived: None,
+            };
+            if let Some((role, _)) = inject::expected(stage) {
+                fault.pid = pid_of(role).unwrap_or(0);
+                let done = match stage {
+                    inject::TRUNCATED => {
+                        inject::truncated_checkpoint(&ckpt).map(|v| format!("v{v}"))
+                    }
+                    inject::ROGUE => inject::rogue_windows(&prefix, 12).map(|n| {
+                        format!("2 windows (a NaN position, phase code 9) to {n} subscriber(s)")
+                    }),
+                    _ => inject::ReadOnly::set(&ckpt).map(|g| {
+                        read_only = Some((g, t + a.read_only_s));
+                        format!("{} read-only for {:.0} s", ckpt.display(), a.read_only_s)
+                    }),
+                };
+                let detail = done.unwrap_or_else(|e| format!("not injected: {e:#}"));
+                eprintln!("soak: {t:.0} s: {stage}: {detail}");
+                fault.detail = Some(detail);
+                faults.push(fault);
+            } else if let Some(pid) = pid_of(stage) {
+                send_signal(pid, libc::SIGKILL);
+                eprintln!("soak: {t:.0} s: SIGKILL {stage} (pid {pid})");
+                fault.pid = pid;
+                faults.push(fault);
             }
-            next_kill += a.kill_every_s;
+            next_fault += a.fault_every_s;
         }
         writeln!(samples_file, "{}", serde_json::to_string(&s)?)?;
         samples.push(s);
     }
+    drop(read_only);
     if let Some(status) = exited_early {
         bail!(
             "soak: kigan run ended by itself after {:.0} s ({status}); see {}",
@@ -471,11 +560,30 @@ pub fn run(a: &SoakArgs) -> Result<()> {
     };
     // Stopped by the SIGINT sent above: `kigan run` exits 128 + 2 after a clean stop.
     let exit_ok = status.success() || status.code() == Some(128 + libc::SIGINT);
+    let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+    for f in &mut faults {
+        if let Some((role, needle)) = inject::expected(&f.stage) {
+            f.logged = Some(inject::evidence(&log, needle));
+            // The same process 20 s later (or at the last sample before the end).
+            let later = samples
+                .iter()
+                .find(|s| s.t >= f.t + 20.0)
+                .or(samples.last())
+                .and_then(|s| s.procs.iter().find(|p| p.role == role));
+            f.survived = Some(f.pid != 0 && later.is_some_and(|p| p.pid == f.pid));
+        }
+    }
+    let lossless = if a.lossless_speed > 0.0 {
+        Some(lossless_segment(a, &kigan, &rec, &ckpt, tick_hz)?)
+    } else {
+        None
+    };
     let run = RunRecord {
         command: command_line(),
         run: shown,
         faults,
         exit_ok,
+        lossless,
     };
     std::fs::write(a.out.join("run.json"), serde_json::to_string_pretty(&run)?)?;
     judge(a, &run, &samples)
@@ -490,6 +598,94 @@ struct RunRecord {
     run: String,
     faults: Vec<Fault>,
     exit_ok: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    lossless: Option<LosslessRecord>,
+}
+
+/// The lossless segment: its command, the kills and how it ended.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+struct LosslessRecord {
+    run: String,
+    kills: Vec<Fault>,
+    exit_ok: bool,
+    seconds: f64,
+}
+
+/// Seconds into the lossless segment at which its infer is SIGKILLed.
+const LOSSLESS_KILLS_S: [f64; 2] = [40.0, 90.0];
+
+/// `kigan run --lossless --restart on-failure` over the recording at
+/// `--lossless-speed`, serving the live run's last checkpoint, its infer SIGKILLed at
+/// [`LOSSLESS_KILLS_S`]; it runs to the recording's end. Its report is
+/// `lossless-report.json`, its log `lossless.log` in --out.
+fn lossless_segment(
+    a: &SoakArgs,
+    kigan: &Path,
+    rec: &Path,
+    ckpt: &Path,
+    tick_hz: f64,
+) -> Result<LosslessRecord> {
+    let report_path = a.out.join("lossless-report.json");
+    let _ = std::fs::remove_file(&report_path);
+    let log_path = a.out.join("lossless.log");
+    let prefix = format!("kigan-soak-lossless/{}", std::process::id());
+    let speed = a.lossless_speed.to_string();
+    let lossless = ["--lossless", "--restart", "on-failure", "--speed", &speed];
+    let (mut child, shown) = start_run(
+        kigan,
+        rec,
+        ckpt,
+        &prefix,
+        &lossless,
+        &report_path,
+        &log_path,
+    )?;
+    eprintln!("soak: lossless segment: {shown}");
+    let root = child.id() as i32;
+    let t0 = Instant::now();
+    let mut kills = Vec::new();
+    let mut shm = shm_names();
+    let status = loop {
+        std::thread::sleep(Duration::from_millis(500));
+        if let Some(st) = child.try_wait()? {
+            break st;
+        }
+        let t = t0.elapsed().as_secs_f64();
+        if t > 1200.0 {
+            send_signal(root, libc::SIGKILL);
+            bail!(
+                "soak: the lossless segment did not end within 20 minutes; see {}",
+                log_path.display()
+            );
+        }
+        if let Some(&at) = LOSSLESS_KILLS_S.get(kills.len())
+            && t >= at
+            && let Some(p) = sample(root, t, tick_hz, &mut shm)
+                .procs
+                .iter()
+                .find(|p| p.role == "infer")
+        {
+            send_signal(p.pid, libc::SIGKILL);
+            eprintln!(
+                "soak: lossless segment, {t:.0} s: SIGKILL infer (pid {})",
+                p.pid
+            );
+            kills.push(Fault {
+                t,
+                stage: "infer".into(),
+                pid: p.pid,
+                detail: None,
+                logged: None,
+                survived: None,
+            });
+        }
+    };
+    Ok(LosslessRecord {
+        run: shown,
+        kills,
+        exit_ok: status.success(),
+        seconds: t0.elapsed().as_secs_f64(),
+    })
 }
 
 fn render_again(a: &SoakArgs) -> Result<()> {
@@ -591,9 +787,12 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
     let _ = writeln!(
         o,
         "`{}`\n\nrunning `{cmd}` (density {}×, a trainer hot-reloading every checkpoint, \
-         a SIGKILL every {:.0} s in turn to infer, assemble, metrics and replay). \
+         a fault every {:.0} s in the turn {}). \
          Samples every second: `samples.jsonl`; picture: `soak.png`.\n",
-        run.command, a.density, a.kill_every_s
+        run.command,
+        a.density,
+        a.fault_every_s,
+        SCHEDULE.join(", ")
     );
     let _ = writeln!(
         o,
@@ -631,6 +830,28 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
         survived &= back >= killed;
         let _ = writeln!(o, "- {st}: killed {killed}×, restarted {back}×");
     }
+    for f in faults
+        .iter()
+        .filter(|f| inject::expected(&f.stage).is_some())
+    {
+        let (role, needle) = inject::expected(&f.stage).unwrap_or_default();
+        let ok = f.logged.unwrap_or(0) > 0 && f.survived == Some(true);
+        survived &= ok;
+        let _ = writeln!(
+            o,
+            "- {} at {:.0} s: {}; `{needle}` in the log {}×; {role} (pid {}) {} 20 s later",
+            f.stage,
+            f.t,
+            f.detail.as_deref().unwrap_or("–"),
+            f.logged.unwrap_or(0),
+            f.pid,
+            if f.survived == Some(true) {
+                "still serving"
+            } else {
+                "**gone**"
+            },
+        );
+    }
     if let Some(r) = report {
         let m = &r.metrics;
         let _ = writeln!(
@@ -639,11 +860,15 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
              forecasts; dropped {} (of which lost in infer restarts: {}); {} model \
              versions served; e2e latency p50 / p99 {:.1} / {:.1} ms; minADE {} (CV {}).",
             m.frames,
-            m.windows.unwrap_or(0),
+            m.windows
+                .map_or("– (no stage report from assemble)".into(), |w| w.to_string()),
             m.predictions,
             m.scored,
             m.dropped.total,
-            m.dropped.windows_lost_in_infer_restarts.unwrap_or(0),
+            m.dropped.windows_lost_in_infer_restarts.map_or(
+                "withdrawn after an assemble or metrics restart".into(),
+                |v| v.to_string()
+            ),
             m.model_versions.len(),
             m.latency_ms.p50,
             m.latency_ms.p99,
@@ -653,6 +878,39 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
     } else {
         let _ = writeln!(o, "\nNo report was written (see run.log).");
     }
+    let lossless_ok = run.lossless.as_ref().map(|l| {
+        let r = RunReport::read(&a.out.join("lossless-report.json")).ok();
+        let restarts = r.as_ref().map_or(0, |r| {
+            r.restarts.iter().filter(|e| e.stage.name() == "infer").count()
+        });
+        let _ = writeln!(o, "\nLossless segment: `{}`, {:.0} s, infer SIGKILLed {}× (at {}), restarted {restarts}×.", l.run, l.seconds, l.kills.len(),
+            l.kills.iter().map(|k| format!("{:.0} s", k.t)).collect::<Vec<_>>().join(", "));
+        match &r {
+            Some(r) => {
+                let m = &r.metrics;
+                let windows = m.windows.unwrap_or(0);
+                let lost = m.dropped.windows_lost_in_infer_restarts;
+                let _ = writeln!(
+                    o,
+                    "Its report: {windows} windows, {} predictions, dropped {}, lost in infer restarts {}.",
+                    m.predictions,
+                    m.dropped.total,
+                    lost.map_or("–".into(), |v| v.to_string())
+                );
+                l.exit_ok
+                    && restarts >= l.kills.len()
+                    && !l.kills.is_empty()
+                    && windows > 0
+                    && windows == m.predictions
+                    && m.dropped.total == 0
+                    && lost == Some(0)
+            }
+            None => {
+                let _ = writeln!(o, "No report was written (see lossless.log).");
+                false
+            }
+        }
+    });
     let _ = writeln!(o, "\nVerdicts:");
     let _ = writeln!(
         o,
@@ -668,9 +926,18 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
     );
     let _ = writeln!(
         o,
-        "- every fault survived (each killed stage restarted, the run ended cleanly): {}",
+        "- every fault survived (each killed stage restarted, each other fault seen in the log \
+         by a process that went on serving, the run ended cleanly): {}",
         verdict(survived)
     );
+    if let Some(ok) = lossless_ok {
+        let _ = writeln!(
+            o,
+            "- 0 windows lost in the lossless segment (windows = predictions, nothing dropped, \
+             every kill restarted): {}",
+            verdict(ok)
+        );
+    }
     o
 }
 

@@ -717,6 +717,10 @@ impl Launcher {
                     "--device".into(),
                     cfg.device.clone(),
                     "--no-progress".into(),
+                    // Beside a live pipeline a full or read-only folder should not end
+                    // training: the checkpoint is skipped and the next one tries again.
+                    "--on-write-error".into(),
+                    "skip".into(),
                 ]);
                 match &t.start {
                     TrainStart::Fresh => {}

@@ -5,7 +5,7 @@
 //! (a full disk) stops with an error naming the folder and leaves every earlier
 //! checkpoint and pointer as it was.
 
-use std::process::Command;
+use std::process::{Command, Output};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
@@ -475,12 +475,13 @@ fn tiny_trainer(rec: &std::path::Path, out: &std::path::Path) -> Command {
     c
 }
 
-/// A trainer resumed on a disk with no room for a checkpoint (its file-size limit below
-/// a model file: writes fail with EFBIG as they do with ENOSPC) stops with an error
-/// that names the checkpoint folder, and the folder is byte for byte what it was: every
-/// earlier checkpoint, `latest`, `best`, the loss log, no half-written version.
-#[test]
-fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
+/// A trained folder and a resumed trainer on it whose disk has no room for a
+/// checkpoint (its file-size limit below a model file: writes fail with EFBIG as they
+/// do with ENOSPC). Returns the folder's bytes before, the resumed run's output and the
+/// folder's bytes after.
+fn resume_on_a_full_disk(
+    extra: &[&str],
+) -> (Vec<(String, Vec<u8>)>, Output, Vec<(String, Vec<u8>)>) {
     use std::os::unix::process::CommandExt;
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 6, 120);
@@ -497,7 +498,6 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
         String::from_utf8_lossy(&ok.stderr)
     );
     let before = tree_bytes(&out);
-    let names = |t: &[(String, Vec<u8>)]| t.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
     assert!(
         ["latest", "best"]
             .iter()
@@ -513,7 +513,9 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
         .unwrap();
 
     let mut full = tiny_trainer(&rec, &out);
-    full.args(args).args(["--resume", "--max-steps", "12"]);
+    full.args(args)
+        .args(["--resume", "--max-steps", "12", "--json"])
+        .args(extra);
     let limit = (model / 2) as libc::rlim_t;
     // SAFETY: runs in the forked child before exec and only calls setrlimit(2) and
     // signal(2), both async-signal-safe; nothing is allocated or locked.
@@ -532,13 +534,59 @@ fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
         });
     }
     let failed = full.output().unwrap();
-    let err = String::from_utf8_lossy(&failed.stderr);
-    assert_eq!(failed.status.code(), Some(1), "{err}");
+    let err = String::from_utf8_lossy(&failed.stderr).into_owned();
     assert!(
         err.contains(&out.display().to_string()) && err.contains("File too large"),
         "{err}"
     );
     let after = tree_bytes(&out);
+    (before, failed, after)
+}
+
+fn names(t: &[(String, Vec<u8>)]) -> Vec<String> {
+    t.iter().map(|(n, _)| n.clone()).collect()
+}
+
+/// On a full disk the trainer stops with an error that names the checkpoint folder,
+/// and the folder is byte for byte what it was: every earlier checkpoint, `latest`,
+/// `best`, the loss log, no half-written version.
+#[test]
+fn a_full_disk_stops_the_trainer_and_keeps_every_checkpoint() {
+    let (before, failed, after) = resume_on_a_full_disk(&[]);
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert_eq!(failed.status.code(), Some(1), "{err}");
     assert_eq!(names(&after), names(&before), "{err}");
     assert!(after == before, "a file changed: {err}");
+}
+
+/// With `--on-write-error skip` (what `kigan run --train` asks for) the same full disk
+/// costs checkpoints, not the training: the run trains to its last step, ends with
+/// status 0, counts every skipped write in its summary, and leaves every checkpoint and
+/// pointer as it was.
+#[test]
+fn a_full_disk_under_skip_trains_on_and_keeps_every_checkpoint() {
+    let (before, done, after) = resume_on_a_full_disk(&["--on-write-error", "skip"]);
+    let err = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{err}");
+    let summary: serde_json::Value = serde_json::from_slice(&done.stdout)
+        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&done.stdout)));
+    assert_eq!(summary["steps"], 12, "{summary}");
+    // Every checkpoint after the resumed step 6 (every 3 steps and at epoch ends).
+    let failures = summary["write_failures"].as_u64().unwrap();
+    assert!(failures >= 2, "{summary}");
+    assert_eq!(summary["checkpoints"], serde_json::json!([]), "{summary}");
+    assert!(err.contains("checkpoint not written"), "{err}");
+    assert_eq!(names(&after), names(&before), "{err}");
+    // The loss log is small enough for the disk's limit and goes on growing; every
+    // checkpoint and pointer is as it was.
+    let kept = |t: &[(String, Vec<u8>)]| -> Vec<(String, Vec<u8>)> {
+        t.iter()
+            .filter(|(n, _)| !n.ends_with("losses.jsonl"))
+            .cloned()
+            .collect()
+    };
+    assert!(
+        kept(&after) == kept(&before),
+        "a checkpoint file changed: {err}"
+    );
 }

@@ -12,7 +12,7 @@ use clap::ValueEnum;
 
 use crate::data::DataSpec;
 use crate::gan::{Augment, ClipMode, DiscInput, TrainConfig};
-use crate::{RunOptions, run};
+use crate::{OnWriteError, RunOptions, run};
 use kigan_model::store::Selection;
 use kigan_model::{KiGanConfig, LossSpace, NoiseMix, Pooling, VarietyReduction};
 
@@ -175,6 +175,11 @@ pub struct TrainArgs {
     /// Stop after this many minutes of training (0 = no limit), with a final checkpoint.
     #[arg(long, default_value_t = 0.0)]
     max_minutes: f64,
+    /// A checkpoint that cannot be written (full or read-only folder): stop with the
+    /// error, or skip it, log and count it, train on and try again at the next
+    /// (`kigan run --train` asks for skip). Nothing written before is touched either way.
+    #[arg(long, value_enum, default_value_t = OnWriteError::Stop)]
+    on_write_error: OnWriteError,
     /// Best-of-K minimum of the variety loss: per scene (Social-GAN; the default, by
     /// A/B) or per agent.
     #[arg(long, value_enum, default_value_t = VarietyArg::Scene)]
@@ -189,6 +194,10 @@ pub struct TrainArgs {
     /// also zoomed by a random factor in [0.8, 1.25]).
     #[arg(long, value_enum, default_value_t = AugmentArg::None)]
     augment: AugmentArg,
+    /// The share (0–1) of standing agents (within 0.3 m over the whole window) made
+    /// exactly still in training batches, as tracks without tracking jitter are (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    still_share: f64,
     /// Validate at each of these turns of every window (degrees, comma-separated) and
     /// rank checkpoints by the mean, e.g. 0,15,30,45 for a model meant for any site.
     #[arg(
@@ -392,6 +401,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
                 AugmentArg::Rotate => Augment::Rotate,
                 AugmentArg::RotateScale => Augment::RotateScale,
             },
+            still_share: a.still_share,
             val_rotate: a.val_rotate.clone(),
             disc_input: match a.disc_input {
                 DiscArg::Scaled => DiscInput::Scaled,
@@ -413,6 +423,7 @@ pub fn train_main(a: TrainArgs) -> anyhow::Result<ExitCode> {
         init_from: a.init_from.clone(),
         max_steps: a.max_steps,
         max_seconds: a.max_minutes * 60.0,
+        on_write_error: a.on_write_error,
         progress: !a.no_progress && !a.json,
         command: Some(command_line()),
     };

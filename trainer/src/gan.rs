@@ -117,6 +117,14 @@ pub struct TrainConfig {
     pub clip_mode: ClipMode,
     /// Training-scene augmentation.
     pub augment: Augment,
+    /// The share of standing agents (every observed and true position within
+    /// [`STILL_RADIUS_M`] of the last observed one) whose track is made exactly still
+    /// in a training batch: their positions all the last observed one, their motion 0.
+    /// Tracking jitter makes a standing walker look as if about to move; recordings
+    /// differ in how much of it they have (ZARA2's interpolated tracks have none), and
+    /// a model that has seen only jittered ones spreads a still one's samples as widely
+    /// as a walker's. 0: off.
+    pub still_share: f64,
     /// Validation turns every window by each of these angles (degrees) and scores the
     /// mean: a model meant for sites whose roads run any way is ranked by how it does
     /// at all of them. Empty: as recorded.
@@ -161,6 +169,7 @@ impl Default for TrainConfig {
             loss_space: LossSpace::Position,
             clip_mode: ClipMode::Global,
             augment: Augment::None,
+            still_share: 0.0,
             val_rotate: Vec::new(),
             lr_patience: 0,
             lr_half_life: 0,
@@ -297,12 +306,18 @@ pub fn make_batch<B: AutodiffBackend>(
     obs_len: usize,
     pred_len: usize,
     transforms: Option<&[SceneTransform]>,
+    still: Option<&[Vec<usize>]>,
     device: &B::Device,
 ) -> Result<DeviceBatch<B>, TrainError> {
     let scenes: Vec<HostScene> = windows.iter().map(|w| window_to_scene(w)).collect();
     let mut host =
         HostBatch::from_scenes(&scenes, obs_len).map_err(|e| TrainError::Model(e.to_string()))?;
     let mut truth = windows_truth(windows, host.agents, pred_len);
+    for (b, agents) in still.unwrap_or_default().iter().enumerate() {
+        for &ai in agents {
+            make_still(&mut host, &mut truth, pred_len, b, ai);
+        }
+    }
     if let Some(tr) = transforms {
         transform_scenes(&mut host, &mut truth, pred_len, tr);
     }
@@ -313,6 +328,43 @@ pub fn make_batch<B: AutodiffBackend>(
         device,
     );
     Ok(DeviceBatch { scene, truth })
+}
+
+/// An agent stands when every observed and true position is within this of its last
+/// observed one (m) ([`TrainConfig::still_share`]).
+pub const STILL_RADIUS_M: f32 = 0.3;
+
+/// Whether `a` stands over its window (observed and true future).
+pub fn stands(a: &kigan_data::window::WindowAgent) -> bool {
+    let Some(last) = a.obs.last() else {
+        return false;
+    };
+    let near = |x: f32, y: f32| (x - last[0]).hypot(y - last[1]) <= STILL_RADIUS_M;
+    !a.future.is_empty()
+        && a.obs.iter().all(|o| near(o[0], o[1]))
+        && a.future.iter().all(|f| near(f[0], f[1]))
+}
+
+/// Agent `ai` of scene `b` made exactly still: every observed position and the truth
+/// its last observed position, its motion 0.
+fn make_still(host: &mut HostBatch, truth: &mut [f32], pred_len: usize, b: usize, ai: usize) {
+    let (a, t) = (host.agents, host.obs_len);
+    if ai >= a || host.mask[b * a + ai] == 0.0 {
+        return;
+    }
+    let base = (b * a + ai) * t;
+    let last = [
+        host.obs_xy[(base + t - 1) * 2],
+        host.obs_xy[(base + t - 1) * 2 + 1],
+    ];
+    for ti in 0..t {
+        host.obs_xy[(base + ti) * 2..(base + ti) * 2 + 2].copy_from_slice(&last);
+        host.obs_motion[(base + ti) * 4..(base + ti) * 4 + 4].fill(0.0);
+    }
+    let f = (b * a + ai) * pred_len;
+    for p in 0..pred_len {
+        truth[(f + p) * 2..(f + p) * 2 + 2].copy_from_slice(&last);
+    }
 }
 
 /// Mean displacement per frame and mean change of displacement per frame of the
@@ -483,6 +535,30 @@ impl<B: AutodiffBackend> GanTrainer<B> {
                     } else {
                         1.0
                     },
+                })
+                .collect(),
+        )
+    }
+
+    /// The agents of each of `windows` to make still ([`TrainConfig::still_share`]),
+    /// drawn from the step's stream after the augmentation's angles; `None` when off.
+    pub fn still_agents(&mut self, windows: &[&SceneWindow]) -> Option<Vec<Vec<usize>>> {
+        use rand::Rng;
+        if self.cfg.still_share <= 0.0 {
+            return None;
+        }
+        let share = self.cfg.still_share.min(1.0);
+        Some(
+            windows
+                .iter()
+                .map(|w| {
+                    w.agents
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, a)| stands(a))
+                        .filter(|_| self.rng.random_bool(share))
+                        .map(|(i, _)| i)
+                        .collect()
                 })
                 .collect(),
         )
@@ -764,6 +840,48 @@ mod tests {
     use rand::Rng;
 
     type AB = Autodiff<NdArray>;
+
+    fn agent(id: u32, xs: &[f32]) -> kigan_data::window::WindowAgent {
+        kigan_data::window::WindowAgent {
+            id,
+            class: kigan_data::AgentClass::Pedestrian,
+            length: 0.5,
+            width: 0.5,
+            obs: xs[..3]
+                .iter()
+                .map(|&x| [x, 1.0, 0.5, 0.0, 0.1, 0.0])
+                .collect(),
+            future: xs[3..].iter().map(|&x| [x, 1.0]).collect(),
+        }
+    }
+
+    /// A walker that keeps within 0.3 m stands, one that leaves it in its future does
+    /// not; made still, the first one's observed positions and truth are all its last
+    /// observed position and its motion is 0, and the second one is untouched.
+    #[test]
+    fn a_standing_agent_is_made_exactly_still() {
+        let jitter = agent(1, &[0.1, -0.1, 0.05, 0.2, -0.2]);
+        let starts = agent(2, &[0.0, 0.0, 0.1, 0.3, 0.6]);
+        assert!(stands(&jitter) && !stands(&starts));
+        let w = SceneWindow {
+            frame: 3,
+            timestamp_ms: 0.0,
+            part: 0,
+            parts: 1,
+            phases: vec![1; 3],
+            agents: vec![jitter, starts],
+        };
+        let b = make_batch::<AB>(&[&w], 3, 2, None, Some(&[vec![0]]), &Default::default()).unwrap();
+        let xy = b.scene.obs_xy.into_data().to_vec::<f32>().unwrap(); // [1,2,3,2]
+        let motion = b.scene.obs_motion.into_data().to_vec::<f32>().unwrap(); // [1,2,3,4]
+        let truth = b.truth.into_data().to_vec::<f32>().unwrap(); // [1,2,2,2]
+        assert_eq!(&xy[..6], &[0.05, 1.0, 0.05, 1.0, 0.05, 1.0]);
+        assert_eq!(&xy[6..], &[0.0, 1.0, 0.0, 1.0, 0.1, 1.0]);
+        assert!(motion[..12].iter().all(|&v| v == 0.0));
+        assert_eq!(&motion[12..16], &[0.5, 0.0, 0.1, 0.0]);
+        assert_eq!(&truth[..4], &[0.05, 1.0, 0.05, 1.0]);
+        assert_eq!(&truth[4..], &[0.3, 1.0, 0.6, 1.0]);
+    }
 
     /// `n` tracks of `len` points: smooth arcs, or the same arcs with jitter.
     fn toy_tracks(n: usize, len: usize, jitter: f32, rng: &mut StdRng) -> Vec<f32> {

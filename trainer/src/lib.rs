@@ -42,10 +42,25 @@ pub struct RunOptions {
     /// Stop after this many seconds of training in this run (0 = no limit), with a
     /// final checkpoint.
     pub max_seconds: f64,
+    /// What a checkpoint that cannot be written (a full or read-only folder) does.
+    pub on_write_error: OnWriteError,
     /// Show an indicatif progress bar.
     pub progress: bool,
     /// The command line, recorded in every checkpoint's meta.
     pub command: Option<String>,
+}
+
+/// What the trainer does when a checkpoint (or the loss log beside it) cannot be
+/// written: the folder is full or has turned read-only. Either way nothing written
+/// before is touched ([`CheckpointDir::write`] removes its half-written temporary).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum OnWriteError {
+    /// Stop with the error (a job that should not train on unsaved).
+    #[default]
+    Stop,
+    /// Log it, count it and train on: the next checkpoint tries again (a trainer
+    /// beside a live pipeline, where a transient disk fault should not end training).
+    Skip,
 }
 
 /// What a run did.
@@ -67,6 +82,9 @@ pub struct RunSummary {
     /// Wall-clock seconds of this run.
     pub wall_s: f64,
     pub checkpoints: Vec<u64>,
+    /// Checkpoints (and loss-log updates) that could not be written and were skipped
+    /// ([`OnWriteError::Skip`]).
+    pub write_failures: u64,
     pub interrupted: bool,
     /// Stopped by `early_stop` (no new best validation minADE for that many
     /// validations).
@@ -295,6 +313,18 @@ pub fn run<B: AutodiffBackend>(
         on_checkpoint(version, &path);
         Ok(())
     };
+    // A write that fails under `OnWriteError::Skip` is logged and counted; the next
+    // checkpoint tries again.
+    let mut write_failures = 0u64;
+    let on_write_error = opts.on_write_error;
+    let skip = |r: Result<(), TrainError>, failures: &mut u64| match (r, on_write_error) {
+        (Err(e), OnWriteError::Skip) => {
+            *failures += 1;
+            tracing::warn!(error = %e, failures = *failures, "checkpoint not written; training goes on and the next checkpoint tries again");
+            Ok(())
+        }
+        (r, _) => r,
+    };
     let out_of_time = |started: &Instant| {
         opts.max_seconds > 0.0 && started.elapsed().as_secs_f64() >= opts.max_seconds
     };
@@ -316,11 +346,13 @@ pub fn run<B: AutodiffBackend>(
             let ws: Vec<&SceneWindow> = chunk.iter().map(|&i| &data.train[i]).collect();
             t.begin_step();
             let transforms = t.augment(ws.len());
+            let still = t.still_agents(&ws);
             let b = make_batch::<B>(
                 &ws,
                 t.model_cfg.obs_len,
                 t.model_cfg.pred_len,
                 transforms.as_deref(),
+                still.as_deref(),
                 &t.device,
             )?;
             last = t.train_step(&b)?;
@@ -339,7 +371,10 @@ pub fn run<B: AutodiffBackend>(
                 } else {
                     None
                 };
-                save(&mut t, &last, v, &progress, &mut checkpoints)?;
+                skip(
+                    save(&mut t, &last, v, &progress, &mut checkpoints),
+                    &mut write_failures,
+                )?;
                 val = v;
             }
         }
@@ -368,7 +403,7 @@ pub fn run<B: AutodiffBackend>(
             "epoch"
         );
         logs.push(epoch_line(&t, t.epoch, mean, &progress, val, false));
-        write_losses(&losses_path, &logs)?;
+        skip(write_losses(&losses_path, &logs), &mut write_failures)?;
         if !validate_now {
             continue;
         }
@@ -390,7 +425,10 @@ pub fn run<B: AutodiffBackend>(
                 }
             }
         }
-        save(&mut t, &last, val, &progress, &mut checkpoints)?;
+        skip(
+            save(&mut t, &last, val, &progress, &mut checkpoints),
+            &mut write_failures,
+        )?;
         if early_stopped {
             tracing::info!(epoch = t.epoch, select = %t.cfg.select, "early stop: no new best validation score");
             break;
@@ -409,9 +447,12 @@ pub fn run<B: AutodiffBackend>(
         if progress.batch_in_epoch > 0 {
             let mean = progress.epoch_losses.mean();
             logs.push(epoch_line(&t, t.epoch + 1, mean, &progress, val, true));
-            write_losses(&losses_path, &logs)?;
+            skip(write_losses(&losses_path, &logs), &mut write_failures)?;
         }
-        save(&mut t, &last, val, &progress, &mut checkpoints)?;
+        skip(
+            save(&mut t, &last, val, &progress, &mut checkpoints),
+            &mut write_failures,
+        )?;
     }
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64().max(1e-9);
@@ -430,6 +471,7 @@ pub fn run<B: AutodiffBackend>(
         samples_per_s: (progress.samples - samples0) as f64 / secs,
         wall_s: secs,
         checkpoints,
+        write_failures,
         interrupted,
         early_stopped,
     })
