@@ -4,6 +4,8 @@
 # on from its weights (noise scale set back to 1, fresh optimizers) with its own recipe
 # for MIN minutes, once per share in SHARES, side by side, same seed. Every run's best
 # checkpoint (no optimizer state), summary and log come back in $OUT/runs.tar.xz.
+# VAL: validation windows per check for every run (default: each recipe's own; 0 = all,
+# which costs recipes with many validation windows most of their time).
 #
 #   # here: cargo build --release -p kigan-trainer --bins; strip + xz kigan-train into BIN
 #   BIN=cache/still-ab DATA=cache/devdata OUT=$OUT bash bench/scripts/still-ab.sh
@@ -39,7 +41,7 @@ PY
     # shellcheck disable=SC2086
     RAYON_NUM_THREADS=1 "$W/bin/kigan-train" $recipe --eth-root "$DATA/eth_ucy" \
       --init-from "$W/init/eth-ucy-$s" $RATES --seed 7 --still-share "$sh" \
-      --max-minutes "$MIN" --out "$W/runs/$name" > "$W/runs/$name.json" 2> "$W/runs/$name.log" &
+      ${VAL:+--val-windows "$VAL"} --max-minutes "$MIN" --out "$W/runs/$name" > "$W/runs/$name.json" 2> "$W/runs/$name.log" &
   done
 done
 wait
