@@ -861,7 +861,8 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
              versions served; e2e latency p50 / p99 {:.1} / {:.1} ms; minADE {} (CV {}).",
             m.frames,
             m.windows
-                .map_or("– (no stage report from assemble)".into(), |w| w.to_string()),
+                .map_or("– (no stage report from assemble)".into(), |w| w
+                    .to_string()),
             m.predictions,
             m.scored,
             m.dropped.total,

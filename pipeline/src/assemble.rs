@@ -348,6 +348,7 @@ impl Assemble {
                 break;
             }
             self.frames.clear_wakeups()?;
+            self.stats.drop_stale_connections();
             if let Some(r) = &self.resending {
                 match r.serve(&self.windows) {
                     Ok(n) => report.resent += n,

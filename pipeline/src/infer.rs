@@ -558,6 +558,7 @@ impl Infer {
                 break;
             }
             self.windows.clear_wakeups()?;
+            self.stats.drop_stale_connections();
             loop {
                 batch.clear();
                 let mut drained = 0;

@@ -691,6 +691,8 @@ pub struct Outlet<T: Sequenced> {
     /// delivery.
     eos: RefCell<Option<Box<T>>>,
     lossless: bool,
+    /// When [`Outlet::drop_stale_connections`] last looked.
+    refreshed: Cell<Instant>,
 }
 
 impl<T: Sequenced> Debug for Outlet<T> {
@@ -776,7 +778,23 @@ impl<T: Sequenced> Outlet<T> {
             discarded,
             eos: RefCell::new(None),
             lossless,
+            refreshed: Cell::new(Instant::now()),
         })
+    }
+
+    /// Lets go, at most once a second, of the connections to subscribers that are gone
+    /// (a dead node's, once a restarted process's dead-node cleanup has taken its ports
+    /// off the service). A publisher does that only when it sends, so one that seldom
+    /// sends (a stage's report goes out at its end) would keep a dead subscriber's
+    /// connection segment in shared memory until then. Stage loops call it each turn.
+    pub fn drop_stale_connections(&self) {
+        if self.refreshed.get().elapsed() < Duration::from_secs(1) {
+            return;
+        }
+        self.refreshed.set(Instant::now());
+        if let Err(e) = self.publisher.update_connections() {
+            tracing::debug!(service = %self.name, error = ?e, "cannot update connections");
+        }
     }
 
     /// The service name.

@@ -304,6 +304,7 @@ impl Replay {
                 break;
             }
             for f in &self.ds.frames[first.min(self.ds.frames.len())..] {
+                self.stats.drop_stale_connections();
                 if let Speed::Factor(speed) = self.cfg.speed {
                     let data_ms = (f.timestamp_ms - t0) + pass as f64 * span_ms;
                     let due = start + Duration::from_secs_f64((data_ms / speed).max(0.0) / 1000.0);

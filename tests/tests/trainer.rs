@@ -475,13 +475,14 @@ fn tiny_trainer(rec: &std::path::Path, out: &std::path::Path) -> Command {
     c
 }
 
+/// A folder's files and their bytes, as `tree_bytes` reads them.
+type Tree = Vec<(String, Vec<u8>)>;
+
 /// A trained folder and a resumed trainer on it whose disk has no room for a
 /// checkpoint (its file-size limit below a model file: writes fail with EFBIG as they
 /// do with ENOSPC). Returns the folder's bytes before, the resumed run's output and the
 /// folder's bytes after.
-fn resume_on_a_full_disk(
-    extra: &[&str],
-) -> (Vec<(String, Vec<u8>)>, Output, Vec<(String, Vec<u8>)>) {
+fn resume_on_a_full_disk(extra: &[&str]) -> (Tree, Output, Tree) {
     use std::os::unix::process::CommandExt;
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 6, 120);
@@ -579,7 +580,7 @@ fn a_full_disk_under_skip_trains_on_and_keeps_every_checkpoint() {
     assert_eq!(names(&after), names(&before), "{err}");
     // The loss log is small enough for the disk's limit and goes on growing; every
     // checkpoint and pointer is as it was.
-    let kept = |t: &[(String, Vec<u8>)]| -> Vec<(String, Vec<u8>)> {
+    let kept = |t: &[(String, Vec<u8>)]| -> Tree {
         t.iter()
             .filter(|(n, _)| !n.ends_with("losses.jsonl"))
             .cloned()
