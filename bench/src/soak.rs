@@ -211,6 +211,20 @@ fn shm_names() -> std::collections::BTreeSet<String> {
     )
 }
 
+/// The role of process `pid` from its argv (`None`: not one of the run's).
+fn role_of_pid(pid: i32) -> Option<&'static str> {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .ok()
+        .and_then(|c| role_of(&c))
+}
+
+/// The first process descending from `root` in `role`.
+fn pid_in_role(root: i32, role: &str) -> Option<i32> {
+    descendants(root)
+        .into_keys()
+        .find(|&pid| role_of_pid(pid) == Some(role))
+}
+
 fn sample(
     root: i32,
     t: f64,
@@ -219,13 +233,10 @@ fn sample(
 ) -> Sample {
     let mut procs = Vec::new();
     for (pid, st) in descendants(root) {
-        let dir = PathBuf::from(format!("/proc/{pid}"));
-        let Some(role) = std::fs::read(dir.join("cmdline"))
-            .ok()
-            .and_then(|c| role_of(&c))
-        else {
+        let Some(role) = role_of_pid(pid) else {
             continue;
         };
+        let dir = PathBuf::from(format!("/proc/{pid}"));
         let rss = std::fs::read_to_string(dir.join("status"))
             .ok()
             .and_then(|s| rss_kb(&s))
@@ -387,6 +398,20 @@ struct Fault {
     survived: Option<bool>,
 }
 
+impl Fault {
+    /// A fault at `t` s, not yet judged.
+    fn new(t: f64, stage: &str, pid: i32) -> Fault {
+        Fault {
+            t,
+            stage: stage.to_string(),
+            pid,
+            detail: None,
+            logged: None,
+            survived: None,
+        }
+    }
+}
+
 /// Starts `kigan run` on `rec` serving (and training into) `ckpt` under `prefix` with
 /// `extra` flags, its report to `report` and its output to `log`. Returns the child and
 /// its command line.
@@ -501,14 +526,7 @@ pub fn run(a: &SoakArgs) -> Result<()> {
         if t >= next_fault && t < total - 180.0 {
             let stage = SCHEDULE[faults.len() % SCHEDULE.len()];
             let pid_of = |role: &str| s.procs.iter().find(|p| p.role == role).map(|p| p.pid);
-            let mut fault = Fault {
-                t,
-                stage: stage.to_string(),
-                pid: 0,
-                detail: None,
-                logged: None,
-                survived: None,
-            };
+            let mut fault = Fault::new(t, stage, 0);
             if let Some((role, _)) = inject::expected(stage) {
                 fault.pid = pid_of(role).unwrap_or(0);
                 let done = match stage {
@@ -574,7 +592,7 @@ pub fn run(a: &SoakArgs) -> Result<()> {
         }
     }
     let lossless = if a.lossless_speed > 0.0 {
-        Some(lossless_segment(a, &kigan, &rec, &ckpt, tick_hz)?)
+        Some(lossless_segment(a, &kigan, &rec, &ckpt)?)
     } else {
         None
     };
@@ -618,13 +636,7 @@ const LOSSLESS_KILLS_S: [f64; 2] = [40.0, 90.0];
 /// `--lossless-speed`, serving the live run's last checkpoint, its infer SIGKILLed at
 /// [`LOSSLESS_KILLS_S`]; it runs to the recording's end. Its report is
 /// `lossless-report.json`, its log `lossless.log` in --out.
-fn lossless_segment(
-    a: &SoakArgs,
-    kigan: &Path,
-    rec: &Path,
-    ckpt: &Path,
-    tick_hz: f64,
-) -> Result<LosslessRecord> {
+fn lossless_segment(a: &SoakArgs, kigan: &Path, rec: &Path, ckpt: &Path) -> Result<LosslessRecord> {
     let report_path = a.out.join("lossless-report.json");
     let _ = std::fs::remove_file(&report_path);
     let log_path = a.out.join("lossless.log");
@@ -644,7 +656,6 @@ fn lossless_segment(
     let root = child.id() as i32;
     let t0 = Instant::now();
     let mut kills = Vec::new();
-    let mut shm = shm_names();
     let status = loop {
         std::thread::sleep(Duration::from_millis(500));
         if let Some(st) = child.try_wait()? {
@@ -660,24 +671,11 @@ fn lossless_segment(
         }
         if let Some(&at) = LOSSLESS_KILLS_S.get(kills.len())
             && t >= at
-            && let Some(p) = sample(root, t, tick_hz, &mut shm)
-                .procs
-                .iter()
-                .find(|p| p.role == "infer")
+            && let Some(pid) = pid_in_role(root, "infer")
         {
-            send_signal(p.pid, libc::SIGKILL);
-            eprintln!(
-                "soak: lossless segment, {t:.0} s: SIGKILL infer (pid {})",
-                p.pid
-            );
-            kills.push(Fault {
-                t,
-                stage: "infer".into(),
-                pid: p.pid,
-                detail: None,
-                logged: None,
-                survived: None,
-            });
+            send_signal(pid, libc::SIGKILL);
+            eprintln!("soak: lossless segment, {t:.0} s: SIGKILL infer (pid {pid})");
+            kills.push(Fault::new(t, "infer", pid));
         }
     };
     Ok(LosslessRecord {
@@ -830,11 +828,10 @@ fn render(a: &SoakArgs, run: &RunRecord, s: &Summary, report: Option<&RunReport>
         survived &= back >= killed;
         let _ = writeln!(o, "- {st}: killed {killed}×, restarted {back}×");
     }
-    for f in faults
+    for (f, (role, needle)) in faults
         .iter()
-        .filter(|f| inject::expected(&f.stage).is_some())
+        .filter_map(|f| inject::expected(&f.stage).map(|e| (f, e)))
     {
-        let (role, needle) = inject::expected(&f.stage).unwrap_or_default();
         let ok = f.logged.unwrap_or(0) > 0 && f.survived == Some(true);
         survived &= ok;
         let _ = writeln!(

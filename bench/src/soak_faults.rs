@@ -5,7 +5,6 @@
 //! or services; what the pipeline made of it is read back from its log
 //! ([`evidence`]) and from the samples (the process that should have survived it).
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
@@ -147,7 +146,6 @@ pub fn rogue_windows(prefix: &str, obs_len: usize) -> Result<usize> {
         f(s.payload_mut());
         out.send(s)?;
     }
-    let _ = std::io::stderr().flush();
     Ok(reached)
 }
 
