@@ -1,7 +1,8 @@
 //! A probe of how far a checkpoint is from rotation equivariance on ETH/UCY, and
 //! whether enforcing it at test time pays: each scene is forecast R times, turned by
-//! 360°/R·i about the origin, and the forecasts turned back and averaged sample by
-//! sample (the same noise in every turn; `average`), or only the deterministic part that
+//! 360°/R·i about its agents' mean last observed position (the trainer's transform),
+//! and the forecasts turned back and averaged sample by sample (the same noise in every
+//! turn; `average`), or only the deterministic part that
 //! does not turn with the scene is taken off (`unbias`: D_z(x) − (D_0(x) − E_0(x)), with
 //! D_0 the forecast at zero noise and E_0 its average over the turns). Prints per agent
 //! and per scene minADE / minFDE (K = 20) and the standing agents' minADE.
@@ -16,6 +17,7 @@ use kigan_model::baseline::{HostPrediction, KiGanPredictor, PredictError, Predic
 use kigan_model::batch::HostBatch;
 use kigan_model::checkpoint::{ServeOverrides, load_served};
 use kigan_model::eval::{EvalConfig, evaluate_windows};
+use kigan_model::transform::{SceneTransform, transform_scenes};
 use kigan_pipeline::evaluate::{EvalData, Protocol, load_windows};
 use std::path::PathBuf;
 
@@ -34,23 +36,32 @@ struct Turned<'a> {
     mode: Mode,
 }
 
-fn turn(v: &mut [f32], c: f32, s: f32) {
-    let (x, y) = (v[0], v[1]);
-    v[0] = c * x - s * y;
-    v[1] = s * x + c * y;
-}
-
-fn angle(i: usize, turns: usize) -> (f32, f32) {
-    let th = std::f32::consts::TAU * i as f32 / turns as f32;
-    (th.cos(), th.sin())
-}
-
-fn turned(batch: &HostBatch, c: f32, s: f32) -> HostBatch {
+/// Each scene of `batch` turned by `angle` about its agents' mean last observed position
+/// (the trainer's and `kigan eval --rotate`'s transform).
+fn turned(batch: &HostBatch, angle: f32) -> HostBatch {
     let mut b = batch.clone();
-    b.obs_xy.chunks_mut(2).for_each(|v| turn(v, c, s));
-    // (vx, vy) and (ax, ay) turn alike.
-    b.obs_motion.chunks_mut(2).for_each(|v| turn(v, c, s));
+    let tr = vec![SceneTransform { angle, scale: 1.0 }; b.scenes];
+    transform_scenes(&mut b, &mut [], 0, &tr);
     b
+}
+
+/// `f` (`[K,B,A,P,2]` forecasts of the scenes of `turned`) turned back.
+fn turn_back(turned: &HostBatch, angle: f32, f: &mut HostPrediction) {
+    // The centre is the same before and after any turn about it, so the inverse is a
+    // turn by −angle of the turned scene (whose copy turns along and is thrown away);
+    // the forecasts ride along as its "truth", one sample at a time.
+    let tr = vec![
+        SceneTransform {
+            angle: -angle,
+            scale: 1.0
+        };
+        turned.scenes
+    ];
+    let per_sample = turned.scenes * turned.agents * f.pred_len * 2;
+    let mut scratch = turned.clone();
+    for sample in f.positions.chunks_mut(per_sample) {
+        transform_scenes(&mut scratch, sample, f.pred_len, &tr);
+    }
 }
 
 /// The average over the turns of R⁻¹·forecast(R·x), `[K,B,A,P,2]`.
@@ -62,9 +73,10 @@ fn average(
 ) -> Result<HostPrediction, PredictError> {
     let mut acc: Option<HostPrediction> = None;
     for i in 0..turns {
-        let (c, s) = angle(i, turns);
-        let mut f = p.predict(&turned(batch, c, s), k)?;
-        f.positions.chunks_mut(2).for_each(|v| turn(v, c, -s));
+        let angle = std::f32::consts::TAU * i as f32 / turns as f32;
+        let b = turned(batch, angle);
+        let mut f = p.predict(&b, k)?;
+        turn_back(&b, angle, &mut f);
         match &mut acc {
             None => acc = Some(f),
             Some(a) => a
