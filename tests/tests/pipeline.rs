@@ -465,6 +465,10 @@ fn kill_once_replay_runs(mut run: Launched, stage: &str, what: &str) -> (ExitSta
     (status, log, pid)
 }
 
+/// The flags of a run that a test kills a stage of: real time, so the stage is surely
+/// mid-stream when killed, no rolling prints, 3 s of grace for the others to stop.
+const KILLED_RUN: [&str; 6] = ["--speed", "1", "--rolling-s", "0", "--grace-s", "3"];
+
 #[test]
 fn killed_stage_is_named_and_rerun_starts_clean() {
     let test = "killed_stage_is_named_and_rerun_starts_clean";
@@ -473,20 +477,10 @@ fn killed_stage_is_named_and_rerun_starts_clean() {
     };
     let prefix = Prefix::new("kill");
     // Real time: the run lasts minutes, so infer is surely mid-stream when killed.
-    let run = launch(
-        &[
-            "--lossless",
-            "--speed",
-            "1",
-            "--rolling-s",
-            "0",
-            "--grace-s",
-            "3",
-            "--prefix",
-            &prefix.0,
-        ],
-        &data,
-    );
+    let mut args = vec!["--lossless"];
+    args.extend(KILLED_RUN);
+    args.extend(["--prefix", &prefix.0]);
+    let run = launch(&args, &data);
     let (status, log, infer_pid) = kill_infer_once_replay_runs(run, "kill test");
     assert!(
         !status.success(),
@@ -1884,16 +1878,8 @@ fn killed_stage_fails_the_run(flags: &[&str], seed: u64, stage: &str) -> (String
     let data = generated_recording(dir.path(), seed, 0.5);
     let prefix = Prefix::new(&format!("no-restart-{stage}-{seed}"));
     let mut args = flags.to_vec();
-    args.extend([
-        "--speed",
-        "1",
-        "--rolling-s",
-        "0",
-        "--grace-s",
-        "3",
-        "--prefix",
-        &prefix.0,
-    ]);
+    args.extend(KILLED_RUN);
+    args.extend(["--prefix", &prefix.0]);
     let run = launch(&args, &data);
     let (status, log, pid) = kill_once_replay_runs(run, stage, &format!("kill {stage}"));
     assert!(!status.success(), "the run succeeded:\n{log}");
