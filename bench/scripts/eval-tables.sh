@@ -11,6 +11,8 @@
 # RUNS holds tab-<variant>-<seed>/ checkpoint folders (their `best` is scored), TEST a
 # generated recording that none of them trained on (e.g. the drone seed 2), PRED the
 # predicted frames they were trained for (12). Scores are cached as RUNS/eval/*.json.
+# POINTER=latest scores each run's last checkpoint instead of its best (a fixed budget
+# of steps, where every run is scored where its budget ended).
 set -euo pipefail
 R=$1; T=$2; P=${3:-12}
 K=${KIGAN:-target/release/kigan}
@@ -19,9 +21,10 @@ mkdir -p "$R/eval"
   "$K" eval --baseline cv --baseline ca --data "$T" --pred "$P" --json --breakdown 2>/dev/null > "$R/eval/baselines.json"
 for d in "$R"/tab-*/; do
   n=$(basename "$d")
-  [ -f "$d/best" ] || { echo "$n: no best checkpoint, skipped" >&2; continue; }
+  ptr=${POINTER:-best}
+  [ -f "$d/$ptr" ] || { echo "$n: no $ptr checkpoint, skipped" >&2; continue; }
   [ -f "$R/eval/$n.json" ] ||
-    "$K" eval --checkpoint "$d$(cat "$d/best")" --data "$T" --pred "$P" --json --breakdown 2>/dev/null > "$R/eval/$n.json"
+    "$K" eval --checkpoint "$d$(cat "$d/$ptr")" --data "$T" --pred "$P" --json --breakdown 2>/dev/null > "$R/eval/$n.json"
 done
 python3 - "$R" "$(dirname "$0")" <<'PY'
 import json, glob, os, statistics as st, sys

@@ -14,6 +14,10 @@
 #
 # GPU_NAMES are train-recipes.sh recipes with its defaults (medium model, batch 64);
 # TAB12 / TAB18 are its `tab-<variant>-<seed>` runs on 12 / 18 predicted frames.
+# TAB12_BASE is the 12/12 runs' recipe (synth-vehicles: the drone data; synth-smooth: the
+# idealised recordings, generated here when it is set). SHORT12 are more 12/12
+# `tab-<variant>-<seed>` runs of TAB12_BASE trained for SHORT_STEPS (320) steps only,
+# the early-training Tables, with no finishing round.
 # TRAIN_S is how long this call trains, in seconds; R1_STEPS / R2_STEPS the two rounds'
 # budgets (1,200 / 300). GPU_FINISH_MIN > 0 ends the GPU recipes' round that many
 # minutes early and spends them on train-recipes.sh's finishing round (<name>-fin, from
@@ -24,6 +28,7 @@ set -uo pipefail
 : "${BIN:=cache/gpu-train}" "${DATA:=cache/devdata}" "${WORK:=cache/remote}" "${SEED:=cache/gpu-seed}"
 : "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
 : "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
+: "${TAB12_BASE:=synth-vehicles}" "${SHORT12:=}" "${SHORT_STEPS:=320}"
 S=bench/scripts/train-recipes.sh
 t0=$(date +%s)
 mkdir -p "$WORK" "$OUT"
@@ -43,7 +48,12 @@ export SYNTH="$WORK/synth"
 K="$BIN/kigan"
 [ -d "$SYNTH/drone-s1" ] || { "$K" synth --out "$SYNTH/drone-s1" --seed 1 --minutes 20 --realism drone &&
   "$K" synth --out "$SYNTH/drone-s3" --seed 3 --minutes 5 --realism drone; } > "$OUT/synth.log" 2>&1
-mkdir -p "$SYNTH/s1" "$SYNTH/s3"   # the idealised recordings are not used here
+if [ "$TAB12_BASE" = synth-smooth ]; then
+  [ -d "$SYNTH/s1" ] || { "$K" synth --out "$SYNTH/s1" --seed 1 --minutes 20 &&
+    "$K" synth --out "$SYNTH/s3" --seed 3 --minutes 5; } >> "$OUT/synth.log" 2>&1
+else
+  mkdir -p "$SYNTH/s1" "$SYNTH/s3"   # the idealised recordings are not used
+fi
 # Minutes left of this call's TRAIN_S, less RESERVE minutes (the first argument).
 left_min() { python3 -c "print(max(0.2, ($TRAIN_S - ($(date +%s) - $t0)) / 60 - ${1:-0}))"; }
 
@@ -60,7 +70,7 @@ step_of() { # RUNS NAME: the step of the run's latest checkpoint, 0 if none
 }
 tab_rounds() { # HORIZON NAMES...
   local h=$1; shift
-  local base=synth-vehicles; [ "$h" = 18 ] && base=synth-vehicles-p18
+  local base=$TAB12_BASE; [ "$h" = 18 ] && base=synth-vehicles-p18
   local r1="$WORK/runs$h" r2="$WORK/fin$h" init="$WORK/init$h" todo=() second=() n
   for n in "$@"; do [ "$(step_of "$r1" "$n")" -ge "$R1_STEPS" ] || todo+=("$n"); done
   [ "${#todo[@]}" -gt 0 ] &&
@@ -79,6 +89,16 @@ tab_rounds() { # HORIZON NAMES...
     MINUTES="$(left_min)" RUNS="$r2" OUT="$WORK/fout$h" INIT_FROM="$init" \
     ARGS="--lr-g 1e-4 --lr-d 1e-4 --max-steps $R2_STEPS --checkpoint-every $((R2_STEPS / 3)) --validate-checkpoints" bash $S "${second[@]}"
 }
+tab_short() { # NAMES...: SHORT_STEPS steps each, no finishing round
+  local r="$WORK/short12" todo=() n
+  for n in "$@"; do [ "$(step_of "$r" "$n")" -ge "$SHORT_STEPS" ] || todo+=("$n"); done
+  [ "${#todo[@]}" -gt 0 ] || return 0
+  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$TAB12_BASE \
+    MINUTES="$(left_min)" RUNS="$r" OUT="$WORK/shortout" \
+    ARGS="--small --max-steps $SHORT_STEPS" bash $S "${todo[@]}"
+}
+# shellcheck disable=SC2086
+[ -n "$SHORT12" ] && tab_short $SHORT12 > "$WORK/short12.out" 2>&1 &
 # shellcheck disable=SC2086
 [ -n "$TAB12" ] && tab_rounds 12 $TAB12 > "$WORK/tab12.out" 2>&1 &
 # shellcheck disable=SC2086
@@ -114,5 +134,6 @@ pack() { # NAME DIRS...
 pack gpu gpu
 pack tab12 runs12 fin12
 pack tab18 runs18 fin18
+pack short12 short12
 ls -la "$OUT"
-for f in gpu.out tab12.out tab18.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done
+for f in gpu.out tab12.out tab18.out short12.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done

@@ -59,6 +59,24 @@ pub fn resolve_checkpoint(path: &Path, prefer_best: bool) -> Result<PathBuf, Eva
         })
 }
 
+/// The observed and predicted frames every checkpoint among `subjects` was trained
+/// for, when they all agree (the windows `kigan eval` cuts without `--obs`/`--pred`);
+/// `None` when there is no checkpoint, one cannot be read (its own load reports why) or
+/// they differ.
+pub fn checkpoint_geometry(subjects: &[Subject]) -> Option<(usize, usize)> {
+    let mut shared = None;
+    for s in subjects {
+        let Subject::Checkpoint(p) = s else { continue };
+        let c = kigan_model::read_config(resolve_checkpoint(p, true).ok()?).ok()?;
+        match shared {
+            None => shared = Some((c.obs_len, c.pred_len)),
+            Some(g) if g != (c.obs_len, c.pred_len) => return None,
+            Some(_) => {}
+        }
+    }
+    shared
+}
+
 /// A row label describing a model configuration (pooling, ablations, how it is served).
 pub fn describe(cfg: &KiGanConfig) -> String {
     let pooling = match cfg.pooling {

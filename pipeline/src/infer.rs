@@ -51,7 +51,9 @@ use crate::reject::{Reason, Rejecter};
 pub enum WindowRejection {
     #[error(transparent)]
     Payload(#[from] MsgError),
-    #[error("observation length {found}, the forecaster takes {expected}")]
+    #[error(
+        "observation length {found}, the stage serves windows of {expected} (the first window's or the model's)"
+    )]
     ObsLen { found: u16, expected: usize },
     #[error("observation length {0}: fewer than 2 observed steps")]
     TooShort(u16),
@@ -274,8 +276,6 @@ pub struct InferConfig {
     pub delivery: Delivery,
     /// Checkpoint root to watch (or one checkpoint folder); `None`: baseline only.
     pub checkpoint: Option<PathBuf>,
-    /// Observed frames of the windows (checked against a checkpoint's).
-    pub obs_len: usize,
     /// Noise seed of the model's samples.
     pub seed: u64,
     /// How often the checkpoint folder is rescanned without an announcement.
@@ -313,7 +313,6 @@ impl Default for InferConfig {
             prefix: ipc::default_prefix(),
             delivery: Delivery::Lossy,
             checkpoint: None,
-            obs_len: 12,
             seed: 0,
             rescan: Duration::from_secs(2),
             matmul: MatmulPrecision::Exact,
@@ -406,6 +405,9 @@ pub struct Infer {
     reloader: Option<reload::Reloader>,
     /// A broken initial checkpoint (counted in the report).
     initial_failures: u64,
+    /// The observed frames of the windows served (from the first window or
+    /// checkpoint; shared with the loader thread).
+    obs: model::ObsLen,
     node: iceoryx2::prelude::Node<ipc::Ipc>,
     windows: Inlet<Window>,
     predictions: Outlet<Prediction>,
@@ -449,12 +451,13 @@ impl Infer {
         let mut forecaster = forecaster;
         let mut reloader = None;
         let mut initial_failures = 0;
+        let obs = model::ObsLen::unknown();
         if let Some(source) = &cfg.checkpoint {
             let spec = model::ModelSpec {
                 source: source.clone(),
                 device: cfg.device.clone(),
                 seed: cfg.seed,
-                obs_len: cfg.obs_len,
+                obs_len: obs.clone(),
                 pred_len: cfg.pred_len,
                 dt_s: cfg.dt_s,
                 k: cfg.k,
@@ -516,6 +519,7 @@ impl Infer {
             forecaster,
             reloader,
             initial_failures,
+            obs,
             node,
             windows,
             predictions,
@@ -594,8 +598,12 @@ impl Infer {
                         break;
                     }
                     report.received += 1;
-                    match check_window(w, self.forecaster.obs_len()) {
+                    let expected = self.forecaster.obs_len().or_else(|| self.obs.get());
+                    match check_window(w, expected) {
                         Ok(()) => {
+                            if expected.is_none() {
+                                self.obs.pin(w.obs_len as usize);
+                            }
                             batch.push(sample);
                             if skip_stale {
                                 report.superseded += supersede(&mut batch, |s| {

@@ -185,9 +185,11 @@ pub struct RunConfig {
     pub looped: bool,
     pub report: Option<PathBuf>,
     pub k: usize,
-    pub pred_len: usize,
+    /// Predicted frames (default: the checkpoint's, else the dataset's: 12).
+    pub pred_len: Option<usize>,
     pub max_batch: usize,
-    /// Observed frames (default: the dataset's, 12 for SinD, 8 for ETH/UCY).
+    /// Observed frames (default: the checkpoint's, else the dataset's: 12 for SinD, 8
+    /// for ETH/UCY).
     pub obs_len: Option<usize>,
     pub stride: u32,
     /// Service prefix (default `$KIGAN_PREFIX`, else `kigan/<launcher pid>`).
@@ -294,7 +296,7 @@ impl Default for RunConfig {
             looped: false,
             report: None,
             k: infer.k,
-            pred_len: infer.pred_len,
+            pred_len: None,
             max_batch: infer.max_batch,
             obs_len: None,
             stride: assemble.stride,
@@ -342,6 +344,15 @@ pub enum LaunchError {
     Ipc(#[from] IpcError),
     #[error(transparent)]
     Plan(#[from] PlanError),
+    #[error(
+        "run: --{flag} {given}, but the checkpoint {checkpoint} was trained with {model} (leave --{flag} out to take the checkpoint's)"
+    )]
+    Geometry {
+        checkpoint: PathBuf,
+        flag: &'static str,
+        given: usize,
+        model: usize,
+    },
     #[error("run: cannot read the metrics report {path}: {source}")]
     Report {
         path: PathBuf,
@@ -524,6 +535,52 @@ fn spawn(exe: &Path, stage: Option<Stage>, args: &[String]) -> Result<Child, Lau
     Ok(c)
 }
 
+/// The observed and predicted frames of a run's windows: the flags where given, else
+/// the geometry of the checkpoint the run serves (its `latest`, read from its
+/// `config.json`), else the dataset's `defaults`. A flag that contradicts a readable
+/// checkpoint is an error before anything starts; an unreadable checkpoint leaves it
+/// to the infer stage, which reports it and serves the baseline.
+fn window_geometry(
+    cfg: &RunConfig,
+    defaults: (usize, usize),
+) -> Result<(usize, usize), LaunchError> {
+    use kigan_model::store::{LATEST, resolve};
+    let trained = cfg
+        .checkpoint
+        .as_deref()
+        .and_then(|src| resolve(src, &[LATEST]).ok().flatten())
+        .and_then(|(_, dir)| {
+            let c = kigan_model::read_config(&dir).ok()?;
+            Some((dir, c.obs_len, c.pred_len))
+        });
+    let pick = |flag: &'static str, given: Option<usize>, model: Option<usize>, default| match (
+        given, model, &trained,
+    ) {
+        (Some(g), Some(m), Some((dir, ..))) if g != m => Err(LaunchError::Geometry {
+            checkpoint: dir.clone(),
+            flag,
+            given: g,
+            model: m,
+        }),
+        (Some(g), ..) => Ok(g),
+        (None, Some(m), _) => Ok(m),
+        (None, None, _) => Ok(default),
+    };
+    let obs = pick(
+        "obs",
+        cfg.obs_len,
+        trained.as_ref().map(|t| t.1),
+        defaults.0,
+    )?;
+    let pred = pick(
+        "pred",
+        cfg.pred_len,
+        trained.as_ref().map(|t| t.2),
+        defaults.1,
+    )?;
+    Ok((obs, pred))
+}
+
 impl Launcher {
     pub fn new(cfg: RunConfig) -> Launcher {
         Launcher { cfg }
@@ -534,8 +591,7 @@ impl Launcher {
         let cfg = &self.cfg;
         stop::install_child_notices().map_err(IpcError::from)?;
         let ds = replay::load(&cfg.data)?;
-        let (obs_default, _) = ds.default_obs_pred();
-        let obs = cfg.obs_len.unwrap_or(obs_default);
+        let (obs, pred_len) = window_geometry(cfg, ds.default_obs_pred())?;
         let dt_s = ds.dt_s;
         drop(ds);
         let exe = match &cfg.exe {
@@ -591,14 +647,13 @@ impl Launcher {
             },
             infer: InferConfig {
                 k: cfg.k,
-                pred_len: cfg.pred_len,
+                pred_len,
                 max_batch: cfg.max_batch,
                 device: cfg.device.clone(),
                 dt_s,
                 prefix: prefix.clone(),
                 delivery,
                 checkpoint: cfg.checkpoint.clone(),
-                obs_len: obs,
                 seed: cfg.seed,
                 matmul: cfg.gpu_matmul,
                 neighbours: cfg.neighbours,
@@ -713,7 +768,7 @@ impl Launcher {
                     "--obs".into(),
                     obs.to_string(),
                     "--pred".into(),
-                    cfg.pred_len.to_string(),
+                    pred_len.to_string(),
                     "--device".into(),
                     cfg.device.clone(),
                     "--no-progress".into(),
@@ -1381,6 +1436,72 @@ fn run_report(metrics: &str, usages: &[(String, Usage)], restarts: &[RestartEven
 mod tests {
     use super::*;
     use crate::metrics::StageAccount;
+
+    /// Window lengths come from the flags, else the served checkpoint's configuration,
+    /// else the dataset; a flag against a readable checkpoint is refused, an unreadable
+    /// checkpoint is left to the infer stage.
+    #[test]
+    fn window_geometry_comes_from_the_checkpoint_unless_a_flag_gives_it() {
+        use kigan_model::{KiGanConfig, save_model};
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let ckpt = tmp.path().join("p18");
+        let mcfg = KiGanConfig::small().with_obs_len(10).with_pred_len(18);
+        let model = {
+            let _init = kigan_model::init_lock();
+            mcfg.init::<burn::backend::NdArray>(&Default::default())
+        }
+        .expect("config");
+        save_model(&ckpt, &model, &mcfg).expect("save");
+        let run = |checkpoint: Option<&Path>, obs, pred| RunConfig {
+            checkpoint: checkpoint.map(Path::to_path_buf),
+            obs_len: obs,
+            pred_len: pred,
+            ..RunConfig::default()
+        };
+        let sind = (12, 12);
+        assert_eq!(
+            window_geometry(&run(None, None, None), sind).unwrap(),
+            (12, 12)
+        );
+        assert_eq!(
+            window_geometry(&run(None, Some(8), Some(6)), sind).unwrap(),
+            (8, 6)
+        );
+        assert_eq!(
+            window_geometry(&run(Some(&ckpt), None, None), sind).unwrap(),
+            (10, 18)
+        );
+        assert_eq!(
+            window_geometry(&run(Some(&ckpt), Some(10), Some(18)), sind).unwrap(),
+            (10, 18)
+        );
+        let e = window_geometry(&run(Some(&ckpt), None, Some(12)), sind).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                LaunchError::Geometry {
+                    flag: "pred",
+                    given: 12,
+                    model: 18,
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("--pred 12"), "{e}");
+        // A root whose `latest` does not exist yet (a trainer's first run), and a folder
+        // that is no checkpoint: the flags and the dataset decide.
+        let empty = tmp.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        assert_eq!(
+            window_geometry(&run(Some(&empty), None, None), sind).unwrap(),
+            (12, 12)
+        );
+        assert_eq!(
+            window_geometry(&run(Some(&empty), Some(8), None), (8, 12)).unwrap(),
+            (8, 12)
+        );
+    }
 
     #[test]
     fn restart_policy_parses_and_prints() {

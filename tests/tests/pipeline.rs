@@ -603,6 +603,11 @@ fn oversized_window_is_rejected_by_infer() {
     fn other_layout(w: &mut Window) {
         w.header.layout_version = 99;
     }
+    fn other_geometry(w: &mut Window) {
+        // A valid window, but of 8 observed frames where the first one had 12: the
+        // stage serves one window geometry, learned from the first.
+        w.obs_len = 8;
+    }
     let send =
         |windows: &mut Outlet<Window>, sw: &SceneWindow, corrupt: Option<fn(&mut Window)>| {
             let mut s = windows.loan().unwrap();
@@ -617,6 +622,7 @@ fn oversized_window_is_rejected_by_infer() {
     send(&mut windows, &scene(22, 2), Some(absurd));
     send(&mut windows, &scene(23, 2), Some(other_layout));
     send(&mut windows, &scene(24, 1), None);
+    send(&mut windows, &scene(25, 2), Some(other_geometry));
     let mut eos = windows.loan().unwrap();
     eos.payload_mut().header.layout_version = kigan_wire::msg::LAYOUT_VERSION;
     eos.payload_mut().end_of_stream = 1;
@@ -654,8 +660,8 @@ fn oversized_window_is_rejected_by_infer() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "kigan infer failed:\n{stderr}");
     let r = report.unwrap();
-    assert_eq!(r.received, 5, "{r:?}");
-    assert_eq!(r.rejected, 3, "{r:?}");
+    assert_eq!(r.received, 6, "{r:?}");
+    assert_eq!(r.rejected, 4, "{r:?}");
     assert_eq!(r.published, 2, "{r:?}");
     assert_eq!(r.dropped, 0, "{r:?}");
     assert_eq!(
@@ -671,6 +677,10 @@ fn oversized_window_is_rejected_by_infer() {
     assert!(
         stderr.contains("rejected a window payload") && stderr.contains("capacity is 256"),
         "infer did not log the rejection:\n{stderr}"
+    );
+    assert!(
+        stderr.contains("observation length 8, the stage serves windows of 12"),
+        "infer did not log the window of another geometry:\n{stderr}"
     );
     drop(windows);
 }
@@ -896,11 +906,22 @@ fn generated_recording(dir: &Path, seed: u64, minutes: f64) -> PathBuf {
 /// points `latest` at it. With `truncate`, the weights file is cut in half afterwards
 /// (a broken checkpoint that still has every file).
 fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathBuf {
+    write_checkpoint_of(root, version, dt, truncate, (12, 12))
+}
+
+/// [`write_checkpoint`] of a model for `(obs, pred)` frames.
+fn write_checkpoint_of(
+    root: &Path,
+    version: u64,
+    dt: f64,
+    truncate: bool,
+    (obs, pred): (usize, usize),
+) -> PathBuf {
     use kigan_model::store::{CheckpointDir, CheckpointMeta, LATEST};
     use kigan_model::{KiGanConfig, save_model};
     let cfg = KiGanConfig::small()
-        .with_obs_len(12)
-        .with_pred_len(12)
+        .with_obs_len(obs)
+        .with_pred_len(pred)
         .with_dt(dt);
     let device = Default::default();
     let model = {
@@ -921,8 +942,8 @@ fn write_checkpoint(root: &Path, version: u64, dt: f64, truncate: bool) -> PathB
         val_scene_ade: None,
         val_scene_fde: None,
         data_fingerprint: "test".into(),
-        obs_len: 12,
-        pred_len: 12,
+        obs_len: obs,
+        pred_len: pred,
         created_unix_s: 0,
         has_optimizer: false,
         progress: Default::default(),
@@ -1089,6 +1110,79 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
     // A different seed gives different samples (the comparison above is not vacuous).
     let e8 = eval("8");
     assert_ne!(e8["ade"].as_f64(), e["ade"].as_f64());
+}
+
+/// Without `--obs`/`--pred`, `kigan run` cuts the windows the checkpoint was trained
+/// for and `kigan eval` scores the same ones; a flag against the checkpoint is refused
+/// before anything starts.
+#[test]
+fn run_and_eval_take_the_window_geometry_from_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated_recording(dir.path(), 12, 0.3);
+    let dt = Dataset::load(&data).unwrap().dt_s;
+    let ckpt = write_checkpoint_of(&dir.path().join("ckpt"), 1, dt, false, (10, 8));
+    let prefix = Prefix::new("geometry");
+    let report = dir.path().join("r.json");
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args(["--lossless", "--speed", "max", "--rolling-s", "0"])
+        .args(["--prefix", &prefix.0])
+        .arg("--data")
+        .arg(&data)
+        .arg("--checkpoint")
+        .arg(&ckpt)
+        .arg("--report")
+        .arg(&report);
+    run_ok(cmd, "kigan run (a 10/8 checkpoint)");
+    let r = report_of(&report);
+    assert_nothing_lost(&r);
+    assert_eq!(versions(&r), vec!["1".to_string()], "{r:?}");
+    let infer = account(&r, "infer");
+    assert_eq!(infer.rejected, 0, "{infer:?}");
+    assert!(r.metrics.scored > 0, "{r:?}");
+
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.args(["eval", "--protocol", "live", "--json", "--checkpoint"])
+        .arg(&ckpt)
+        .arg("--data")
+        .arg(&data);
+    let e: serde_json::Value =
+        serde_json::from_slice(&run_ok(cmd, "kigan eval").stdout).expect("eval JSON");
+    assert_eq!(
+        (e["obs_len"].as_u64(), e["pred_len"].as_u64()),
+        (Some(10), Some(8))
+    );
+    assert_eq!(
+        e["agents"].as_u64(),
+        Some(r.metrics.scored),
+        "the same windows"
+    );
+    let (live, offline) = (r.metrics.ade.unwrap(), e["ade"].as_f64().unwrap());
+    assert!(
+        (live - offline).abs() <= 1e-5 * offline.max(1e-3),
+        "{live} vs {offline}"
+    );
+
+    let out = Command::new(bin("kigan"))
+        .args([
+            "run", "--speed", "max", "--pred", "12", "--prefix", &prefix.0,
+        ])
+        .arg("--data")
+        .arg(&data)
+        .arg("--checkpoint")
+        .arg(&ckpt)
+        .output()
+        .expect("kigan run --pred 12");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "a contradicting --pred ran:\n{stderr}"
+    );
+    assert!(
+        stderr.contains("--pred 12") && stderr.contains("trained with 8"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("started"), "a stage started:\n{stderr}");
 }
 
 /// Starts a lossless run at 2× real time on a generated recording serving checkpoint

@@ -397,6 +397,18 @@ pub fn save_model_with<B: Backend>(
     )
 }
 
+/// The configuration of the generator saved in `dir` (its `config.json`, fields a
+/// newer trainer added taking their defaults), without loading the weights: what a
+/// launcher needs to know of a checkpoint's window geometry before anything runs.
+pub fn read_config(dir: impl AsRef<Path>) -> Result<KiGanConfig, CheckpointError> {
+    let config_path = dir.as_ref().join(CONFIG_FILE);
+    let value: serde_json::Value = read_json(&config_path)?;
+    KiGanConfig::from_value_with_defaults(value).map_err(|e| CheckpointError::Parse {
+        path: config_path,
+        message: e.to_string(),
+    })
+}
+
 /// Loads a generator saved by [`save_model`], checking everything listed in the
 /// module docs.
 pub fn load_model<B: Backend>(
@@ -404,13 +416,8 @@ pub fn load_model<B: Backend>(
     device: &B::Device,
 ) -> Result<(KiGan<B>, KiGanConfig), CheckpointError> {
     let dir = dir.as_ref();
+    let config = read_config(dir)?;
     let config_path = dir.join(CONFIG_FILE);
-    let value: serde_json::Value = read_json(&config_path)?;
-    let config =
-        KiGanConfig::from_value_with_defaults(value).map_err(|e| CheckpointError::Parse {
-            path: config_path.clone(),
-            message: e.to_string(),
-        })?;
     let fresh = {
         let _init = crate::init_lock();
         config.init::<B>(device)

@@ -45,7 +45,7 @@ pub use baseline::{
 pub use batch::{AgentTrack, BatchError, HostBatch, HostScene, SceneBatch, scene_key};
 pub use checkpoint::{
     CheckpointError, Precision, ServeOverrides, ServedModelError, load_discriminator, load_model,
-    load_served, save_discriminator, save_model, save_model_with,
+    load_served, read_config, save_discriminator, save_model, save_model_with,
 };
 pub use config::{KiGanConfig, NoiseMix, PHASE_COUNT, PairwiseMode, Pooling, VelocitySource};
 pub use discriminator::{Discriminator, DiscriminatorConfig};

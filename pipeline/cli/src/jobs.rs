@@ -11,7 +11,8 @@ use kigan_data::DatasetKind;
 use kigan_model::SceneTransform;
 use kigan_model::eval::EvalReport;
 use kigan_pipeline::evaluate::{
-    EvalData, EvalOptions, Protocol, Subject, run_eval, variant_subjects, variants_markdown,
+    EvalData, EvalOptions, Protocol, Subject, checkpoint_geometry, run_eval, variant_subjects,
+    variants_markdown,
 };
 use kigan_pipeline::stdout;
 
@@ -36,9 +37,11 @@ pub struct EvalArgs {
     pub eth_root: Option<PathBuf>,
     #[arg(long, default_value_t = 20)]
     pub k: usize,
-    /// Observed frames (default 12 SinD, 8 ETH/UCY).
+    /// Observed frames (default: the checkpoints' when they agree, else 12 SinD, 8
+    /// ETH/UCY).
     #[arg(long)]
     pub obs: Option<usize>,
+    /// Predicted frames (default: the checkpoints' when they agree, else 12).
     #[arg(long)]
     pub pred: Option<usize>,
     /// Window stride: 1 = every frame at which an agent has obs + pred frames.
@@ -120,18 +123,6 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
         None if a.data.is_empty() => bail!("kigan eval: give --data PATH… or --eth-scene SCENE"),
         None => EvalData::Paths(a.data.clone()),
     };
-    // The data's own default window lengths (ETH/UCY 8/12 when every path is ETH/UCY).
-    let eth = a.eth_scene.is_some()
-        || (!a.data.is_empty()
-            && a.data
-                .iter()
-                .all(|p| DatasetKind::of_path(p) == DatasetKind::EthUcy));
-    let (obs_d, pred_d) = if eth {
-        DatasetKind::EthUcy
-    } else {
-        DatasetKind::Sind
-    }
-    .default_obs_pred();
     let mut subjects: Vec<Subject> = a.baselines.iter().cloned().map(Subject::Baseline).collect();
     let mut names: Vec<String> = a.baselines.iter().map(|b| b.to_uppercase()).collect();
     subjects.extend(a.checkpoints.iter().cloned().map(Subject::Checkpoint));
@@ -150,6 +141,21 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
     if subjects.is_empty() {
         bail!("kigan eval: give --checkpoint DIR and/or --baseline cv|ca");
     }
+    // Window lengths: the checkpoints' when they agree, else the data's own (ETH/UCY
+    // 8/12 when every path is ETH/UCY).
+    let eth = a.eth_scene.is_some()
+        || (!a.data.is_empty()
+            && a.data
+                .iter()
+                .all(|p| DatasetKind::of_path(p) == DatasetKind::EthUcy));
+    let (obs_d, pred_d) = checkpoint_geometry(&subjects).unwrap_or_else(|| {
+        if eth {
+            DatasetKind::EthUcy
+        } else {
+            DatasetKind::Sind
+        }
+        .default_obs_pred()
+    });
     let reports = run_eval(
         &subjects,
         &data,

@@ -149,9 +149,6 @@ pub struct InferFlags {
     /// baseline (model version 0).
     #[arg(long)]
     checkpoint: Option<PathBuf>,
-    /// Observed frames of the windows (must match the checkpoint's).
-    #[arg(long, default_value_t = InferConfig::default().obs_len)]
-    obs: usize,
     /// Noise seed of the model's samples.
     #[arg(long, default_value_t = InferConfig::default().seed)]
     seed: u64,
@@ -289,13 +286,13 @@ pub struct RunArgs {
     /// Samples per agent.
     #[arg(long, default_value_t = RunConfig::default().k)]
     k: usize,
-    /// Predicted frames.
-    #[arg(long, default_value_t = RunConfig::default().pred_len)]
-    pred: usize,
+    /// Predicted frames (default: the checkpoint's, else 12).
+    #[arg(long)]
+    pred: Option<usize>,
     /// Most windows per inference batch.
     #[arg(long, default_value_t = RunConfig::default().max_batch)]
     max_batch: usize,
-    /// Observed frames (default: 12 for SinD, 8 for ETH/UCY).
+    /// Observed frames (default: the checkpoint's, else 12 for SinD, 8 for ETH/UCY).
     #[arg(long)]
     obs: Option<usize>,
     /// Window stride.
@@ -424,7 +421,6 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
                 prefix: a.common.prefix(),
                 delivery: Delivery::from_flag(f.lossless),
                 checkpoint: f.checkpoint,
-                obs_len: f.obs,
                 seed: f.seed,
                 rescan: std::time::Duration::from_secs_f64(f.rescan_s.max(0.05)),
                 matmul: f.gpu_matmul,

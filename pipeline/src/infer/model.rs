@@ -7,6 +7,8 @@
 //! the live pipeline's forecasts are `kigan eval`'s forecasts.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use burn::tensor::backend::Backend;
 
@@ -30,8 +32,10 @@ pub struct ModelSpec {
     pub device: String,
     /// Noise seed (with each window's key it fixes the samples).
     pub seed: u64,
-    /// Observed frames of the windows the stage serves.
-    pub obs_len: usize,
+    /// Observed frames of the windows the stage serves: learned from the first window
+    /// or the first checkpoint taken into service, whichever comes first, and then
+    /// required of every later one.
+    pub obs_len: ObsLen,
     /// Predicted frames the stage publishes.
     pub pred_len: usize,
     /// Seconds per data frame.
@@ -46,6 +50,51 @@ pub struct ModelSpec {
     /// The most windows the stage forecasts in one batch (the scene counts warmed up on
     /// a GPU, see [`ModelForecaster::with_shape_buckets`]).
     pub max_batch: usize,
+}
+
+/// The observed frames of the windows an infer stage serves. No flag sets it: the
+/// geometry is the windows' (their header's `obs_len`) and the checkpoints' (their
+/// configuration's), so it is learned from whichever the stage meets first and then
+/// held, shared by the stage loop and the checkpoint loader thread. Clones share it.
+#[derive(Debug, Clone, Default)]
+pub struct ObsLen(Arc<AtomicUsize>);
+
+impl ObsLen {
+    /// Not known yet.
+    pub fn unknown() -> ObsLen {
+        ObsLen::default()
+    }
+
+    /// Known from the start (a stage or a test that fixes it).
+    pub fn known(n: usize) -> ObsLen {
+        ObsLen(Arc::new(AtomicUsize::new(n)))
+    }
+
+    /// The held value; `None` before the first window or checkpoint.
+    pub fn get(&self) -> Option<usize> {
+        match self.0.load(Ordering::Acquire) {
+            0 => None,
+            n => Some(n),
+        }
+    }
+
+    /// Holds `n` if nothing is held yet; returns what is held afterwards (`n`, or the
+    /// value an earlier window or checkpoint set).
+    pub fn pin(&self, n: usize) -> usize {
+        match self
+            .0
+            .compare_exchange(0, n, Ordering::AcqRel, Ordering::Acquire)
+        {
+            Ok(_) => n,
+            Err(held) => held,
+        }
+    }
+}
+
+impl PartialEq for ObsLen {
+    fn eq(&self, other: &Self) -> bool {
+        self.get() == other.get()
+    }
 }
 
 /// Why a checkpoint was not taken into service.
@@ -175,12 +224,15 @@ impl<B: Backend> ModelForecaster<B> {
             model,
             stage,
         };
-        if cfg.obs_len != spec.obs_len {
-            return Err(mismatch(
+        let obs_mismatch = |held: usize| {
+            mismatch(
                 "obs_len",
                 cfg.obs_len.to_string(),
-                spec.obs_len.to_string(),
-            ));
+                format!("windows of {held} observed frames"),
+            )
+        };
+        if let Some(held) = spec.obs_len.get().filter(|&h| h != cfg.obs_len) {
+            return Err(obs_mismatch(held));
         }
         if cfg.pred_len != spec.pred_len {
             return Err(mismatch(
@@ -209,8 +261,8 @@ impl<B: Backend> ModelForecaster<B> {
         };
         // Warm-up: one small forecast off the hot path (on a GPU this compiles the
         // kernels), which also proves that every tensor loaded into a working model.
-        let mut warm = HostBatch::zeroed(1, 2, spec.obs_len);
-        for t in 0..spec.obs_len {
+        let mut warm = HostBatch::zeroed(1, 2, cfg.obs_len);
+        for t in 0..cfg.obs_len {
             warm.obs_xy[t * 2] = t as f32 * 0.5;
             warm.obs_motion[t * 4] = 5.0;
         }
@@ -226,7 +278,11 @@ impl<B: Backend> ModelForecaster<B> {
         if out.positions.iter().any(|v| !v.is_finite()) {
             return Err(LoadError::NotFinite { path });
         }
-        Ok(f)
+        // A window may have set the geometry while this one loaded.
+        match spec.obs_len.pin(cfg.obs_len) {
+            held if held == cfg.obs_len => Ok(f),
+            held => Err(obs_mismatch(held)),
+        }
     }
 
     /// The `(scenes, agents)` a batch of `scenes` scenes, the widest with `widest`
@@ -271,7 +327,7 @@ impl<B: Backend> ModelForecaster<B> {
             scenes *= 2;
         }
         for (scenes, width) in shapes {
-            let warm = warm_batch(scenes, width, spec.obs_len);
+            let warm = warm_batch(scenes, width, self.predictor.obs_len);
             self.predictor
                 .predict(&warm, k)
                 .map_err(|source| LoadError::Warmup {
@@ -446,6 +502,70 @@ mod tests {
         w
     }
 
+    /// The geometry is held from the first thing that sets it; clones share it.
+    #[test]
+    fn obs_len_is_held_from_the_first_setter() {
+        let held = ObsLen::unknown();
+        let other = held.clone();
+        assert_eq!(held.get(), None);
+        assert_eq!(other.pin(8), 8);
+        assert_eq!(held.get(), Some(8), "clones share the value");
+        assert_eq!(held.pin(12), 8, "a later value does not replace it");
+        assert_eq!(ObsLen::known(12).get(), Some(12));
+        assert_eq!(ObsLen::known(12), ObsLen::known(12));
+        assert_ne!(ObsLen::known(12), ObsLen::unknown());
+    }
+
+    /// A checkpoint taken into service first sets the stage's geometry; one of other
+    /// observed frames is refused afterwards, naming both lengths, and leaves it as is.
+    #[test]
+    fn the_first_checkpoint_sets_the_geometry_and_a_later_one_must_match() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let dev = Default::default();
+        let save = |name: &str, obs: usize| {
+            let cfg = KiGanConfig::small()
+                .with_obs_len(obs)
+                .with_pred_len(5)
+                .with_dt(0.1);
+            let dir = tmp.path().join(name);
+            save_model(&dir, &cfg.init::<NdArray>(&dev).expect("config"), &cfg).expect("save");
+            candidate(&dir).expect("readable").expect("a checkpoint")
+        };
+        let (six, eight) = (save("six", 6), save("eight", 8));
+        let spec = ModelSpec {
+            source: six.dir.clone(),
+            device: "cpu".into(),
+            seed: 3,
+            obs_len: ObsLen::unknown(),
+            pred_len: 5,
+            dt_s: 0.1,
+            k: 2,
+            matmul: Default::default(),
+            neighbours: None,
+            max_batch: 1,
+        };
+        let f = ModelForecaster::<NdArray>::load(&six, &spec, dev).expect("loads");
+        assert_eq!(f.obs_len(), Some(6));
+        assert_eq!(spec.obs_len.get(), Some(6), "the model set the geometry");
+        let e = ModelForecaster::<NdArray>::load(&eight, &spec, dev).unwrap_err();
+        assert!(
+            matches!(
+                &e,
+                LoadError::Mismatch {
+                    what: "obs_len",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        let text = e.to_string();
+        assert!(
+            text.contains("obs_len 8") && text.contains("windows of 6 observed frames"),
+            "{text}"
+        );
+        assert_eq!(spec.obs_len.get(), Some(6));
+    }
+
     /// Padding batches to shape buckets changes no forecast of a real agent.
     #[test]
     fn shape_buckets_do_not_change_forecasts() {
@@ -463,7 +583,7 @@ mod tests {
             source: dir.clone(),
             device: "cpu".into(),
             seed: 3,
-            obs_len: obs,
+            obs_len: ObsLen::known(obs),
             pred_len: pred,
             dt_s: 0.1,
             k: 4,
@@ -529,7 +649,7 @@ mod tests {
             source: dir.to_path_buf(),
             device: "cpu".into(),
             seed: 3,
-            obs_len: obs,
+            obs_len: ObsLen::known(obs),
             pred_len: pred,
             dt_s: 0.1,
             k: 2,
