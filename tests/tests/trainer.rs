@@ -177,6 +177,16 @@ fn resume_equals_an_uninterrupted_run() {
 /// the same weights, losses and loss log as the run that never stopped.
 #[test]
 fn resume_mid_epoch_equals_an_uninterrupted_run() {
+    // Bit for bit only where the kernels' work splits are the same in every run: one
+    // thread, whatever else the test binary runs meanwhile.
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("a one-thread pool")
+        .install(resume_mid_epoch_equals_an_uninterrupted_run_in_one_thread);
+}
+
+fn resume_mid_epoch_equals_an_uninterrupted_run_in_one_thread() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = write_arc_recording(tmp.path(), 4, 30);
     let stop = || Arc::new(AtomicBool::new(false));
