@@ -1041,6 +1041,22 @@ fn overloaded_live_infer_forecasts_the_newest_window() {
     }
 }
 
+/// `kigan run` of `data` at max speed, nothing dropped, serving `ckpt`, writing
+/// `report`.
+fn lossless_run(prefix: &Prefix, data: &Path, ckpt: &Path, report: &Path) -> Command {
+    let mut cmd = Command::new(bin("kigan"));
+    cmd.arg("run")
+        .args(["--lossless", "--speed", "max", "--rolling-s", "0"])
+        .args(["--prefix", &prefix.0])
+        .arg("--data")
+        .arg(data)
+        .arg("--checkpoint")
+        .arg(ckpt)
+        .arg("--report")
+        .arg(report);
+    cmd
+}
+
 #[test]
 fn checkpoint_served_end_to_end_matches_kigan_eval() {
     let dir = tempfile::tempdir().unwrap();
@@ -1049,16 +1065,8 @@ fn checkpoint_served_end_to_end_matches_kigan_eval() {
     let ckpt = write_checkpoint(&dir.path().join("ckpt"), 1, dt, false);
     let prefix = Prefix::new("ckpt-e2e");
     let report = dir.path().join("r.json");
-    let mut cmd = Command::new(bin("kigan"));
-    cmd.arg("run")
-        .args(["--lossless", "--speed", "max", "--rolling-s", "0"])
-        .args(["--prefix", &prefix.0, "--seed", "7"])
-        .arg("--data")
-        .arg(&data)
-        .arg("--checkpoint")
-        .arg(&ckpt)
-        .arg("--report")
-        .arg(&report);
+    let mut cmd = lossless_run(&prefix, &data, &ckpt, &report);
+    cmd.args(["--seed", "7"]);
     run_ok(cmd, "kigan run --checkpoint");
     let r = report_of(&report);
     assert_nothing_lost(&r);
@@ -1123,16 +1131,7 @@ fn run_and_eval_take_the_window_geometry_from_the_checkpoint() {
     let ckpt = write_checkpoint_of(&dir.path().join("ckpt"), 1, dt, false, (10, 8));
     let prefix = Prefix::new("geometry");
     let report = dir.path().join("r.json");
-    let mut cmd = Command::new(bin("kigan"));
-    cmd.arg("run")
-        .args(["--lossless", "--speed", "max", "--rolling-s", "0"])
-        .args(["--prefix", &prefix.0])
-        .arg("--data")
-        .arg(&data)
-        .arg("--checkpoint")
-        .arg(&ckpt)
-        .arg("--report")
-        .arg(&report);
+    let cmd = lossless_run(&prefix, &data, &ckpt, &report);
     run_ok(cmd, "kigan run (a 10/8 checkpoint)");
     let r = report_of(&report);
     assert_nothing_lost(&r);
