@@ -68,37 +68,36 @@ step_of() { # RUNS NAME: the step of the run's latest checkpoint, 0 if none
   [ -f "$1/$2/latest" ] || { echo 0; return; }
   python3 -c "import json; print(json.load(open('$1/$2/$(cat "$1/$2/latest")/meta.json'))['step'])" 2>/dev/null || echo 0
 }
+# One CPU round of Tables runs of recipe BASE into RUNS, one thread each: every NAME
+# whose latest checkpoint is below STEPS trains on (ARGS, --max-steps STEPS) until it
+# reaches them or this call's deadline. INIT_FROM in the environment passes through.
+cpu_round() { # BASE RUNS OUT STEPS ARGS NAMES...
+  local base=$1 runs=$2 out=$3 steps=$4 args=$5 todo=() n
+  shift 5
+  for n in "$@"; do [ "$(step_of "$runs" "$n")" -ge "$steps" ] || todo+=("$n"); done
+  [ "${#todo[@]}" -gt 0 ] || return 0
+  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE="$base" \
+    MINUTES="$(left_min)" RUNS="$runs" OUT="$out" ARGS="$args --max-steps $steps" bash $S "${todo[@]}"
+}
 tab_rounds() { # HORIZON NAMES...
   local h=$1; shift
   local base=$TAB12_BASE; [ "$h" = 18 ] && base=synth-vehicles-p18
-  local r1="$WORK/runs$h" r2="$WORK/fin$h" init="$WORK/init$h" todo=() second=() n
-  for n in "$@"; do [ "$(step_of "$r1" "$n")" -ge "$R1_STEPS" ] || todo+=("$n"); done
-  [ "${#todo[@]}" -gt 0 ] &&
-    env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
-      MINUTES="$(left_min)" RUNS="$r1" OUT="$WORK/out$h" \
-      ARGS="--small --max-steps $R1_STEPS --checkpoint-every $((R1_STEPS / 6)) --validate-checkpoints" bash $S "${todo[@]}"
+  local r1="$WORK/runs$h" init="$WORK/init$h" second=() n
+  cpu_round "$base" "$r1" "$WORK/out$h" "$R1_STEPS" \
+    "--small --checkpoint-every $((R1_STEPS / 6)) --validate-checkpoints" "$@"
   mkdir -p "$init"
   for n in "$@"; do
     [ "$(step_of "$r1" "$n")" -ge "$R1_STEPS" ] || continue
-    [ "$(step_of "$r2" "$n")" -ge "$R2_STEPS" ] && continue
     ln -sfn "$(cd "$r1/$n" && pwd)/$(cat "$r1/$n/best")" "$init/$n"
     second+=("$n")
   done
   [ "${#second[@]}" -gt 0 ] || return 0
-  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$base \
-    MINUTES="$(left_min)" RUNS="$r2" OUT="$WORK/fout$h" INIT_FROM="$init" \
-    ARGS="--lr-g 1e-4 --lr-d 1e-4 --max-steps $R2_STEPS --checkpoint-every $((R2_STEPS / 3)) --validate-checkpoints" bash $S "${second[@]}"
-}
-tab_short() { # NAMES...: SHORT_STEPS steps each, no finishing round
-  local r="$WORK/short12" todo=() n
-  for n in "$@"; do [ "$(step_of "$r" "$n")" -ge "$SHORT_STEPS" ] || todo+=("$n"); done
-  [ "${#todo[@]}" -gt 0 ] || return 0
-  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE=$TAB12_BASE \
-    MINUTES="$(left_min)" RUNS="$r" OUT="$WORK/shortout" \
-    ARGS="--small --max-steps $SHORT_STEPS" bash $S "${todo[@]}"
+  INIT_FROM="$init" cpu_round "$base" "$WORK/fin$h" "$WORK/fout$h" "$R2_STEPS" \
+    "--lr-g 1e-4 --lr-d 1e-4 --checkpoint-every $((R2_STEPS / 3)) --validate-checkpoints" "${second[@]}"
 }
 # shellcheck disable=SC2086
-[ -n "$SHORT12" ] && tab_short $SHORT12 > "$WORK/short12.out" 2>&1 &
+[ -n "$SHORT12" ] && cpu_round "$TAB12_BASE" "$WORK/short12" "$WORK/shortout" "$SHORT_STEPS" --small $SHORT12 \
+  > "$WORK/short12.out" 2>&1 &
 # shellcheck disable=SC2086
 [ -n "$TAB12" ] && tab_rounds 12 $TAB12 > "$WORK/tab12.out" 2>&1 &
 # shellcheck disable=SC2086

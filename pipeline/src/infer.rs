@@ -168,10 +168,6 @@ pub trait Forecaster: Send {
     fn version(&self) -> u64;
     /// Name for logs.
     fn name(&self) -> &'static str;
-    /// The observation length the forecaster needs (`None`: any).
-    fn obs_len(&self) -> Option<usize> {
-        None
-    }
     /// Forecasts a batch in place.
     fn predict(
         &mut self,
@@ -598,7 +594,8 @@ impl Infer {
                         break;
                     }
                     report.received += 1;
-                    let expected = self.forecaster.obs_len().or_else(|| self.obs.get());
+                    // Every model taken into service has set it (or refused to load).
+                    let expected = self.obs.get();
                     match check_window(w, expected) {
                         Ok(()) => {
                             if expected.is_none() {

@@ -545,39 +545,31 @@ fn window_geometry(
     defaults: (usize, usize),
 ) -> Result<(usize, usize), LaunchError> {
     use kigan_model::store::{LATEST, resolve};
-    let trained = cfg
+    let Some((dir, model)) = cfg
         .checkpoint
         .as_deref()
         .and_then(|src| resolve(src, &[LATEST]).ok().flatten())
         .and_then(|(_, dir)| {
             let c = kigan_model::read_config(&dir).ok()?;
-            Some((dir, c.obs_len, c.pred_len))
-        });
-    let pick = |flag: &'static str, given: Option<usize>, model: Option<usize>, default| match (
-        given, model, &trained,
-    ) {
-        (Some(g), Some(m), Some((dir, ..))) if g != m => Err(LaunchError::Geometry {
+            Some((dir, (c.obs_len, c.pred_len)))
+        })
+    else {
+        return Ok((
+            cfg.obs_len.unwrap_or(defaults.0),
+            cfg.pred_len.unwrap_or(defaults.1),
+        ));
+    };
+    let pick = |flag: &'static str, given: Option<usize>, model: usize| match given {
+        Some(given) if given != model => Err(LaunchError::Geometry {
             checkpoint: dir.clone(),
             flag,
-            given: g,
-            model: m,
+            given,
+            model,
         }),
-        (Some(g), ..) => Ok(g),
-        (None, Some(m), _) => Ok(m),
-        (None, None, _) => Ok(default),
+        _ => Ok(model),
     };
-    let obs = pick(
-        "obs",
-        cfg.obs_len,
-        trained.as_ref().map(|t| t.1),
-        defaults.0,
-    )?;
-    let pred = pick(
-        "pred",
-        cfg.pred_len,
-        trained.as_ref().map(|t| t.2),
-        defaults.1,
-    )?;
+    let obs = pick("obs", cfg.obs_len, model.0)?;
+    let pred = pick("pred", cfg.pred_len, model.1)?;
     Ok((obs, pred))
 }
 

@@ -23,7 +23,7 @@ use kigan_wire::msg::{MAX_K, Prediction, Window};
 use super::{ForecastError, Forecaster, check_args};
 
 /// What the stage needs a checkpoint to match.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 pub struct ModelSpec {
     /// A checkpoint root (watched through its `latest` pointer) or one checkpoint folder
     /// (holding `config.json`; loaded once).
@@ -88,12 +88,6 @@ impl ObsLen {
             Ok(_) => n,
             Err(held) => held,
         }
-    }
-}
-
-impl PartialEq for ObsLen {
-    fn eq(&self, other: &Self) -> bool {
-        self.get() == other.get()
     }
 }
 
@@ -419,10 +413,6 @@ impl<B: Backend> Forecaster for ModelForecaster<B> {
         "ki-gan"
     }
 
-    fn obs_len(&self) -> Option<usize> {
-        Some(self.predictor.obs_len)
-    }
-
     fn predict(
         &mut self,
         windows: &[&Window],
@@ -512,8 +502,7 @@ mod tests {
         assert_eq!(held.get(), Some(8), "clones share the value");
         assert_eq!(held.pin(12), 8, "a later value does not replace it");
         assert_eq!(ObsLen::known(12).get(), Some(12));
-        assert_eq!(ObsLen::known(12), ObsLen::known(12));
-        assert_ne!(ObsLen::known(12), ObsLen::unknown());
+        assert_eq!(ObsLen::unknown().get(), None);
     }
 
     /// A checkpoint taken into service first sets the stage's geometry; one of other
@@ -545,7 +534,7 @@ mod tests {
             max_batch: 1,
         };
         let f = ModelForecaster::<NdArray>::load(&six, &spec, dev).expect("loads");
-        assert_eq!(f.obs_len(), Some(6));
+        assert_eq!(f.predictor.obs_len, 6);
         assert_eq!(spec.obs_len.get(), Some(6), "the model set the geometry");
         let e = ModelForecaster::<NdArray>::load(&eight, &spec, dev).unwrap_err();
         assert!(
