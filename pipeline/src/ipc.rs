@@ -52,6 +52,7 @@ use std::time::{Duration, Instant};
 
 use bytemuck::{Pod, Zeroable};
 use iceoryx2::identifiers::UniquePublisherId;
+use iceoryx2::node::NodeView;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -71,6 +72,10 @@ pub type Ipc = ipc::Service;
 
 /// Environment variable that sets the default service prefix.
 pub const PREFIX_ENV: &str = "KIGAN_PREFIX";
+
+/// The iceoryx2 node name of a tunnel process (`kigan-link`): its subscribers stand for
+/// another domain's consumers ([`Outlet::tunnel_subscribers`]).
+pub const TUNNEL_NODE: &str = "kigan-link";
 
 /// Most windows the inference stage may hold (borrow) at once, and the most
 /// predictions it may loan at once: the upper bound of `--max-batch`.
@@ -134,6 +139,10 @@ impl Ending {
         }
     }
 }
+
+/// How long [`Outlet::connect`] waits for consumers behind a tunnel once the local ones
+/// have answered: a tunnel may bridge a service nobody consumes on the far side.
+pub const TUNNEL_GRACE: Duration = Duration::from_secs(2);
 
 /// How long a producer waits after its end of stream for its subscribers to finish.
 pub const LINGER: Duration = Duration::from_secs(120);
@@ -256,6 +265,106 @@ pub const ACKS: ChannelSpec = ChannelSpec {
     overflow: true,
 };
 
+/// The data channels of a run, by name: what a tunnel between two domains may carry
+/// (`kigan-link --channels`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Channel {
+    Frames,
+    Windows,
+    Predictions,
+    Stats,
+    Acks,
+}
+
+impl Channel {
+    /// Every channel, in pipeline order.
+    pub const ALL: [Channel; 5] = [
+        Channel::Frames,
+        Channel::Windows,
+        Channel::Predictions,
+        Channel::Stats,
+        Channel::Acks,
+    ];
+
+    /// The channel's settings.
+    pub fn spec(self) -> &'static ChannelSpec {
+        match self {
+            Channel::Frames => &FRAMES,
+            Channel::Windows => &WINDOWS,
+            Channel::Predictions => &PREDICTIONS,
+            Channel::Stats => &STATS,
+            Channel::Acks => &ACKS,
+        }
+    }
+
+    /// The channel named `name` (`frames`, `windows`, …).
+    pub fn from_name(name: &str) -> Option<Channel> {
+        Channel::ALL.into_iter().find(|c| c.spec().name == name)
+    }
+}
+
+/// A run's services opened (created where missing) with the pipeline's settings and
+/// held open, without ports: the publish-subscribe service of each channel, its wake-up
+/// event service and its done service, and the run's `ready` event service. A tunnel process holds them so that it exports
+/// the services as the stages create them; a service the tunnel mirrored from a peer
+/// would carry iceoryx2's default settings, which the stages then could not open.
+pub struct HeldServices {
+    names: Vec<String>,
+    _pubsub: Vec<Box<dyn std::any::Any>>,
+    _events: Vec<EventFactory<Ipc>>,
+}
+
+impl Debug for HeldServices {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HeldServices")
+            .field("names", &self.names)
+            .finish()
+    }
+}
+
+impl HeldServices {
+    /// Opens the services of `channels` under `names`.
+    pub fn open(
+        node: &Node<Ipc>,
+        names: &Names,
+        channels: &[Channel],
+    ) -> Result<HeldServices, IpcError> {
+        let mut held = HeldServices {
+            names: Vec::new(),
+            _pubsub: Vec::new(),
+            _events: Vec::new(),
+        };
+        for &c in channels {
+            let spec = c.spec();
+            let name = names.channel(spec);
+            let service: Box<dyn std::any::Any> = match c {
+                Channel::Frames => Box::new(pubsub_service::<Frame>(node, &name, spec)?),
+                Channel::Windows => Box::new(pubsub_service::<Window>(node, &name, spec)?),
+                Channel::Predictions => Box::new(pubsub_service::<Prediction>(node, &name, spec)?),
+                Channel::Stats => Box::new(pubsub_service::<StageReport>(node, &name, spec)?),
+                Channel::Acks => Box::new(pubsub_service::<Ack>(node, &name, spec)?),
+            };
+            held._pubsub.push(service);
+            held._events.push(event_service(node, &name)?);
+            let done = names.done(spec);
+            held._events.push(event_service(node, &done)?);
+            held.names.push(name);
+            held.names.push(done);
+        }
+        // The stages' ready announcements, so that a launcher in one domain hears the
+        // stages of another.
+        let ready = names.ready();
+        held._events.push(event_service(node, &ready)?);
+        held.names.push(ready);
+        Ok(held)
+    }
+
+    /// The names of the services held (a channel and its event service share one).
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+}
+
 /// Service names of one run.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Names {
@@ -334,6 +443,8 @@ pub enum IpcError {
     Stopped(i32, String),
     #[error("ipc: cannot list iceoryx2 nodes or services: {0}")]
     List(#[source] Cause),
+    #[error("ipc: {0}")]
+    Domain(#[from] kigan_wire::iox::DomainError),
 }
 
 fn service_name(s: &str) -> Result<ServiceName, IpcError> {
@@ -348,7 +459,7 @@ pub use kigan_wire::iox::{iceoryx2_config, quiet_iceoryx2};
 /// Creates this process's iceoryx2 node (named `kigan-<stage>`), removing the stale
 /// resources of dead nodes first. iceoryx2 is told not to handle signals: [`stop`] does.
 pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
-    let config = iceoryx2_config();
+    let config = iceoryx2_config()?;
     let node_name = NodeName::new(name).map_err(|e| IpcError::Node {
         node: name.to_string(),
         source: e.into(),
@@ -693,6 +804,8 @@ pub struct Outlet<T: Sequenced> {
     lossless: bool,
     /// When [`Outlet::drop_stale_connections`] last looked.
     refreshed: Cell<Instant>,
+    /// Done notices seen by [`Outlet::finish`]: how a tunnel's consumers tell.
+    dones: Cell<u64>,
 }
 
 impl<T: Sequenced> Debug for Outlet<T> {
@@ -779,6 +892,7 @@ impl<T: Sequenced> Outlet<T> {
             eos: RefCell::new(None),
             lossless,
             refreshed: Cell::new(Instant::now()),
+            dones: Cell::new(0),
         })
     }
 
@@ -805,6 +919,38 @@ impl<T: Sequenced> Outlet<T> {
     /// Subscribers currently registered on the service.
     pub fn subscribers(&self) -> usize {
         self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// The subscribers of [`Outlet::subscribers`] that a tunnel process holds (nodes
+    /// named [`TUNNEL_NODE`]): each stands for the consumers of another domain, which
+    /// say that they attached and that they are done through it.
+    pub fn tunnel_subscribers(&self) -> usize {
+        let Ok(config) = iceoryx2_config() else {
+            return 0;
+        };
+        let mut tunnels = Vec::new();
+        let listed = Node::<Ipc>::list(config, |state| {
+            if let NodeState::Alive(view) = &state
+                && view
+                    .details()
+                    .as_ref()
+                    .is_some_and(|d| d.name().as_str() == TUNNEL_NODE)
+            {
+                tunnels.push(*view.id());
+            }
+            CallbackProgression::Continue
+        });
+        if listed.is_err() || tunnels.is_empty() {
+            return 0;
+        }
+        let mut n = 0;
+        self.service.dynamic_config().list_subscribers(|d| {
+            if tunnels.contains(&d.node_id) {
+                n += 1;
+            }
+            CallbackProgression::Continue
+        });
+        n
     }
 
     /// Samples discarded for full subscribers so far (lossy delivery).
@@ -929,7 +1075,9 @@ impl<T: Sequenced> Outlet<T> {
     /// `timeout`) until each has attached and acknowledged. Without it a burst sent
     /// before a subscriber has attached is lost even with lossless delivery (iceoryx2
     /// does not block on a connection whose receiver has not attached yet). Returns the
-    /// number of subscribers that acknowledged.
+    /// number of subscribers that acknowledged. A tunnel's subscriber stands for the
+    /// consumers of another domain, if there are any: their acknowledgements are waited
+    /// for [`TUNNEL_GRACE`] at most once the local ones are in.
     pub fn connect(&self, timeout: Duration) -> Result<usize, IpcError> {
         self.publisher
             .update_connections()
@@ -941,6 +1089,7 @@ impl<T: Sequenced> Outlet<T> {
         if expected == 0 {
             return Ok(0);
         }
+        let local = expected.saturating_sub(self.tunnel_subscribers());
         let ws = waitset()?;
         // Without stop handlers (a library user that did not install them) only the
         // done notices and the timeout end the wait.
@@ -978,6 +1127,14 @@ impl<T: Sequenced> Outlet<T> {
                 return Ok(acked as usize);
             }
             let elapsed = start.elapsed();
+            if local < expected && acked as usize >= local && elapsed >= TUNNEL_GRACE {
+                tracing::debug!(
+                    service = %self.name,
+                    acked,
+                    "no (further) consumer answered through the tunnel"
+                );
+                return Ok(acked as usize);
+            }
             if elapsed >= timeout {
                 tracing::warn!(
                     service = %self.name,
@@ -987,9 +1144,11 @@ impl<T: Sequenced> Outlet<T> {
                 );
                 return Ok(acked as usize);
             }
-            if let Wake::Stop(_) = wait_once(&ws, Some(timeout - elapsed), |_| {
-                CallbackProgression::Continue
-            })? {
+            let mut wait = timeout - elapsed;
+            if local < expected && acked as usize >= local {
+                wait = wait.min(TUNNEL_GRACE.saturating_sub(elapsed));
+            }
+            if let Wake::Stop(_) = wait_once(&ws, Some(wait), |_| CallbackProgression::Continue)? {
                 return Ok(acked as usize);
             }
         }
@@ -1002,8 +1161,10 @@ impl<T: Sequenced> Outlet<T> {
     /// tick also sends the end of stream again (the same sequence number; a full buffer
     /// drops it) for a subscriber that came after it: a consumer the launcher restarted
     /// just then. A subscriber that has its end of stream already reads no further, and
-    /// lossless runs restart nothing. Returns how many were still there when it gave up
-    /// (0 = clean).
+    /// lossless runs restart nothing. A tunnel's subscriber (another domain's consumers,
+    /// [`Outlet::tunnel_subscribers`]) stays while the tunnel runs: once it is all that
+    /// is left, the wait ends when a consumer has said it is done and a second has
+    /// passed. Returns how many were still there when it gave up (0 = clean).
     pub fn finish(&self, node: &Node<Ipc>, timeout: Duration) -> Result<usize, IpcError> {
         let ws = waitset()?;
         // Without stop handlers (a library user that did not install them) only the
@@ -1025,12 +1186,34 @@ impl<T: Sequenced> Outlet<T> {
         let start = Instant::now();
         loop {
             // Consume the notices before looking, so none is missed in between.
-            self.done.try_wait(|_| {}).map_err(|e| IpcError::Event {
-                service: self.name.clone(),
-                source: e.into(),
-            })?;
+            // Only done notices count here: an attached notice now answers another
+            // publisher's hello on the same service (the stats have several).
+            let mut dones = 0u64;
+            self.done
+                .try_wait(|a| {
+                    if a.id == EVENT_DONE {
+                        dones += a.count.max(1);
+                    }
+                })
+                .map_err(|e| IpcError::Event {
+                    service: self.name.clone(),
+                    source: e.into(),
+                })?;
+            self.dones.set(self.dones.get() + dones);
             let left = self.subscribers();
             if left == 0 {
+                return Ok(0);
+            }
+            // A tunnel's subscriber stays as long as the tunnel runs. Once it is all that
+            // is left, a consumer has said done (it read the end of stream, which crossed
+            // behind every sample) and a housekeeping tick has passed (the tunnel relays
+            // as soon as a send wakes it), nothing here is still to be read.
+            let tunnels = self.tunnel_subscribers();
+            if tunnels > 0
+                && left == tunnels
+                && self.dones.get() > 0
+                && start.elapsed() >= Duration::from_secs(1)
+            {
                 return Ok(0);
             }
             let elapsed = start.elapsed();
@@ -1038,6 +1221,8 @@ impl<T: Sequenced> Outlet<T> {
                 tracing::warn!(
                     service = %self.name,
                     subscribers = left,
+                    tunnels,
+                    done = self.dones.get(),
                     "gave up waiting for subscribers to finish"
                 );
                 return Ok(left);
@@ -1054,7 +1239,9 @@ impl<T: Sequenced> Outlet<T> {
             }
             if ticked {
                 node.try_cleanup_dead_nodes();
-                if !self.lossless && self.subscribers() > 0 {
+                // Behind a tunnel, delivery is the tunnel's (it drops for a full buffer
+                // on the far side), so the end of stream is sent again there too.
+                if (!self.lossless || tunnels > 0) && self.subscribers() > 0 {
                     self.repeat_eos()?;
                 }
             }
@@ -1385,7 +1572,7 @@ pub struct CleanupReport {
 /// under `prefix` that remain (a service disappears with its last node).
 pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
     let mut report = CleanupReport::default();
-    let config = iceoryx2_config();
+    let config = iceoryx2_config()?;
     let mut dead = Vec::new();
     Node::<Ipc>::list(config, |state| {
         if let NodeState::Dead(view) = state {
@@ -1411,7 +1598,7 @@ pub fn cleanup(prefix: &str) -> Result<CleanupReport, IpcError> {
 pub fn services_under(prefix: &str) -> Result<Vec<String>, IpcError> {
     let want = format!("{}/", prefix.trim_end_matches('/'));
     let mut out = Vec::new();
-    <Ipc as Service>::list(iceoryx2_config(), |details| {
+    <Ipc as Service>::list(iceoryx2_config()?, |details| {
         let name = details.static_details.name().to_string();
         if name.starts_with(&want) {
             out.push(format!(

@@ -39,7 +39,7 @@ use kigan_wire::msg::{MAX_AGENTS, Prediction, Window};
 /// Generous: debug builds on two shared cores.
 const WATCHDOG: Duration = Duration::from_secs(300);
 
-fn unique_prefix(test: &str) -> String {
+pub(crate) fn unique_prefix(test: &str) -> String {
     format!(
         "kigan-test/{test}/{}-{}",
         std::process::id(),
@@ -85,7 +85,7 @@ impl Drop for Prefix {
     }
 }
 
-fn signal(pid: u32, sig: i32) {
+pub(crate) fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) on a pid this test started (or that its launcher reported) with a
     // valid signal number; a pid that already exited only yields ESRCH.
     unsafe {
@@ -94,7 +94,7 @@ fn signal(pid: u32, sig: i32) {
 }
 
 /// Kills `pid` (SIGTERM, then SIGKILL) unless the returned sender is dropped first.
-fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
+pub(crate) fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
     let (tx, rx) = mpsc::channel::<()>();
     std::thread::spawn(move || {
         if let Err(mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(WATCHDOG) {
@@ -109,7 +109,7 @@ fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
 }
 
 /// Runs a command to completion under the watchdog.
-fn run_guarded(mut cmd: Command, what: &str) -> Output {
+pub(crate) fn run_guarded(mut cmd: Command, what: &str) -> Output {
     let child = cmd
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -122,7 +122,7 @@ fn run_guarded(mut cmd: Command, what: &str) -> Output {
 }
 
 /// [`run_guarded`], then fails the test with the command's stderr unless it succeeded.
-fn run_ok(cmd: Command, what: &str) -> Output {
+pub(crate) fn run_ok(cmd: Command, what: &str) -> Output {
     let out = run_guarded(cmd, what);
     assert!(
         out.status.success(),
@@ -890,7 +890,7 @@ fn a_second_window_publisher_is_refused_under_resending_delivery() {
 // mid-run, a broken one ignored.
 
 /// A generated SinD-format recording of `minutes` (seed `seed`) in `dir`.
-fn generated_recording(dir: &Path, seed: u64, minutes: f64) -> PathBuf {
+pub(crate) fn generated_recording(dir: &Path, seed: u64, minutes: f64) -> PathBuf {
     let out = dir.join(format!("synth-{seed}"));
     let cfg = kigan_synth::SynthConfig {
         seed,

@@ -4,6 +4,7 @@
 
 mod bad_input;
 mod data;
+mod fleet;
 mod fuzz;
 mod inspect;
 mod models;

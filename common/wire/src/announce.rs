@@ -70,7 +70,7 @@ fn open_service(
     let name = NodeName::new(node_name).map_err(|e| err("node name")(e.into()))?;
     let node = NodeBuilder::new()
         .name(&name)
-        .config(crate::iox::iceoryx2_config())
+        .config(crate::iox::iceoryx2_config().map_err(|e| err("domain")(e.into()))?)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| err("node")(e.into()))?;
