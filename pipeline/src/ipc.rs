@@ -804,8 +804,8 @@ pub struct Outlet<T: Sequenced> {
     lossless: bool,
     /// When [`Outlet::drop_stale_connections`] last looked.
     refreshed: Cell<Instant>,
-    /// Done notices seen by [`Outlet::finish`]: how a tunnel's consumers tell.
-    dones: Cell<u64>,
+    /// Whether [`Outlet::finish`] has seen a done notice: how a tunnel's consumers tell.
+    done_seen: Cell<bool>,
 }
 
 impl<T: Sequenced> Debug for Outlet<T> {
@@ -892,7 +892,7 @@ impl<T: Sequenced> Outlet<T> {
             eos: RefCell::new(None),
             lossless,
             refreshed: Cell::new(Instant::now()),
-            dones: Cell::new(0),
+            done_seen: Cell::new(false),
         })
     }
 
@@ -1188,18 +1188,14 @@ impl<T: Sequenced> Outlet<T> {
             // Consume the notices before looking, so none is missed in between.
             // Only done notices count here: an attached notice now answers another
             // publisher's hello on the same service (the stats have several).
-            let mut dones = 0u64;
+            let mut done = false;
             self.done
-                .try_wait(|a| {
-                    if a.id == EVENT_DONE {
-                        dones += a.count.max(1);
-                    }
-                })
+                .try_wait(|a| done |= a.id == EVENT_DONE)
                 .map_err(|e| IpcError::Event {
                     service: self.name.clone(),
                     source: e.into(),
                 })?;
-            self.dones.set(self.dones.get() + dones);
+            self.done_seen.set(self.done_seen.get() || done);
             let left = self.subscribers();
             if left == 0 {
                 return Ok(0);
@@ -1211,7 +1207,7 @@ impl<T: Sequenced> Outlet<T> {
             let tunnels = self.tunnel_subscribers();
             if tunnels > 0
                 && left == tunnels
-                && self.dones.get() > 0
+                && self.done_seen.get()
                 && start.elapsed() >= Duration::from_secs(1)
             {
                 return Ok(0);
@@ -1222,7 +1218,7 @@ impl<T: Sequenced> Outlet<T> {
                     service = %self.name,
                     subscribers = left,
                     tunnels,
-                    done = self.dones.get(),
+                    done_seen = self.done_seen.get(),
                     "gave up waiting for subscribers to finish"
                 );
                 return Ok(left);
