@@ -13,7 +13,9 @@
 #     bash bench/scripts/gpu-rounds.sh
 #
 # GPU_NAMES are train-recipes.sh recipes with its defaults (medium model, batch 64);
-# TAB12 / TAB18 are its `tab-<variant>-<seed>` runs on 12 / 18 predicted frames.
+# TAB12 / TAB18 are its `tab-<variant>-<seed>` runs on 12 / 18 predicted frames;
+# TAB12_CUDA more 12/12 runs of the same two rounds that train on the card instead of a
+# CPU thread (same steps, batch and rates; several share the card).
 # TAB12_BASE is the 12/12 runs' recipe (synth-vehicles: the drone data; synth-smooth: the
 # idealised recordings, generated here when it is set). SHORT12 are more 12/12
 # `tab-<variant>-<seed>` runs of TAB12_BASE trained for SHORT_STEPS (320) steps only,
@@ -28,7 +30,7 @@ set -uo pipefail
 : "${BIN:=cache/gpu-train}" "${DATA:=cache/devdata}" "${WORK:=cache/remote}" "${SEED:=cache/gpu-seed}"
 : "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
 : "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
-: "${TAB12_BASE:=synth-vehicles}" "${SHORT12:=}" "${SHORT_STEPS:=320}"
+: "${TAB12_BASE:=synth-vehicles}" "${SHORT12:=}" "${SHORT_STEPS:=320}" "${TAB12_CUDA:=}"
 S=bench/scripts/train-recipes.sh
 t0=$(date +%s)
 mkdir -p "$WORK" "$OUT"
@@ -68,22 +70,25 @@ step_of() { # RUNS NAME: the step of the run's latest checkpoint, 0 if none
   [ -f "$1/$2/latest" ] || { echo 0; return; }
   python3 -c "import json; print(json.load(open('$1/$2/$(cat "$1/$2/latest")/meta.json'))['step'])" 2>/dev/null || echo 0
 }
-# One CPU round of Tables runs of recipe BASE into RUNS, one thread each: every NAME
-# whose latest checkpoint is below STEPS trains on (ARGS, --max-steps STEPS) until it
-# reaches them or this call's deadline. INIT_FROM in the environment passes through.
+# One round of Tables runs of recipe BASE into RUNS, one CPU thread each (TAB_DEVICE=cuda:
+# on the card): every NAME whose latest checkpoint is below STEPS trains on (ARGS,
+# --max-steps STEPS) until it reaches them or this call's deadline. INIT_FROM in the
+# environment passes through.
 cpu_round() { # BASE RUNS OUT STEPS ARGS NAMES...
   local base=$1 runs=$2 out=$3 steps=$4 args=$5 todo=() n
   shift 5
   for n in "$@"; do [ "$(step_of "$runs" "$n")" -ge "$steps" ] || todo+=("$n"); done
   [ "${#todo[@]}" -gt 0 ] || return 0
-  env "${COMMON[@]}" DEVICE=cpu RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE="$base" \
+  env "${COMMON[@]}" DEVICE="${TAB_DEVICE:-cpu}" RAYON_NUM_THREADS=1 BATCH=32 CFG= PARALLEL=0 TAB_BASE="$base" \
     MINUTES="$(left_min)" RUNS="$runs" OUT="$out" ARGS="$args --max-steps $steps" bash $S "${todo[@]}"
 }
 tab_rounds() { # HORIZON NAMES...
   local h=$1; shift
   local base=$TAB12_BASE; [ "$h" = 18 ] && base=synth-vehicles-p18
-  local r1="$WORK/runs$h" init="$WORK/init$h" second=() n
-  cpu_round "$base" "$r1" "$WORK/out$h" "$R1_STEPS" \
+  local r1="$WORK/runs$h" c="" second=() n
+  [ "${TAB_DEVICE:-cpu}" = cuda ] && c=c   # its own out/init folders beside the CPU rounds'
+  local init="$WORK/init$h$c"
+  cpu_round "$base" "$r1" "$WORK/out$h$c" "$R1_STEPS" \
     "--small --checkpoint-every $((R1_STEPS / 6)) --validate-checkpoints" "$@"
   mkdir -p "$init"
   for n in "$@"; do
@@ -92,7 +97,7 @@ tab_rounds() { # HORIZON NAMES...
     second+=("$n")
   done
   [ "${#second[@]}" -gt 0 ] || return 0
-  INIT_FROM="$init" cpu_round "$base" "$WORK/fin$h" "$WORK/fout$h" "$R2_STEPS" \
+  INIT_FROM="$init" cpu_round "$base" "$WORK/fin$h" "$WORK/fout$h$c" "$R2_STEPS" \
     "--lr-g 1e-4 --lr-d 1e-4 --checkpoint-every $((R2_STEPS / 3)) --validate-checkpoints" "${second[@]}"
 }
 # shellcheck disable=SC2086
@@ -100,6 +105,8 @@ tab_rounds() { # HORIZON NAMES...
   > "$WORK/short12.out" 2>&1 &
 # shellcheck disable=SC2086
 [ -n "$TAB12" ] && tab_rounds 12 $TAB12 > "$WORK/tab12.out" 2>&1 &
+# shellcheck disable=SC2086
+[ -n "$TAB12_CUDA" ] && TAB_DEVICE=cuda tab_rounds 12 $TAB12_CUDA > "$WORK/tab12c.out" 2>&1 &
 # shellcheck disable=SC2086
 [ -n "$TAB18" ] && tab_rounds 18 $TAB18 > "$WORK/tab18.out" 2>&1 &
 while [ "$(jobs -r | wc -l)" -gt 0 ]; do
@@ -135,4 +142,4 @@ pack tab12 runs12 fin12
 pack tab18 runs18 fin18
 pack short12 short12
 ls -la "$OUT"
-for f in gpu.out tab12.out tab18.out short12.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done
+for f in gpu.out tab12.out tab12c.out tab18.out short12.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done
