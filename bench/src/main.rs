@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod e2e;
+mod fleet;
 mod fuzz_cmd;
 mod infer;
 mod ipc;
@@ -25,6 +26,8 @@ enum Command {
     Ipc(ipc::IpcArgs),
     /// The whole pipeline (kigan run --lossless): rates, latency, CPU per process.
     E2e(Box<e2e::E2eArgs>),
+    /// A hop inside one iceoryx2 domain against a hop through the Zenoh tunnel.
+    Fleet(fleet::FleetArgs),
     /// Mutation fuzzing of the payloads, the data readers and checkpoint loading.
     Fuzz(fuzz_cmd::FuzzArgs),
     /// The pipeline live for a long time with a hot-reloading trainer and stages
@@ -37,6 +40,7 @@ fn main() -> anyhow::Result<()> {
         Command::Infer(args) => infer::run(&args),
         Command::Ipc(args) => ipc::run(&args),
         Command::E2e(args) => e2e::run(&args),
+        Command::Fleet(args) => fleet::run(&args),
         Command::Fuzz(args) => fuzz_cmd::run(&args),
         Command::Soak(args) => soak::run(&args),
     }

@@ -85,7 +85,7 @@ impl Drop for Prefix {
     }
 }
 
-pub(crate) fn signal(pid: u32, sig: i32) {
+fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) on a pid this test started (or that its launcher reported) with a
     // valid signal number; a pid that already exited only yields ESRCH.
     unsafe {
@@ -94,7 +94,7 @@ pub(crate) fn signal(pid: u32, sig: i32) {
 }
 
 /// Kills `pid` (SIGTERM, then SIGKILL) unless the returned sender is dropped first.
-pub(crate) fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
+fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
     let (tx, rx) = mpsc::channel::<()>();
     std::thread::spawn(move || {
         if let Err(mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(WATCHDOG) {
@@ -109,7 +109,7 @@ pub(crate) fn watchdog(pid: u32, what: String) -> mpsc::Sender<()> {
 }
 
 /// Runs a command to completion under the watchdog.
-pub(crate) fn run_guarded(mut cmd: Command, what: &str) -> Output {
+fn run_guarded(mut cmd: Command, what: &str) -> Output {
     let child = cmd
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())

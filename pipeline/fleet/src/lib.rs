@@ -5,6 +5,8 @@
 //!
 //! A domain is what `KIGAN_DOMAIN` names (`kigan_wire::iox`): on one machine two domains
 //! see none of each other's services, which is how the tests and benchmarks play a fleet
-//! on one host, over the loopback interface.
+//! on one host, over the loopback interface ([`split::SplitRun`]: one run's stages over
+//! two domains, the launcher of the fleet benchmark and tests).
 
+pub mod split;
 pub mod tunnel;

@@ -8,8 +8,9 @@ use clap::Parser;
 use kigan_fleet::tunnel::{TunnelError, TunnelProcess, TunnelSpec};
 use kigan_pipeline::ipc::{Channel, stop};
 
-/// How long one wait for work lasts before the stop flag is looked at again.
-const TURN: Duration = Duration::from_millis(100);
+/// How long one wait for work lasts: what a sample published in this domain may wait
+/// before it crosses (only the carrier's arrivals wake the tunnel; `TunnelProcess::step`).
+const TURN: Duration = Duration::from_millis(1);
 
 #[derive(Parser)]
 #[command(

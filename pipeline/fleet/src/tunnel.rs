@@ -24,10 +24,16 @@
 //!
 //! Zenoh is set up for a closed fleet: peer mode, no multicast scouting unless asked for
 //! (`scout`), listening only on the endpoints given (never Zenoh's default of every
-//! interface), connecting to the endpoints given.
+//! interface), connecting to the endpoints given. Its publications of the carrier's
+//! keys block when the send queue is full instead of dropping (Zenoh's default for a
+//! put is to drop after a millisecond): a `Window` (78 KB) is larger than one Zenoh
+//! batch (64 KB), and with dropping a busy moment lost the odd window or frame.
+//! What the tunnel cannot hold back is the far side: the carrier's inbox keeps 64
+//! arrivals per service and drops beyond, so a consumer that falls that far behind in
+//! another domain loses samples (counted where it reads them, as gaps).
 
 use std::collections::HashSet;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -78,6 +84,9 @@ pub enum TunnelError {
     Wait(#[source] Cause),
 }
 
+/// The Zenoh keys the carrier publishes on (its namespace).
+const CARRIER_KEYS: &str = "iox2/**";
+
 /// The Zenoh configuration of `spec` (module docs).
 pub fn zenoh_config(spec: &TunnelSpec) -> Result<zenoh::Config, TunnelError> {
     let mut config = zenoh::Config::default();
@@ -97,6 +106,10 @@ pub fn zenoh_config(spec: &TunnelSpec) -> Result<zenoh::Config, TunnelError> {
     set("scouting/multicast/enabled", spec.scout.to_string())?;
     set("listen/endpoints", list(&spec.listen))?;
     set("connect/endpoints", list(&spec.connect))?;
+    set(
+        "qos/publication",
+        format!(r#"[{{key_exprs: ["{CARRIER_KEYS}"], config: {{congestion_control: "block"}}}}]"#),
+    )?;
     Ok(config)
 }
 
@@ -117,7 +130,11 @@ pub struct TunnelProcess {
     wake: Listener<WakeService>,
     held: HeldServices,
     _holder: Node<Ipc>,
+    discovered: Option<Instant>,
 }
+
+/// How often a tunnel looks for services that appeared or went on either side.
+pub const DISCOVER_EVERY: Duration = Duration::from_millis(100);
 
 /// The iceoryx2 node that holds the run's services in a tunnel process.
 pub const HOLDER_NODE: &str = "kigan-link-services";
@@ -152,17 +169,29 @@ impl TunnelProcess {
             wake,
             held,
             _holder: holder,
+            discovered: None,
         })
     }
 
-    /// One turn: waits until the carrier or a local service has something (at most
-    /// `timeout`), then matches the bridges to what both sides offer and relays what is
-    /// pending, in both directions.
-    pub fn step(&mut self, timeout: Duration) -> Result<(), TunnelError> {
+    /// One turn: waits until the carrier has something or `poll` has passed, matches
+    /// the bridges to what both sides offer (every [`DISCOVER_EVERY`]), then relays what
+    /// is pending, in both directions.
+    ///
+    /// Only the carrier wakes the link: a local publisher does not know about it, so
+    /// what is sent in this domain waits for the next turn. `poll` bounds that wait
+    /// (the latency a local sample adds before it crosses) against the turns an idle
+    /// tunnel spends.
+    pub fn step(&mut self, poll: Duration) -> Result<(), TunnelError> {
         self.wake
-            .timed_wait(|_| {}, timeout)
+            .timed_wait(|_| {}, poll)
             .map_err(|e| TunnelError::Wait(format!("{e:?}").into()))?;
-        self.link.discover().map_err(TunnelError::Discover)?;
+        if self
+            .discovered
+            .is_none_or(|t| t.elapsed() >= DISCOVER_EVERY)
+        {
+            self.link.discover().map_err(TunnelError::Discover)?;
+            self.discovered = Some(Instant::now());
+        }
         self.link.propagate().map_err(TunnelError::Propagate)?;
         Ok(())
     }
@@ -216,6 +245,9 @@ mod tests {
         assert_eq!(json("connect/endpoints"), "[]");
         assert_eq!(json("scouting/multicast/enabled"), "false");
         assert_eq!(json("mode"), r#""peer""#);
+        let qos: serde_json::Value = serde_json::from_str(&json("qos/publication")).unwrap();
+        assert_eq!(qos[0]["key_exprs"][0], "iox2/**");
+        assert_eq!(qos[0]["config"]["congestion_control"], "block");
     }
 
     #[test]
