@@ -11,7 +11,7 @@
 //! [`SplitRun`] is dropped, so a failed run leaves no process behind.
 
 use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
@@ -66,23 +66,22 @@ impl Placement {
     /// The channels whose publisher and subscribers sit in different domains: exactly
     /// the ones that must cross.
     pub fn crossing(&self) -> Vec<Channel> {
-        let near = Side::Near;
-        let split = |a: Side, b: Side| a != b;
+        let at = |stage| self.side(stage);
         let mut out = Vec::new();
         // frames: replay → assemble and metrics
-        if split(near, self.assemble) || split(near, self.metrics) {
+        if at(Stage::Assemble) != at(Stage::Replay) || at(Stage::Metrics) != at(Stage::Replay) {
             out.push(Channel::Frames);
         }
-        if split(self.assemble, self.infer) {
+        if at(Stage::Infer) != at(Stage::Assemble) {
             out.push(Channel::Windows);
         }
-        if split(self.infer, self.metrics) {
+        if at(Stage::Metrics) != at(Stage::Infer) {
             out.push(Channel::Predictions);
         }
-        // stats: every stage's report → metrics
-        if [near, self.assemble, self.infer]
-            .iter()
-            .any(|s| split(*s, self.metrics))
+        // stats: every other stage's report → metrics
+        if [Stage::Replay, Stage::Assemble, Stage::Infer]
+            .into_iter()
+            .any(|s| at(s) != at(Stage::Metrics))
         {
             out.push(Channel::Stats);
         }
@@ -186,7 +185,7 @@ impl Drop for SplitRun {
 
 impl SplitRun {
     fn log(&self, name: &str) -> PathBuf {
-        log_path(&self.spec.logs, name)
+        self.spec.logs.join(format!("{name}.log"))
     }
 
     fn command(&self, program: &str, side: Side) -> Command {
@@ -404,11 +403,6 @@ pub fn free_loopback_port() -> std::io::Result<u16> {
     std::net::TcpListener::bind("127.0.0.1:0")?
         .local_addr()
         .map(|a| a.port())
-}
-
-/// The log file of process `name` in `dir` (as [`SplitRun`] writes them).
-pub fn log_path(dir: &Path, name: &str) -> PathBuf {
-    dir.join(format!("{name}.log"))
 }
 
 #[cfg(test)]
