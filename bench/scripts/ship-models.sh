@@ -38,10 +38,14 @@ PY
     then echo "models/$n kept"; continue; fi
   fi
   tmp=$(mktemp -d)
-  for f in config.json model.mpk model.manifest.json discriminator.config.json \
-           discriminator.mpk discriminator.manifest.json meta.json train.json; do
+  for f in config.json model.mpk model.manifest.json meta.json train.json; do
     cp "$src/$v/$f" "$tmp/"
   done
+  # The discriminator where the run kept it (a fine-tuning from a model without one
+  # starts a fresh one).
+  if [ -f "$src/$v/discriminator.mpk" ]; then
+    cp "$src/$v"/discriminator.config.json "$src/$v"/discriminator.mpk "$src/$v"/discriminator.manifest.json "$tmp/"
+  fi
   [ -f "$src/losses.jsonl" ] && cp "$src/losses.jsonl" "$tmp/"
   python3 - "$tmp" "$dst" "models/$n" <<'PY'
 import json, os, sys

@@ -153,6 +153,7 @@ fn main() -> Result<()> {
             ServeOverrides {
                 neighbours: None,
                 noise_scale: Some(s),
+                cv_sample: None,
             },
             &device,
         )?;

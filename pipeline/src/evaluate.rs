@@ -108,6 +108,9 @@ pub fn describe(cfg: &KiGanConfig) -> String {
     if cfg.noise_scale != 1.0 {
         s.push_str(&format!(", noise ×{}", cfg.noise_scale));
     }
+    if cfg.cv_sample {
+        s.push_str(", CV as one sample");
+    }
     s.push(')');
     s
 }

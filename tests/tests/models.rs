@@ -140,9 +140,13 @@ fn eval_config(obs_len: usize, pred_len: usize) -> EvalConfig {
     }
 }
 
-/// minADE/minFDE (K = 20) of a shipped model and of CV on `windows`.
+/// minADE/minFDE (K = 20) of a shipped model and of CV on `windows`. The model's 20
+/// samples are all the generator's: a model served with CV as one of them
+/// (`cv_sample`) could never score worse than CV, so here it is scored without.
 fn model_vs_cv(name: &str, windows: &[SceneWindow], dt: f64) -> ((f64, f64), (f64, f64)) {
-    let (model, cfg) = load_model::<NdArray>(models_dir().join(name), &Default::default()).unwrap();
+    let (mut model, cfg) =
+        load_model::<NdArray>(models_dir().join(name), &Default::default()).unwrap();
+    model.cv_sample = false;
     let ecfg = eval_config(cfg.obs_len, cfg.pred_len);
     let p = KiGanPredictor::<NdArray> {
         model,

@@ -158,6 +158,10 @@ pub struct TrainArgs {
     /// (`KiGanConfig::cv_anchor`; 1 = the last one). Default: the configuration's.
     #[arg(long, value_name = "FRAMES")]
     cv_anchor: Option<usize>,
+    /// The last of the K samples is constant velocity (`KiGanConfig::cv_sample`), in
+    /// training (the variety loss's minimum takes it in) and as served.
+    #[arg(long)]
+    cv_sample: bool,
     /// Who shares a noise vector (`KiGanConfig::noise_mix`). Default: per scene, unless
     /// --config sets `noise_mix` (chosen by an A/B, `bench/results/training.md`).
     #[arg(long, value_enum)]
@@ -335,6 +339,9 @@ fn model_config(a: &TrainArgs) -> anyhow::Result<KiGanConfig> {
     }
     if let Some(n) = a.cv_anchor {
         c.cv_anchor = n;
+    }
+    if a.cv_sample {
+        c.cv_sample = true;
     }
     Ok(c)
 }

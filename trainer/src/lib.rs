@@ -171,7 +171,16 @@ pub fn run<B: AutodiffBackend>(
                 opts.data.obs_len,
                 opts.data.pred_len,
                 device.clone(),
-            ),
+            )
+            .map(|mut t| {
+                // The starting weights keep their configuration; a CV sample asked for
+                // on the command line is added to it.
+                if model_cfg.cv_sample {
+                    t.model_cfg.cv_sample = true;
+                    t.generator.cv_sample = true;
+                }
+                t
+            }),
             None => GanTrainer::new(
                 model_cfg,
                 opts.train.clone(),

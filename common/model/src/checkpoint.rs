@@ -454,6 +454,8 @@ pub struct ServeOverrides {
     pub neighbours: Option<usize>,
     /// The noise's standard deviation ([`KiGanConfig::noise_scale`]).
     pub noise_scale: Option<f64>,
+    /// Whether the last of the K samples is constant velocity ([`KiGanConfig::cv_sample`]).
+    pub cv_sample: Option<bool>,
 }
 
 /// Loads the generator of `dir` as the evaluation and the infer stage serve it, with
@@ -474,6 +476,10 @@ pub fn load_served<B: Backend>(
         config.noise_scale = s;
         config.validate().map_err(ServedModelError::NoiseScale)?;
         model.noise_scale = s as f32;
+    }
+    if let Some(on) = overrides.cv_sample {
+        config.cv_sample = on;
+        model.cv_sample = on;
     }
     Ok((model, config))
 }

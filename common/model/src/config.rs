@@ -179,6 +179,14 @@ pub struct KiGanConfig {
     /// (one sample index for all agents). A serving setting, chosen on validation data.
     #[config(default = 1.0)]
     pub noise_scale: f64,
+    /// The last of the `K` samples is constant velocity itself (the last observed
+    /// displacement extrapolated, as [`crate::ConstantVelocity`] forecasts), the other
+    /// `K − 1` the generator's. A best-of-K forecast then holds the physics prior as one
+    /// hypothesis, and the generator, trained so (the variety loss takes the minimum over
+    /// all `K`), spends its samples on the futures CV misses. Only with `K ≥ 2`; off in
+    /// older checkpoints.
+    #[config(default = false)]
+    pub cv_sample: bool,
     /// Table 3 ablation: traffic-signal encoder on/off.
     #[config(default = true)]
     pub use_traffic: bool,

@@ -73,6 +73,8 @@ pub struct KiGan<B: Backend> {
     pub cv_anchor: usize,
     /// [`KiGanConfig::noise_scale`]: the noise's standard deviation in [`KiGan::decode`].
     pub noise_scale: f32,
+    /// [`KiGanConfig::cv_sample`]: the last of `K ≥ 2` samples is constant velocity.
+    pub cv_sample: bool,
     /// [`KiGanConfig::cpu_threads`]: 0 = as many as the process may use, 1 = one.
     pub cpu_threads: usize,
 }
@@ -158,6 +160,7 @@ impl KiGanConfig {
             cv_residual: self.cv_residual,
             cv_anchor: self.cv_anchor,
             noise_scale: self.noise_scale as f32,
+            cv_sample: self.cv_sample,
             cpu_threads: self.cpu_threads,
         }))
     }
@@ -556,10 +559,23 @@ impl<B: Backend> KiGan<B> {
         Ok(self.finish(abs, encoded, k))
     }
 
-    /// `[N,P,2]` → `[K,B,A,P,2]`, padding slots zeroed.
+    /// `[N,P,2]` → `[K,B,A,P,2]`, padding slots zeroed; with [`KiGan::cv_sample`] and
+    /// `K ≥ 2` the last sample replaced by constant velocity.
     fn finish(&self, abs: Tensor<B, 3>, encoded: &EncodedScene<B>, k: usize) -> GeneratorOutput<B> {
         let [b, a] = encoded.mask.dims();
         let p = self.pred_len;
+        let abs = if self.cv_sample && k >= 2 {
+            let ba = b * a;
+            let device = abs.device();
+            let steps = Tensor::<B, 1, Int>::arange(1..p as i64 + 1, &device)
+                .float()
+                .reshape([1, p, 1]); // [1,P,1]
+            let cv = encoded.last_pos.clone().reshape([ba, 1, 2])
+                + encoded.last_disp.clone().reshape([ba, 1, 2]) * steps; // [B·A,P,2]
+            Tensor::cat(vec![abs.narrow(0, 0, (k - 1) * ba), cv], 0) // [N,P,2]
+        } else {
+            abs
+        };
         let mask = encoded.mask.clone().reshape([1, b, a, 1, 1]);
         GeneratorOutput {
             positions: abs.reshape([k, b, a, p, 2]) * mask,
@@ -997,6 +1013,62 @@ pub(crate) mod tests {
                     (y - want).abs() < 1e-4 * (1.0 + want.abs()),
                     "fold {fold} anchor {n} {i}: {y} ≠ CV {want}"
                 );
+            }
+        }
+    }
+
+    /// With `cv_sample` the last of `K` samples is constant velocity from the last
+    /// observed displacement, `p_T + t·(p_T − p_{T−1})`, computed here by hand (whatever
+    /// the decoder and its anchor), padding slots zero; the other samples are the model's
+    /// unchanged, and a single sample is never replaced.
+    #[test]
+    fn cv_sample_makes_the_last_sample_constant_velocity() {
+        let dev = Default::default();
+        let cfg = test_config();
+        let (obs, pred) = (cfg.obs_len, cfg.pred_len);
+        let host = synthetic_batch(&[3, 1], 3, obs, 11);
+        let batch = SceneBatch::from_host(&host, &dev).expect("batch");
+        let plain = cfg.init::<B>(&dev).expect("valid config");
+        for (fold, residual, anchor) in [(true, false, 1), (false, true, 3), (true, true, 3)] {
+            let mut base = plain.clone();
+            base.fold_decoder = fold;
+            base.cv_residual = residual;
+            base.cv_anchor = anchor;
+            let mut with = base.clone();
+            with.cv_sample = true;
+            for k in [1, 3] {
+                let shape = [k, 2, 3, cfg.noise_dim];
+                let run = |m: &KiGan<B>| {
+                    to_vec(
+                        m.forward(&batch, noise_tensor(host_noise(shape, 6), shape))
+                            .expect("fwd")
+                            .positions,
+                    )
+                };
+                let (x, y) = (run(&base), run(&with));
+                let per_sample = x.len() / k;
+                let kept = if k == 1 { k } else { k - 1 };
+                assert_eq!(
+                    x[..kept * per_sample],
+                    y[..kept * per_sample],
+                    "fold {fold} K {k}"
+                );
+                if k == 1 {
+                    continue;
+                }
+                for (i, got) in y[kept * per_sample..].iter().enumerate() {
+                    let (c, t, slot) = (i % 2, i / 2 % pred + 1, i / (2 * pred));
+                    let want = if host.mask[slot] == 1.0 {
+                        let last = (slot * obs + obs - 1) * 2 + c;
+                        host.obs_xy[last] + t as f32 * (host.obs_xy[last] - host.obs_xy[last - 2])
+                    } else {
+                        0.0
+                    };
+                    assert!(
+                        (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+                        "fold {fold} residual {residual} {i}: {got} ≠ CV {want}"
+                    );
+                }
             }
         }
     }

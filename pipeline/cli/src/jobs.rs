@@ -103,6 +103,10 @@ pub struct EvalArgs {
     /// the model's mode).
     #[arg(long, value_name = "STD")]
     pub noise_scale: Option<f64>,
+    /// Checkpoints make (true) or do not make (false) the last of their K samples
+    /// constant velocity, instead of their configuration's `cv_sample`.
+    #[arg(long, value_name = "BOOL")]
+    pub cv_sample: Option<bool>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
@@ -180,6 +184,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<ExitCode> {
             serve: kigan_model::ServeOverrides {
                 neighbours: a.neighbours,
                 noise_scale: a.noise_scale,
+                cv_sample: a.cv_sample,
             },
         },
     )?;
