@@ -196,6 +196,8 @@ pub struct RunConfig {
     pub prefix: Option<String>,
     /// Seconds between metrics' rolling lines (0 = none).
     pub rolling_s: f64,
+    /// Where metrics serves the live view ([`MetricsConfig::view`]).
+    pub view: Option<String>,
     /// How long the consumers may take to subscribe.
     pub startup_timeout: Duration,
     /// How long stages get between SIGTERM and SIGKILL.
@@ -302,6 +304,7 @@ impl Default for RunConfig {
             stride: assemble.stride,
             prefix: None,
             rolling_s: MetricsConfig::default().rolling_s,
+            view: None,
             startup_timeout: Duration::from_secs(60),
             grace: Duration::from_secs(5),
             exe: None,
@@ -660,6 +663,7 @@ impl Launcher {
                 rolling_s: cfg.rolling_s,
                 dt_s,
                 acks: resend,
+                view: cfg.view.clone(),
                 ..MetricsConfig::default()
             },
         };

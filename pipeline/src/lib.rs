@@ -18,3 +18,4 @@ pub mod reject;
 pub mod replay;
 pub mod resend;
 pub mod stdout;
+pub mod view;

@@ -48,6 +48,13 @@ use crate::ipc::{
 };
 use crate::reject::Rejecter;
 use crate::resend::Answers;
+use crate::view::{SharedView, ViewServer, ViewState};
+
+/// The live view's state, whoever held the lock last (a panic in the view's thread
+/// leaves a picture, never a poisoned run).
+fn lock(v: &SharedView) -> std::sync::MutexGuard<'_, ViewState> {
+    v.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 
 /// Settings of the metrics stage.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -67,6 +74,10 @@ pub struct MetricsConfig {
     /// resends, `AssembleConfig::resend`).
     #[serde(default)]
     pub acks: bool,
+    /// Serve the live view on this address (`127.0.0.1:8080`; port 0: any free one),
+    /// [`crate::view`].
+    #[serde(default)]
+    pub view: Option<String>,
 }
 
 impl Default for MetricsConfig {
@@ -78,6 +89,7 @@ impl Default for MetricsConfig {
             rolling_s: 5.0,
             dt_s: SIND_DT_S,
             acks: false,
+            view: None,
         }
     }
 }
@@ -95,6 +107,8 @@ pub enum MetricsError {
         #[source]
         source: std::io::Error,
     },
+    #[error("metrics: {0}")]
+    View(#[from] crate::view::ViewError),
     #[error("metrics: cannot serialise the report: {0}")]
     Json(#[from] serde_json::Error),
     #[error("metrics: cannot print the report")]
@@ -938,6 +952,7 @@ pub struct Metrics {
     predictions: Inlet<Prediction>,
     stats: Inlet<StageReport>,
     acks: Option<Outlet<Ack>>,
+    view: Option<SharedView>,
     node: iceoryx2::prelude::Node<ipc::Ipc>,
 }
 
@@ -971,6 +986,16 @@ impl Metrics {
         } else {
             None
         };
+        // Listening before the run starts: a taken port fails the stage, not the page.
+        let view = match &cfg.view {
+            Some(addr) => {
+                let server = ViewServer::start(addr)?;
+                tracing::info!(url = %format!("http://{}/", server.addr()), "live view");
+                eprintln!("{{\"view\":\"http://{}/\"}}", server.addr());
+                Some(server.state())
+            }
+            None => None,
+        };
         ipc::announce_ready(&node, &names, Stage::Metrics)?;
         Ok(Metrics {
             cfg,
@@ -978,6 +1003,7 @@ impl Metrics {
             predictions,
             stats,
             acks,
+            view,
             node,
         })
     }
@@ -1016,6 +1042,7 @@ impl Metrics {
         let mut answers = Answers::default();
         let mut acked_below = 0;
         let (mut duplicates, mut passed_over) = (0u64, 0u64);
+        let mut view_scored = Instant::now();
         tracing::info!(
             frames = self.frames.name(),
             predictions = self.predictions.name(),
@@ -1044,6 +1071,9 @@ impl Metrics {
                         break;
                     }
                     scorer.frame(s.payload(), now);
+                    if let Some(v) = &self.view {
+                        lock(v).frame(s.payload());
+                    }
                 }
                 if frames_eos {
                     frames_dropped = self.frames.dropped();
@@ -1069,6 +1099,9 @@ impl Metrics {
                         break;
                     }
                     scorer.prediction(p, now);
+                    if let Some(v) = &self.view {
+                        lock(v).prediction(p);
+                    }
                 }
                 if let Some(acks) = &mut self.acks
                     && (answers.answered_below() > acked_below || preds_eos)
@@ -1096,6 +1129,12 @@ impl Metrics {
             }
             self.drain_stats(&mut stages)?;
             scorer.resolve(frames_eos);
+            if let Some(v) = &self.view
+                && view_scored.elapsed() >= crate::view::PUSH_EVERY
+            {
+                view_scored = Instant::now();
+                lock(v).set_versions(scorer.versions_line());
+            }
             if ticked {
                 let r = scorer.roll(start.elapsed().as_secs_f64());
                 eprintln!(

@@ -12,3 +12,4 @@ mod pipeline;
 mod plot;
 mod synth;
 mod trainer;
+mod view;

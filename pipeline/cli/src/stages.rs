@@ -202,6 +202,10 @@ pub struct MetricsFlags {
     /// answered and score each window once.
     #[arg(long)]
     resend: bool,
+    /// Serve the live view (a web page of the agents, their predicted futures and the
+    /// scores) on this address, e.g. 127.0.0.1:8080.
+    #[arg(long, value_name = "ADDR")]
+    view: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -301,6 +305,11 @@ pub struct RunArgs {
     /// Seconds between metrics' rolling lines (0 = none).
     #[arg(long, default_value_t = RunConfig::default().rolling_s)]
     rolling_s: f64,
+    /// Serve the live view (a web page of the agents, their predicted futures, the
+    /// signal phase and the scores, updated as the run goes) on this address, e.g.
+    /// 127.0.0.1:8080; the metrics stage serves it.
+    #[arg(long, value_name = "ADDR")]
+    view: Option<String>,
     /// Seconds between SIGTERM and SIGKILL when stopping the stages.
     #[arg(long, default_value_t = RunConfig::default().grace.as_secs_f64())]
     grace_s: f64,
@@ -446,6 +455,7 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
             rolling_s: a.flags.rolling_s,
             dt_s: a.flags.dt_s,
             acks: a.flags.resend,
+            view: a.flags.view,
         },
     };
     let (_, ending) = Metrics::new(cfg)?.run()?;
@@ -632,6 +642,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         stride: a.stride,
         prefix: a.prefix,
         rolling_s: a.rolling_s,
+        view: a.view,
         grace: std::time::Duration::from_secs_f64(a.grace_s.max(0.0)),
         checkpoint,
         device: a.device,
