@@ -87,8 +87,9 @@ fn class_name(code: u8) -> &'static str {
 }
 
 impl ViewState {
-    /// A data frame (one that fails [`Frame::validate`] is passed over): the agents in it are the ones drawn (the others left the
-    /// scene), each trail grows by its position.
+    /// A data frame (one that fails [`Frame::validate`] is passed over): the agents in
+    /// it are the ones drawn (the others left the scene), each trail grows by its
+    /// position.
     pub fn frame(&mut self, f: &Frame) {
         let Ok(agents) = f.validate() else { return };
         if f.header.recording != self.recording {
@@ -118,7 +119,8 @@ impl ViewState {
         self.updates += 1;
     }
 
-    /// A prediction (one that fails [`Prediction::validate`] is passed over): each of its agents still in the scene gets these futures.
+    /// A prediction (one that fails [`Prediction::validate`] is passed over): each of its
+    /// agents still in the scene gets these futures.
     pub fn prediction(&mut self, p: &Prediction) {
         let Ok((n, k, pred_len)) = p.validate() else {
             return;
