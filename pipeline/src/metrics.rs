@@ -40,7 +40,7 @@ use iceoryx2::prelude::CallbackProgression;
 use kigan_data::AgentClass;
 use kigan_data::dataset::SIND_DT_S;
 use kigan_model::baseline::constant_velocity_step;
-use kigan_wire::msg::{Ack, Frame, LAYOUT_VERSION, Prediction, now_ns};
+use kigan_wire::msg::{Ack, AgentRecord, Frame, LAYOUT_VERSION, Prediction, now_ns};
 
 use crate::ipc::{
     self, ACKS, Delivery, Ending, FRAMES, Inlet, IpcError, LINGER, Names, Outlet, PREDICTIONS,
@@ -596,7 +596,7 @@ impl Scorer {
     }
 
     /// A ground-truth frame (data, not end of stream) received at `recv_ns`.
-    pub fn frame(&mut self, f: &Frame, recv_ns: u64) {
+    pub fn frame<'f>(&mut self, f: &'f Frame, recv_ns: u64) -> Option<&'f [AgentRecord]> {
         let agents = match f.validate() {
             Ok(a) => a,
             Err(e) => {
@@ -607,7 +607,7 @@ impl Scorer {
                     &f.header,
                     &e,
                 );
-                return;
+                return None;
             }
         };
         self.frames_seen += 1;
@@ -626,10 +626,11 @@ impl Scorer {
         while self.frames.len() > self.frame_cap {
             self.frames.pop_first();
         }
+        Some(agents)
     }
 
     /// A prediction (data, not end of stream) received at `recv_ns`.
-    pub fn prediction(&mut self, p: &Prediction, recv_ns: u64) {
+    pub fn prediction(&mut self, p: &Prediction, recv_ns: u64) -> Option<(usize, usize, usize)> {
         let (n, k, pred_len) = match p.validate() {
             Ok(d) => d,
             Err(e) => {
@@ -640,7 +641,7 @@ impl Scorer {
                     &p.header,
                     &e,
                 );
-                return;
+                return None;
             }
         };
         self.seen_at(recv_ns);
@@ -687,6 +688,7 @@ impl Scorer {
             version: p.model_version,
             agents,
         });
+        Some((n, k, pred_len))
     }
 
     /// Scores every pending prediction whose future is complete (or, with `ended`,
@@ -1070,9 +1072,9 @@ impl Metrics {
                         frames_eos = true;
                         break;
                     }
-                    scorer.frame(s.payload(), now);
-                    if let Some(v) = &self.view {
-                        lock(v).frame(s.payload());
+                    let accepted = scorer.frame(s.payload(), now);
+                    if let (Some(v), Some(agents)) = (&self.view, accepted) {
+                        lock(v).frame(s.payload(), agents);
                     }
                 }
                 if frames_eos {
@@ -1098,9 +1100,9 @@ impl Metrics {
                         preds_eos = true;
                         break;
                     }
-                    scorer.prediction(p, now);
-                    if let Some(v) = &self.view {
-                        lock(v).prediction(p);
+                    let accepted = scorer.prediction(p, now);
+                    if let (Some(v), Some(dims)) = (&self.view, accepted) {
+                        lock(v).prediction(p, dims);
                     }
                 }
                 if let Some(acks) = &mut self.acks

@@ -25,7 +25,7 @@ use axum::routing::get;
 use futures_util::stream::{self, Stream};
 use kigan_data::AgentClass;
 use kigan_data::signal::phase;
-use kigan_wire::msg::{Frame, Prediction};
+use kigan_wire::msg::{AgentRecord, Frame, Prediction};
 use serde::Serialize;
 
 /// Observed positions kept per agent for its trail.
@@ -87,11 +87,10 @@ fn class_name(code: u8) -> &'static str {
 }
 
 impl ViewState {
-    /// A data frame (one that fails [`Frame::validate`] is passed over): the agents in
-    /// it are the ones drawn (the others left the scene), each trail grows by its
-    /// position.
-    pub fn frame(&mut self, f: &Frame) {
-        let Ok(agents) = f.validate() else { return };
+    /// A data frame and its agents as [`Frame::validate`] returned them (the metrics
+    /// stage passes what its scorer accepted): the agents in it are the ones drawn (the
+    /// others left the scene), each trail grows by its position.
+    pub fn frame(&mut self, f: &Frame, agents: &[AgentRecord]) {
         if f.header.recording != self.recording {
             self.agents.clear();
             self.recording = f.header.recording;
@@ -119,12 +118,9 @@ impl ViewState {
         self.updates += 1;
     }
 
-    /// A prediction (one that fails [`Prediction::validate`] is passed over): each of its
-    /// agents still in the scene gets these futures.
-    pub fn prediction(&mut self, p: &Prediction) {
-        let Ok((n, k, pred_len)) = p.validate() else {
-            return;
-        };
+    /// A prediction and its `(agents, K, pred_len)` as [`Prediction::validate`]
+    /// returned them: each of its agents still in the scene gets these futures.
+    pub fn prediction(&mut self, p: &Prediction, (n, k, pred_len): (usize, usize, usize)) {
         if p.header.recording != self.recording {
             return;
         }
@@ -308,7 +304,7 @@ const PAGE: &str = include_str!("view.html");
 mod tests {
     use super::*;
     use bytemuck::Zeroable;
-    use kigan_wire::msg::{AgentRecord, Header};
+    use kigan_wire::msg::Header;
 
     fn frame(recording: u32, n: u32, agents: &[(u32, f32, f32)]) -> Frame {
         let mut f = Frame::zeroed();
@@ -326,15 +322,23 @@ mod tests {
         f
     }
 
+    /// Feeds `f` as the metrics stage does: what validation accepted.
+    fn feed(v: &mut ViewState, f: &Frame) {
+        v.frame(f, f.validate().expect("a valid frame"));
+    }
+
     /// Trails follow the frames (bounded by [`TRAIL`]), agents that left are dropped,
     /// a prediction's futures land on its agents, and the extent spans what was seen.
     #[test]
     fn frames_and_predictions_make_the_picture() {
         let mut v = ViewState::default();
         for t in 0..(TRAIL as u32 + 5) {
-            v.frame(&frame(1, t, &[(7, t as f32, 0.0), (9, 0.0, -(t as f32))]));
+            feed(
+                &mut v,
+                &frame(1, t, &[(7, t as f32, 0.0), (9, 0.0, -(t as f32))]),
+            );
         }
-        v.frame(&frame(1, 100, &[(7, 40.0, 0.0)]));
+        feed(&mut v, &frame(1, 100, &[(7, 40.0, 0.0)]));
         let s = v.snapshot();
         assert_eq!(s.agents.len(), 1, "agent 9 left");
         let a = &s.agents[0];
@@ -354,7 +358,7 @@ mod tests {
             }
         }
         let before = v.updates();
-        v.prediction(&p);
+        v.prediction(&p, p.validate().expect("a valid prediction"));
         assert!(v.updates() > before);
         let a = &v.snapshot().agents[0];
         assert_eq!(a.version, Some(5));
@@ -368,7 +372,7 @@ mod tests {
         );
 
         // A new recording starts a new picture.
-        v.frame(&frame(2, 0, &[(1, 5.0, 5.0)]));
+        feed(&mut v, &frame(2, 0, &[(1, 5.0, 5.0)]));
         let s = v.snapshot();
         assert_eq!((s.recording, s.agents.len(), s.agents[0].id), (2, 1, 1));
     }
@@ -378,11 +382,10 @@ mod tests {
     #[test]
     fn serves_the_page_and_the_state() {
         let server = ViewServer::start("127.0.0.1:0").expect("listens");
-        server
-            .state()
-            .lock()
-            .unwrap()
-            .frame(&frame(3, 12, &[(4, 1.0, 2.0)]));
+        feed(
+            &mut server.state().lock().unwrap(),
+            &frame(3, 12, &[(4, 1.0, 2.0)]),
+        );
         let get = |path: &str| {
             use std::io::{Read, Write};
             let mut s = std::net::TcpStream::connect(server.addr()).expect("connects");

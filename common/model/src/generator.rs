@@ -166,6 +166,11 @@ impl KiGanConfig {
     }
 }
 
+/// `[1, 2, …, P]`: the step counts of a constant-velocity extrapolation.
+fn step_counts<B: Backend>(p: usize, device: &B::Device) -> Tensor<B, 1> {
+    Tensor::<B, 1, Int>::arange(1..p as i64 + 1, device).float()
+}
+
 /// Draws `z ~ N(0, 1)` of shape `[K, B, A, Z]` on the host from `rng` (row-major, so a
 /// seed fixes every sample) and uploads it.
 pub fn sample_noise<B: Backend>(
@@ -367,7 +372,9 @@ impl<B: Backend> KiGan<B> {
         }
     }
 
-    /// Decodes `K` samples per agent; `noise` is `[K, B, A, Z]`.
+    /// Decodes `K` samples per agent; `noise` is `[K, B, A, Z]`. With
+    /// [`KiGan::cv_sample`] and `K ≥ 2` the decoder runs for the first `K − 1` noise
+    /// vectors only and the last sample is constant velocity.
     ///
     /// # Shapes
     /// - `encoded`: from [`KiGan::encode`] on `B` scenes of `A` agents
@@ -378,7 +385,7 @@ impl<B: Backend> KiGan<B> {
         encoded: &EncodedScene<B>,
         noise: Tensor<B, 4>,
     ) -> Result<GeneratorOutput<B>, ModelError> {
-        let [b, a, hc] = encoded.context.dims();
+        let [b, a, _] = encoded.context.dims();
         let [k, nb, na, z] = noise.dims();
         if (nb, na, z) != (b, a, self.noise_dim) || k == 0 {
             return Err(ModelError::Shape {
@@ -387,6 +394,25 @@ impl<B: Backend> KiGan<B> {
                 got: vec![k, nb, na, z],
             });
         }
+        if !(self.cv_sample && k >= 2) {
+            return Ok(self.decode_checked(encoded, noise));
+        }
+        let out = self.decode_checked(encoded, noise.narrow(0, 0, k - 1));
+        let p = self.pred_len;
+        let cv = encoded.last_pos.clone().unsqueeze_dim::<4>(2)
+            + encoded.last_disp.clone().unsqueeze_dim::<4>(2)
+                * step_counts::<B>(p, &encoded.mask.device()).reshape([1, 1, p, 1]); // [B,A,P,2]
+        let mask = encoded.mask.clone().reshape([b, a, 1, 1]);
+        Ok(GeneratorOutput {
+            positions: Tensor::cat(vec![out.positions, (cv * mask).unsqueeze_dim::<5>(0)], 0),
+            attention: out.attention,
+        })
+    }
+
+    /// [`KiGan::decode`] of every noise vector, its shapes checked.
+    fn decode_checked(&self, encoded: &EncodedScene<B>, noise: Tensor<B, 4>) -> GeneratorOutput<B> {
+        let [b, a, hc] = encoded.context.dims();
+        let [k, _, _, z] = noise.dims();
         let n = k * b * a;
         let p = self.pred_len;
         let h_dec = self.dec_lstm.d_hidden;
@@ -497,12 +523,10 @@ impl<B: Backend> KiGan<B> {
             }; // [N,P,2]
             if self.cv_residual {
                 // + t·d̄ for t = 1..=P (d̄: the mean of the last `cv_anchor` displacements).
-                let steps = Tensor::<B, 1, Int>::arange(1..p as i64 + 1, &device)
-                    .float()
-                    .reshape([1, p, 1]); // [1,P,1]
+                let steps = step_counts::<B>(p, &device).reshape([1, p, 1]); // [1,P,1]
                 abs = abs + rep(&encoded.cv_disp).unsqueeze_dim::<3>(1) * steps; // [N,P,2]
             }
-            return Ok(self.finish(abs, encoded, k));
+            return self.finish(abs, encoded, k);
         }
 
         // Reference path (and the one that can re-pool): h0 = [context ; z], c0 = 0.
@@ -556,26 +580,13 @@ impl<B: Backend> KiGan<B> {
             }
         }
         let abs = Tensor::stack::<3>(positions, 1); // [N,P,2]
-        Ok(self.finish(abs, encoded, k))
+        self.finish(abs, encoded, k)
     }
 
-    /// `[N,P,2]` → `[K,B,A,P,2]`, padding slots zeroed; with [`KiGan::cv_sample`] and
-    /// `K ≥ 2` the last sample replaced by constant velocity.
+    /// `[N,P,2]` → `[K,B,A,P,2]`, padding slots zeroed.
     fn finish(&self, abs: Tensor<B, 3>, encoded: &EncodedScene<B>, k: usize) -> GeneratorOutput<B> {
         let [b, a] = encoded.mask.dims();
         let p = self.pred_len;
-        let abs = if self.cv_sample && k >= 2 {
-            let ba = b * a;
-            let device = abs.device();
-            let steps = Tensor::<B, 1, Int>::arange(1..p as i64 + 1, &device)
-                .float()
-                .reshape([1, p, 1]); // [1,P,1]
-            let cv = encoded.last_pos.clone().reshape([ba, 1, 2])
-                + encoded.last_disp.clone().reshape([ba, 1, 2]) * steps; // [B·A,P,2]
-            Tensor::cat(vec![abs.narrow(0, 0, (k - 1) * ba), cv], 0) // [N,P,2]
-        } else {
-            abs
-        };
         let mask = encoded.mask.clone().reshape([1, b, a, 1, 1]);
         GeneratorOutput {
             positions: abs.reshape([k, b, a, p, 2]) * mask,
