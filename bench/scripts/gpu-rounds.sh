@@ -17,7 +17,8 @@
 # TAB12_CUDA more 12/12 runs of the same two rounds that train on the card instead of a
 # CPU thread (same steps, batch and rates; several share the card).
 # TAB12_BASE is the 12/12 runs' recipe (synth-vehicles: the drone data; synth-smooth: the
-# idealised recordings, generated here when it is set). SHORT12 are more 12/12
+# idealised recordings, generated here when it is set), TAB18_BASE the 12/18 runs'
+# (synth-vehicles-p18 or synth-smooth-p18); TAB18_CUDA are more 12/18 runs on the card. SHORT12 are more 12/12
 # `tab-<variant>-<seed>` runs of TAB12_BASE trained for SHORT_STEPS (320) steps only,
 # the early-training Tables, with no finishing round.
 # TRAIN_S is how long this call trains, in seconds; R1_STEPS / R2_STEPS the two rounds'
@@ -31,6 +32,7 @@ set -uo pipefail
 : "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
 : "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
 : "${TAB12_BASE:=synth-vehicles}" "${SHORT12:=}" "${SHORT_STEPS:=320}" "${TAB12_CUDA:=}"
+: "${TAB18_BASE:=synth-vehicles-p18}" "${TAB18_CUDA:=}"
 S=bench/scripts/train-recipes.sh
 t0=$(date +%s)
 mkdir -p "$WORK" "$OUT"
@@ -48,9 +50,18 @@ export SYNTH="$WORK/synth"
 # Generated once, before the trainers start (train-recipes.sh would generate it too,
 # but four invocations at once would race).
 K="$BIN/kigan"
-[ -d "$SYNTH/drone-s1" ] || { "$K" synth --out "$SYNTH/drone-s1" --seed 1 --minutes 20 --realism drone &&
-  "$K" synth --out "$SYNTH/drone-s3" --seed 3 --minutes 5 --realism drone; } > "$OUT/synth.log" 2>&1
-if [ "$TAB12_BASE" = synth-smooth ]; then
+# The drone recordings unless every recipe of this call is an idealised one.
+smooth() { case "$1" in synth-smooth*) return 0 ;; *) return 1 ;; esac; }
+tab12_smooth=0; smooth "$TAB12_BASE" && tab12_smooth=1
+tab18_smooth=0; smooth "$TAB18_BASE" && tab18_smooth=1
+if [ -n "$GPU_NAMES$SHORT12" ] || { [ -n "$TAB12$TAB12_CUDA" ] && [ $tab12_smooth = 0 ]; } ||
+  { [ -n "$TAB18$TAB18_CUDA" ] && [ $tab18_smooth = 0 ]; }; then
+  [ -d "$SYNTH/drone-s1" ] || { "$K" synth --out "$SYNTH/drone-s1" --seed 1 --minutes 20 --realism drone &&
+    "$K" synth --out "$SYNTH/drone-s3" --seed 3 --minutes 5 --realism drone; } > "$OUT/synth.log" 2>&1
+else
+  mkdir -p "$SYNTH/drone-s1" "$SYNTH/drone-s3"   # the drone recordings are not used
+fi
+if [ $tab12_smooth = 1 ] || [ $tab18_smooth = 1 ]; then
   [ -d "$SYNTH/s1" ] || { "$K" synth --out "$SYNTH/s1" --seed 1 --minutes 20 &&
     "$K" synth --out "$SYNTH/s3" --seed 3 --minutes 5; } >> "$OUT/synth.log" 2>&1
 else
@@ -84,7 +95,7 @@ cpu_round() { # BASE RUNS OUT STEPS ARGS NAMES...
 }
 tab_rounds() { # HORIZON NAMES...
   local h=$1; shift
-  local base=$TAB12_BASE; [ "$h" = 18 ] && base=synth-vehicles-p18
+  local base=$TAB12_BASE; [ "$h" = 18 ] && base=$TAB18_BASE
   local r1="$WORK/runs$h" c="" second=() n
   [ "${TAB_DEVICE:-cpu}" = cuda ] && c=c   # its own out/init folders beside the CPU rounds'
   local init="$WORK/init$h$c"
@@ -109,6 +120,8 @@ tab_rounds() { # HORIZON NAMES...
 [ -n "$TAB12_CUDA" ] && TAB_DEVICE=cuda tab_rounds 12 $TAB12_CUDA > "$WORK/tab12c.out" 2>&1 &
 # shellcheck disable=SC2086
 [ -n "$TAB18" ] && tab_rounds 18 $TAB18 > "$WORK/tab18.out" 2>&1 &
+# shellcheck disable=SC2086
+[ -n "$TAB18_CUDA" ] && TAB_DEVICE=cuda tab_rounds 18 $TAB18_CUDA > "$WORK/tab18c.out" 2>&1 &
 while [ "$(jobs -r | wc -l)" -gt 0 ]; do
   sleep 20
   nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader >> "$WORK/gpu-util.txt" 2>/dev/null
@@ -142,4 +155,4 @@ pack tab12 runs12 fin12
 pack tab18 runs18 fin18
 pack short12 short12
 ls -la "$OUT"
-for f in gpu.out tab12.out tab12c.out tab18.out short12.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done
+for f in gpu.out tab12.out tab12c.out tab18.out tab18c.out short12.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done

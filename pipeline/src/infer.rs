@@ -41,8 +41,8 @@ use kigan_wire::msg::{LAYOUT_VERSION, MAX_K, MAX_PRED, MsgError, Prediction, Win
 use iceoryx2::prelude::CallbackProgression;
 
 use crate::ipc::{
-    self, Delivery, Ending, Inlet, IpcError, LINGER, MAX_BATCH, Names, Outlet, PREDICTIONS, STATS,
-    Stage, StageReport, WINDOWS, Wake,
+    self, ChannelSpec, Delivery, Ending, FORECASTS, Inlet, IpcError, LINGER, MAX_BATCH, Names,
+    Outlet, PREDICTIONS, STATS, Stage, StageReport, WINDOWS, Wake,
 };
 use crate::reject::{Reason, Rejecter};
 
@@ -296,6 +296,16 @@ pub struct InferConfig {
     /// forecaster failed on), so that metrics can acknowledge each one.
     #[serde(default)]
     pub resend: bool,
+    /// More runs (intersections) this stage serves beside `prefix`, by their service
+    /// prefixes: the windows of every prefix go into the same batches, one forward over
+    /// all, and each prediction goes back on its own prefix's channel.
+    #[serde(default)]
+    pub more_prefixes: Vec<String>,
+    /// Publish on `<prefix>/forecasts`, where an edge box's guard (`crate::guard`)
+    /// takes them and answers with constant velocity what does not come back in time,
+    /// instead of on `<prefix>/predictions`.
+    #[serde(default)]
+    pub publish_forecasts: bool,
 }
 
 impl Default for InferConfig {
@@ -316,6 +326,8 @@ impl Default for InferConfig {
             promote: reload::Promote::BestVal,
             neighbours: None,
             resend: false,
+            more_prefixes: Vec::new(),
+            publish_forecasts: false,
         }
     }
 }
@@ -325,6 +337,11 @@ impl InferConfig {
     pub fn skips_stale(&self) -> bool {
         !self.serve_stale && self.delivery == Delivery::Lossy
     }
+
+    /// Every service prefix served: `prefix`, then `more_prefixes`.
+    pub fn prefixes(&self) -> impl Iterator<Item = &str> {
+        std::iter::once(self.prefix.as_str()).chain(self.more_prefixes.iter().map(String::as_str))
+    }
 }
 
 /// Most windows one drain of the input takes while skipping stale ones, so that a
@@ -332,10 +349,11 @@ impl InferConfig {
 const MAX_DRAIN: usize = 4 * MAX_BATCH;
 
 /// After `batch.push(new)`: removes what the new window makes stale, or the new window
-/// itself when the batch already holds a newer frame of its recording. `key` gives a
-/// window's `(recording, frame)`; the parts of one frame share it and stay together.
-/// Returns how many windows were removed (dropped, which releases a borrowed sample).
-fn supersede<T>(batch: &mut Vec<T>, key: impl Fn(&T) -> (u32, u32)) -> u64 {
+/// itself when the batch already holds a newer frame of its stream. `key` gives a
+/// window's `(stream, frame)` (the stream: its prefix and recording); the parts of one
+/// frame share it and stay together. Returns how many windows were removed (dropped,
+/// which releases a borrowed sample).
+fn supersede<T, S: PartialEq>(batch: &mut Vec<T>, key: impl Fn(&T) -> (S, u32)) -> u64 {
     let Some(new) = batch.last() else {
         return 0;
     };
@@ -365,6 +383,8 @@ pub enum InferError {
     MaxBatch(usize),
     #[error("infer: --dt-s {0} must be positive")]
     Dt(f64),
+    #[error("infer: service prefix {0:?} (number {1} of those served) is served twice")]
+    Prefix(String, usize),
     #[error("infer: device {0:?} is not available{1}")]
     Device(String, &'static str),
     #[error("infer: {0}")]
@@ -394,6 +414,102 @@ pub struct InferSummary {
     pub ending: Option<Ending>,
 }
 
+/// One run (intersection) the stage serves: its windows in, its predictions and its
+/// stage report out, under its own service prefix.
+struct Lane {
+    predictions: Outlet<Prediction>,
+    stats: Outlet<StageReport>,
+    report: StageReport,
+    rejecter: Rejecter,
+    /// The end of stream's recording and sequence number, once received.
+    eos: Option<(u32, u64)>,
+    /// Under resending delivery: the one publisher whose windows are answered.
+    source: Option<iceoryx2::identifiers::UniquePublisherId>,
+    /// The report and the end of stream have gone out.
+    ended: bool,
+    /// Nothing more waiting in this drain.
+    drained: bool,
+}
+
+impl Lane {
+    /// Opens the prefix's ports: its windows' inlet, and the lane with its outlets.
+    fn open(
+        node: &iceoryx2::prelude::Node<ipc::Ipc>,
+        prefix: &str,
+        delivery: Delivery,
+        output: &ChannelSpec,
+    ) -> Result<(Inlet<Window>, Lane), IpcError> {
+        let names = Names::new(prefix);
+        let windows = Inlet::<Window>::open(node, &names, &WINDOWS)?;
+        let predictions = Outlet::<Prediction>::open(node, &names, output, delivery)?;
+        let stats = Outlet::<StageReport>::open(node, &names, &STATS, Delivery::Lossless)?;
+        predictions.connect(ipc::CONNECT_TIMEOUT)?;
+        stats.connect(ipc::CONNECT_TIMEOUT)?;
+        Ok((
+            windows,
+            Lane {
+                predictions,
+                stats,
+                report: StageReport::new(Stage::Infer),
+                rejecter: Rejecter::new("infer", "window"),
+                eos: None,
+                source: None,
+                ended: false,
+                drained: false,
+            },
+        ))
+    }
+
+    /// Sends the stage report and the end of stream (`version`: the serving model's).
+    fn end(
+        &mut self,
+        windows: &Inlet<Window>,
+        version: u64,
+        stopped: bool,
+    ) -> Result<(), IpcError> {
+        self.ended = true;
+        let report = &mut self.report;
+        report.dropped = windows.dropped();
+        report.joined_after = windows.joined_after();
+        report.discarded = self.predictions.discarded();
+        report.complete = u32::from(self.eos.is_some());
+        report.ended_ns = now_ns();
+        windows.finish()?;
+        if let Err(e) = self.stats.send_value(report) {
+            tracing::warn!(error = %e, "infer: cannot publish the stage report");
+        }
+        let mut p = self.predictions.loan()?;
+        {
+            let p = p.payload_mut();
+            p.header.layout_version = LAYOUT_VERSION;
+            p.header.recording = self.eos.map_or(0, |(r, _)| r);
+            p.window_seq = self.eos.map_or(0, |(_, s)| s);
+            p.model_version = version;
+            ipc::mark_prediction_eos(p);
+            p.stamps.infer_end_ns = now_ns();
+        }
+        match self.predictions.send(p) {
+            Ok(_) => Ok(()),
+            Err(e) if stopped => {
+                tracing::debug!(error = %e, "infer: end of stream not delivered after stop");
+                Ok(())
+            }
+            Err(e) => Err(e),
+        }
+    }
+}
+
+impl StageReport {
+    /// Takes the stage-wide counts of infer's `shared` report: the largest batch and the
+    /// checkpoints reloaded, failed and skipped.
+    fn merge_stage_counts(&mut self, shared: &StageReport) {
+        self.extra = shared.extra;
+        self.reloads = shared.reloads;
+        self.reload_failures = shared.reload_failures;
+        self.reload_skipped = shared.reload_skipped;
+    }
+}
+
 /// The infer stage with its ports open.
 pub struct Infer {
     cfg: InferConfig,
@@ -405,9 +521,10 @@ pub struct Infer {
     /// checkpoint; shared with the loader thread).
     obs: model::ObsLen,
     node: iceoryx2::prelude::Node<ipc::Ipc>,
-    windows: Inlet<Window>,
-    predictions: Outlet<Prediction>,
-    stats: Outlet<StageReport>,
+    /// The windows of each prefix served, `cfg.prefix` first.
+    windows: Vec<Inlet<Window>>,
+    /// The rest of each prefix's ports and counts, in the same order.
+    lanes: Vec<Lane>,
 }
 
 impl std::fmt::Debug for Infer {
@@ -417,6 +534,12 @@ impl std::fmt::Debug for Infer {
             .field("forecaster", &self.forecaster.name())
             .finish()
     }
+}
+
+/// What is asked of the stage after one pass over the waiting windows.
+enum Pass {
+    Go,
+    Stop(i32),
 }
 
 impl Infer {
@@ -433,6 +556,14 @@ impl Infer {
         }
         if !(cfg.dt_s.is_finite() && cfg.dt_s > 0.0) {
             return Err(InferError::Dt(cfg.dt_s));
+        }
+        let prefixes: Vec<&str> = cfg.prefixes().collect();
+        if let Some((i, p)) = prefixes.iter().enumerate().find(|(i, p)| {
+            prefixes[..*i]
+                .iter()
+                .any(|q| Names::new(q).prefix() == Names::new(p).prefix())
+        }) {
+            return Err(InferError::Prefix(p.to_string(), i));
         }
         let cuda = cfg.device.eq_ignore_ascii_case("cuda");
         if !cfg.device.eq_ignore_ascii_case("cpu") && !cuda {
@@ -502,14 +633,21 @@ impl Infer {
             ));
         }
         ipc::stop::install().map_err(IpcError::from)?;
-        let names = Names::new(&cfg.prefix);
         let node = ipc::node("kigan-infer")?;
-        let windows = Inlet::<Window>::open(&node, &names, &WINDOWS)?;
-        let predictions = Outlet::<Prediction>::open(&node, &names, &PREDICTIONS, cfg.delivery)?;
-        let stats = Outlet::<StageReport>::open(&node, &names, &STATS, Delivery::Lossless)?;
-        predictions.connect(ipc::CONNECT_TIMEOUT)?;
-        stats.connect(ipc::CONNECT_TIMEOUT)?;
-        ipc::announce_ready(&node, &names, Stage::Infer)?;
+        let (mut windows, mut lanes) = (Vec::new(), Vec::new());
+        for prefix in cfg.prefixes() {
+            let output = if cfg.publish_forecasts {
+                &FORECASTS
+            } else {
+                &PREDICTIONS
+            };
+            let (w, lane) = Lane::open(&node, prefix, cfg.delivery, output)?;
+            windows.push(w);
+            lanes.push(lane);
+        }
+        for prefix in cfg.prefixes() {
+            ipc::announce_ready(&node, &Names::new(prefix), Stage::Infer)?;
+        }
         Ok(Infer {
             cfg,
             forecaster,
@@ -518,26 +656,35 @@ impl Infer {
             obs,
             node,
             windows,
-            predictions,
-            stats,
+            lanes,
         })
     }
 
-    /// Runs until the end of stream (or a stop request).
+    /// Runs until the end of stream of every prefix served (or a stop request).
     pub fn run(mut self) -> Result<InferSummary, InferError> {
-        let mut report = StageReport::new(Stage::Infer);
-        report.reload_failures = self.initial_failures;
+        // Stage-wide counts (batches, the largest, reloads): each prefix's report carries
+        // them beside its own.
+        let mut shared = StageReport::new(Stage::Infer);
+        shared.reload_failures = self.initial_failures;
         let ws = ipc::waitset()?;
         let stop_waker = ipc::stop::waker().map_err(IpcError::from)?;
-        let _g1 = ws
-            .attach_notification(self.windows.listener())
-            .map_err(|e| IpcError::WaitSet(e.into()))?;
-        let _g2 = ws
-            .attach_notification(&stop_waker)
-            .map_err(|e| IpcError::WaitSet(e.into()))?;
+        // Out of `self`: the wait set borrows their listeners while the stage runs.
+        let windows = std::mem::take(&mut self.windows);
+        let mut _guards = Vec::with_capacity(windows.len() + 1);
+        for w in &windows {
+            _guards.push(
+                ws.attach_notification(w.listener())
+                    .map_err(|e| IpcError::WaitSet(e.into()))?,
+            );
+        }
+        _guards.push(
+            ws.attach_notification(&stop_waker)
+                .map_err(|e| IpcError::WaitSet(e.into()))?,
+        );
         tracing::info!(
-            input = self.windows.name(),
-            output = self.predictions.name(),
+            input = windows[0].name(),
+            output = self.lanes[0].predictions.name(),
+            more_prefixes = ?self.cfg.more_prefixes,
             forecaster = self.forecaster.name(),
             version = self.forecaster.version(),
             k = self.cfg.k,
@@ -545,42 +692,115 @@ impl Infer {
             max_batch = self.cfg.max_batch,
             "infer starting"
         );
-        // The end of stream's recording and sequence number.
-        let mut eos: Option<(u32, u64)> = None;
-        let mut source = None;
         let mut stopped = None;
-        let mut rejecter = Rejecter::new("infer", "window");
         let mut batch = Vec::with_capacity(self.cfg.max_batch);
-        let skip_stale = self.cfg.skips_stale();
-        'outer: while eos.is_none() {
+        while self.lanes.iter().any(|l| !l.ended) {
             if let Wake::Stop(s) = ipc::wait_once(&ws, None, |_| CallbackProgression::Continue)? {
                 stopped = Some(s);
                 break;
             }
-            self.windows.clear_wakeups()?;
-            self.stats.drop_stale_connections();
-            loop {
-                batch.clear();
-                let mut drained = 0;
-                while batch.len() < self.cfg.max_batch && drained < MAX_DRAIN {
+            for (w, lane) in windows.iter().zip(&self.lanes) {
+                w.clear_wakeups()?;
+                lane.stats.drop_stale_connections();
+            }
+            if let Pass::Stop(s) = self.pass(&windows, &mut batch, &mut shared)? {
+                stopped = Some(s);
+                break;
+            }
+        }
+        drop(batch);
+        if self.lanes.iter().any(|l| !l.ended) {
+            // Stopped: checkpoints judged after the last batch still count.
+            take_reloads(
+                self.reloader.as_ref(),
+                &mut self.forecaster,
+                &mut shared,
+                true,
+            );
+        }
+        let version = self.forecaster.version();
+        for (w, lane) in windows.iter().zip(&mut self.lanes) {
+            if !lane.ended {
+                lane.report.merge_stage_counts(&shared);
+                lane.end(w, version, stopped.is_some())?;
+            }
+        }
+        if stopped.is_none() {
+            for lane in &self.lanes {
+                lane.predictions.finish(&self.node, LINGER)?;
+                lane.stats.finish(&self.node, LINGER)?;
+            }
+        }
+        let sum = |f: fn(&StageReport) -> u64| self.lanes.iter().map(|l| f(&l.report)).sum::<u64>();
+        let complete = self.lanes.iter().all(|l| l.eos.is_some());
+        let summary = InferSummary {
+            windows_received: sum(|r| r.received),
+            windows_dropped: sum(|r| r.dropped),
+            windows_rejected: sum(|r| r.rejected),
+            predictions_published: sum(|r| r.published),
+            batches: shared.groups,
+            largest_batch: shared.extra,
+            model_version: version,
+            reloads: shared.reloads,
+            reload_failures: shared.reload_failures,
+            reload_skipped: shared.reload_skipped,
+            windows_superseded: sum(|r| r.superseded),
+            ending: Some(match stopped {
+                None if complete => Ending::Complete,
+                None => Ending::Stopped(0),
+                Some(s) => Ending::Stopped(s),
+            }),
+        };
+        tracing::info!(?summary, "infer done");
+        Ok(summary)
+    }
+
+    /// Forecasts what waits, batch by batch (each batch takes one window of each prefix
+    /// in turn), until nothing does; ends each prefix whose end of stream came.
+    fn pass(
+        &mut self,
+        windows: &[Inlet<Window>],
+        batch: &mut Vec<(usize, iceoryx2::sample::Sample<ipc::Ipc, Window, ()>)>,
+        shared: &mut StageReport,
+    ) -> Result<Pass, InferError> {
+        let skip_stale = self.cfg.skips_stale();
+        let max_drain = MAX_DRAIN * self.lanes.len();
+        loop {
+            batch.clear();
+            for lane in &mut self.lanes {
+                lane.drained = lane.eos.is_some();
+            }
+            let mut drained = 0;
+            'fill: while batch.len() < self.cfg.max_batch && drained < max_drain {
+                let mut took = false;
+                for (li, inlet) in windows.iter().enumerate() {
+                    if batch.len() >= self.cfg.max_batch || drained >= max_drain {
+                        break 'fill;
+                    }
+                    let lane = &mut self.lanes[li];
+                    if lane.drained {
+                        continue;
+                    }
                     drained += 1;
-                    let Some(sample) = self.windows.receive()? else {
-                        break;
+                    let Some(sample) = inlet.receive()? else {
+                        lane.drained = true;
+                        continue;
                     };
+                    took = true;
                     let w = sample.payload();
                     if self.cfg.resend {
                         // Acknowledgements go by sequence number: only the producer's
                         // windows may be answered (the first publisher heard from).
                         let from = sample.header().publisher_id();
-                        match &source {
-                            None => source = Some(from),
+                        match &lane.source {
+                            None => lane.source = Some(from),
                             Some(s) if *s != from => {
-                                report.received += 1;
-                                rejecter.reject(
-                                    &mut report,
+                                lane.report.received += 1;
+                                lane.rejecter.reject(
+                                    &mut lane.report,
                                     Reason::ForeignPublisher,
                                     1,
-                                    self.windows.name(),
+                                    inlet.name(),
                                     &w.header,
                                     &"a window from a second publisher under resending delivery",
                                 );
@@ -590,10 +810,11 @@ impl Infer {
                         }
                     }
                     if w.end_of_stream != 0 {
-                        eos = Some((w.header.recording, w.header.seq));
-                        break;
+                        lane.eos = Some((w.header.recording, w.header.seq));
+                        lane.drained = true;
+                        continue;
                     }
-                    report.received += 1;
+                    lane.report.received += 1;
                     // Every model taken into service has set it (or refused to load).
                     let expected = self.obs.get();
                     match check_window(w, expected) {
@@ -601,149 +822,104 @@ impl Infer {
                             if expected.is_none() {
                                 self.obs.pin(w.obs_len as usize);
                             }
-                            batch.push(sample);
+                            batch.push((li, sample));
                             if skip_stale {
-                                report.superseded += supersede(&mut batch, |s| {
+                                lane.report.superseded += supersede(batch, |(l, s)| {
                                     let h = &s.payload().header;
-                                    (h.recording, h.frame)
+                                    ((*l, h.recording), h.frame)
                                 });
                             }
                         }
                         Err(e) => {
-                            rejecter.reject(
-                                &mut report,
+                            lane.rejecter.reject(
+                                &mut lane.report,
                                 e.reason(),
                                 1,
-                                self.windows.name(),
+                                inlet.name(),
                                 &w.header,
                                 &e,
                             );
                             if self.cfg.resend {
                                 let v = self.forecaster.version();
-                                match pass_over(&mut self.predictions, w, v) {
-                                    Ok(()) => self.predictions.wake()?,
-                                    Err(IpcError::Stopped(s, _)) => {
-                                        stopped = Some(s);
-                                        break 'outer;
-                                    }
+                                match pass_over(&mut lane.predictions, w, v) {
+                                    Ok(()) => lane.predictions.wake()?,
+                                    Err(IpcError::Stopped(s, _)) => return Ok(Pass::Stop(s)),
                                     Err(e) => return Err(e.into()),
                                 }
                             }
                         }
                     }
                 }
-                if batch.is_empty() {
+                if !took {
                     break;
                 }
-                take_reloads(
-                    self.reloader.as_ref(),
-                    &mut self.forecaster,
-                    &mut report,
-                    false,
-                );
-                match serve(
-                    self.forecaster.as_mut(),
-                    &mut self.predictions,
-                    &self.cfg,
-                    &batch,
-                    &mut report,
-                ) {
-                    Ok(()) => {}
-                    Err(InferError::Ipc(IpcError::Stopped(s, _))) => {
-                        stopped = Some(s);
-                        break 'outer;
+            }
+            if !batch.is_empty() {
+                take_reloads(self.reloader.as_ref(), &mut self.forecaster, shared, false);
+                match serve(self.forecaster.as_mut(), &mut self.lanes, &self.cfg, batch) {
+                    Ok(()) => {
+                        shared.groups += 1;
+                        shared.extra = shared.extra.max(batch.len() as u64);
                     }
+                    Err(InferError::Ipc(IpcError::Stopped(s, _))) => return Ok(Pass::Stop(s)),
                     // Every window passed its checks, yet the forecaster failed: the
                     // batch is not answered, the stage goes on with the next one.
                     Err(InferError::Forecast(e)) => {
-                        rejecter.reject(
-                            &mut report,
-                            Reason::ForecastFailed,
-                            batch.len() as u64,
-                            self.windows.name(),
-                            &batch[0].payload().header,
-                            &e,
-                        );
-                        if self.cfg.resend {
-                            let v = self.forecaster.version();
-                            for s in &batch {
-                                match pass_over(&mut self.predictions, s.payload(), v) {
-                                    Ok(()) => {}
-                                    Err(IpcError::Stopped(s, _)) => {
-                                        stopped = Some(s);
-                                        break 'outer;
+                        let v = self.forecaster.version();
+                        for (li, lane) in self.lanes.iter_mut().enumerate() {
+                            let mine: Vec<&Window> = batch
+                                .iter()
+                                .filter(|(l, _)| *l == li)
+                                .map(|(_, s)| s.payload())
+                                .collect();
+                            let Some(first) = mine.first() else { continue };
+                            lane.rejecter.reject(
+                                &mut lane.report,
+                                Reason::ForecastFailed,
+                                mine.len() as u64,
+                                windows[li].name(),
+                                &first.header,
+                                &e,
+                            );
+                            if self.cfg.resend {
+                                for w in &mine {
+                                    match pass_over(&mut lane.predictions, w, v) {
+                                        Ok(()) => {}
+                                        Err(IpcError::Stopped(s, _)) => return Ok(Pass::Stop(s)),
+                                        Err(e) => return Err(e.into()),
                                     }
-                                    Err(e) => return Err(e.into()),
                                 }
+                                lane.predictions.wake()?;
                             }
-                            self.predictions.wake()?;
                         }
                     }
                     Err(e) => return Err(e),
                 }
-                if eos.is_some() {
-                    break;
+            }
+            // A prefix whose end of stream came is done once its last windows are served.
+            let ending: Vec<usize> = (0..self.lanes.len())
+                .filter(|&i| self.lanes[i].eos.is_some() && !self.lanes[i].ended)
+                .collect();
+            if !ending.is_empty() {
+                let last = self.lanes.iter().filter(|l| !l.ended).count() == ending.len();
+                // Checkpoints judged after the last batch still count (none is swapped in
+                // then).
+                take_reloads(self.reloader.as_ref(), &mut self.forecaster, shared, last);
+                let version = self.forecaster.version();
+                for i in ending {
+                    let lane = &mut self.lanes[i];
+                    lane.report.merge_stage_counts(shared);
+                    match lane.end(&windows[i], version, false) {
+                        Ok(()) => {}
+                        Err(IpcError::Stopped(s, _)) => return Ok(Pass::Stop(s)),
+                        Err(e) => return Err(e.into()),
+                    }
                 }
             }
-        }
-        drop(batch);
-        // Checkpoints judged after the last batch still count (none is swapped in now).
-        take_reloads(
-            self.reloader.as_ref(),
-            &mut self.forecaster,
-            &mut report,
-            true,
-        );
-        report.dropped = self.windows.dropped();
-        report.joined_after = self.windows.joined_after();
-        report.discarded = self.predictions.discarded();
-        report.complete = u32::from(eos.is_some());
-        report.ended_ns = now_ns();
-        self.windows.finish()?;
-        if let Err(e) = self.stats.send_value(&report) {
-            tracing::warn!(error = %e, "infer: cannot publish the stage report");
-        }
-        let mut p = self.predictions.loan()?;
-        {
-            let p = p.payload_mut();
-            p.header.layout_version = LAYOUT_VERSION;
-            p.header.recording = eos.map_or(0, |(r, _)| r);
-            p.window_seq = eos.map_or(0, |(_, s)| s);
-            p.model_version = self.forecaster.version();
-            ipc::mark_prediction_eos(p);
-            p.stamps.infer_end_ns = now_ns();
-        }
-        match self.predictions.send(p) {
-            Ok(_) => {}
-            Err(e) if stopped.is_some() => {
-                tracing::debug!(error = %e, "infer: end of stream not delivered after stop")
+            if batch.is_empty() {
+                return Ok(Pass::Go);
             }
-            Err(e) => return Err(e.into()),
         }
-        if stopped.is_none() {
-            self.predictions.finish(&self.node, LINGER)?;
-            self.stats.finish(&self.node, LINGER)?;
-        }
-        let summary = InferSummary {
-            windows_received: report.received,
-            windows_dropped: report.dropped,
-            windows_rejected: report.rejected,
-            predictions_published: report.published,
-            batches: report.groups,
-            largest_batch: report.extra,
-            model_version: self.forecaster.version(),
-            reloads: report.reloads,
-            reload_failures: report.reload_failures,
-            reload_skipped: report.reload_skipped,
-            windows_superseded: report.superseded,
-            ending: Some(match stopped {
-                None if eos.is_some() => Ending::Complete,
-                None => Ending::Stopped(0),
-                Some(s) => Ending::Stopped(s),
-            }),
-        };
-        tracing::info!(?summary, "infer done");
-        Ok(summary)
     }
 }
 
@@ -835,20 +1011,21 @@ fn take_reloads(
 
 fn serve(
     forecaster: &mut dyn Forecaster,
-    predictions: &mut Outlet<Prediction>,
+    lanes: &mut [Lane],
     cfg: &InferConfig,
-    batch: &[iceoryx2::sample::Sample<ipc::Ipc, Window, ()>],
-    report: &mut StageReport,
+    batch: &[(usize, iceoryx2::sample::Sample<ipc::Ipc, Window, ()>)],
 ) -> Result<(), InferError> {
     let start_ns = now_ns();
     let (k, pred_len) = (cfg.k, cfg.pred_len);
     let version = forecaster.version();
     let mut loans = Vec::with_capacity(batch.len());
-    for s in batch {
+    for (li, s) in batch {
         let w = s.payload();
         // Everything before the positions is zeroed; of the positions, the forecaster
         // writes every entry the header declares valid and nothing else is read.
-        let mut p = predictions.loan_prefix_zeroed(std::mem::offset_of!(Prediction, positions))?;
+        let mut p = lanes[*li]
+            .predictions
+            .loan_prefix_zeroed(std::mem::offset_of!(Prediction, positions))?;
         let out = p.payload_mut();
         out.header = w.header;
         out.stamps = w.stamps;
@@ -871,23 +1048,24 @@ fn serve(
         loans.push(p);
     }
     {
-        let windows: Vec<&Window> = batch.iter().map(|s| s.payload()).collect();
+        let windows: Vec<&Window> = batch.iter().map(|(_, s)| s.payload()).collect();
         let mut outs: Vec<&mut Prediction> = loans.iter_mut().map(|p| p.payload_mut()).collect();
         forecaster.predict(&windows, k, pred_len, &mut outs)?;
     }
     let end_ns = now_ns();
-    for mut p in loans {
+    for ((li, s), mut p) in batch.iter().zip(loans) {
         p.payload_mut().stamps.infer_end_ns = end_ns;
-        predictions.send_quiet(p)?;
-        report.published += 1;
+        let lane = &mut lanes[*li];
+        lane.predictions.send_quiet(p)?;
+        lane.report.published += 1;
+        lane.report.agents += s.payload().header.agent_count as u64;
     }
-    predictions.wake()?;
-    report.groups += 1;
-    report.agents += batch
-        .iter()
-        .map(|s| s.payload().header.agent_count as u64)
-        .sum::<u64>();
-    report.extra = report.extra.max(batch.len() as u64);
+    for (li, lane) in lanes.iter_mut().enumerate() {
+        if batch.iter().any(|(l, _)| *l == li) {
+            lane.predictions.wake()?;
+            lane.report.groups += 1;
+        }
+    }
     Ok(())
 }
 

@@ -161,6 +161,9 @@ pub enum Stage {
     Assemble = 1,
     Infer = 2,
     Metrics = 3,
+    /// An edge box's stand-in for a remote infer stage (`crate::guard`); not part of a
+    /// one-host run, so not in [`Stage::ALL`].
+    Guard = 4,
 }
 
 impl Stage {
@@ -174,12 +177,16 @@ impl Stage {
             Stage::Assemble => "assemble",
             Stage::Infer => "infer",
             Stage::Metrics => "metrics",
+            Stage::Guard => "guard",
         }
     }
 
     /// Inverse of `as u32`.
     pub fn from_code(code: u32) -> Option<Stage> {
-        Stage::ALL.get(code as usize).copied()
+        match code {
+            4 => Some(Stage::Guard),
+            c => Stage::ALL.get(c as usize).copied(),
+        }
     }
 }
 
@@ -241,6 +248,13 @@ pub const PREDICTIONS: ChannelSpec = ChannelSpec {
     overflow: false,
 };
 
+/// `<prefix>/forecasts`: a remote infer stage → the edge box's guard (`crate::guard`),
+/// which passes them on as the run's predictions. The predictions' settings.
+pub const FORECASTS: ChannelSpec = ChannelSpec {
+    name: "forecasts",
+    ..PREDICTIONS
+};
+
 /// `<prefix>/stats`: every stage's [`StageReport`] → metrics.
 pub const STATS: ChannelSpec = ChannelSpec {
     name: "stats",
@@ -274,13 +288,15 @@ pub enum Channel {
     Predictions,
     Stats,
     Acks,
+    Forecasts,
 }
 
 impl Channel {
     /// Every channel, in pipeline order.
-    pub const ALL: [Channel; 5] = [
+    pub const ALL: [Channel; 6] = [
         Channel::Frames,
         Channel::Windows,
+        Channel::Forecasts,
         Channel::Predictions,
         Channel::Stats,
         Channel::Acks,
@@ -294,6 +310,7 @@ impl Channel {
             Channel::Predictions => &PREDICTIONS,
             Channel::Stats => &STATS,
             Channel::Acks => &ACKS,
+            Channel::Forecasts => &FORECASTS,
         }
     }
 
@@ -340,7 +357,9 @@ impl HeldServices {
             let service: Box<dyn std::any::Any> = match c {
                 Channel::Frames => Box::new(pubsub_service::<Frame>(node, &name, spec)?),
                 Channel::Windows => Box::new(pubsub_service::<Window>(node, &name, spec)?),
-                Channel::Predictions => Box::new(pubsub_service::<Prediction>(node, &name, spec)?),
+                Channel::Predictions | Channel::Forecasts => {
+                    Box::new(pubsub_service::<Prediction>(node, &name, spec)?)
+                }
                 Channel::Stats => Box::new(pubsub_service::<StageReport>(node, &name, spec)?),
                 Channel::Acks => Box::new(pubsub_service::<Ack>(node, &name, spec)?),
             };

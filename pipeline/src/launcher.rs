@@ -921,6 +921,7 @@ impl std::fmt::Display for NoRestart {
                     Stage::Assemble => "the windows not yet answered",
                     Stage::Metrics => "the scores so far",
                     Stage::Infer => "nothing",
+                    Stage::Guard => "the forecasts not yet passed on",
                 }
             ),
             NoRestart::UpstreamEnded(up) => write!(
@@ -1325,6 +1326,7 @@ fn upstream(stage: Stage) -> &'static [Stage] {
         Stage::Assemble => &[Stage::Replay],
         Stage::Infer => &[Stage::Assemble],
         Stage::Metrics => &[Stage::Replay, Stage::Infer],
+        Stage::Guard => &[Stage::Assemble],
     }
 }
 

@@ -6,6 +6,7 @@
 pub mod assemble;
 pub mod cache;
 pub mod evaluate;
+pub mod guard;
 pub mod infer;
 pub mod inspect;
 pub mod ipc;

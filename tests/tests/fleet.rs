@@ -12,7 +12,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use kigan_fleet::split::{Placement, SplitRun, SplitSpec, free_loopback_port};
-use kigan_tests::bin;
+use kigan_tests::{bin, workspace_root};
 
 use crate::pipeline::{generated_recording, run_ok, unique_prefix};
 
@@ -179,5 +179,287 @@ fn a_domain_name_that_cannot_be_one_is_refused() {
             err.contains("KIGAN_DOMAIN") && err.contains("Not/a-domain"),
             "{program}: {err}"
         );
+    }
+}
+
+/// A stage process of the two-intersection test, killed if the test fails first.
+struct Proc {
+    name: String,
+    child: std::process::Child,
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `kigan <args>` in this test's domain, stderr into `logs/<name>.log`, stdout
+/// into `logs/<name>.out`.
+fn start(logs: &Path, name: &str, args: &[String]) -> Proc {
+    let file = |ext: &str| std::fs::File::create(logs.join(format!("{name}.{ext}"))).unwrap();
+    let child = kigan_in(None)
+        .args(args)
+        .stdout(file("out"))
+        .stderr(file("log"))
+        .spawn()
+        .unwrap_or_else(|e| panic!("start {name}: {e}"));
+    Proc {
+        name: name.to_string(),
+        child,
+    }
+}
+
+/// Waits until every prefix has heard each stage of `want` on its ready service.
+fn wait_ready(
+    listeners: &[kigan_pipeline::ipc::ReadyListener],
+    heard: &mut [Vec<kigan_pipeline::ipc::Stage>],
+    want: &[kigan_pipeline::ipc::Stage],
+    logs: &Path,
+) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    loop {
+        for (l, h) in listeners.iter().zip(heard.iter_mut()) {
+            h.extend(l.take().expect("read the ready service"));
+        }
+        if heard.iter().all(|h| want.iter().all(|s| h.contains(s))) {
+            return;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "stages {want:?} not all ready in 60 s (heard {heard:?})\n{}",
+            logs_of(logs)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The logs and outputs of the run's processes, for a failure message.
+fn logs_of(dir: &Path) -> String {
+    let mut out = String::new();
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .collect();
+    files.sort_by_key(|e| e.path());
+    for e in files {
+        let text = std::fs::read_to_string(e.path()).unwrap_or_default();
+        let tail: String = text
+            .lines()
+            .rev()
+            .take(15)
+            .collect::<Vec<_>>()
+            .into_iter()
+            .rev()
+            .collect::<Vec<_>>()
+            .join("\n");
+        out += &format!("--- {}\n{tail}\n", e.path().display());
+    }
+    out
+}
+
+/// Waits for `p` to exit successfully within `timeout`.
+fn wait_ok(p: &mut Proc, timeout: Duration, logs: &Path) {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        if let Some(status) = p.child.try_wait().unwrap() {
+            assert!(
+                status.success(),
+                "{} exited {status}\n{}",
+                p.name,
+                logs_of(logs)
+            );
+            return;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{} still running after {timeout:?}\n{}",
+            p.name,
+            logs_of(logs)
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Two intersections, each with its own replay, assemble, guard and metrics, share one
+/// infer process (`--also-prefix`, `--forecasts`) that serves the shipped vehicle model:
+/// its batches mix both intersections' windows and each forecast goes back to its own.
+/// The infer process is killed mid-run: both guards miss their deadlines, answer with
+/// constant velocity (counted, scored as version 0), and when a new infer process
+/// comes up they pass its forecasts on again. Every window of both intersections is
+/// answered exactly once, and nothing upstream of the guards notices.
+#[test]
+fn one_infer_serves_two_intersections_and_their_guards_cover_its_outage_with_cv() {
+    use kigan_pipeline::ipc::{Names, ReadyListener, Stage};
+    let dir = tempfile::tempdir().unwrap();
+    let logs = dir.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let recordings = [
+        generated_recording(dir.path(), 41, 0.4),
+        generated_recording(dir.path(), 42, 0.4),
+    ];
+    let base = unique_prefix("fleet-guard");
+    let _clean = Domains {
+        prefix: base.clone(),
+        domains: vec![None],
+    };
+    let names = ["a", "b"];
+    let prefixes: Vec<String> = names.iter().map(|n| format!("{base}/{n}")).collect();
+    let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+    let node = kigan_pipeline::ipc::node("kigan-test-fleet").unwrap();
+    let listeners: Vec<ReadyListener> = prefixes
+        .iter()
+        .map(|p| ReadyListener::open(&node, &Names::new(p)).unwrap())
+        .collect();
+    let mut heard = vec![Vec::new(); 2];
+    let model = workspace_root().join("models/synth-vehicles");
+    let infer_args = {
+        let mut a = s(&["infer", "--forecasts", "--checkpoint"]);
+        a.push(model.to_str().unwrap().to_string());
+        a.extend(s(&[
+            "--prefix",
+            &prefixes[0],
+            "--also-prefix",
+            &prefixes[1],
+        ]));
+        a
+    };
+    let mut metrics = Vec::new();
+    let mut guards = Vec::new();
+    for (n, p) in names.iter().zip(&prefixes) {
+        let report = dir.path().join(format!("metrics-{n}.json"));
+        metrics.push(start(
+            &logs,
+            &format!("metrics-{n}"),
+            &s(&[
+                "metrics",
+                "--prefix",
+                p,
+                "--rolling-s",
+                "1",
+                "--report",
+                report.to_str().unwrap(),
+            ]),
+        ));
+        guards.push(start(
+            &logs,
+            &format!("guard-{n}"),
+            &s(&["guard", "--prefix", p, "--deadline-ms", "300"]),
+        ));
+    }
+    let mut infer = start(&logs, "infer-1", &infer_args);
+    wait_ready(
+        &listeners,
+        &mut heard,
+        &[Stage::Metrics, Stage::Guard, Stage::Infer],
+        &logs,
+    );
+    let mut assembles: Vec<Proc> = names
+        .iter()
+        .zip(&prefixes)
+        .map(|(n, p)| {
+            start(
+                &logs,
+                &format!("assemble-{n}"),
+                &s(&["assemble", "--prefix", p]),
+            )
+        })
+        .collect();
+    wait_ready(&listeners, &mut heard, &[Stage::Assemble], &logs);
+    let mut replays: Vec<Proc> = names
+        .iter()
+        .zip(&prefixes)
+        .zip(&recordings)
+        .map(|((n, p), r)| {
+            start(
+                &logs,
+                &format!("replay-{n}"),
+                &s(&[
+                    "replay",
+                    "--prefix",
+                    p,
+                    "--speed",
+                    "1",
+                    "--data",
+                    r.to_str().unwrap(),
+                ]),
+            )
+        })
+        .collect();
+    // 24 s of traffic: the model serves for 7 s, is gone for 5 s, then serves again.
+    std::thread::sleep(Duration::from_secs(7));
+    infer.child.kill().unwrap();
+    infer.child.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(5));
+    let mut infer = start(&logs, "infer-2", &infer_args);
+    let run_time = Duration::from_secs(60);
+    for p in replays.iter_mut().chain(assembles.iter_mut()) {
+        wait_ok(p, run_time, &logs);
+    }
+    for p in guards.iter_mut().chain(metrics.iter_mut()) {
+        wait_ok(p, run_time, &logs);
+    }
+    wait_ok(&mut infer, run_time, &logs);
+
+    for n in names {
+        let why = || logs_of(&logs);
+        let g: serde_json::Value = serde_json::from_str(
+            std::fs::read_to_string(logs.join(format!("guard-{n}.out")))
+                .unwrap()
+                .trim(),
+        )
+        .unwrap_or_else(|e| panic!("guard-{n}'s summary: {e}\n{}", why()));
+        let r: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join(format!("metrics-{n}.json"))).unwrap(),
+        )
+        .unwrap();
+        let gn = |k: &str| g[k].as_u64().unwrap_or_else(|| panic!("{k} in {g}"));
+        let rn = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k} in {r}"));
+        assert_eq!(r["complete"], true, "{n}: {r}\n{}", why());
+        // Every window answered once, by a forwarded forecast or by CV.
+        let windows = rn("windows");
+        assert!(windows > 100, "{n}: too few windows to mean anything: {r}");
+        assert_eq!(gn("windows_received"), windows, "{n}: {g}");
+        assert_eq!(gn("forwarded") + gn("fallbacks"), windows, "{n}: {g}");
+        assert_eq!(rn("predictions"), windows, "{n}: {r}");
+        for k in ["frames_at_metrics", "predictions_at_metrics"] {
+            assert_eq!(r["dropped"][k].as_u64(), Some(0), "{n}: {k}: {r}");
+        }
+        // The outage was seen, covered and left behind.
+        assert!(
+            gn("outages") >= 1 && gn("recoveries") >= 1,
+            "{n}: {g}\n{}",
+            why()
+        );
+        assert!(gn("forwarded") > windows / 3, "{n}: {g}");
+        assert!(gn("fallbacks") > 10, "{n}: {g}");
+        // The guard's account reached metrics.
+        assert_eq!(
+            r["stages"]["guard"]["extra"].as_u64(),
+            Some(gn("fallbacks")),
+            "{r}"
+        );
+        // Scored as the model's version and as CV (version 0), in that order over time:
+        // the model, then CV only, then the model again.
+        let versions = r["model_versions"].as_object().unwrap();
+        assert!(
+            versions.contains_key("0") && versions.len() == 2,
+            "{n}: {versions:?}"
+        );
+        let by_second: Vec<Option<u64>> = r["rolling"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["model_version"].as_u64())
+            .collect();
+        let model = |v: &Option<u64>| v.is_some_and(|v| v > 0);
+        let cv_between = (0..by_second.len()).any(|j| {
+            by_second[j] == Some(0)
+                && by_second[..j].iter().any(model)
+                && by_second[j..].iter().any(model)
+        });
+        assert!(cv_between, "{n}: versions by second {by_second:?}");
     }
 }

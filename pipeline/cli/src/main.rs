@@ -55,6 +55,10 @@ enum Cmd {
     Infer(stages::InferArgs),
     /// Pipeline stage: score predictions against the frames; latency, throughput, drops.
     Metrics(stages::MetricsArgs),
+    /// Edge-box stage: pass a remote infer stage's <prefix>/forecasts on as
+    /// <prefix>/predictions, answering with constant velocity what does not come back in
+    /// time.
+    Guard(stages::GuardArgs),
     /// Run the whole pipeline (replay, assemble, infer, metrics as separate processes).
     Run(stages::RunArgs),
     /// Train KI-GAN and write checkpoints (the same as the `kigan-train` binary).
@@ -102,6 +106,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Cmd::Assemble(a) => return stages::assemble(a),
         Cmd::Infer(a) => return stages::infer(a),
         Cmd::Metrics(a) => return stages::metrics(a),
+        Cmd::Guard(a) => return stages::guard(a),
         Cmd::Run(a) => return stages::run(a),
         Cmd::Train(a) => return kigan_trainer::cli::train_main(a),
         Cmd::Clean(a) => return stages::clean(a),

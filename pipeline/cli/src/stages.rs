@@ -12,6 +12,7 @@ use clap::Args;
 
 use kigan_model::store::{CheckpointDir, LATEST};
 use kigan_pipeline::assemble::{Assemble, AssembleConfig};
+use kigan_pipeline::guard::{Guard, GuardConfig};
 use kigan_pipeline::infer::model::val_ade;
 use kigan_pipeline::infer::reload::Promote;
 use kigan_pipeline::infer::{ConstantVelocity, Infer, InferConfig};
@@ -168,6 +169,42 @@ pub struct InferFlags {
     /// (every one).
     #[arg(long, default_value_t = InferConfig::default().promote)]
     promote: Promote,
+    /// Also serve the run (intersection) under this service prefix, repeatable: the
+    /// windows of every prefix go into the same batches, one forward over all, and each
+    /// prediction goes back under its own prefix (a GPU host serving several edge boxes).
+    #[arg(long, value_name = "PREFIX")]
+    also_prefix: Vec<String>,
+    /// Publish on <prefix>/forecasts for an edge box's `kigan guard` (which answers
+    /// with constant velocity what does not come back in time) instead of on
+    /// <prefix>/predictions.
+    #[arg(long)]
+    forecasts: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct GuardArgs {
+    /// Samples per agent of the constant-velocity answers.
+    #[arg(long, default_value_t = GuardConfig::default().k)]
+    k: usize,
+    /// Predicted frames of the constant-velocity answers.
+    #[arg(long, default_value_t = GuardConfig::default().pred_len)]
+    pred: usize,
+    /// Seconds per data frame (default: SinD's 0.1001 s).
+    #[arg(long, default_value_t = GuardConfig::default().dt_s)]
+    dt_s: f64,
+    /// Milliseconds a window waits for its remote forecast before constant velocity
+    /// answers it.
+    #[arg(long, default_value_t = GuardConfig::default().deadline.as_secs_f64() * 1e3)]
+    deadline_ms: f64,
+    /// Missed deadlines in a row after which every window is answered with constant
+    /// velocity at once, until a forecast comes back.
+    #[arg(long, default_value_t = GuardConfig::default().misses_to_fall_back)]
+    misses: u32,
+    /// Block on full subscriber buffers instead of dropping predictions.
+    #[arg(long)]
+    lossless: bool,
+    #[command(flatten)]
+    common: Common,
 }
 
 #[derive(Args, Debug)]
@@ -437,11 +474,33 @@ pub fn infer(a: InferArgs) -> anyhow::Result<ExitCode> {
                 promote: f.promote,
                 neighbours: f.neighbours,
                 resend: f.resend,
+                more_prefixes: f.also_prefix,
+                publish_forecasts: f.forecasts,
             }
         }
     };
     let cv = ConstantVelocity { dt_s: cfg.dt_s };
     let s = Infer::new(cfg, Box::new(cv))?.run()?;
+    Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
+}
+
+pub fn guard(a: GuardArgs) -> anyhow::Result<ExitCode> {
+    anyhow::ensure!(
+        a.deadline_ms.is_finite() && a.deadline_ms >= 0.0,
+        "guard: --deadline-ms {} must be a number of milliseconds",
+        a.deadline_ms
+    );
+    let cfg = GuardConfig {
+        prefix: a.common.prefix(),
+        k: a.k,
+        pred_len: a.pred,
+        dt_s: a.dt_s,
+        deadline: std::time::Duration::from_secs_f64(a.deadline_ms / 1e3),
+        misses_to_fall_back: a.misses,
+        delivery: Delivery::from_flag(a.lossless),
+    };
+    let s = Guard::new(cfg)?.run()?;
+    stdout::println(&serde_json::to_string(&s)?)?;
     Ok(code(s.ending.unwrap_or(ipc::Ending::Complete)))
 }
 

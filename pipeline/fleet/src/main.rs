@@ -28,7 +28,7 @@ struct Args {
     /// Zenoh endpoint of a peer to connect to (repeatable).
     #[arg(long)]
     connect: Vec<String>,
-    /// The channels that cross, comma-separated: frames, windows, predictions, stats, acks.
+    /// The channels that cross, comma-separated: frames, windows, forecasts, predictions, stats, acks.
     #[arg(long, value_delimiter = ',', default_value = "frames,windows,predictions,stats", value_parser = parse_channel)]
     channels: Vec<Channel>,
     /// Let Zenoh find peers by multicast scouting on the local network.
@@ -38,7 +38,7 @@ struct Args {
 
 fn parse_channel(s: &str) -> Result<Channel, String> {
     Channel::from_name(s).ok_or_else(|| {
-        format!("unknown channel {s:?} (frames, windows, predictions, stats or acks)")
+        format!("unknown channel {s:?} (frames, windows, forecasts, predictions, stats or acks)")
     })
 }
 

@@ -56,7 +56,8 @@ impl Placement {
 
     fn side(&self, stage: Stage) -> Side {
         match stage {
-            Stage::Replay => Side::Near,
+            // The guard stands in for a remote infer on the edge box, beside replay.
+            Stage::Replay | Stage::Guard => Side::Near,
             Stage::Assemble => self.assemble,
             Stage::Infer => self.infer,
             Stage::Metrics => self.metrics,
@@ -277,7 +278,10 @@ impl SplitRun {
 
     fn start_stage(&mut self, stage: Stage) -> Result<(), SplitError> {
         let side = self.spec.placement.side(stage);
+        // A split run of one intersection runs no guard.
+        static NO_ARGS: Vec<String> = Vec::new();
         let args = match stage {
+            Stage::Guard => &NO_ARGS,
             Stage::Replay => &self.spec.replay,
             Stage::Assemble => &self.spec.assemble,
             Stage::Infer => &self.spec.infer,
