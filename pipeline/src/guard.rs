@@ -338,7 +338,7 @@ impl Guard {
             self.windows.clear_wakeups()?;
             self.forecasts.clear_wakeups()?;
             self.stats.drop_stale_connections();
-            let mut sent = false;
+            let mut woke = false;
             // Forecasts first: a window whose forecast is here is not answered with CV.
             while let Some(sample) = self.forecasts.receive()? {
                 let f = sample.payload();
@@ -361,16 +361,12 @@ impl Guard {
                 let was_remote = arbiter.remote();
                 let key = (f.header.recording, f.window_seq, f.part);
                 if let Some(p) = arbiter.forecast(key) {
-                    match forward(&mut self.predictions, f, &p.data) {
-                        Ok(()) => {}
-                        Err(IpcError::Stopped(s, _)) => {
-                            stopped = Some(s);
-                            break 'outer;
-                        }
-                        Err(e) => return Err(e.into()),
+                    if let Some(s) = stop_of(forward(&mut self.predictions, f, &p.data))? {
+                        stopped = Some(s);
+                        break 'outer;
                     }
                     report.published += 1;
-                    sent = true;
+                    woke = true;
                 }
                 if !was_remote {
                     tracing::info!(
@@ -402,30 +398,23 @@ impl Guard {
                 }
                 let key = (w.header.recording, w.header.seq, w.part);
                 if let Some(p) = arbiter.window(key, Held::of(w), Instant::now()) {
-                    match answer_cv(&mut self.predictions, &self.cfg, &p.data) {
-                        Ok(()) => {}
-                        Err(IpcError::Stopped(s, _)) => {
-                            stopped = Some(s);
-                            break 'outer;
-                        }
-                        Err(e) => return Err(e.into()),
+                    if let Some(s) = stop_of(answer_cv(&mut self.predictions, &self.cfg, &p.data))?
+                    {
+                        stopped = Some(s);
+                        break 'outer;
                     }
                     report.published += 1;
-                    sent = true;
+                    woke = true;
                 }
             }
             let was_remote = arbiter.remote();
             for p in arbiter.expired(Instant::now()) {
-                match answer_cv(&mut self.predictions, &self.cfg, &p.data) {
-                    Ok(()) => {}
-                    Err(IpcError::Stopped(s, _)) => {
-                        stopped = Some(s);
-                        break 'outer;
-                    }
-                    Err(e) => return Err(e.into()),
+                if let Some(s) = stop_of(answer_cv(&mut self.predictions, &self.cfg, &p.data))? {
+                    stopped = Some(s);
+                    break 'outer;
                 }
                 report.published += 1;
-                sent = true;
+                woke = true;
             }
             if was_remote && !arbiter.remote() {
                 tracing::warn!(
@@ -434,7 +423,7 @@ impl Guard {
                     "guard: no forecasts come back; answering every window with constant velocity until they do"
                 );
             }
-            if sent {
+            if woke {
                 self.predictions.wake()?;
             }
         }
@@ -488,6 +477,15 @@ impl Guard {
         };
         tracing::info!(?summary, "guard done");
         Ok(summary)
+    }
+}
+
+/// `Ok(None)`: done; `Ok(Some(signal))`: a stop request came first; `Err`: failed.
+fn stop_of(r: Result<(), IpcError>) -> Result<Option<i32>, IpcError> {
+    match r {
+        Ok(()) => Ok(None),
+        Err(IpcError::Stopped(s, _)) => Ok(Some(s)),
+        Err(e) => Err(e),
     }
 }
 

@@ -1,5 +1,6 @@
 //! `kigan-link`: the tunnel process of one domain (`KIGAN_DOMAIN`), joining it to the
-//! peers' domains over Zenoh for the services of one run. Runs until SIGINT/SIGTERM.
+//! peers' domains over Zenoh for the services of one or more runs (intersections).
+//! Runs until SIGINT/SIGTERM.
 
 use std::process::ExitCode;
 use std::time::Duration;
@@ -19,9 +20,10 @@ const TURN: Duration = Duration::from_millis(1);
     about = "Join this iceoryx2 domain ($KIGAN_DOMAIN) to its peers over Zenoh, for one run's services"
 )]
 struct Args {
-    /// Service prefix of the run whose services cross (the stages' --prefix).
-    #[arg(long)]
-    prefix: String,
+    /// Service prefix of a run whose services cross (the stages' --prefix); repeatable,
+    /// one per intersection this host's stages serve.
+    #[arg(long, required = true)]
+    prefix: Vec<String>,
     /// Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; none: listen nowhere).
     #[arg(long)]
     listen: Vec<String>,
@@ -47,7 +49,7 @@ impl Args {
         TunnelSpec {
             listen: self.listen,
             connect: self.connect,
-            prefix: self.prefix,
+            prefixes: self.prefix,
             channels: self.channels,
             scout: self.scout,
         }
@@ -76,17 +78,17 @@ fn run(spec: TunnelSpec) -> Result<(), TunnelError> {
     let mut tunnel = TunnelProcess::open(&spec)?;
     tracing::info!(
         domain = kigan_wire::iox::domain().unwrap_or_default(),
-        prefix = spec.prefix,
+        prefixes = ?spec.prefixes,
         listen = ?spec.listen,
         connect = ?spec.connect,
-        services = ?tunnel.held().names(),
+        services = ?tunnel.held_names(),
         "tunnel up"
     );
     // One line on stdout once the services are held, one each time the bridges to the
     // peers stand or fall: a launcher or test waits for them.
     println!(
         "{}",
-        serde_json::json!({"tunnel": "up", "services": tunnel.held().names()})
+        serde_json::json!({"tunnel": "up", "services": tunnel.held_names()})
     );
     let mut failures = 0u64;
     let mut bridging = false;

@@ -50,8 +50,8 @@ pub struct TunnelSpec {
     pub listen: Vec<String>,
     /// Zenoh endpoints of the peers to connect to.
     pub connect: Vec<String>,
-    /// The run's service prefix: only its services cross.
-    pub prefix: String,
+    /// The runs' service prefixes (one per intersection): only their services cross.
+    pub prefixes: Vec<String>,
     /// The channels that cross (their publish-subscribe, wake-up and done services).
     pub channels: Vec<Channel>,
     /// Let Zenoh find peers by multicast scouting on the local network.
@@ -116,19 +116,24 @@ pub fn zenoh_config(spec: &TunnelSpec) -> Result<zenoh::Config, TunnelError> {
 /// The names of the services `spec` lets cross: the channels' and the run's ready
 /// announcements.
 pub fn crossing(spec: &TunnelSpec) -> HashSet<String> {
-    let names = Names::new(&spec.prefix);
-    spec.channels
-        .iter()
-        .flat_map(|c| [names.channel(c.spec()), names.done(c.spec())])
-        .chain([names.ready()])
-        .collect()
+    let mut out = HashSet::new();
+    for p in &spec.prefixes {
+        let names = Names::new(p);
+        out.extend(
+            spec.channels
+                .iter()
+                .flat_map(|c| [names.channel(c.spec()), names.done(c.spec())]),
+        );
+        out.insert(names.ready());
+    }
+    out
 }
 
 /// A running tunnel: the link, the services it holds open, its wake-up listener.
 pub struct TunnelProcess {
     link: Link<Ipc, Tunnel<ZenohCarrier>>,
     wake: Listener<WakeService>,
-    held: HeldServices,
+    held: Vec<HeldServices>,
     _holder: Node<Ipc>,
     discovered: Option<Instant>,
 }
@@ -156,7 +161,11 @@ impl TunnelProcess {
         // that other nodes than its own hold, and mirrors a peer's service into one that
         // exists here with the settings it finds (so kigan's, not iceoryx2's defaults).
         let holder = ipc::node(HOLDER_NODE)?;
-        let held = HeldServices::open(&holder, &Names::new(&spec.prefix), &spec.channels)?;
+        let held = spec
+            .prefixes
+            .iter()
+            .map(|p| HeldServices::open(&holder, &Names::new(p), &spec.channels))
+            .collect::<Result<Vec<_>, _>>()?;
         let node = ipc::node(ipc::TUNNEL_NODE)?;
         let config = ipc::iceoryx2_config().map_err(IpcError::from)?;
         let carrier = ZenohCarrier::create(zenoh).map_err(TunnelError::Carrier)?;
@@ -201,9 +210,12 @@ impl TunnelProcess {
         !self.link.bridges().empty()
     }
 
-    /// The services held open (and so exported).
-    pub fn held(&self) -> &HeldServices {
-        &self.held
+    /// The names of the services held open (and so exported), every prefix's.
+    pub fn held_names(&self) -> Vec<&str> {
+        self.held
+            .iter()
+            .flat_map(|h| h.names().iter().map(String::as_str))
+            .collect()
     }
 }
 
@@ -215,7 +227,7 @@ mod tests {
         TunnelSpec {
             listen: vec!["tcp/127.0.0.1:7447".into()],
             connect: vec![],
-            prefix: "kigan/edge1/".into(),
+            prefixes: vec!["kigan/edge1/".into()],
             channels: vec![Channel::Frames, Channel::Windows],
             scout: false,
         }
@@ -233,6 +245,26 @@ mod tests {
                 "kigan/edge1/ready",
                 "kigan/edge1/windows",
                 "kigan/edge1/windows/done"
+            ]
+        );
+    }
+
+    #[test]
+    fn every_prefix_of_the_tunnel_crosses() {
+        let mut s = spec();
+        s.prefixes.push("kigan/edge2".into());
+        s.channels = vec![Channel::Forecasts];
+        let mut want: Vec<String> = crossing(&s).into_iter().collect();
+        want.sort();
+        assert_eq!(
+            want,
+            [
+                "kigan/edge1/forecasts",
+                "kigan/edge1/forecasts/done",
+                "kigan/edge1/ready",
+                "kigan/edge2/forecasts",
+                "kigan/edge2/forecasts/done",
+                "kigan/edge2/ready"
             ]
         );
     }
