@@ -443,22 +443,7 @@ impl Guard {
         if let Err(e) = self.stats.send_value(&report) {
             tracing::warn!(error = %e, "guard: cannot publish the stage report");
         }
-        let mut p = self.predictions.loan()?;
-        {
-            let p = p.payload_mut();
-            p.header.layout_version = LAYOUT_VERSION;
-            p.header.recording = eos.map_or(0, |(r, _)| r);
-            p.window_seq = eos.map_or(0, |(_, s)| s);
-            ipc::mark_prediction_eos(p);
-            p.stamps.infer_end_ns = now_ns();
-        }
-        match self.predictions.send(p) {
-            Ok(_) => {}
-            Err(e) if stopped.is_some() => {
-                tracing::debug!(error = %e, "guard: end of stream not delivered after stop")
-            }
-            Err(e) => return Err(e.into()),
-        }
+        ipc::send_prediction_eos(&mut self.predictions, eos, 0, stopped.is_some(), "guard")?;
         if stopped.is_none() {
             self.predictions.finish(&self.node, LINGER)?;
             self.stats.finish(&self.node, LINGER)?;

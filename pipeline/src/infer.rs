@@ -478,24 +478,7 @@ impl Lane {
         if let Err(e) = self.stats.send_value(report) {
             tracing::warn!(error = %e, "infer: cannot publish the stage report");
         }
-        let mut p = self.predictions.loan()?;
-        {
-            let p = p.payload_mut();
-            p.header.layout_version = LAYOUT_VERSION;
-            p.header.recording = self.eos.map_or(0, |(r, _)| r);
-            p.window_seq = self.eos.map_or(0, |(_, s)| s);
-            p.model_version = version;
-            ipc::mark_prediction_eos(p);
-            p.stamps.infer_end_ns = now_ns();
-        }
-        match self.predictions.send(p) {
-            Ok(_) => Ok(()),
-            Err(e) if stopped => {
-                tracing::debug!(error = %e, "infer: end of stream not delivered after stop");
-                Ok(())
-            }
-            Err(e) => Err(e),
-        }
+        ipc::send_prediction_eos(&mut self.predictions, self.eos, version, stopped, "infer")
     }
 }
 

@@ -639,6 +639,37 @@ pub fn mark_prediction_eos(p: &mut Prediction) {
     p.header.agent_count = 0;
 }
 
+/// Sends the prediction end-of-stream marker on `predictions`: the recording and
+/// sequence number of the windows' end of stream (`eos`; zeros when the stage stopped
+/// before it), the serving model's `version`. After a stop (`stopped`) a marker that
+/// cannot be delivered is only logged; `stage` names the sender in that log.
+pub fn send_prediction_eos(
+    predictions: &mut Outlet<Prediction>,
+    eos: Option<(u32, u64)>,
+    version: u64,
+    stopped: bool,
+    stage: &str,
+) -> Result<(), IpcError> {
+    let mut p = predictions.loan()?;
+    {
+        let p = p.payload_mut();
+        p.header.layout_version = kigan_wire::msg::LAYOUT_VERSION;
+        p.header.recording = eos.map_or(0, |(r, _)| r);
+        p.window_seq = eos.map_or(0, |(_, s)| s);
+        p.model_version = version;
+        mark_prediction_eos(p);
+        p.stamps.infer_end_ns = kigan_wire::msg::now_ns();
+    }
+    match predictions.send(p) {
+        Ok(_) => Ok(()),
+        Err(e) if stopped => {
+            tracing::debug!(error = %e, "{stage}: end of stream not delivered after stop");
+            Ok(())
+        }
+        Err(e) => Err(e),
+    }
+}
+
 /// Marks `p` as an answer without a forecast: a window infer passed over (rejected,
 /// or in a batch the forecaster failed on), answered under resending delivery so that
 /// metrics can acknowledge it. One part, no agents (an end of stream has no parts).
