@@ -975,22 +975,8 @@ impl<T: Sequenced> Outlet<T> {
     /// named [`TUNNEL_NODE`]): each stands for the consumers of another domain, which
     /// say that they attached and that they are done through it.
     pub fn tunnel_subscribers(&self) -> usize {
-        let Ok(config) = iceoryx2_config() else {
-            return 0;
-        };
-        let mut tunnels = Vec::new();
-        let listed = Node::<Ipc>::list(config, |state| {
-            if let NodeState::Alive(view) = &state
-                && view
-                    .details()
-                    .as_ref()
-                    .is_some_and(|d| d.name().as_str() == TUNNEL_NODE)
-            {
-                tunnels.push(*view.id());
-            }
-            CallbackProgression::Continue
-        });
-        if listed.is_err() || tunnels.is_empty() {
+        let tunnels = tunnel_nodes();
+        if tunnels.is_empty() {
             return 0;
         }
         let mut n = 0;
@@ -1365,6 +1351,30 @@ impl<P: std::hash::Hash + Eq + Clone> SeqTracker<P> {
     }
 }
 
+/// The ids of the live tunnel processes' nodes of this domain ([`TUNNEL_NODE`]); none
+/// when the nodes cannot be listed.
+fn tunnel_nodes() -> Vec<iceoryx2::identifiers::UniqueNodeId> {
+    let Ok(config) = iceoryx2_config() else {
+        return Vec::new();
+    };
+    let mut tunnels = Vec::new();
+    let listed = Node::<Ipc>::list(config, |state| {
+        if let NodeState::Alive(view) = &state
+            && view
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_str() == TUNNEL_NODE)
+        {
+            tunnels.push(*view.id());
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() {
+        return Vec::new();
+    }
+    tunnels
+}
+
 /// The subscribing end of a channel: a subscriber with a bounded buffer, the wake-up
 /// listener, and the notifier that announces "done" to the producer.
 pub struct Inlet<T: Sequenced> {
@@ -1373,7 +1383,7 @@ pub struct Inlet<T: Sequenced> {
     subscriber: RefCell<Option<Subscriber<Ipc, T, ()>>>,
     listener: Listener<Ipc>,
     done: Notifier<Ipc>,
-    _service: PubSubFactory<Ipc, T, ()>,
+    service: PubSubFactory<Ipc, T, ()>,
     _wake_service: EventFactory<Ipc>,
     _done_service: EventFactory<Ipc>,
     name: String,
@@ -1427,7 +1437,7 @@ impl<T: Sequenced> Inlet<T> {
             subscriber: RefCell::new(Some(subscriber)),
             listener,
             done,
-            _service: service,
+            service,
             _wake_service: wake_service,
             _done_service: done_service,
             name,
@@ -1513,6 +1523,24 @@ impl<T: Sequenced> Inlet<T> {
         self.seq.spans()
     }
 
+    /// The publishers of the channel that a tunnel process holds: each stands for
+    /// producers in another domain, whose samples on different services may arrive in
+    /// another order than they were sent in.
+    pub fn tunnel_publishers(&self) -> usize {
+        let tunnels = tunnel_nodes();
+        if tunnels.is_empty() {
+            return 0;
+        }
+        let mut n = 0;
+        self.service.dynamic_config().list_publishers(|d| {
+            if tunnels.contains(&d.node_id) {
+                n += 1;
+            }
+            CallbackProgression::Continue
+        });
+        n
+    }
+
     /// Lets go of the channel (unsubscribes) and tells the producer.
     pub fn finish(&self) -> Result<(), IpcError> {
         self.subscriber.borrow_mut().take();
@@ -1523,24 +1551,102 @@ impl<T: Sequenced> Inlet<T> {
     }
 }
 
+/// Event id of a ready announcement of stage code `c` (4 + c).
+const READY_BASE: usize = 4;
+/// Event id of a presence announcement of stage code `c` (10 + c): ids 4..=8 are the
+/// ready announcements, the ready service's ids go up to 15.
+const PRESENT_BASE: usize = 10;
+
 /// Announces on `<prefix>/ready` that `stage` has subscribed to its inputs.
 pub fn announce_ready(node: &Node<Ipc>, names: &Names, stage: Stage) -> Result<(), IpcError> {
-    let name = names.ready();
-    let svc = event_service(node, &name)?;
-    let n = svc
-        .notifier_builder()
-        .create()
-        .map_err(|e| IpcError::Port {
-            service: name.clone(),
-            port: "notifier",
-            source: e.into(),
-        })?;
-    n.notify_with_custom_event_id(EventId::new(stage as usize + 4))
-        .map_err(|e| IpcError::Event {
-            service: name.clone(),
-            source: e.into(),
-        })?;
-    Ok(())
+    ReadyNotifier::open(node, names)?.ready(stage)
+}
+
+/// A notifier on `<prefix>/ready`, kept open for repeated announcements.
+///
+/// Two kinds: *ready* (a stage has subscribed to its inputs; sent once by the stage
+/// itself) and *present* (a stage of this run stands on this host; repeated by a host
+/// launcher, `crate::host`, while the stage runs). A ready announcement is an edge in
+/// time: a listener in another domain that came up after it never hears it. Presence is
+/// repeated so that such a listener learns within one period that the stage is there.
+pub struct ReadyNotifier {
+    notifier: Notifier<Ipc>,
+    _service: EventFactory<Ipc>,
+    name: String,
+}
+
+impl Debug for ReadyNotifier {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReadyNotifier")
+            .field("service", &self.name)
+            .finish()
+    }
+}
+
+impl ReadyNotifier {
+    /// Opens `<prefix>/ready` for announcing.
+    pub fn open(node: &Node<Ipc>, names: &Names) -> Result<ReadyNotifier, IpcError> {
+        let name = names.ready();
+        let svc = event_service(node, &name)?;
+        let notifier = svc
+            .notifier_builder()
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: name.clone(),
+                port: "notifier",
+                source: e.into(),
+            })?;
+        Ok(ReadyNotifier {
+            notifier,
+            _service: svc,
+            name,
+        })
+    }
+
+    fn notify(&self, id: usize) -> Result<(), IpcError> {
+        self.notifier
+            .notify_with_custom_event_id(EventId::new(id))
+            .map(|_| ())
+            .map_err(|e| IpcError::Event {
+                service: self.name.clone(),
+                source: e.into(),
+            })
+    }
+
+    /// `stage` has subscribed to its inputs.
+    pub fn ready(&self, stage: Stage) -> Result<(), IpcError> {
+        self.notify(stage as usize + READY_BASE)
+    }
+
+    /// `stage` stands on this host (repeat it while the stage runs).
+    pub fn present(&self, stage: Stage) -> Result<(), IpcError> {
+        self.notify(stage as usize + PRESENT_BASE)
+    }
+}
+
+/// One announcement heard on `<prefix>/ready` ([`ReadyNotifier`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Heard {
+    Ready(Stage),
+    Present(Stage),
+}
+
+impl Heard {
+    fn of(id: usize) -> Option<Heard> {
+        let stage = |base: usize| Stage::from_code(u32::try_from(id.checked_sub(base)?).ok()?);
+        if id < PRESENT_BASE {
+            stage(READY_BASE).map(Heard::Ready)
+        } else {
+            stage(PRESENT_BASE).map(Heard::Present)
+        }
+    }
+
+    /// The stage announced, either way.
+    pub fn stage(self) -> Stage {
+        match self {
+            Heard::Ready(s) | Heard::Present(s) => s,
+        }
+    }
 }
 
 /// The launcher's end of `<prefix>/ready`.
@@ -1583,18 +1689,24 @@ impl ReadyListener {
         &self.listener
     }
 
-    /// Stages that announced themselves since the last call.
+    /// Stages that announced themselves ready since the last call (presence
+    /// announcements are consumed and left out).
     pub fn take(&self) -> Result<Vec<Stage>, IpcError> {
+        Ok(self
+            .take_heard()?
+            .into_iter()
+            .filter_map(|h| match h {
+                Heard::Ready(s) => Some(s),
+                Heard::Present(_) => None,
+            })
+            .collect())
+    }
+
+    /// Every announcement since the last call, ready and present.
+    pub fn take_heard(&self) -> Result<Vec<Heard>, IpcError> {
         let mut out = Vec::new();
         self.listener
-            .try_wait(|a| {
-                let v = a.id.as_value();
-                if v >= 4
-                    && let Some(s) = Stage::from_code((v - 4) as u32)
-                {
-                    out.push(s);
-                }
-            })
+            .try_wait(|a| out.extend(Heard::of(a.id.as_value())))
             .map_err(|e| IpcError::Event {
                 service: self.name.clone(),
                 source: e.into(),
@@ -1662,6 +1774,34 @@ pub fn services_under(prefix: &str) -> Result<Vec<String>, IpcError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ready_and_presence_announcements_are_told_apart() {
+        // Ready: 4 + the stage's code; present: 10 + it; the rest of the ready
+        // service's ids (a dropped notifier's 2, 9, 15) are nobody's.
+        assert_eq!(Heard::of(4), Some(Heard::Ready(Stage::Replay)));
+        assert_eq!(Heard::of(6), Some(Heard::Ready(Stage::Infer)));
+        assert_eq!(Heard::of(8), Some(Heard::Ready(Stage::Guard)));
+        assert_eq!(Heard::of(12), Some(Heard::Present(Stage::Infer)));
+        assert_eq!(Heard::of(13), Some(Heard::Present(Stage::Metrics)));
+        assert_eq!(Heard::of(14), Some(Heard::Present(Stage::Guard)));
+        for id in [0, 1, 2, 3, 9, 15] {
+            assert_eq!(Heard::of(id), None, "{id}");
+        }
+        for s in [
+            Stage::Replay,
+            Stage::Assemble,
+            Stage::Infer,
+            Stage::Metrics,
+            Stage::Guard,
+        ] {
+            assert_eq!(
+                Heard::of(s as usize + PRESENT_BASE).map(Heard::stage),
+                Some(s)
+            );
+            assert!(s as usize + PRESENT_BASE <= 15, "within the service's ids");
+        }
+    }
 
     #[test]
     fn names_and_eos() {

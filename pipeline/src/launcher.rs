@@ -23,7 +23,6 @@
 //! (`--init-from`), or train from scratch; [`train_start`] picks the first that applies.
 
 use std::collections::BTreeMap;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -423,7 +422,7 @@ pub fn signal_name(s: i32) -> &'static str {
     }
 }
 
-fn describe(status: libc::c_int) -> (bool, String) {
+pub(crate) fn describe(status: libc::c_int) -> (bool, String) {
     if libc::WIFEXITED(status) {
         let code = libc::WEXITSTATUS(status);
         (code == 0, format!("exited with status {code}"))
@@ -504,14 +503,7 @@ fn spawn(exe: &Path, stage: Option<Stage>, args: &[String]) -> Result<Child, Lau
         cmd.arg(s.name());
     }
     cmd.args(args).stdin(Stdio::null());
-    // SAFETY: the closure runs in the forked child before exec and only calls
-    // prctl(2), which is async-signal-safe; it allocates nothing and takes no locks.
-    unsafe {
-        cmd.pre_exec(|| {
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            Ok(())
-        });
-    }
+    crate::process::die_with_parent(&mut cmd);
     let mut c = Child {
         stage,
         pid: 0,

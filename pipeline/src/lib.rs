@@ -7,6 +7,7 @@ pub mod assemble;
 pub mod cache;
 pub mod evaluate;
 pub mod guard;
+pub mod host;
 pub mod infer;
 pub mod inspect;
 pub mod ipc;

@@ -52,6 +52,12 @@ use crate::view::{SharedView, ViewServer, ViewState};
 
 /// The live view's state, whoever held the lock last (a panic in the view's thread
 /// leaves a picture, never a poisoned run).
+/// After the ends of stream, how long metrics keeps reading the stage reports that come
+/// through a tunnel once none has come ([`TUNNEL_REPORTS_QUIET`]), and at most
+/// ([`TUNNEL_REPORTS_WAIT`]).
+const TUNNEL_REPORTS_QUIET: Duration = Duration::from_millis(300);
+const TUNNEL_REPORTS_WAIT: Duration = Duration::from_secs(2);
+
 fn lock(v: &SharedView) -> std::sync::MutexGuard<'_, ViewState> {
     v.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
@@ -1166,8 +1172,23 @@ impl Metrics {
         if !preds_eos {
             preds_dropped = self.predictions.dropped();
         }
-        // Everything upstream published its report before its end of stream.
+        // Everything upstream published its report before its end of stream; in this
+        // domain that is the order they arrive in. Reports that cross a tunnel come on
+        // another service than the ends of stream and may come after them: they are
+        // waited for until none has come for a moment.
         self.drain_stats(&mut stages)?;
+        if self.stats.tunnel_publishers() > 0 {
+            let started = Instant::now();
+            let mut last = (stages.len(), Instant::now());
+            while started.elapsed() < TUNNEL_REPORTS_WAIT && last.1.elapsed() < TUNNEL_REPORTS_QUIET
+            {
+                std::thread::sleep(Duration::from_millis(10));
+                self.drain_stats(&mut stages)?;
+                if stages.len() != last.0 {
+                    last = (stages.len(), Instant::now());
+                }
+            }
+        }
         let complete = frames_eos && preds_eos;
         scorer.resolve(true);
         for l in scorer.summary_lines() {

@@ -1,6 +1,6 @@
 //! The few things the launcher and the bench both do to the processes they start:
 //! signal one, reap one with its resource usage, read what every reaped child used,
-//! list the CPUs this process may use and pin a child to some of them before it runs. One place, so that the `unsafe` around
+//! make one die with its parent, list the CPUs this process may use and pin a child to some of them before it runs. One place, so that the `unsafe` around
 //! these system calls is written (and argued) once.
 
 use std::os::unix::process::CommandExt;
@@ -84,6 +84,21 @@ pub fn allowed_cpus() -> std::io::Result<Vec<usize>> {
 pub struct CpuOutOfRange {
     pub cpu: usize,
     pub max: usize,
+}
+
+/// Makes `cmd`'s child get SIGTERM when this process dies (`PR_SET_PDEATHSIG`), so that
+/// a supervisor killed with SIGKILL leaves no stage behind. Ask it only from the thread
+/// that stays alive as long as the children should (the signal follows the thread that
+/// forked).
+pub fn die_with_parent(cmd: &mut Command) {
+    // SAFETY: the closure runs in the forked child before exec and only calls
+    // prctl(2), which is async-signal-safe; it allocates nothing and takes no locks.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
 }
 
 /// Makes `cmd`'s child run on `cpus` only (its affinity is set between fork and exec,

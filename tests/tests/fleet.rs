@@ -463,3 +463,313 @@ fn one_infer_serves_two_intersections_and_their_guards_cover_its_outage_with_cv(
         assert!(cv_between, "{n}: versions by second {by_second:?}");
     }
 }
+
+/// A simulated fleet of `kigan host` processes, each host its own iceoryx2 domain with
+/// its tunnel on 127.0.0.1: two edge boxes of one intersection each, a GPU host serving
+/// both, a fleet host scoring both.
+struct Fleet {
+    dir: std::path::PathBuf,
+    logs: std::path::PathBuf,
+    prefixes: [String; 2],
+    recordings: [std::path::PathBuf; 2],
+    /// Domains: edges a and b, the GPU host, the fleet host.
+    domains: [String; 4],
+    /// Zenoh endpoints the edges and the fleet host listen on (the GPU host gets a new
+    /// one each time it starts).
+    edge_ports: [String; 2],
+    fleet_port: String,
+    _clean: Domains,
+}
+
+impl Fleet {
+    fn new(test: &str, minutes: f64) -> (tempfile::TempDir, Fleet) {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().to_path_buf();
+        let logs = dir.join("logs");
+        std::fs::create_dir_all(&logs).unwrap();
+        let base = unique_prefix(test);
+        let prefixes = [format!("{base}/a"), format!("{base}/b")];
+        let recordings = [
+            generated_recording(&dir, 51, minutes),
+            generated_recording(&dir, 52, minutes),
+        ];
+        let pid = std::process::id();
+        let domains = ["ea", "eb", "gpu", "fleet"].map(|d| format!("kh{pid}{d}"));
+        let port = || format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
+        let fleet = Fleet {
+            dir,
+            logs,
+            prefixes,
+            recordings,
+            edge_ports: [port(), port()],
+            fleet_port: port(),
+            _clean: Domains {
+                prefix: base,
+                domains: domains.iter().map(|d| Some(d.clone())).collect(),
+            },
+            domains,
+        };
+        (tmp, fleet)
+    }
+
+    /// Starts `kigan host <args>` in `domain`, its logs under `logs/<name>/`, its summary
+    /// into `logs/<name>.json`.
+    fn host(&self, name: &str, domain: &str, args: Vec<String>) -> Proc {
+        let out = std::fs::File::create(self.logs.join(format!("{name}.json"))).unwrap();
+        let err = std::fs::File::create(self.logs.join(format!("{name}.err"))).unwrap();
+        let child = kigan_in(Some(domain))
+            .arg("host")
+            .args(args)
+            .args(["--logs", self.logs.join(name).to_str().unwrap()])
+            .stdout(out)
+            .stderr(err)
+            .spawn()
+            .unwrap_or_else(|e| panic!("start {name}: {e}"));
+        Proc {
+            name: name.to_string(),
+            child,
+        }
+    }
+
+    fn fleet_host(&self) -> Proc {
+        let mut a = vec!["fleet".to_string()];
+        for p in &self.prefixes {
+            a.extend(["--prefix".to_string(), p.clone()]);
+        }
+        a.extend(["--listen".to_string(), self.fleet_port.clone()]);
+        a.extend(["--rolling-s".to_string(), "1".to_string()]);
+        a.extend([
+            "--reports".to_string(),
+            self.dir.join("reports").display().to_string(),
+        ]);
+        self.host("fleet", &self.domains[3], a)
+    }
+
+    /// A GPU host serving the shipped vehicle model, listening on a port of its own and
+    /// connecting to every other host.
+    fn gpu_host(&self, name: &str, extra: &[&str]) -> Proc {
+        let mut a = vec!["gpu".to_string()];
+        for p in &self.prefixes {
+            a.extend(["--prefix".to_string(), p.clone()]);
+        }
+        let model = workspace_root().join("models/synth-vehicles");
+        a.extend(["--checkpoint".to_string(), model.display().to_string()]);
+        a.extend([
+            "--listen".to_string(),
+            format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap()),
+        ]);
+        for c in [&self.fleet_port, &self.edge_ports[0], &self.edge_ports[1]] {
+            a.extend(["--connect".to_string(), c.clone()]);
+        }
+        a.extend(extra.iter().map(|s| s.to_string()));
+        self.host(name, &self.domains[2], a)
+    }
+
+    /// Edge `i`: its intersection, listening on its port, connecting to the fleet host.
+    fn edge_host(&self, i: usize, extra: &[&str]) -> Proc {
+        let mut a = vec![
+            "edge".to_string(),
+            "--intersection".to_string(),
+            format!("{}={}", self.prefixes[i], self.recordings[i].display()),
+            "--listen".to_string(),
+            self.edge_ports[i].clone(),
+            "--connect".to_string(),
+            self.fleet_port.clone(),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        self.host(&format!("edge-{}", ["a", "b"][i]), &self.domains[i], a)
+    }
+
+    /// A host's summary (its stdout).
+    fn summary(&self, name: &str) -> serde_json::Value {
+        let text = std::fs::read_to_string(self.logs.join(format!("{name}.json"))).unwrap();
+        serde_json::from_str(&text)
+            .unwrap_or_else(|e| panic!("{name}'s summary {text:?}: {e}\n{}", self.why()))
+    }
+
+    /// Intersection `i`'s metrics report, from the fleet host's summary.
+    fn report(&self, fleet: &serde_json::Value, i: usize) -> serde_json::Value {
+        let name = format!(
+            "metrics-{}",
+            kigan_pipeline::host::file_name_of(&self.prefixes[i])
+        );
+        fleet["stages"][&name]["output"].clone()
+    }
+
+    /// Edge `i`'s guard summary.
+    fn guard(&self, i: usize) -> serde_json::Value {
+        let edge = self.summary(&format!("edge-{}", ["a", "b"][i]));
+        let name = format!(
+            "guard-{}",
+            kigan_pipeline::host::file_name_of(&self.prefixes[i])
+        );
+        edge["stages"][&name]["output"].clone()
+    }
+
+    /// Every log of the fleet, for a failure message.
+    fn why(&self) -> String {
+        let mut out = logs_of(&self.logs);
+        for e in std::fs::read_dir(&self.logs)
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            if e.path().is_dir() {
+                out += &logs_of(&e.path());
+            }
+        }
+        out
+    }
+}
+
+/// Two edge boxes, a GPU host and a fleet host, each a `kigan host` in its own domain,
+/// joined over Zenoh on 127.0.0.1: every window of both intersections crosses to the
+/// GPU host, is forecast by the shipped model in batches of both, comes back to its
+/// edge, is passed on by the guard and scored on the fleet host, and each
+/// intersection's score is what `kigan eval` gives on its recording.
+#[test]
+fn a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does() {
+    let (_tmp, f) = Fleet::new("fleet-hosts", 0.25);
+    let mut fleet = f.fleet_host();
+    let mut gpu = f.gpu_host("gpu", &["--lossless", "--serve-stale", "--seed", "7"]);
+    // The guards wait as long as it takes: every window is the model's.
+    let edge_flags = ["--lossless", "--deadline-ms", "60000"];
+    let mut edges = [f.edge_host(0, &edge_flags), f.edge_host(1, &edge_flags)];
+    let limit = Duration::from_secs(180);
+    for e in &mut edges {
+        wait_ok(e, limit, &f.logs);
+    }
+    wait_ok(&mut fleet, limit, &f.logs);
+    wait_ok(&mut gpu, limit, &f.logs);
+    let summary = f.summary("fleet");
+    for i in 0..2 {
+        let r = f.report(&summary, i);
+        let why = || format!("{}: {r}\n{}", f.prefixes[i], f.why());
+        let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {}", why()));
+        assert_eq!(r["complete"], true, "{}", why());
+        assert_eq!(n("frames"), n("frames_replayed"), "{}", why());
+        assert!(n("windows") > 50, "too few windows: {}", why());
+        assert_eq!(n("predictions"), n("windows"), "{}", why());
+        assert_eq!(r["dropped"]["total"].as_u64(), Some(0), "{}", why());
+        for s in ["replay", "assemble", "guard", "infer"] {
+            assert!(r["stages"][s].is_object(), "no {s} report: {}", why());
+        }
+        let g = f.guard(i);
+        assert_eq!(g["fallbacks"].as_u64(), Some(0), "{g}");
+        assert_eq!(g["forwarded"].as_u64(), Some(n("windows")), "{g}");
+        // Scored as the model only.
+        let versions = r["model_versions"].as_object().unwrap();
+        assert_eq!(versions.keys().collect::<Vec<_>>(), ["18"], "{}", why());
+
+        let mut eval = kigan_in(None);
+        eval.args([
+            "eval",
+            "--protocol",
+            "live",
+            "--k",
+            "20",
+            "--seed",
+            "7",
+            "--json",
+        ])
+        .arg("--checkpoint")
+        .arg(workspace_root().join("models/synth-vehicles"))
+        .arg("--data")
+        .arg(&f.recordings[i]);
+        let e: serde_json::Value =
+            serde_json::from_slice(&run_ok(eval, "kigan eval").stdout).unwrap();
+        assert_eq!(e["agents"].as_u64(), Some(n("scored")), "{}", why());
+        for key in ["ade", "fde"] {
+            let (live, off) = (r[key].as_f64().unwrap(), e[key].as_f64().unwrap());
+            assert!(
+                (live - off).abs() <= 1e-5 * off.max(1e-3),
+                "{}: {key} {live} across the fleet, {off} by kigan eval",
+                f.prefixes[i]
+            );
+        }
+    }
+    assert_eq!(f._clean.leftovers(), Vec::<String>::new());
+}
+
+/// The same fleet, live: the GPU host is SIGKILLed (its infer and tunnel go with it)
+/// 7 s into a 24-s run and a new one comes up 5 s later. Both edges answer with
+/// constant velocity meanwhile (counted, scored as version 0) and pass the model's
+/// forecasts on again once it is back; every window of both is answered exactly once,
+/// and replay never waits.
+#[test]
+fn when_the_gpu_host_dies_both_edges_answer_with_cv_and_switch_back() {
+    let (_tmp, f) = Fleet::new("fleet-hosts-kill", 0.4);
+    let mut fleet = f.fleet_host();
+    let mut gpu = f.gpu_host("gpu-1", &[]);
+    let mut edges = [f.edge_host(0, &[]), f.edge_host(1, &[])];
+    // The replays start once both edges have heard the GPU and fleet hosts.
+    let started = std::time::Instant::now();
+    let replay_log = |i: usize| {
+        f.logs.join(format!("edge-{}", ["a", "b"][i])).join(format!(
+            "replay-{}.log",
+            kigan_pipeline::host::file_name_of(&f.prefixes[i])
+        ))
+    };
+    while !(replay_log(0).exists() && replay_log(1).exists()) {
+        assert!(
+            started.elapsed() < Duration::from_secs(90),
+            "the replays did not start\n{}",
+            f.why()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_secs(7));
+    gpu.child.kill().unwrap();
+    gpu.child.wait().unwrap();
+    std::thread::sleep(Duration::from_secs(5));
+    let mut gpu = f.gpu_host("gpu-2", &[]);
+    let limit = Duration::from_secs(120);
+    for e in &mut edges {
+        wait_ok(e, limit, &f.logs);
+    }
+    wait_ok(&mut fleet, limit, &f.logs);
+    wait_ok(&mut gpu, limit, &f.logs);
+    let summary = f.summary("fleet");
+    for i in 0..2 {
+        let r = f.report(&summary, i);
+        let g = f.guard(i);
+        let why = || format!("{}: {g}\n{r}\n{}", f.prefixes[i], f.why());
+        let rn = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {}", why()));
+        let gn = |k: &str| g[k].as_u64().unwrap_or_else(|| panic!("{k}: {}", why()));
+        assert_eq!(r["complete"], true, "{}", why());
+        let windows = rn("windows");
+        assert!(windows > 100, "too few windows: {}", why());
+        assert_eq!(gn("windows_received"), windows, "{}", why());
+        assert_eq!(gn("forwarded") + gn("fallbacks"), windows, "{}", why());
+        assert_eq!(rn("predictions"), windows, "{}", why());
+        for k in ["frames_at_metrics", "predictions_at_metrics"] {
+            assert_eq!(r["dropped"][k].as_u64(), Some(0), "{k}: {}", why());
+        }
+        assert!(gn("outages") >= 1 && gn("recoveries") >= 1, "{}", why());
+        assert!(
+            gn("fallbacks") > 10 && gn("forwarded") > windows / 3,
+            "{}",
+            why()
+        );
+        assert_eq!(
+            r["stages"]["guard"]["extra"].as_u64(),
+            Some(gn("fallbacks")),
+            "{}",
+            why()
+        );
+        // The model, then CV only, then the model again, second by second.
+        let by_second: Vec<Option<u64>> = r["rolling"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["model_version"].as_u64())
+            .collect();
+        let model = |v: &Option<u64>| v.is_some_and(|v| v > 0);
+        let cv_between = (0..by_second.len()).any(|j| {
+            by_second[j] == Some(0)
+                && by_second[..j].iter().any(model)
+                && by_second[j..].iter().any(model)
+        });
+        assert!(cv_between, "versions by second {by_second:?}\n{}", why());
+    }
+}

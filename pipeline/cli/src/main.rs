@@ -10,6 +10,7 @@ use kigan_data::signal::SiteLights;
 use kigan_pipeline::stdout;
 
 mod convert;
+mod host;
 mod jobs;
 mod stages;
 
@@ -61,6 +62,9 @@ enum Cmd {
     Guard(stages::GuardArgs),
     /// Run the whole pipeline (replay, assemble, infer, metrics as separate processes).
     Run(stages::RunArgs),
+    /// One host's part of a fleet of intersections (its stages and its Zenoh tunnel to
+    /// the other hosts): an edge box, the GPU host or the fleet's metrics host.
+    Host(host::HostArgs),
     /// Train KI-GAN and write checkpoints (the same as the `kigan-train` binary).
     #[command(args_override_self = true)]
     Train(kigan_trainer::cli::TrainArgs),
@@ -108,6 +112,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Cmd::Metrics(a) => return stages::metrics(a),
         Cmd::Guard(a) => return stages::guard(a),
         Cmd::Run(a) => return stages::run(a),
+        Cmd::Host(a) => return host::host(a),
         Cmd::Train(a) => return kigan_trainer::cli::train_main(a),
         Cmd::Clean(a) => return stages::clean(a),
         Cmd::Convert(a) => return convert::convert(a),

@@ -73,6 +73,14 @@ fn main() -> ExitCode {
     }
 }
 
+/// One line on stdout. A reader that went away (a launcher that read what it waited
+/// for) does not stop the tunnel: the line is dropped.
+fn say(line: serde_json::Value) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}").and_then(|()| out.flush());
+}
+
 fn run(spec: TunnelSpec) -> Result<(), TunnelError> {
     stop::install().map_err(kigan_pipeline::ipc::IpcError::from)?;
     let mut tunnel = TunnelProcess::open(&spec)?;
@@ -86,10 +94,7 @@ fn run(spec: TunnelSpec) -> Result<(), TunnelError> {
     );
     // One line on stdout once the services are held, one each time the bridges to the
     // peers stand or fall: a launcher or test waits for them.
-    println!(
-        "{}",
-        serde_json::json!({"tunnel": "up", "services": tunnel.held_names()})
-    );
+    say(serde_json::json!({"tunnel": "up", "services": tunnel.held_names()}));
     let mut failures = 0u64;
     let mut bridging = false;
     while stop::requested().is_none() {
@@ -115,10 +120,7 @@ fn run(spec: TunnelSpec) -> Result<(), TunnelError> {
             );
             // A notification sent before the bridges stand does not cross: a launcher
             // or test starts the far side's stages after this line.
-            println!(
-                "{}",
-                serde_json::json!({"tunnel": if bridging { "bridged" } else { "unbridged" }})
-            );
+            say(serde_json::json!({"tunnel": if bridging { "bridged" } else { "unbridged" }}));
         }
     }
     tracing::info!(failures, "tunnel stopped");
