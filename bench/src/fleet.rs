@@ -13,7 +13,8 @@
 //! `--speed max` they include queueing behind backpressure, and the rates say how fast
 //! each setup goes. Written to `bench/results/fleet.{json,md}`.
 //!
-//! Not here yet: several intersections on one GPU host (its batch growing with N).
+//! With `--intersections N,…` it runs simulated fleets of `kigan host` processes
+//! instead: one GPU host serving N intersections (`crate::fleet_hosts`).
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -36,23 +37,33 @@ use crate::e2e::{command_line, default_cache, sibling_exe};
 pub struct FleetArgs {
     /// Length of the generated recording, minutes.
     #[arg(long, default_value_t = 1.0)]
-    minutes: f64,
+    pub(crate) minutes: f64,
     /// Traffic density of the generated recording (1 = SinD's).
     #[arg(long, default_value_t = 1.0)]
-    density: f64,
+    pub(crate) density: f64,
     /// Replay speeds, comma separated (a factor of real time, or max).
     #[arg(long, value_delimiter = ',', default_value = "1,max")]
-    speed: Vec<String>,
+    pub(crate) speed: Vec<String>,
     /// Checkpoint infer serves in both setups (default: constant velocity, so that the
     /// model's cost does not hide the hops).
     #[arg(long)]
-    checkpoint: Option<PathBuf>,
+    pub(crate) checkpoint: Option<PathBuf>,
     /// Where to write fleet.md and fleet.json.
     #[arg(long, default_value = "bench/results")]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Cache of generated recordings and run folders [default: cache/bench].
     #[arg(long)]
-    cache: Option<PathBuf>,
+    pub(crate) cache: Option<PathBuf>,
+    /// Instead of the hop comparison: fleets of `kigan host` processes, one GPU host
+    /// serving this many intersections (comma separated), written to fleet-hosts.md.
+    #[arg(long, value_delimiter = ',')]
+    pub(crate) intersections: Vec<usize>,
+    /// Most edge hosts of a fleet (the intersections spread over them).
+    #[arg(long, default_value_t = 4)]
+    pub(crate) edges: usize,
+    /// Where the GPU host's model runs: cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub(crate) device: String,
 }
 
 /// One hop's latency, ms.
@@ -143,6 +154,14 @@ pub fn run(a: &FleetArgs) -> Result<()> {
         density: a.density,
         drone: true,
     };
+    if !a.intersections.is_empty() {
+        let work = cache_root
+            .join("fleet-hosts")
+            .join(std::process::id().to_string());
+        std::fs::create_dir_all(&work)
+            .with_context(|| format!("cannot create {}", work.display()))?;
+        return crate::fleet_hosts::run(a, &kigan, &work);
+    }
     let (rec, _) = cache::recording(&cache_root, recipe)
         .with_context(|| format!("cannot generate the recording {}", recipe.folder()))?;
     let pid = std::process::id();

@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 
 mod e2e;
 mod fleet;
+mod fleet_hosts;
 mod fuzz_cmd;
 mod infer;
 mod ipc;

@@ -33,7 +33,6 @@
 //! [`run`] carries it out.
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -45,7 +44,7 @@ use crate::ipc::{
     self, Channel, Delivery, Heard, IpcError, Names, ReadyListener, ReadyNotifier, Stage, stop,
 };
 use crate::launcher::describe;
-use crate::process::{die_with_parent, send_signal, try_reap};
+use crate::process::{die_with_parent, read_line, send_signal, try_reap};
 use crate::replay::{self, ReplayError, Speed};
 
 /// How often the gpu and fleet hosts repeat their stages' presence.
@@ -644,16 +643,7 @@ impl Host {
     /// Reads the tunnel's first stdout line and checks that its services are held.
     fn link_up(&mut self, i: usize) -> Result<(), HostError> {
         let out = self.running[i].child.stdout.as_mut().expect("piped stdout");
-        // Byte by byte: a buffered reader would keep what follows the line.
-        let mut bytes = Vec::new();
-        let mut b = [0u8; 1];
-        while let Ok(1) = out.read(&mut b) {
-            if b[0] == b'\n' {
-                break;
-            }
-            bytes.push(b[0]);
-        }
-        let line = String::from_utf8_lossy(&bytes).into_owned();
+        let line = read_line(out);
         if line.contains("\"tunnel\":\"up\"") {
             // The later lines (bridged / unbridged, as the peers come and go) go on
             // into `link.out`, copied by a thread of their own until the tunnel ends.

@@ -514,6 +514,9 @@ pub struct Scorer {
     all: Acc,
     paired: Paired,
     by_class: BTreeMap<u8, Acc>,
+    /// Per class, every version together, next to the shadow CV on the same
+    /// agent-windows (the live view's per-class line).
+    class_paired: BTreeMap<u8, Paired>,
     roll: Acc,
     roll_paired: Paired,
     roll_version: Option<u64>,
@@ -569,6 +572,7 @@ impl Scorer {
             all: Acc::default(),
             paired: Paired::default(),
             by_class: BTreeMap::new(),
+            class_paired: BTreeMap::new(),
             roll: Acc::default(),
             roll_paired: Paired::default(),
             roll_version: None,
@@ -757,6 +761,10 @@ impl Scorer {
                     let shadow = min_ade_fde(&cv, &gt, 1, p.pred_len);
                     v.paired.add((ade, fde), shadow);
                     self.paired.add((ade, fde), shadow);
+                    self.class_paired
+                        .entry(a.class)
+                        .or_default()
+                        .add((ade, fde), shadow);
                     self.roll_paired.add((ade, fde), shadow);
                 }
             }
@@ -782,6 +790,20 @@ impl Scorer {
             .filter_map(|(v, a)| match a.paired.line(false) {
                 Some(l) => Some(format!("v{v} {l}")),
                 None => a.all.ade().map(|ade| format!("v{v} {ade:.3}")),
+            })
+            .collect::<Vec<_>>()
+            .join(" · ")
+    }
+
+    /// Cumulative minADE per agent class (every version together) next to the shadow
+    /// constant-velocity forecast's on the same agent-windows,
+    /// `car 0.021 vs CV 0.150 (−86 %) · pedestrian 0.090 vs CV 0.101 (−11 %)`.
+    pub fn classes_line(&self) -> String {
+        self.class_paired
+            .iter()
+            .filter_map(|(c, p)| {
+                let name = AgentClass::from_code(*c).map_or("unknown", AgentClass::as_str);
+                p.line(false).map(|l| format!("{name} {l}"))
             })
             .collect::<Vec<_>>()
             .join(" · ")
@@ -1141,7 +1163,9 @@ impl Metrics {
                 && view_scored.elapsed() >= crate::view::PUSH_EVERY
             {
                 view_scored = Instant::now();
-                lock(v).set_versions(scorer.versions_line());
+                let mut v = lock(v);
+                v.set_versions(scorer.versions_line());
+                v.set_classes(scorer.classes_line());
             }
             if ticked {
                 let r = scorer.roll(start.elapsed().as_secs_f64());
@@ -1461,6 +1485,13 @@ mod tests {
             "{line}"
         );
         assert!(line.contains('\u{2212}'), "version 3 beats CV: {line}");
+        // Per class, both versions together against the same shadow.
+        let class = AgentClass::from_code(6).unwrap().as_str();
+        let classes = s.classes_line();
+        assert!(
+            classes.starts_with(&format!("{class} ")) && classes.contains("vs CV 0.283 (\u{2212}"),
+            "{classes}"
+        );
         let summary = s.summary_lines().join("\n");
         assert!(
             summary.contains("minFDE 0.424 vs CV 0.424 (±0 %)"),

@@ -1,6 +1,6 @@
 //! The few things the launcher and the bench both do to the processes they start:
 //! signal one, reap one with its resource usage, read what every reaped child used,
-//! make one die with its parent, list the CPUs this process may use and pin a child to some of them before it runs. One place, so that the `unsafe` around
+//! make one die with its parent, read a line it wrote, list the CPUs this process may use and pin a child to some of them before it runs. One place, so that the `unsafe` around
 //! these system calls is written (and argued) once.
 
 use std::os::unix::process::CommandExt;
@@ -84,6 +84,21 @@ pub fn allowed_cpus() -> std::io::Result<Vec<usize>> {
 pub struct CpuOutOfRange {
     pub cpu: usize,
     pub max: usize,
+}
+
+/// The next line a child wrote to a pipe, without its newline (what there is at the end
+/// of its output; invalid UTF-8 replaced). Byte by byte: a buffered reader would keep
+/// what follows the line, which the caller may want to pass on as it is.
+pub fn read_line(out: &mut impl std::io::Read) -> String {
+    let mut bytes = Vec::new();
+    let mut b = [0u8; 1];
+    while let Ok(1) = out.read(&mut b) {
+        if b[0] == b'\n' {
+            break;
+        }
+        bytes.push(b[0]);
+    }
+    String::from_utf8_lossy(&bytes).into_owned()
 }
 
 /// Makes `cmd`'s child get SIGTERM when this process dies (`PR_SET_PDEATHSIG`), so that

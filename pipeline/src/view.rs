@@ -3,7 +3,7 @@
 //! An operator would rather look than read: `kigan run --view 127.0.0.1:8080` (or
 //! `kigan metrics --view …`) serves a page with the intersection as the tracks span it,
 //! each agent's recent track, its K predicted futures, the signal phase and each model
-//! version's minADE next to shadow constant velocity, updated a few times a second over
+//! version's and each agent class's minADE next to shadow constant velocity, updated a few times a second over
 //! server-sent events.
 //!
 //! Split as the stages are: [`ViewState`] is the pure part (fed the frames and
@@ -64,6 +64,8 @@ pub struct Snapshot {
     pub agents: Vec<AgentView>,
     /// Each model version's minADE beside shadow CV on its own agent-windows.
     pub versions: String,
+    /// Each agent class's minADE (every version) beside shadow CV on the same ones.
+    pub classes: String,
     pub frames: u64,
     pub predictions: u64,
 }
@@ -78,6 +80,7 @@ pub struct ViewState {
     phase: u8,
     extent: Option<[f32; 4]>,
     versions: String,
+    classes: String,
     frames: u64,
     predictions: u64,
 }
@@ -146,6 +149,14 @@ impl ViewState {
         }
     }
 
+    /// The per-class accuracy line (`Scorer::classes_line`).
+    pub fn set_classes(&mut self, line: String) {
+        if line != self.classes {
+            self.classes = line;
+            self.updates += 1;
+        }
+    }
+
     fn grow(&mut self, [x, y]: [f32; 2]) {
         let e = self.extent.get_or_insert([x, y, x, y]);
         *e = [e[0].min(x), e[1].min(y), e[2].max(x), e[3].max(y)];
@@ -162,6 +173,7 @@ impl ViewState {
             extent: self.extent.unwrap_or([0.0, 0.0, 1.0, 1.0]),
             agents: self.agents.values().cloned().collect(),
             versions: self.versions.clone(),
+            classes: self.classes.clone(),
             frames: self.frames,
             predictions: self.predictions,
         }

@@ -283,6 +283,27 @@ fn wait_ok(p: &mut Proc, timeout: Duration, logs: &Path) {
     }
 }
 
+/// The model version metrics scored in each second of a run (its rolling lines).
+fn versions_by_second(report: &serde_json::Value) -> Vec<Option<u64>> {
+    report["rolling"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x["model_version"].as_u64())
+        .collect()
+}
+
+/// Whether a second scored as CV alone (version 0) comes between seconds scored as a
+/// model: the model, then an outage covered by CV, then the model again.
+fn model_then_cv_then_model(by_second: &[Option<u64>]) -> bool {
+    let model = |v: &Option<u64>| v.is_some_and(|v| v > 0);
+    (0..by_second.len()).any(|j| {
+        by_second[j] == Some(0)
+            && by_second[..j].iter().any(model)
+            && by_second[j..].iter().any(model)
+    })
+}
+
 /// Two intersections, each with its own replay, assemble, guard and metrics, share one
 /// infer process (`--also-prefix`, `--forecasts`) that serves the shipped vehicle model:
 /// its batches mix both intersections' windows and each forecast goes back to its own.
@@ -448,19 +469,11 @@ fn one_infer_serves_two_intersections_and_their_guards_cover_its_outage_with_cv(
             versions.contains_key("0") && versions.len() == 2,
             "{n}: {versions:?}"
         );
-        let by_second: Vec<Option<u64>> = r["rolling"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x["model_version"].as_u64())
-            .collect();
-        let model = |v: &Option<u64>| v.is_some_and(|v| v > 0);
-        let cv_between = (0..by_second.len()).any(|j| {
-            by_second[j] == Some(0)
-                && by_second[..j].iter().any(model)
-                && by_second[j..].iter().any(model)
-        });
-        assert!(cv_between, "{n}: versions by second {by_second:?}");
+        let by_second = versions_by_second(&r);
+        assert!(
+            model_then_cv_then_model(&by_second),
+            "{n}: versions by second {by_second:?}"
+        );
     }
 }
 
@@ -758,18 +771,11 @@ fn when_the_gpu_host_dies_both_edges_answer_with_cv_and_switch_back() {
             why()
         );
         // The model, then CV only, then the model again, second by second.
-        let by_second: Vec<Option<u64>> = r["rolling"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x["model_version"].as_u64())
-            .collect();
-        let model = |v: &Option<u64>| v.is_some_and(|v| v > 0);
-        let cv_between = (0..by_second.len()).any(|j| {
-            by_second[j] == Some(0)
-                && by_second[..j].iter().any(model)
-                && by_second[j..].iter().any(model)
-        });
-        assert!(cv_between, "versions by second {by_second:?}\n{}", why());
+        let by_second = versions_by_second(&r);
+        assert!(
+            model_then_cv_then_model(&by_second),
+            "versions by second {by_second:?}\n{}",
+            why()
+        );
     }
 }

@@ -98,6 +98,7 @@ fn the_live_view_follows_a_run_and_a_browser_draws_it() {
         if let Some(s) = state(&addr)
             && s["predictions"].as_u64().unwrap_or(0) > 0
             && s["versions"].as_str().is_some_and(|v| v.contains("CV"))
+            && s["classes"].as_str().is_some_and(|v| v.contains(" vs CV "))
         {
             break s;
         }

@@ -10,14 +10,13 @@
 //! ready service, then the near ones, then replay. Every child is killed when the
 //! [`SplitRun`] is dropped, so a failed run leaves no process behind.
 
-use std::io::Read;
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::CallbackProgression;
 use kigan_pipeline::ipc::{self, Channel, IpcError, Names, ReadyListener, Stage};
-use kigan_pipeline::process::send_signal;
+use kigan_pipeline::process::{read_line, send_signal};
 use kigan_wire::iox::DOMAIN_ENV;
 
 /// Which domain a stage runs in.
@@ -228,16 +227,7 @@ impl SplitRun {
         let name = format!("link-{side}");
         let log = self.log(&name);
         let out = self.child(&name).stdout.as_mut().expect("piped stdout");
-        // Byte by byte: a buffered reader would keep what follows the line.
-        let mut bytes = Vec::new();
-        let mut b = [0u8; 1];
-        while let Ok(1) = out.read(&mut b) {
-            if b[0] == b'\n' {
-                break;
-            }
-            bytes.push(b[0]);
-        }
-        let line = String::from_utf8_lossy(&bytes).into_owned();
+        let line = read_line(out);
         if line.contains(&format!("\"tunnel\":\"{want}\"")) {
             Ok(())
         } else {
