@@ -7,6 +7,11 @@
 //! itself with every frame and window across, every window predicted, and the score
 //! equal to `kigan eval` on the same recording. A domain name that cannot be one is
 //! refused by the processes that would use it.
+//!
+//! Then the fleet as deployed: one infer process for two intersections with each edge's
+//! guard covering its outage (one domain), and `kigan host edge|gpu|fleet` processes,
+//! each host a domain of its own — two edges, a GPU host, a fleet host — scoring what
+//! `kigan eval` scores, and riding out the GPU host's death on CV.
 
 use std::path::Path;
 use std::time::Duration;
