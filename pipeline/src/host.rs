@@ -735,11 +735,17 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
         .iter()
         .map(|l| ws.attach_notification(l.listener()).map_err(att))
         .collect::<Result<Vec<_>, _>>()?;
-    // Per prefix, every stage heard on it (ready or present), local or remote.
-    let mut heard: Vec<Vec<Stage>> = vec![Vec::new(); names.len()];
-    let listen = |heard: &mut Vec<Vec<Stage>>| -> Result<(), HostError> {
+    // Per prefix, every announcement heard on it, local or remote, once each. A local
+    // consumer counts as up on its own ready announcement (another host's presence of
+    // the same stage does not stand for it); a remote stage counts as either.
+    let mut heard: Vec<Vec<Heard>> = vec![Vec::new(); names.len()];
+    let listen = |heard: &mut Vec<Vec<Heard>>| -> Result<(), HostError> {
         for (l, h) in listeners.iter().zip(heard.iter_mut()) {
-            h.extend(l.take_heard()?.into_iter().map(Heard::stage));
+            for a in l.take_heard()? {
+                if !h.contains(&a) {
+                    h.push(a);
+                }
+            }
         }
         Ok(())
     };
@@ -767,7 +773,7 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
         let deadline = Instant::now() + host.cfg.startup_timeout;
         loop {
             listen(&mut heard)?;
-            if on.iter().all(|&i| heard[i].contains(&stage)) {
+            if on.iter().all(|&i| heard[i].contains(&Heard::Ready(stage))) {
                 break;
             }
             host.reap(false)?;
@@ -785,17 +791,21 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
         }
     }
 
-    let announce = |heard: &[Vec<Stage>]| -> Result<(), HostError> {
-        for (n, h) in notifiers.iter().zip(heard) {
-            for s in &plan.present {
-                if h.contains(s) {
-                    n.present(*s)?;
+    // Presence: each running stage of `plan.present` on each prefix it serves (every
+    // consumer has announced itself ready by now).
+    let announce = |host: &Host| -> Result<(), HostError> {
+        for r in host.running.iter().filter(|r| r.exited.is_none()) {
+            if let Some((stage, on)) = &r.proc.stage
+                && plan.present.contains(stage)
+            {
+                for &i in on {
+                    notifiers[i].present(*stage)?;
                 }
             }
         }
         Ok(())
     };
-    announce(&heard)?;
+    announce(&host)?;
     let mut last_presence = Instant::now();
 
     let mut not_heard = BTreeMap::new();
@@ -806,7 +816,7 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
             let missing = |i: usize| -> Vec<Stage> {
                 plan.wait_for
                     .iter()
-                    .filter(|s| !heard[i].contains(s))
+                    .filter(|&&s| !heard[i].iter().any(|h| h.stage() == s))
                     .copied()
                     .collect()
             };
@@ -834,8 +844,11 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
         }
     }
 
-    // Until every stage has ended: presence repeated, failures stop the host.
+    // Until every stage has ended: presence repeated, failures stop the host. The
+    // announcements heard are taken on every wake-up (a pending one would wake the
+    // wait again at once).
     loop {
+        listen(&mut heard)?;
         host.reap(false)?;
         let stages_left = host
             .running
@@ -853,19 +866,7 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
             });
         }
         if last_presence.elapsed() >= PRESENCE_EVERY {
-            // Only stages still running are present.
-            let running: Vec<Stage> = host
-                .running
-                .iter()
-                .filter(|r| r.exited.is_none())
-                .filter_map(|r| r.proc.stage.as_ref().map(|s| s.0))
-                .collect();
-            listen(&mut heard)?;
-            let local: Vec<Vec<Stage>> = heard
-                .iter()
-                .map(|h| h.iter().filter(|s| running.contains(s)).copied().collect())
-                .collect();
-            announce(&local)?;
+            announce(&host)?;
             last_presence = Instant::now();
         }
         if let Some(s) = wait(PRESENCE_EVERY.saturating_sub(last_presence.elapsed()))? {
