@@ -144,6 +144,13 @@ pub struct FleetRole {
     pub view: Option<std::net::SocketAddr>,
 }
 
+impl FleetRole {
+    /// Where the metrics report of `prefix` is written.
+    pub fn report(&self, prefix: &str) -> PathBuf {
+        self.reports.join(format!("{}.json", file_name_of(prefix)))
+    }
+}
+
 /// What the host runs.
 #[derive(Debug, Clone, PartialEq)]
 pub enum RoleConfig {
@@ -415,7 +422,7 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
         }
         RoleConfig::Fleet(f) => {
             for (i, p) in prefixes.iter().enumerate() {
-                let report = f.reports.join(format!("{}.json", file_name_of(p)));
+                let report = f.report(p);
                 let mut args = strings([
                     "--rolling-s",
                     &f.rolling_s.to_string(),
@@ -686,7 +693,7 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
             source,
         })?;
         for p in &plan.prefixes {
-            let _ = std::fs::remove_file(f.reports.join(format!("{}.json", file_name_of(p))));
+            let _ = std::fs::remove_file(f.report(p));
         }
     }
     for p in &plan.prefixes {
@@ -760,7 +767,12 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
     };
     let interrupted = |host: &mut Host, s: i32| {
         host.stop_all();
-        outcome(host, HostStatus::Interrupted(s), BTreeMap::new(), t0)
+        Ok(outcome(
+            host,
+            HostStatus::Interrupted(s),
+            BTreeMap::new(),
+            t0.elapsed(),
+        ))
     };
 
     let link = host.plan.link.clone();
@@ -875,26 +887,26 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
     }
     let wall = t0.elapsed();
     std::thread::sleep(DRAIN);
-    send_signal(host.running[li].pid, libc::SIGTERM);
-    let deadline = Instant::now() + host.cfg.grace;
-    while host.running[li].exited.is_none() && Instant::now() < deadline {
-        host.reap(true)?;
-        std::thread::sleep(Duration::from_millis(20));
+    // Only the tunnel is left: stopped as every child is, and it must end well.
+    host.stop_all();
+    if let Some((false, status)) = &host.running[li].exited {
+        return Err(HostError::Failed {
+            name: "link".into(),
+            status: status.clone(),
+            log: host.log("link"),
+        });
     }
-    host.reap(false)?;
-    let mut o = outcome(&mut host, HostStatus::Ok, not_heard, t0)?;
-    o.wall_s = wall.as_secs_f64();
-    Ok(o)
+    Ok(outcome(&host, HostStatus::Ok, not_heard, wall))
 }
 
 fn outcome(
-    host: &mut Host,
+    host: &Host,
     status: HostStatus,
     not_heard: BTreeMap<String, Vec<Stage>>,
-    t0: Instant,
-) -> Result<HostOutcome, HostError> {
-    let reports = match &host.cfg.role {
-        RoleConfig::Fleet(f) => Some(f.reports.clone()),
+    wall: Duration,
+) -> HostOutcome {
+    let fleet = match &host.cfg.role {
+        RoleConfig::Fleet(f) => Some(f),
         _ => None,
     };
     let mut stages = BTreeMap::new();
@@ -907,10 +919,8 @@ fn outcome(
                 .ok()
                 .and_then(|t| serde_json::from_str(t.trim()).ok())
         };
-        let output = match (&reports, r.proc.stage.as_ref()) {
-            (Some(dir), Some((Stage::Metrics, on))) => {
-                read(&dir.join(format!("{}.json", file_name_of(&host.plan.prefixes[on[0]]))))
-            }
+        let output = match (fleet, r.proc.stage.as_ref()) {
+            (Some(f), Some((Stage::Metrics, on))) => read(&f.report(&host.plan.prefixes[on[0]])),
             _ => read(&host.cfg.logs.join(format!("{}.out", r.proc.name))),
         };
         stages.insert(
@@ -924,15 +934,15 @@ fn outcome(
             },
         );
     }
-    Ok(HostOutcome {
+    HostOutcome {
         role: host.plan.role,
         status,
         prefixes: host.plan.prefixes.clone(),
         not_heard,
-        wall_s: t0.elapsed().as_secs_f64(),
+        wall_s: wall.as_secs_f64(),
         stages,
         logs: host.cfg.logs.clone(),
-    })
+    }
 }
 
 /// The defaults of an edge's settings that are the stages' own.

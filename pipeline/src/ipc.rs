@@ -975,18 +975,12 @@ impl<T: Sequenced> Outlet<T> {
     /// named [`TUNNEL_NODE`]): each stands for the consumers of another domain, which
     /// say that they attached and that they are done through it.
     pub fn tunnel_subscribers(&self) -> usize {
-        let tunnels = tunnel_nodes();
-        if tunnels.is_empty() {
-            return 0;
-        }
-        let mut n = 0;
-        self.service.dynamic_config().list_subscribers(|d| {
-            if tunnels.contains(&d.node_id) {
-                n += 1;
-            }
-            CallbackProgression::Continue
-        });
-        n
+        tunnel_ports(|each| {
+            self.service.dynamic_config().list_subscribers(|d| {
+                each(d.node_id);
+                CallbackProgression::Continue
+            })
+        })
     }
 
     /// Samples discarded for full subscribers so far (lossy delivery).
@@ -1351,6 +1345,22 @@ impl<P: std::hash::Hash + Eq + Clone> SeqTracker<P> {
     }
 }
 
+/// How many of the ports `list` names (by calling its argument with each port's node)
+/// a tunnel process holds.
+fn tunnel_ports(list: impl FnOnce(&mut dyn FnMut(iceoryx2::identifiers::UniqueNodeId))) -> usize {
+    let tunnels = tunnel_nodes();
+    if tunnels.is_empty() {
+        return 0;
+    }
+    let mut n = 0;
+    list(&mut |id| {
+        if tunnels.contains(&id) {
+            n += 1;
+        }
+    });
+    n
+}
+
 /// The ids of the live tunnel processes' nodes of this domain ([`TUNNEL_NODE`]); none
 /// when the nodes cannot be listed.
 fn tunnel_nodes() -> Vec<iceoryx2::identifiers::UniqueNodeId> {
@@ -1527,18 +1537,12 @@ impl<T: Sequenced> Inlet<T> {
     /// producers in another domain, whose samples on different services may arrive in
     /// another order than they were sent in.
     pub fn tunnel_publishers(&self) -> usize {
-        let tunnels = tunnel_nodes();
-        if tunnels.is_empty() {
-            return 0;
-        }
-        let mut n = 0;
-        self.service.dynamic_config().list_publishers(|d| {
-            if tunnels.contains(&d.node_id) {
-                n += 1;
-            }
-            CallbackProgression::Continue
-        });
-        n
+        tunnel_ports(|each| {
+            self.service.dynamic_config().list_publishers(|d| {
+                each(d.node_id);
+                CallbackProgression::Continue
+            })
+        })
     }
 
     /// Lets go of the channel (unsubscribes) and tells the producer.

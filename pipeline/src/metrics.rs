@@ -50,14 +50,15 @@ use crate::reject::Rejecter;
 use crate::resend::Answers;
 use crate::view::{SharedView, ViewServer, ViewState};
 
-/// The live view's state, whoever held the lock last (a panic in the view's thread
-/// leaves a picture, never a poisoned run).
 /// After the ends of stream, how long metrics keeps reading the stage reports that come
 /// through a tunnel once none has come ([`TUNNEL_REPORTS_QUIET`]), and at most
-/// ([`TUNNEL_REPORTS_WAIT`]).
+/// ([`TUNNEL_REPORTS_WAIT`]). Polled: across a tunnel a report's wake-up may come before
+/// the report itself.
 const TUNNEL_REPORTS_QUIET: Duration = Duration::from_millis(300);
 const TUNNEL_REPORTS_WAIT: Duration = Duration::from_secs(2);
 
+/// The live view's state, whoever held the lock last (a panic in the view's thread
+/// leaves a picture, never a poisoned run).
 fn lock(v: &SharedView) -> std::sync::MutexGuard<'_, ViewState> {
     v.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }

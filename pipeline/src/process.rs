@@ -1,7 +1,8 @@
-//! The few things the launcher and the bench both do to the processes they start:
-//! signal one, reap one with its resource usage, read what every reaped child used,
-//! make one die with its parent, read a line it wrote, list the CPUs this process may use and pin a child to some of them before it runs. One place, so that the `unsafe` around
-//! these system calls is written (and argued) once.
+//! The few things the launchers and the bench do to the processes they start: signal
+//! one, reap one with its resource usage, read what every reaped child used, make one
+//! die with its parent, read a line it wrote, list the CPUs this process may use and pin
+//! a child to some of them before it runs. One place, so that the `unsafe` around these
+//! system calls is written (and argued) once.
 
 use std::os::unix::process::CommandExt;
 use std::process::Command;

@@ -598,6 +598,16 @@ impl Fleet {
         self.host(&format!("edge-{}", ["a", "b"][i]), &self.domains[i], a)
     }
 
+    /// Waits for the edges, then the fleet host, then the GPU host to end well, each
+    /// within `limit`.
+    fn wait_all(&self, edges: &mut [Proc], fleet: &mut Proc, gpu: &mut Proc, limit: Duration) {
+        for e in edges {
+            wait_ok(e, limit, &self.logs);
+        }
+        wait_ok(fleet, limit, &self.logs);
+        wait_ok(gpu, limit, &self.logs);
+    }
+
     /// A host's summary (its stdout).
     fn summary(&self, name: &str) -> serde_json::Value {
         let text = std::fs::read_to_string(self.logs.join(format!("{name}.json"))).unwrap();
@@ -653,12 +663,7 @@ fn a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does() {
     // The guards wait as long as it takes: every window is the model's.
     let edge_flags = ["--lossless", "--deadline-ms", "60000"];
     let mut edges = [f.edge_host(0, &edge_flags), f.edge_host(1, &edge_flags)];
-    let limit = Duration::from_secs(180);
-    for e in &mut edges {
-        wait_ok(e, limit, &f.logs);
-    }
-    wait_ok(&mut fleet, limit, &f.logs);
-    wait_ok(&mut gpu, limit, &f.logs);
+    f.wait_all(&mut edges, &mut fleet, &mut gpu, Duration::from_secs(180));
     let summary = f.summary("fleet");
     for i in 0..2 {
         let r = f.report(&summary, i);
@@ -741,12 +746,7 @@ fn when_the_gpu_host_dies_both_edges_answer_with_cv_and_switch_back() {
     gpu.child.wait().unwrap();
     std::thread::sleep(Duration::from_secs(5));
     let mut gpu = f.gpu_host("gpu-2", &[]);
-    let limit = Duration::from_secs(120);
-    for e in &mut edges {
-        wait_ok(e, limit, &f.logs);
-    }
-    wait_ok(&mut fleet, limit, &f.logs);
-    wait_ok(&mut gpu, limit, &f.logs);
+    f.wait_all(&mut edges, &mut fleet, &mut gpu, Duration::from_secs(120));
     let summary = f.summary("fleet");
     for i in 0..2 {
         let r = f.report(&summary, i);

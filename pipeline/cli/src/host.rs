@@ -13,7 +13,7 @@ use kigan_pipeline::host::{
     self, EdgeRole, FleetRole, GpuRole, HostConfig, HostStatus, Intersection, RoleConfig,
 };
 use kigan_pipeline::infer::InferConfig;
-use kigan_pipeline::ipc::{Delivery, Stage};
+use kigan_pipeline::ipc::{Delivery, Ending, Stage};
 use kigan_pipeline::metrics::MetricsConfig;
 use kigan_pipeline::replay::Speed;
 use kigan_pipeline::stdout;
@@ -234,7 +234,6 @@ pub fn host(a: HostArgs) -> anyhow::Result<ExitCode> {
             config(RoleConfig::Gpu(r), g.host)?
         }
         HostCmd::Fleet(f) => {
-            let logs = f.host.logs.clone();
             let mut cfg = config(
                 RoleConfig::Fleet(FleetRole {
                     prefixes: f.prefix,
@@ -245,9 +244,9 @@ pub fn host(a: HostArgs) -> anyhow::Result<ExitCode> {
                 }),
                 f.host,
             )?;
-            let reports = f.reports.or(logs).unwrap_or_else(|| cfg.logs.clone());
+            // Default: the logs folder, as decided once in `config`.
             if let RoleConfig::Fleet(r) = &mut cfg.role {
-                r.reports = reports;
+                r.reports = f.reports.unwrap_or_else(|| cfg.logs.clone());
             }
             cfg
         }
@@ -256,6 +255,6 @@ pub fn host(a: HostArgs) -> anyhow::Result<ExitCode> {
     stdout::println(&serde_json::to_string_pretty(&outcome)?)?;
     Ok(match outcome.status {
         HostStatus::Ok => ExitCode::SUCCESS,
-        HostStatus::Interrupted(s) => ExitCode::from((128 + s).clamp(1, 255) as u8),
+        HostStatus::Interrupted(s) => ExitCode::from(Ending::Stopped(s).exit_code()),
     })
 }
