@@ -46,6 +46,7 @@ use crate::ipc::{
 use crate::launcher::describe;
 use crate::process::{die_with_parent, read_line, send_signal, try_reap};
 use crate::replay::{self, ReplayError, Speed};
+use crate::view::{OverviewServer, Tile, ViewError};
 
 /// How often the gpu and fleet hosts repeat their stages' presence.
 pub const PRESENCE_EVERY: Duration = Duration::from_secs(1);
@@ -139,9 +140,11 @@ pub struct FleetRole {
     pub reports: PathBuf,
     pub rolling_s: f64,
     pub dt_s: f64,
-    /// The live view of the first intersection on this address; the i-th on the port
-    /// after it plus i.
+    /// The live view: the overview of every intersection on this address, the i-th
+    /// intersection's own page on its port + 1 + i.
     pub view: Option<std::net::SocketAddr>,
+    /// Lanelet2 maps drawn under an intersection's view, by prefix.
+    pub maps: Vec<(String, PathBuf)>,
 }
 
 impl FleetRole {
@@ -232,6 +235,8 @@ pub struct HostPlan {
     /// Remote stages waited for before the producers start, and how long.
     pub wait_for: Vec<Stage>,
     pub wait: Duration,
+    /// Fleet: the overview page's address and its tiles (each intersection's page).
+    pub overview: Option<(std::net::SocketAddr, Vec<Tile>)>,
 }
 
 /// `prefix` as a file name: every character but ASCII letters, digits, `-` and `.`
@@ -261,6 +266,10 @@ pub enum PlanError {
     SameFile(String, String, String),
     #[error("host: the live view's port {port} + {n} intersections goes past 65535")]
     ViewPorts { port: u16, n: usize },
+    #[error("host: --map {0}=…: no such intersection (--prefix)")]
+    MapPrefix(String),
+    #[error("host: --map draws on the live view: give --view too")]
+    MapWithoutView,
 }
 
 fn flag_if(on: bool, flag: &str) -> Vec<String> {
@@ -334,6 +343,7 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
         present: Vec::new(),
         wait_for: Vec::new(),
         wait: Duration::ZERO,
+        overview: None,
     };
     match &cfg.role {
         RoleConfig::Edge(e) => {
@@ -421,6 +431,13 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
             out.present = vec![Stage::Infer];
         }
         RoleConfig::Fleet(f) => {
+            if let Some((p, _)) = f.maps.iter().find(|(p, _)| !prefixes.contains(p)) {
+                return Err(PlanError::MapPrefix(p.clone()));
+            }
+            if f.view.is_none() && !f.maps.is_empty() {
+                return Err(PlanError::MapWithoutView);
+            }
+            let mut tiles = Vec::new();
             for (i, p) in prefixes.iter().enumerate() {
                 let report = f.report(p);
                 let mut args = strings([
@@ -432,7 +449,7 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
                 ]);
                 args.push(report.display().to_string());
                 if let Some(v) = f.view {
-                    let port = usize::from(v.port()) + i;
+                    let port = usize::from(v.port()) + 1 + i;
                     let port = u16::try_from(port).map_err(|_| PlanError::ViewPorts {
                         port: v.port(),
                         n: prefixes.len(),
@@ -441,9 +458,17 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
                         "--view".to_string(),
                         std::net::SocketAddr::new(v.ip(), port).to_string(),
                     ]);
+                    tiles.push(Tile {
+                        name: p.clone(),
+                        port,
+                    });
+                }
+                if let Some((_, m)) = f.maps.iter().rev().find(|(q, _)| q == p) {
+                    args.extend(["--map".to_string(), m.display().to_string()]);
                 }
                 out.consumers.push(proc(Stage::Metrics, i, args));
             }
+            out.overview = f.view.map(|v| (v, tiles));
             out.present = vec![Stage::Metrics];
         }
     }
@@ -457,6 +482,8 @@ pub enum HostError {
     Plan(#[from] PlanError),
     #[error("host: {0}")]
     Data(#[from] ReplayError),
+    #[error("host: the overview: {0}")]
+    View(#[from] ViewError),
     #[error("host: cannot find this executable to start the stages: {0}")]
     Exe(#[source] std::io::Error),
     #[error("host: cannot create the log folder {path}: {source}")]
@@ -723,6 +750,16 @@ pub fn run(cfg: HostConfig) -> Result<HostOutcome, HostError> {
         .iter()
         .map(|n| ReadyNotifier::open(&node, n))
         .collect::<Result<Vec<_>, _>>()?;
+    // Listening before any stage starts: a taken port fails the host, not the page.
+    let _overview = match &plan.overview {
+        Some((addr, tiles)) => {
+            let o = OverviewServer::start(&addr.to_string(), tiles.clone())?;
+            tracing::info!(url = %format!("http://{}/", o.addr()), "fleet overview");
+            eprintln!("{{\"overview\":\"http://{}/\"}}", o.addr());
+            Some(o)
+        }
+        None => None,
+    };
     let mut host = Host {
         cfg,
         plan: plan.clone(),
@@ -1108,6 +1145,7 @@ mod tests {
             rolling_s: 0.0,
             dt_s: 0.1,
             view: Some("127.0.0.1:8080".parse().unwrap()),
+            maps: vec![("city/b".into(), "/maps/b.osm".into())],
         };
         let p = plan(&host(RoleConfig::Fleet(f.clone())), &[]).unwrap();
         let arg = |i: usize, flag: &str| {
@@ -1116,19 +1154,48 @@ mod tests {
         };
         assert_eq!(arg(0, "--report"), "/r/city_a.json");
         assert_eq!(arg(1, "--report"), "/r/city_b.json");
-        assert_eq!(arg(0, "--view"), "127.0.0.1:8080");
-        assert_eq!(arg(1, "--view"), "127.0.0.1:8081");
+        assert_eq!(arg(0, "--view"), "127.0.0.1:8081");
+        assert_eq!(arg(1, "--view"), "127.0.0.1:8082");
+        assert!(!p.consumers[0].args.contains(&"--map".to_string()));
+        assert_eq!(arg(1, "--map"), "/maps/b.osm");
+        let (addr, tiles) = p.overview.clone().expect("an overview");
+        assert_eq!(addr.to_string(), "127.0.0.1:8080");
+        assert_eq!(
+            tiles,
+            [
+                Tile {
+                    name: "city/a".into(),
+                    port: 8081
+                },
+                Tile {
+                    name: "city/b".into(),
+                    port: 8082
+                }
+            ]
+        );
         assert_eq!(p.present, [Stage::Metrics]);
         assert!(
             p.link
                 .args
                 .ends_with(&["--channels".into(), "frames,predictions,stats".into()])
         );
-        let mut high = f;
-        high.view = Some("127.0.0.1:65535".parse().unwrap());
+        let mut high = f.clone();
+        high.view = Some("127.0.0.1:65534".parse().unwrap());
         assert_eq!(
             plan(&host(RoleConfig::Fleet(high)), &[]).unwrap_err(),
-            PlanError::ViewPorts { port: 65535, n: 2 }
+            PlanError::ViewPorts { port: 65534, n: 2 }
+        );
+        let mut stray = f.clone();
+        stray.maps.push(("city/c".into(), "/maps/c.osm".into()));
+        assert_eq!(
+            plan(&host(RoleConfig::Fleet(stray)), &[]).unwrap_err(),
+            PlanError::MapPrefix("city/c".into())
+        );
+        let mut blind = f;
+        blind.view = None;
+        assert_eq!(
+            plan(&host(RoleConfig::Fleet(blind)), &[]).unwrap_err(),
+            PlanError::MapWithoutView
         );
     }
 

@@ -197,6 +197,8 @@ pub struct RunConfig {
     pub rolling_s: f64,
     /// Where metrics serves the live view ([`MetricsConfig::view`]).
     pub view: Option<String>,
+    /// The map it draws ([`MetricsConfig::map`]).
+    pub map: Option<PathBuf>,
     /// How long the consumers may take to subscribe.
     pub startup_timeout: Duration,
     /// How long stages get between SIGTERM and SIGKILL.
@@ -304,6 +306,7 @@ impl Default for RunConfig {
             prefix: None,
             rolling_s: MetricsConfig::default().rolling_s,
             view: None,
+            map: None,
             startup_timeout: Duration::from_secs(60),
             grace: Duration::from_secs(5),
             exe: None,
@@ -656,6 +659,7 @@ impl Launcher {
                 dt_s,
                 acks: resend,
                 view: cfg.view.clone(),
+                map: cfg.map.clone(),
                 ..MetricsConfig::default()
             },
         };

@@ -85,6 +85,9 @@ pub struct MetricsConfig {
     /// [`crate::view`].
     #[serde(default)]
     pub view: Option<String>,
+    /// The intersection's lanelet2 map, drawn under the live view's agents.
+    #[serde(default)]
+    pub map: Option<PathBuf>,
 }
 
 impl Default for MetricsConfig {
@@ -97,6 +100,7 @@ impl Default for MetricsConfig {
             dt_s: SIND_DT_S,
             acks: false,
             view: None,
+            map: None,
         }
     }
 }
@@ -116,6 +120,10 @@ pub enum MetricsError {
     },
     #[error("metrics: {0}")]
     View(#[from] crate::view::ViewError),
+    #[error("metrics: --map: {0}")]
+    Map(#[from] kigan_data::lanelet::LaneletError),
+    #[error("metrics: --map draws on the live view: give --view too")]
+    MapWithoutView,
     #[error("metrics: cannot serialise the report: {0}")]
     Json(#[from] serde_json::Error),
     #[error("metrics: cannot print the report")]
@@ -1018,9 +1026,14 @@ impl Metrics {
             None
         };
         // Listening before the run starts: a taken port fails the stage, not the page.
+        let map = match (&cfg.map, &cfg.view) {
+            (Some(_), None) => return Err(MetricsError::MapWithoutView),
+            (Some(path), Some(_)) => Some(kigan_data::lanelet::LaneletMap::read(path)?),
+            (None, _) => None,
+        };
         let view = match &cfg.view {
             Some(addr) => {
-                let server = ViewServer::start(addr)?;
+                let server = ViewServer::start(addr, map)?;
                 tracing::info!(url = %format!("http://{}/", server.addr()), "live view");
                 eprintln!("{{\"view\":\"http://{}/\"}}", server.addr());
                 Some(server.state())

@@ -1,10 +1,12 @@
 //! The live view: what the metrics stage sees, drawn in a browser while the run goes on.
 //!
 //! An operator would rather look than read: `kigan run --view 127.0.0.1:8080` (or
-//! `kigan metrics --view …`) serves a page with the intersection as the tracks span it,
-//! each agent's recent track, its K predicted futures, the signal phase and each model
-//! version's and each agent class's minADE next to shadow constant velocity, updated a few times a second over
-//! server-sent events.
+//! `kigan metrics --view …`) serves a page with the intersection — its lanelet map
+//! (`--map`) where there is one, else the extent of the tracks — each agent's recent
+//! track, its K predicted futures, the signal phase and each model version's and each
+//! agent class's minADE next to shadow constant velocity, updated a few times a second
+//! over server-sent events. A fleet host serves one such page per intersection and an
+//! [`OverviewServer`] of them all.
 //!
 //! Split as the stages are: [`ViewState`] is the pure part (fed the frames and
 //! predictions metrics receives, it keeps the latest picture and renders it as JSON),
@@ -19,11 +21,13 @@ use std::time::Duration;
 
 use axum::Router;
 use axum::extract::State;
+use axum::http::header;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse};
 use axum::routing::get;
-use futures_util::stream::{self, Stream};
+use futures_util::stream;
 use kigan_data::AgentClass;
+use kigan_data::lanelet::{LaneletMap, MapLine};
 use kigan_data::signal::phase;
 use kigan_wire::msg::{AgentRecord, Frame, Prediction};
 use serde::Serialize;
@@ -209,56 +213,86 @@ pub enum ViewError {
 
 /// Serves a [`SharedView`] over HTTP on its own thread until the process ends:
 /// `/` the page, `/state.json` one snapshot, `/events` a snapshot whenever it changed
-/// (server-sent events, at most every [`PUSH_EVERY`]).
+/// (server-sent events, at most every [`PUSH_EVERY`]), `/map.json` the intersection's
+/// lanelet map (no lines without one), `/view.js` the drawing code. The JSON and the
+/// events may be read from any origin: an [`OverviewServer`]'s page on another port
+/// draws them too.
 #[derive(Debug)]
 pub struct ViewServer {
     addr: SocketAddr,
     state: SharedView,
 }
 
+/// The map as the page draws it: its lines and their extent.
+#[derive(Debug, Clone, Default, Serialize)]
+struct MapJson {
+    lines: Vec<MapLine>,
+    extent: Option<[f32; 4]>,
+}
+
+/// Binds `addr` before returning (a bad address or a taken port is an error here, not
+/// in the background), then serves `app` on a thread of its own.
+fn serve(addr: &str, app: Router) -> Result<SocketAddr, ViewError> {
+    let want: SocketAddr = addr.parse().map_err(|source| ViewError::Address {
+        addr: addr.to_string(),
+        source,
+    })?;
+    let listener = std::net::TcpListener::bind(want)
+        .map_err(|source| ViewError::Bind { addr: want, source })?;
+    let bound = listener
+        .local_addr()
+        .map_err(|source| ViewError::Bind { addr: want, source })?;
+    listener
+        .set_nonblocking(true)
+        .map_err(|source| ViewError::Bind { addr: want, source })?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_io()
+        .enable_time()
+        .build()
+        .map_err(ViewError::Runtime)?;
+    std::thread::Builder::new()
+        .name("kigan-view".into())
+        .spawn(move || {
+            runtime.block_on(async move {
+                match tokio::net::TcpListener::from_std(listener) {
+                    Ok(l) => {
+                        if let Err(e) = axum::serve(l, app).await {
+                            tracing::warn!(error = %e, "the live view stopped");
+                        }
+                    }
+                    Err(e) => tracing::warn!(error = %e, "the live view cannot listen"),
+                }
+            })
+        })
+        .map_err(ViewError::Runtime)?;
+    Ok(bound)
+}
+
+/// Lets a page of another origin (the overview's port) read a response.
+const ANY_ORIGIN: [(header::HeaderName, &str); 1] = [(header::ACCESS_CONTROL_ALLOW_ORIGIN, "*")];
+
 impl ViewServer {
-    /// Listens on `addr` (port 0: any free one) before returning, so that a bad address
-    /// or a taken port is an error here, not in the background.
-    pub fn start(addr: &str) -> Result<ViewServer, ViewError> {
-        let want: SocketAddr = addr.parse().map_err(|source| ViewError::Address {
-            addr: addr.to_string(),
-            source,
-        })?;
-        let listener = std::net::TcpListener::bind(want)
-            .map_err(|source| ViewError::Bind { addr: want, source })?;
-        let bound = listener
-            .local_addr()
-            .map_err(|source| ViewError::Bind { addr: want, source })?;
-        listener
-            .set_nonblocking(true)
-            .map_err(|source| ViewError::Bind { addr: want, source })?;
-        let runtime = tokio::runtime::Builder::new_current_thread()
-            .enable_io()
-            .enable_time()
-            .build()
-            .map_err(ViewError::Runtime)?;
+    /// Listens on `addr` (port 0: any free one) and serves the picture of one
+    /// intersection, drawn over `map` when there is one.
+    pub fn start(addr: &str, map: Option<LaneletMap>) -> Result<ViewServer, ViewError> {
+        let map = map.unwrap_or_default();
+        let map = Arc::new(MapJson {
+            extent: map.extent(),
+            lines: map.lines,
+        });
         let state = SharedView::default();
         let app = Router::new()
-            .route("/", get(page))
+            .route("/", get(|| async { Html(PAGE) }))
+            .route("/view.js", get(script))
             .route("/state.json", get(state_json))
             .route("/events", get(events))
+            .route(
+                "/map.json",
+                get(move || async move { (ANY_ORIGIN, axum::Json(map.as_ref().clone())) }),
+            )
             .with_state(state.clone());
-        std::thread::Builder::new()
-            .name("kigan-view".into())
-            .spawn(move || {
-                runtime.block_on(async move {
-                    match tokio::net::TcpListener::from_std(listener) {
-                        Ok(l) => {
-                            if let Err(e) = axum::serve(l, app).await {
-                                tracing::warn!(error = %e, "the live view stopped");
-                            }
-                        }
-                        Err(e) => tracing::warn!(error = %e, "the live view cannot listen"),
-                    }
-                })
-            })
-            .map_err(ViewError::Runtime)?;
-        Ok(ViewServer { addr: bound, state })
+        let addr = serve(addr, app)?;
+        Ok(ViewServer { addr, state })
     }
 
     /// Where it listens.
@@ -272,6 +306,45 @@ impl ViewServer {
     }
 }
 
+/// One intersection on the overview: its name (the service prefix) and the port of its
+/// own [`ViewServer`] on the overview's host.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Tile {
+    pub name: String,
+    pub port: u16,
+}
+
+/// Serves the overview of several intersections, each served by its own
+/// [`ViewServer`] on the same host: `/` a page with a live tile per intersection (its
+/// picture, phase, agents and scores, linking to its own page), `/intersections.json`
+/// the tiles, `/view.js` the drawing code. The browser reads each intersection's
+/// events from its port directly; this server holds no state of theirs.
+#[derive(Debug)]
+pub struct OverviewServer {
+    addr: SocketAddr,
+}
+
+impl OverviewServer {
+    pub fn start(addr: &str, tiles: Vec<Tile>) -> Result<OverviewServer, ViewError> {
+        let tiles = Arc::new(tiles);
+        let app = Router::new()
+            .route("/", get(|| async { Html(OVERVIEW) }))
+            .route("/view.js", get(script))
+            .route(
+                "/intersections.json",
+                get(move || async move { axum::Json(tiles.as_ref().clone()) }),
+            );
+        Ok(OverviewServer {
+            addr: serve(addr, app)?,
+        })
+    }
+
+    /// Where it listens.
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+}
+
 fn snapshot_of(state: &SharedView) -> Snapshot {
     state
         .lock()
@@ -279,17 +352,15 @@ fn snapshot_of(state: &SharedView) -> Snapshot {
         .snapshot()
 }
 
-async fn page() -> Html<&'static str> {
-    Html(PAGE)
+async fn script() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "text/javascript")], SCRIPT)
 }
 
 async fn state_json(State(state): State<SharedView>) -> impl IntoResponse {
-    axum::Json(snapshot_of(&state))
+    (ANY_ORIGIN, axum::Json(snapshot_of(&state)))
 }
 
-async fn events(
-    State(state): State<SharedView>,
-) -> Sse<impl Stream<Item = Result<Event, std::convert::Infallible>>> {
+async fn events(State(state): State<SharedView>) -> impl IntoResponse {
     let s = stream::unfold((state, None::<u64>), |(state, last)| async move {
         loop {
             let snap = {
@@ -300,17 +371,24 @@ async fn events(
                 Some(s) => {
                     let data = serde_json::to_string(&s).unwrap_or_else(|_| "{}".into());
                     let next = Some(s.updates);
-                    return Some((Ok(Event::default().data(data)), (state, next)));
+                    let event: Result<Event, std::convert::Infallible> =
+                        Ok(Event::default().data(data));
+                    return Some((event, (state, next)));
                 }
                 None => tokio::time::sleep(PUSH_EVERY).await,
             }
         }
     });
-    Sse::new(s).keep_alive(KeepAlive::default())
+    (ANY_ORIGIN, Sse::new(s).keep_alive(KeepAlive::default()))
 }
 
-/// The page: a canvas and a status line, drawn from each server-sent snapshot.
+/// One intersection's page: a canvas and a status line, drawn from each server-sent
+/// snapshot.
 const PAGE: &str = include_str!("view.html");
+/// The overview page: one live tile per intersection.
+const OVERVIEW: &str = include_str!("overview.html");
+/// What both pages draw with: the map, the tracks, the futures.
+const SCRIPT: &str = include_str!("view.js");
 
 #[cfg(test)]
 mod tests {
@@ -393,32 +471,84 @@ mod tests {
     /// bad address is an error naming the flag.
     #[test]
     fn serves_the_page_and_the_state() {
-        let server = ViewServer::start("127.0.0.1:0").expect("listens");
+        let map = LaneletMap {
+            lines: vec![MapLine {
+                kind: "stop_line".into(),
+                points: vec![[-1.0, 0.0], [3.0, 4.0]],
+            }],
+        };
+        let server = ViewServer::start("127.0.0.1:0", Some(map)).expect("listens");
         feed(
             &mut server.state().lock().unwrap(),
             &frame(3, 12, &[(4, 1.0, 2.0)]),
         );
-        let get = |path: &str| {
-            use std::io::{Read, Write};
-            let mut s = std::net::TcpStream::connect(server.addr()).expect("connects");
-            write!(
-                s,
-                "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
-            )
-            .unwrap();
-            let mut out = String::new();
-            s.read_to_string(&mut out).unwrap();
-            out
-        };
-        let page = get("/");
+        let page = get(server.addr(), "/");
         assert!(page.starts_with("HTTP/1.1 200"), "{page}");
         assert!(page.contains("EventSource"), "the page listens for events");
-        let state = get("/state.json");
-        let body = &state[state.find("\r\n\r\n").expect("a body") + 4..];
-        let v: serde_json::Value = serde_json::from_str(body).expect("JSON");
+        assert!(get(server.addr(), "/view.js").contains("function kiganDraw"));
+        let state = get(server.addr(), "/state.json");
+        assert!(
+            state.contains("access-control-allow-origin: *"),
+            "the overview's page may read it: {state}"
+        );
+        let v = json(&state);
         assert_eq!(v["frame"], 12);
         assert_eq!(v["agents"][0]["id"], 4);
-        let e = ViewServer::start("not an address").unwrap_err();
+        let map = json(&get(server.addr(), "/map.json"));
+        assert_eq!(map["lines"][0]["kind"], "stop_line");
+        assert_eq!(map["extent"], serde_json::json!([-1.0, 0.0, 3.0, 4.0]));
+        let e = ViewServer::start("not an address", None).unwrap_err();
         assert!(e.to_string().contains("--view not an address"), "{e}");
+
+        // Without a map: no lines, no extent (the page draws the tracks' extent).
+        let bare = ViewServer::start("127.0.0.1:0", None).expect("listens");
+        let map = json(&get(bare.addr(), "/map.json"));
+        assert_eq!(map["lines"], serde_json::json!([]));
+        assert!(map["extent"].is_null());
+    }
+
+    /// The overview lists its tiles and serves the page that draws them.
+    #[test]
+    fn the_overview_serves_its_tiles() {
+        let tiles = vec![
+            Tile {
+                name: "city/a".into(),
+                port: 8081,
+            },
+            Tile {
+                name: "city/b".into(),
+                port: 8082,
+            },
+        ];
+        let o = OverviewServer::start("127.0.0.1:0", tiles).expect("listens");
+        let page = get(o.addr(), "/");
+        assert!(page.contains("/intersections.json") && page.contains("kiganDraw"));
+        assert!(get(o.addr(), "/view.js").contains("text/javascript"));
+        let v = json(&get(o.addr(), "/intersections.json"));
+        assert_eq!(
+            v,
+            serde_json::json!([{"name": "city/a", "port": 8081}, {"name": "city/b", "port": 8082}])
+        );
+    }
+
+    /// The whole response to `GET path`.
+    fn get(addr: SocketAddr, path: &str) -> String {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(addr).expect("connects");
+        write!(
+            s,
+            "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+        )
+        .unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).unwrap();
+        assert!(out.starts_with("HTTP/1.1 200"), "{path}: {out}");
+        out
+    }
+
+    /// The JSON body of a response.
+    fn json(response: &str) -> serde_json::Value {
+        let body = &response[response.find("\r\n\r\n").expect("a body") + 4..];
+        serde_json::from_str(body).expect("JSON")
     }
 }

@@ -8,6 +8,7 @@ use std::path::Path;
 use kigan_data::AgentClass;
 use kigan_data::dataset::Dataset;
 use kigan_data::ethucy::{self, EthFile};
+use kigan_data::lanelet::LaneletMap;
 use kigan_data::signal::{PhaseTimeline, SiteLights, phase};
 use kigan_data::sind::{self, Recording, Violation};
 use kigan_data::window::{Assembler, WindowConfig};
@@ -59,6 +60,31 @@ fn sind_pedestrian_recordings_parse_with_exact_counts() {
         let lights = rec.lights.as_ref().expect("light timeline");
         assert_eq!(lights.changes.len(), csv_data_lines(&lights.path));
         assert!(lights.columns.len() >= 2);
+    }
+}
+
+/// The Tianjin map: every way of two or more nodes becomes a line (counted from the raw
+/// text), and the lines span the field of view `kigan-synth`'s layout measured off it.
+#[test]
+fn the_tianjin_lanelet_map_reads_into_lines_over_the_field_of_view() {
+    let Some(root) =
+        data_or_skip("the_tianjin_lanelet_map_reads_into_lines_over_the_field_of_view")
+    else {
+        return;
+    };
+    let path = root.join("sind").join("maps").join("tianjin_lanelet2.osm");
+    let map = LaneletMap::read(&path).unwrap();
+    let text = std::fs::read_to_string(&path).unwrap();
+    let ways = text.matches("<way ").count();
+    assert_eq!(map.lines.len(), ways, "every way has nodes");
+    assert_eq!(
+        map.lines.iter().filter(|l| l.kind == "stop_line").count(),
+        text.matches("v='stop_line'").count()
+    );
+    let e = map.extent().unwrap();
+    // layout.rs: the mapped area is x -26.4..58.0, y -10.1..44.0 (rounded to 0.1 m).
+    for (got, want) in e.iter().zip([-26.4, -10.1, 58.0, 44.0]) {
+        assert!((got - want).abs() < 0.06, "extent {e:?}");
     }
 }
 

@@ -17,7 +17,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use kigan_fleet::split::{Placement, SplitRun, SplitSpec, free_loopback_port};
-use kigan_tests::{bin, workspace_root};
+use kigan_tests::{bin, data_or_skip, workspace_root};
 
 use crate::pipeline::{generated_recording, run_ok, unique_prefix};
 
@@ -549,8 +549,9 @@ impl Fleet {
         }
     }
 
-    fn fleet_host(&self) -> Proc {
+    fn fleet_host(&self, extra: &[String]) -> Proc {
         let mut a = vec!["fleet".to_string()];
+        a.extend(extra.iter().cloned());
         for p in &self.prefixes {
             a.extend(["--prefix".to_string(), p.clone()]);
         }
@@ -654,15 +655,102 @@ impl Fleet {
 /// joined over Zenoh on 127.0.0.1: every window of both intersections crosses to the
 /// GPU host, is forecast by the shipped model in batches of both, comes back to its
 /// edge, is passed on by the guard and scored on the fleet host, and each
-/// intersection's score is what `kigan eval` gives on its recording.
+/// intersection's score is what `kigan eval` gives on its recording. While it runs, the
+/// fleet host's overview lists both intersections, each one's own page serves its
+/// picture (over SinD's Tianjin map when the data is there), and a real headless
+/// browser on the overview receives both intersections' updates.
 #[test]
 fn a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does() {
     let (_tmp, f) = Fleet::new("fleet-hosts", 0.25);
-    let mut fleet = f.fleet_host();
+    let view_port = free_loopback_port().unwrap();
+    // The overview on the port, the intersections on the next two.
+    let free = |p: u16| std::net::TcpListener::bind(("127.0.0.1", p)).is_ok();
+    let view_port = (view_port..60000)
+        .find(|&p| (p..p + 3).all(free))
+        .expect("three free ports in a row");
+    let overview = format!("127.0.0.1:{view_port}");
+    let map = data_or_skip("a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does (maps)")
+        .map(|d| d.join("sind/maps/tianjin_lanelet2.osm"));
+    let mut view_flags = vec!["--view".to_string(), overview.clone()];
+    for (p, m) in f.prefixes.iter().zip([&map, &map]) {
+        if let Some(m) = m {
+            view_flags.extend(["--map".to_string(), format!("{p}={}", m.display())]);
+        }
+    }
+    let mut fleet = f.fleet_host(&view_flags);
     let mut gpu = f.gpu_host("gpu", &["--lossless", "--serve-stale", "--seed", "7"]);
     // The guards wait as long as it takes: every window is the model's.
     let edge_flags = ["--lossless", "--deadline-ms", "60000"];
     let mut edges = [f.edge_host(0, &edge_flags), f.edge_host(1, &edge_flags)];
+
+    // The views while the run goes on.
+    let tiles: serde_json::Value = loop {
+        if let Some(t) = crate::view::get(&overview, "/intersections.json") {
+            break serde_json::from_str(&t).unwrap();
+        }
+        assert!(
+            matches!(fleet.child.try_wait(), Ok(None)),
+            "the fleet host ended before serving its overview:\n{}",
+            f.why()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let want: Vec<_> = f
+        .prefixes
+        .iter()
+        .enumerate()
+        .map(|(i, p)| serde_json::json!({"name": p, "port": view_port + 1 + i as u16}))
+        .collect();
+    assert_eq!(tiles, serde_json::Value::Array(want));
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    for i in 0..2 {
+        let page = format!("127.0.0.1:{}", view_port + 1 + i as u16);
+        while crate::view::state(&page).is_none_or(|s| s["predictions"].as_u64().unwrap_or(0) == 0)
+        {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "no forecast on {page} within 120 s:\n{}",
+                f.why()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let m: serde_json::Value =
+            serde_json::from_str(&crate::view::get(&page, "/map.json").unwrap()).unwrap();
+        assert_eq!(m["lines"].as_array().unwrap().is_empty(), map.is_none());
+    }
+    match crate::view::chromium() {
+        Some(chrome) => {
+            let dom = crate::view::headless(
+                &chrome,
+                &["--virtual-time-budget=4000", "--dump-dom"],
+                &format!("http://{overview}/"),
+            );
+            let dom = String::from_utf8_lossy(&dom.stdout);
+            let numbers = |open: &str| -> Vec<u64> {
+                dom.split(open)
+                    .skip(1)
+                    .filter_map(|r| r.split('<').next()?.parse().ok())
+                    .collect()
+            };
+            assert_eq!(
+                numbers("<span id=\"reporting\">"),
+                [2],
+                "both intersections heard from:\n{dom}"
+            );
+            let updates = numbers("<span class=\"updates\">");
+            assert!(
+                updates.len() == 2 && updates.iter().all(|&n| n >= 1),
+                "each tile's updates {updates:?}:\n{dom}"
+            );
+            for p in &f.prefixes {
+                assert!(dom.contains(&format!("data-name=\"{p}\"")), "{p}:\n{dom}");
+            }
+        }
+        None => eprintln!(
+            "SKIP the browser part of a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does: \
+             no chromium on the PATH (apt-get install chromium)"
+        ),
+    }
     f.wait_all(&mut edges, &mut fleet, &mut gpu, Duration::from_secs(180));
     let summary = f.summary("fleet");
     for i in 0..2 {
@@ -722,7 +810,7 @@ fn a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does() {
 #[test]
 fn when_the_gpu_host_dies_both_edges_answer_with_cv_and_switch_back() {
     let (_tmp, f) = Fleet::new("fleet-hosts-kill", 0.4);
-    let mut fleet = f.fleet_host();
+    let mut fleet = f.fleet_host(&[]);
     let mut gpu = f.gpu_host("gpu-1", &[]);
     let mut edges = [f.edge_host(0, &[]), f.edge_host(1, &[])];
     // The replays start once both edges have heard the GPU and fleet hosts.

@@ -9,12 +9,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use kigan_tests::{bin, workspace_root};
+use kigan_tests::{bin, data_or_skip, workspace_root};
 
 use crate::pipeline::{generated_recording, unique_prefix};
 
 /// The body of `GET path` on `addr`, or `None` while nothing answers there.
-fn get(addr: &str, path: &str) -> Option<String> {
+pub(crate) fn get(addr: &str, path: &str) -> Option<String> {
     let mut s = TcpStream::connect_timeout(&addr.parse().ok()?, Duration::from_secs(2)).ok()?;
     s.set_read_timeout(Some(Duration::from_secs(10))).ok()?;
     write!(
@@ -28,12 +28,12 @@ fn get(addr: &str, path: &str) -> Option<String> {
     head.starts_with("HTTP/1.1 200").then(|| body.to_string())
 }
 
-fn state(addr: &str) -> Option<serde_json::Value> {
+pub(crate) fn state(addr: &str) -> Option<serde_json::Value> {
     serde_json::from_str(&get(addr, "/state.json")?).ok()
 }
 
 /// A Chromium on the PATH.
-fn chromium() -> Option<PathBuf> {
+pub(crate) fn chromium() -> Option<PathBuf> {
     let path = std::env::var_os("PATH")?;
     std::env::split_paths(&path)
         .flat_map(|d| ["chromium", "chromium-browser"].map(|n| d.join(n)))
@@ -52,8 +52,12 @@ impl Drop for Running {
     }
 }
 
-fn headless(chrome: &Path, args: &[&str], url: &str) -> std::process::Output {
-    Command::new(chrome)
+/// Runs headless Chromium on `url` and returns its output. An open event stream with
+/// nothing on it can hold a virtual-time budget open for good: the browser is killed
+/// after a minute, failing the test with what it said.
+pub(crate) fn headless(chrome: &Path, args: &[&str], url: &str) -> std::process::Output {
+    let out = tempfile::tempfile().expect("a file for chromium's output");
+    let mut child = Command::new(chrome)
         .args([
             "--headless",
             "--no-sandbox",
@@ -62,9 +66,32 @@ fn headless(chrome: &Path, args: &[&str], url: &str) -> std::process::Output {
         ])
         .args(args)
         .arg(url)
+        .stdout(out.try_clone().unwrap())
         .stderr(Stdio::null())
-        .output()
-        .expect("run chromium")
+        .spawn()
+        .expect("run chromium");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("chromium {args:?} {url} still running after 60 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stdout = Vec::new();
+    let mut out = out;
+    use std::io::Seek;
+    out.seek(std::io::SeekFrom::Start(0)).unwrap();
+    out.read_to_end(&mut stdout).unwrap();
+    std::process::Output {
+        status,
+        stdout,
+        stderr: Vec::new(),
+    }
 }
 
 #[test]
@@ -74,9 +101,16 @@ fn the_live_view_follows_a_run_and_a_browser_draws_it() {
     let port = kigan_fleet::split::free_loopback_port().expect("a free port");
     let addr = format!("127.0.0.1:{port}");
     let prefix = unique_prefix("view");
+    // The generator drives on SinD's Tianjin crossing: its map goes under the picture.
+    let map = data_or_skip("the_live_view_follows_a_run_and_a_browser_draws_it (its map)")
+        .map(|d| d.join("sind/maps/tianjin_lanelet2.osm"));
     let log = std::fs::File::create(dir.path().join("run.log")).unwrap();
     let child = Command::new(bin("kigan"))
         .arg("run")
+        .args(
+            map.iter()
+                .flat_map(|m| [std::ffi::OsStr::new("--map"), m.as_os_str()]),
+        )
         .arg("--data")
         .arg(&data)
         .arg("--checkpoint")
@@ -116,6 +150,12 @@ fn the_live_view_follows_a_run_and_a_browser_draws_it() {
     };
     let page = get(&addr, "/").expect("the page");
     assert!(page.contains("EventSource('/events')"), "{page}");
+    let lines = serde_json::from_str::<serde_json::Value>(&get(&addr, "/map.json").unwrap())
+        .unwrap()["lines"]
+        .as_array()
+        .unwrap()
+        .len();
+    assert_eq!(lines > 0, map.is_some(), "{lines} map lines");
     let agents = first["agents"].as_array().expect("agents");
     assert!(!agents.is_empty(), "{first}");
     let forecast = agents
@@ -152,6 +192,15 @@ fn the_live_view_follows_a_run_and_a_browser_draws_it() {
                 .unwrap_or_else(|| panic!("no update counter in the page:\n{dom}"));
             assert!(updates >= 2, "the page received {updates} updates:\n{dom}");
             assert!(dom.contains("vs CV"), "the scores are on the page:\n{dom}");
+            let drawn = if map.is_some() {
+                format!("{lines} map lines")
+            } else {
+                "no map".to_string()
+            };
+            assert!(
+                dom.contains(&drawn),
+                "the page has the map ({drawn}):\n{dom}"
+            );
             let shot = dir.path().join("view.png");
             headless(
                 &chrome,

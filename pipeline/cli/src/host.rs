@@ -154,12 +154,22 @@ struct FleetArgs {
     /// Seconds per data frame of the recordings (default: SinD's 0.1001 s).
     #[arg(long, default_value_t = MetricsConfig::default().dt_s)]
     dt_s: f64,
-    /// Serve the first intersection's live view on this address, the i-th on the port
-    /// after it plus i.
+    /// Serve the live view: an overview of every intersection on this address, the
+    /// i-th intersection's own page on its port + 1 + i.
     #[arg(long, value_name = "ADDR")]
     view: Option<std::net::SocketAddr>,
+    /// An intersection's lanelet2 map, drawn under its view (repeatable).
+    #[arg(long, value_name = "PREFIX=FILE", value_parser = parse_map, requires = "view")]
+    map: Vec<(String, PathBuf)>,
     #[command(flatten)]
     host: HostFlags,
+}
+
+fn parse_map(s: &str) -> Result<(String, PathBuf), String> {
+    match s.split_once('=') {
+        Some((p, f)) if !p.is_empty() && !f.is_empty() => Ok((p.to_string(), PathBuf::from(f))),
+        _ => Err(format!("{s:?} is not PREFIX=FILE")),
+    }
 }
 
 fn parse_intersection(s: &str) -> Result<Intersection, String> {
@@ -241,6 +251,7 @@ pub fn host(a: HostArgs) -> anyhow::Result<ExitCode> {
                     rolling_s: f.rolling_s,
                     dt_s: f.dt_s,
                     view: f.view,
+                    maps: f.map,
                 }),
                 f.host,
             )?;

@@ -243,6 +243,10 @@ pub struct MetricsFlags {
     /// scores) on this address, e.g. 127.0.0.1:8080.
     #[arg(long, value_name = "ADDR")]
     view: Option<String>,
+    /// The intersection's lanelet2 map (SinD's `maps/<site>_lanelet2.osm`), drawn under
+    /// the live view's agents.
+    #[arg(long, value_name = "FILE", requires = "view")]
+    map: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -347,6 +351,11 @@ pub struct RunArgs {
     /// 127.0.0.1:8080; the metrics stage serves it.
     #[arg(long, value_name = "ADDR")]
     view: Option<String>,
+    /// The intersection's lanelet2 map, drawn under the live view's agents (default,
+    /// for the generated recording: SinD's Tianjin map, `sind/maps/tianjin_lanelet2.osm`
+    /// under the data root, when it is there — the generator drives on that crossing).
+    #[arg(long, value_name = "FILE", requires = "view")]
+    map: Option<PathBuf>,
     /// Seconds between SIGTERM and SIGKILL when stopping the stages.
     #[arg(long, default_value_t = RunConfig::default().grace.as_secs_f64())]
     grace_s: f64,
@@ -515,6 +524,7 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
             dt_s: a.flags.dt_s,
             acks: a.flags.resend,
             view: a.flags.view,
+            map: a.flags.map,
         },
     };
     let (_, ending) = Metrics::new(cfg)?.run()?;
@@ -525,6 +535,13 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
     use kigan_pipeline::cache::{self, Recipe};
     let root = a.cache.clone().unwrap_or_else(cache::cache_root);
     let main_job = a.data.is_none() && a.checkpoint.is_none();
+    let map = match (&a.map, &a.view, &a.data) {
+        (Some(m), _, _) => Some(m.clone()),
+        (None, Some(_), None) => kigan_data::dataset::data_root()
+            .map(|r| r.join("sind").join("maps").join("tianjin_lanelet2.osm"))
+            .filter(|m| m.is_file()),
+        _ => None,
+    };
     let data = match a.data {
         Some(d) => d,
         None => {
@@ -702,6 +719,7 @@ pub fn run(a: RunArgs) -> anyhow::Result<ExitCode> {
         prefix: a.prefix,
         rolling_s: a.rolling_s,
         view: a.view,
+        map,
         grace: std::time::Duration::from_secs_f64(a.grace_s.max(0.0)),
         checkpoint,
         device: a.device,
