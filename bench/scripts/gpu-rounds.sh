@@ -21,6 +21,7 @@
 # (synth-vehicles-p18 or synth-smooth-p18); TAB18_CUDA are more 12/18 runs on the card. SHORT12 are more 12/12
 # `tab-<variant>-<seed>` runs of TAB12_BASE trained for SHORT_STEPS (320) steps only,
 # the early-training Tables, with no finishing round.
+# PACK_STATE=0 leaves the state unpacked in WORK (a local run that goes on from it).
 # TRAIN_S is how long this call trains, in seconds; R1_STEPS / R2_STEPS the two rounds'
 # budgets (1,200 / 300). GPU_FINISH_MIN > 0 ends the GPU recipes' round that many
 # minutes early and spends them on train-recipes.sh's finishing round (<name>-fin, from
@@ -32,7 +33,7 @@ set -uo pipefail
 : "${R1_STEPS:=1200}" "${R2_STEPS:=300}"
 : "${TRAIN_S:=500}" "${GPU_NAMES:=}" "${TAB12:=}" "${TAB18:=}" "${OUT:=/tmp/gpu-rounds-out}"
 : "${TAB12_BASE:=synth-vehicles}" "${SHORT12:=}" "${SHORT_STEPS:=320}" "${TAB12_CUDA:=}"
-: "${TAB18_BASE:=synth-vehicles-p18}" "${TAB18_CUDA:=}"
+: "${TAB18_BASE:=synth-vehicles-p18}" "${TAB18_CUDA:=}" "${PACK_STATE:=1}"
 S=bench/scripts/train-recipes.sh
 t0=$(date +%s)
 mkdir -p "$WORK" "$OUT"
@@ -150,9 +151,11 @@ pack() { # NAME DIRS...
   done
   [ "${#files[@]}" -gt 0 ] && tar -cJf "$OUT/state-$name.tar.xz" "${files[@]}"
 }
-pack gpu gpu
-pack tab12 runs12 fin12
-pack tab18 runs18 fin18
-pack short12 short12
+if [ "$PACK_STATE" = 1 ]; then
+  pack gpu gpu
+  pack tab12 runs12 fin12
+  pack tab18 runs18 fin18
+  pack short12 short12
+fi
 ls -la "$OUT"
 for f in gpu.out tab12.out tab12c.out tab18.out tab18c.out short12.out; do [ -f "$f" ] && { echo "== $f"; grep -v '^$' "$f" | tail -30; }; done
