@@ -28,6 +28,7 @@ use serde::Serialize;
 use kigan_bench::machine;
 use kigan_fleet::split::{Placement, SplitRun, SplitSpec, free_loopback_port};
 use kigan_pipeline::cache::{self, Recipe};
+use kigan_pipeline::host::DEFAULT_CREDITS;
 use kigan_pipeline::metrics::MetricsReport;
 
 use crate::e2e::{command_line, default_cache, sibling_exe};
@@ -64,6 +65,13 @@ pub struct FleetArgs {
     /// Where the GPU host's model runs: cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub(crate) device: String,
+    /// With --intersections: every host lossless (the edges spend credits, the GPU host
+    /// forecasts every window, the fleet host acknowledges) instead of live delivery.
+    #[arg(long)]
+    pub(crate) lossless: bool,
+    /// With --lossless: the windows each edge's assemble may have out unacknowledged.
+    #[arg(long, default_value_t = kigan_pipeline::host::DEFAULT_CREDITS, requires = "lossless")]
+    pub(crate) credits: usize,
 }
 
 /// One hop's latency, ms.
@@ -220,13 +228,20 @@ pub fn run(a: &FleetArgs) -> Result<()> {
                 ],
             ]
             .concat(),
-            assemble: lossless.clone(),
+            // Credits as a fleet's edges spend them (`kigan host edge --lossless`): no
+            // more windows out than the far side of the tunnel keeps.
+            assemble: [
+                lossless.clone(),
+                vec!["--credits".into(), DEFAULT_CREDITS.to_string()],
+            ]
+            .concat(),
             infer: [lossless.clone(), checkpoint.clone()].concat(),
             metrics: vec![
                 "--report".into(),
                 report.display().to_string(),
                 "--rolling-s".into(),
                 "0".into(),
+                "--acks".into(),
             ],
             logs: logs.clone(),
             timeout: Duration::from_secs_f64(a.minutes * 60.0 + 120.0),

@@ -9,7 +9,8 @@
 //! this machine, each host an iceoryx2 domain of its own, their tunnels over Zenoh on
 //! 127.0.0.1: the intersections spread over at most `--edges` edge hosts, one GPU host
 //! serving all of them (`--device`, `--checkpoint`), one fleet host scoring all of them.
-//! Live delivery, as deployed. Each intersection replays its own generated recording
+//! Live delivery, as deployed, or lossless (`--lossless`: the edges' credits hold
+//! replay back to what the GPU host forecasts). Each intersection replays its own generated recording
 //! (seed 100 + its index). Written to `fleet-hosts.{json,md}` beside `fleet.md`.
 
 use std::fmt::Write as _;
@@ -35,6 +36,8 @@ struct Row {
     intersections: usize,
     edges: usize,
     speed: String,
+    /// `live` or `lossless`.
+    delivery: &'static str,
     device: String,
     /// The GPU host's model: `cv` (no checkpoint, the baseline) or the checkpoint's path.
     model: String,
@@ -174,6 +177,9 @@ fn one(
     let reports = logs.join("reports");
     let mut fleet_args = with_prefixes(s(&["fleet", "--listen", &fleet_ep, "--rolling-s", "0"]));
     fleet_args.extend(["--reports".to_string(), reports.display().to_string()]);
+    if a.lossless {
+        fleet_args.push("--lossless".to_string());
+    }
     let mut gpu_args = with_prefixes(s(&[
         "gpu",
         "--listen",
@@ -185,6 +191,9 @@ fn one(
     ]));
     if let Some(c) = checkpoint {
         gpu_args.extend(["--checkpoint".to_string(), c.display().to_string()]);
+    }
+    if a.lossless {
+        gpu_args.extend(s(&["--lossless", "--serve-stale"]));
     }
     let domain = |what: &str| format!("kb{pid}{tag}{what}").replace('_', "");
     let mut fleet = start(kigan, &logs, "fleet", &domain("f"), &fleet_args)?;
@@ -202,6 +211,9 @@ fn one(
             "--speed",
             speed,
         ]);
+        if a.lossless {
+            args.extend(s(&["--lossless", "--credits", &a.credits.to_string()]));
+        }
         for i in (j..n).step_by(edges) {
             args.extend([
                 "--intersection".to_string(),
@@ -231,6 +243,7 @@ fn one(
         intersections: n,
         edges,
         speed: speed.to_string(),
+        delivery: if a.lossless { "lossless" } else { "live" },
         device: a.device.clone(),
         model: checkpoint.map_or("cv".into(), |c| c.display().to_string()),
         wall_s: wall.as_secs_f64(),
@@ -348,28 +361,37 @@ fn write(a: &FleetArgs, rows: &[Row]) -> Result<()> {
         "Each row is a simulated fleet of `kigan host` processes on this machine, each host an iceoryx2 \
          domain, tunnels over Zenoh on 127.0.0.1, once with constant velocity on the GPU host (`cv`, the baseline: \
          transport and batching alone) and once with the checkpoint: the intersections spread over the edge hosts (replay, \
-         assemble, guard each), one GPU host (one infer for all), one fleet host (metrics for each). Live \
+         assemble, guard each), one GPU host (one infer for all), one fleet host (metrics for each). {} \
          delivery, {:.1}-minute recordings (seed 100 + i). `windows` are all intersections' windows, \
          answered by the model (`forwarded`) or by the guards' CV; `superseded`: windows infer passed over \
          for a newer one of the same recording; `mean batch`: windows forecast per forward. Latencies \
          (ms): the worst intersection's.\n",
+        if a.lossless {
+            format!(
+                "Lossless (each edge's assemble at most {} windows ahead of the fleet host's acknowledgements)",
+                a.credits
+            )
+        } else {
+            "Live".to_string()
+        },
         a.minutes
     )?;
     writeln!(
         md,
-        "| intersections | edges | speed | device | model | windows | forwarded | CV fallbacks | superseded | batches | mean batch | largest | forecasts/s | window hop p50 / p99 | e2e p50 / p99 | minADE | dropped | wall s |"
+        "| intersections | edges | speed | delivery | device | model | windows | forwarded | CV fallbacks | superseded | batches | mean batch | largest | forecasts/s | window hop p50 / p99 | e2e p50 / p99 | minADE | dropped | wall s |"
     )?;
     writeln!(
         md,
-        "| ---: | ---: | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: |"
+        "| ---: | ---: | --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- | --- | ---: | ---: | ---: |"
     )?;
     for r in rows {
         writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {} | {} | {:.1} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} | {} | {} | {:.1} |",
             r.intersections,
             r.edges,
             r.speed,
+            r.delivery,
             r.device,
             r.model,
             r.windows,

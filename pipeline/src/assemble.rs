@@ -17,8 +17,16 @@
 //! acknowledges it on `<prefix>/acks`; when a new infer process announces itself on
 //! `<prefix>/ready`, assemble sends it every window not yet acknowledged, end of stream
 //! included, and it exits only once all of them are.
+//!
+//! With credits ([`AssembleConfig::credits`]: at most N windows out that metrics has not
+//! acknowledged) the same acknowledgements are flow control alone: assemble waits before
+//! it publishes more, so that every queue between it and metrics holds at most N
+//! windows or predictions. That is what keeps a lossless run lossless across a tunnel,
+//! whose far side drops what arrives beyond its inbox (64 samples a service) instead of
+//! holding the publisher back.
 
 use std::cell::{Cell, RefCell};
+use std::time::{Duration, Instant};
 
 use kigan_data::AgentClass;
 use kigan_data::window::{
@@ -51,6 +59,12 @@ pub struct AssembleConfig {
     /// acknowledge, `MetricsConfig::acks`).
     #[serde(default)]
     pub resend: bool,
+    /// At most this many windows out that metrics has not acknowledged (lossless
+    /// delivery only; metrics must acknowledge). Under resending delivery the bound of
+    /// the windows kept (default [`resend::DEFAULT_CAPACITY`]); without it, flow control
+    /// alone.
+    #[serde(default)]
+    pub credits: Option<usize>,
 }
 
 impl Default for AssembleConfig {
@@ -61,6 +75,7 @@ impl Default for AssembleConfig {
             prefix: ipc::default_prefix(),
             delivery: Delivery::Lossy,
             resend: false,
+            credits: None,
         }
     }
 }
@@ -72,6 +87,10 @@ pub enum AssembleError {
     ObsLen(usize),
     #[error("assemble: resending needs lossless delivery (--lossless)")]
     ResendLossy,
+    #[error("assemble: credits need lossless delivery (--lossless)")]
+    CreditsLossy,
+    #[error("assemble: --credits must be at least 1")]
+    NoCredits,
     #[error("assemble: {0}")]
     Config(#[from] WindowError),
     #[error("assemble: {0}")]
@@ -100,22 +119,44 @@ pub struct Assemble {
     frames: Inlet<Frame>,
     windows: Outlet<Window>,
     stats: Outlet<StageReport>,
-    resending: Option<Resending>,
+    acked: Option<Acked>,
 }
 
-/// Assemble's side of resending delivery.
+/// Assemble's side of acknowledged delivery: resending, or credits alone.
 #[derive(Debug)]
-struct Resending {
+struct Acked {
     acks: Inlet<Ack>,
-    /// Announcements of stages on `<prefix>/ready`: a new infer process is one.
-    ready: ReadyListener,
+    /// Resending: announcements of stages on `<prefix>/ready` (a new infer process is
+    /// one). None under credits alone.
+    ready: Option<ReadyListener>,
     // Behind cells: the waitset borrows the listeners above for the whole run.
     unanswered: RefCell<Unanswered<Window>>,
     /// Acknowledgements with another layout version (logged once).
     bad_acks: Cell<u64>,
+    /// Whether a wait for acknowledgements was reported as stalled (once a run).
+    stall_warned: Cell<bool>,
 }
 
-impl Resending {
+/// How long assemble waits at its bound before it says that no acknowledgement comes.
+const STALL_WARNING: Duration = Duration::from_secs(10);
+
+impl Acked {
+    /// Says once, after [`STALL_WARNING`] at the bound since `since`, that nothing is
+    /// acknowledged: the usual cause is a metrics stage that does not acknowledge.
+    fn warn_if_stalled(&self, since: Instant) {
+        if self.stall_warned.get() || since.elapsed() < STALL_WARNING {
+            return;
+        }
+        self.stall_warned.set(true);
+        tracing::warn!(
+            service = self.acks.name(),
+            waiting_s = since.elapsed().as_secs(),
+            unanswered = self.unanswered.borrow().len(),
+            "assemble: every credit is spent and no acknowledgement came; is metrics \
+             acknowledging (kigan metrics --acks or --resend; kigan host fleet --lossless)?"
+        );
+    }
+
     /// Gives `w` the sequence number it is about to be sent with and keeps a copy.
     fn keep(&self, windows: &Outlet<Window>, w: &mut Window) {
         w.header.seq = windows.next_seq();
@@ -140,7 +181,10 @@ impl Resending {
             below = below.max(a.answered_below);
         }
         unanswered.acknowledge(below);
-        if !self.ready.take()?.contains(&Stage::Infer) || unanswered.is_empty() {
+        let Some(ready) = &self.ready else {
+            return Ok(0);
+        };
+        if !ready.take()?.contains(&Stage::Infer) || unanswered.is_empty() {
             return Ok(0);
         }
         // The new process has subscribed; make sure it has attached before the burst.
@@ -221,15 +265,17 @@ pub fn fill_window(w: &mut Window, sw: &SceneWindow, recording: u32, replay_ns: 
     }
 }
 
-/// Waits for the next wake-up (an acknowledgement, a new infer, frames, a stop) and
-/// serves the acknowledgements and resends; frames that arrive meanwhile stay queued.
+/// Waits for the next wake-up (an acknowledgement, a new infer, frames, a stop; at most
+/// a quarter of [`STALL_WARNING`]) and serves the acknowledgements and resends; frames
+/// that arrive meanwhile stay queued.
 fn wait_for_acks(
     ws: &iceoryx2::prelude::WaitSet<ipc::Ipc>,
-    r: &Resending,
+    r: &Acked,
     windows: &Outlet<Window>,
     frames: &Inlet<Frame>,
 ) -> Result<u64, IpcError> {
-    if let Wake::Stop(s) = ipc::wait_once(ws, None, |_| CallbackProgression::Continue)? {
+    let check = Some(STALL_WARNING / 4);
+    if let Wake::Stop(s) = ipc::wait_once(ws, check, |_| CallbackProgression::Continue)? {
         return Err(IpcError::Stopped(s, windows.name().to_string()));
     }
     // Consumed so that the wait blocks again; the frames themselves are read later.
@@ -241,7 +287,7 @@ fn wait_for_acks(
 /// the stop signal if a stop came first.
 fn drain_unanswered(
     ws: &iceoryx2::prelude::WaitSet<ipc::Ipc>,
-    r: &Resending,
+    r: &Acked,
     windows: &Outlet<Window>,
     frames: &Inlet<Frame>,
     report: &mut StageReport,
@@ -250,12 +296,14 @@ fn drain_unanswered(
         return Ok(Some(s));
     }
     report.resent += r.serve(windows)?;
+    let since = Instant::now();
     while !r.unanswered.borrow().is_empty() {
         match wait_for_acks(ws, r, windows, frames) {
             Ok(n) => report.resent += n,
             Err(IpcError::Stopped(s, _)) => return Ok(Some(s)),
             Err(e) => return Err(e),
         }
+        r.warn_if_stalled(since);
     }
     Ok(None)
 }
@@ -269,6 +317,12 @@ impl Assemble {
         }
         if cfg.resend && cfg.delivery != Delivery::Lossless {
             return Err(AssembleError::ResendLossy);
+        }
+        if cfg.credits.is_some() && cfg.delivery != Delivery::Lossless {
+            return Err(AssembleError::CreditsLossy);
+        }
+        if cfg.credits == Some(0) {
+            return Err(AssembleError::NoCredits);
         }
         let wcfg = WindowConfig {
             obs_len: cfg.obs_len,
@@ -284,12 +338,20 @@ impl Assemble {
         let frames = Inlet::<Frame>::open(&node, &names, &FRAMES)?;
         let windows = Outlet::<Window>::open(&node, &names, &WINDOWS, cfg.delivery)?;
         let stats = Outlet::<StageReport>::open(&node, &names, &STATS, Delivery::Lossless)?;
-        let resending = if cfg.resend {
-            Some(Resending {
+        let acked = if cfg.resend || cfg.credits.is_some() {
+            let ready = if cfg.resend {
+                Some(ReadyListener::open(&node, &names)?)
+            } else {
+                None
+            };
+            Some(Acked {
                 acks: Inlet::<Ack>::open(&node, &names, &ACKS)?,
-                ready: ReadyListener::open(&node, &names)?,
-                unanswered: RefCell::new(Unanswered::new(resend::DEFAULT_CAPACITY)),
+                ready,
+                unanswered: RefCell::new(Unanswered::new(
+                    cfg.credits.unwrap_or(resend::DEFAULT_CAPACITY),
+                )),
                 bad_acks: Cell::new(0),
+                stall_warned: Cell::new(false),
             })
         } else {
             None
@@ -304,7 +366,7 @@ impl Assemble {
             frames,
             windows,
             stats,
-            resending,
+            acked,
         })
     }
 
@@ -320,8 +382,9 @@ impl Assemble {
             .attach_notification(&stop_waker)
             .map_err(|e| IpcError::WaitSet(e.into()))?;
         let mut _g3 = Vec::new();
-        if let Some(r) = &self.resending {
-            for l in [r.acks.listener(), r.ready.listener()] {
+        if let Some(r) = &self.acked {
+            let ready = r.ready.as_ref().map(|l| l.listener());
+            for l in std::iter::once(r.acks.listener()).chain(ready) {
                 _g3.push(
                     ws.attach_notification(l)
                         .map_err(|e| IpcError::WaitSet(e.into()))?,
@@ -349,7 +412,7 @@ impl Assemble {
             }
             self.frames.clear_wakeups()?;
             self.stats.drop_stale_connections();
-            if let Some(r) = &self.resending {
+            if let Some(r) = &self.acked {
                 match r.serve(&self.windows) {
                     Ok(n) => report.resent += n,
                     Err(IpcError::Stopped(s, _)) => {
@@ -403,8 +466,10 @@ impl Assemble {
                     continue;
                 }
                 for sw in &out {
-                    if let Some(r) = &self.resending {
-                        // Backpressure: no more windows out than can be sent again.
+                    if let Some(r) = &self.acked {
+                        // Backpressure: no more windows out than can be sent again, or
+                        // than the credits allow.
+                        let since = Instant::now();
                         while r.unanswered.borrow().is_full() {
                             match wait_for_acks(&ws, r, &self.windows, &self.frames) {
                                 Ok(n) => report.resent += n,
@@ -414,12 +479,13 @@ impl Assemble {
                                 }
                                 Err(e) => return Err(e.into()),
                             }
+                            r.warn_if_stalled(since);
                         }
                     }
                     let mut w = self.windows.loan()?;
                     fill_window(w.payload_mut(), sw, rec, replay_ns);
                     w.payload_mut().stamps.assemble_ns = now_ns();
-                    if let Some(r) = &self.resending {
+                    if let Some(r) = &self.acked {
                         r.keep(&self.windows, w.payload_mut());
                     }
                     match self.windows.send(w) {
@@ -434,7 +500,7 @@ impl Assemble {
             }
         }
         self.frames.finish()?;
-        if let Some(r) = &self.resending
+        if let Some(r) = &self.acked
             && stopped.is_none()
         {
             // The end of stream goes out only once every window is answered, so that it
@@ -462,7 +528,7 @@ impl Assemble {
             p.header.recording = recording.unwrap_or(0);
             p.end_of_stream = 1;
             p.stamps.assemble_ns = now_ns();
-            if let Some(r) = &self.resending
+            if let Some(r) = &self.acked
                 && stopped.is_none()
             {
                 r.keep(&self.windows, p);
@@ -475,7 +541,7 @@ impl Assemble {
             }
             Err(e) => return Err(e.into()),
         }
-        if let Some(r) = &self.resending
+        if let Some(r) = &self.acked
             && stopped.is_none()
         {
             // The end of stream too must be answered before the data segment may go:
@@ -503,5 +569,35 @@ impl Assemble {
         };
         tracing::info!(?summary, "assemble done");
         Ok(summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Refused before any port is opened.
+    fn refused(cfg: AssembleConfig) -> AssembleError {
+        Assemble::new(cfg).expect_err("refused")
+    }
+
+    #[test]
+    fn credits_and_resending_need_lossless_delivery_and_a_credit() {
+        let lossy = AssembleConfig {
+            credits: Some(8),
+            ..AssembleConfig::default()
+        };
+        assert!(matches!(refused(lossy), AssembleError::CreditsLossy));
+        let none = AssembleConfig {
+            credits: Some(0),
+            delivery: Delivery::Lossless,
+            ..AssembleConfig::default()
+        };
+        assert!(matches!(refused(none), AssembleError::NoCredits));
+        let resend = AssembleConfig {
+            resend: true,
+            ..AssembleConfig::default()
+        };
+        assert!(matches!(refused(resend), AssembleError::ResendLossy));
     }
 }

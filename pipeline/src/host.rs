@@ -82,9 +82,15 @@ impl Role {
                 Channel::Forecasts,
                 Channel::Predictions,
                 Channel::Stats,
+                Channel::Acks,
             ],
             Role::Gpu => &[Channel::Windows, Channel::Forecasts, Channel::Stats],
-            Role::Fleet => &[Channel::Frames, Channel::Predictions, Channel::Stats],
+            Role::Fleet => &[
+                Channel::Frames,
+                Channel::Predictions,
+                Channel::Stats,
+                Channel::Acks,
+            ],
         }
     }
 }
@@ -114,7 +120,16 @@ pub struct EdgeRole {
     pub wait_for: Vec<Stage>,
     /// How long they are waited for; then replay starts without them.
     pub wait: Duration,
+    /// Under lossless delivery: the windows an intersection's assemble may have out
+    /// that the fleet host's metrics has not acknowledged ([`DEFAULT_CREDITS`]).
+    pub credits: usize,
 }
+
+/// Windows out per intersection under lossless delivery, unacknowledged: at most half of
+/// what the far side of a tunnel keeps per service (the Zenoh carrier's inbox of 64),
+/// so that no queue between an edge's assemble and the fleet host's metrics overflows
+/// however slow the GPU host is, and more than the GPU host needs in flight to batch.
+pub const DEFAULT_CREDITS: usize = 32;
 
 /// A GPU host's settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -145,6 +160,9 @@ pub struct FleetRole {
     pub view: Option<std::net::SocketAddr>,
     /// Lanelet2 maps drawn under an intersection's view, by prefix.
     pub maps: Vec<(String, PathBuf)>,
+    /// Acknowledge every window scored: the credits of edges under lossless delivery
+    /// (`kigan host fleet --lossless`).
+    pub acks: bool,
 }
 
 impl FleetRole {
@@ -373,6 +391,11 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
                     ]
                     .concat(),
                 ));
+                let credits = if e.delivery == Delivery::Lossless {
+                    strings(["--credits", &e.credits.to_string()])
+                } else {
+                    vec![]
+                };
                 out.consumers.push(proc(
                     Stage::Assemble,
                     i,
@@ -384,6 +407,7 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
                             &e.stride.to_string(),
                         ]),
                         lossless(e.delivery),
+                        credits,
                     ]
                     .concat(),
                 ));
@@ -466,6 +490,7 @@ pub fn plan(cfg: &HostConfig, dt_s: &[f64]) -> Result<HostPlan, PlanError> {
                 if let Some((_, m)) = f.maps.iter().rev().find(|(q, _)| q == p) {
                     args.extend(["--map".to_string(), m.display().to_string()]);
                 }
+                args.extend(flag_if(f.acks, "--acks"));
                 out.consumers.push(proc(Stage::Metrics, i, args));
             }
             out.overview = f.view.map(|v| (v, tiles));
@@ -999,6 +1024,7 @@ impl EdgeRole {
             misses: guard.misses_to_fall_back,
             wait_for: vec![Stage::Metrics, Stage::Infer],
             wait: Duration::from_secs(60),
+            credits: DEFAULT_CREDITS,
         }
     }
 }
@@ -1091,18 +1117,25 @@ mod tests {
                 "--connect",
                 "tcp/127.0.0.1:7000",
                 "--channels",
-                "frames,windows,forecasts,predictions,stats"
+                "frames,windows,forecasts,predictions,stats,acks"
             ]
         );
+        assert!(!p.consumers[1].args.contains(&"--credits".to_string()));
         let mut lossless = edge();
         lossless.delivery = Delivery::Lossless;
+        lossless.credits = 7;
         let p = plan(&host(RoleConfig::Edge(lossless)), &[0.1, 0.1]).unwrap();
         assert!(
             p.consumers
                 .iter()
                 .chain(&p.producers)
-                .all(|c| c.args.last().unwrap() == "--lossless")
+                .all(|c| c.args.contains(&"--lossless".to_string()))
         );
+        // Each assemble spends its credits and waits for the fleet host's
+        // acknowledgements.
+        for a in [&p.consumers[1], &p.consumers[3]] {
+            assert!(a.args.ends_with(&["--credits".into(), "7".into()]), "{a:?}");
+        }
     }
 
     #[test]
@@ -1146,6 +1179,7 @@ mod tests {
             dt_s: 0.1,
             view: Some("127.0.0.1:8080".parse().unwrap()),
             maps: vec![("city/b".into(), "/maps/b.osm".into())],
+            acks: false,
         };
         let p = plan(&host(RoleConfig::Fleet(f.clone())), &[]).unwrap();
         let arg = |i: usize, flag: &str| {
@@ -1177,7 +1211,16 @@ mod tests {
         assert!(
             p.link
                 .args
-                .ends_with(&["--channels".into(), "frames,predictions,stats".into()])
+                .ends_with(&["--channels".into(), "frames,predictions,stats,acks".into()])
+        );
+        assert!(!p.consumers[0].args.contains(&"--acks".to_string()));
+        let mut lossless = f.clone();
+        lossless.acks = true;
+        let p = plan(&host(RoleConfig::Fleet(lossless)), &[]).unwrap();
+        assert!(
+            p.consumers
+                .iter()
+                .all(|c| c.args.contains(&"--acks".to_string()))
         );
         let mut high = f.clone();
         high.view = Some("127.0.0.1:65534".parse().unwrap());

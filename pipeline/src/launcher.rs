@@ -634,6 +634,7 @@ impl Launcher {
                 prefix: prefix.clone(),
                 delivery,
                 resend,
+                credits: None,
             },
             infer: InferConfig {
                 k: cfg.k,

@@ -139,6 +139,7 @@ mod tests {
                 prefix: "kigan/7".into(),
                 delivery: Delivery::Lossless,
                 resend: true,
+                credits: Some(64),
             },
             infer: InferConfig {
                 k: 5,

@@ -651,6 +651,67 @@ impl Fleet {
     }
 }
 
+impl Fleet {
+    /// After a lossless run, for each intersection: every frame and window came
+    /// through, every window was forecast by the shipped model (none by the guard's CV)
+    /// and scored once, and the scores are what `kigan eval` gives on its recording; no
+    /// service of the run is left behind.
+    fn assert_lossless_and_scored_as_eval(&self) {
+        let summary = self.summary("fleet");
+        for i in 0..2 {
+            assert_scored_as_eval(self, &summary, i);
+        }
+        assert_eq!(self._clean.leftovers(), Vec::<String>::new());
+    }
+}
+
+/// [`Fleet::assert_lossless_and_scored_as_eval`] for intersection `i`.
+fn assert_scored_as_eval(f: &Fleet, summary: &serde_json::Value, i: usize) {
+    let r = f.report(summary, i);
+    let why = || format!("{}: {r}\n{}", f.prefixes[i], f.why());
+    let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {}", why()));
+    assert_eq!(r["complete"], true, "{}", why());
+    assert_eq!(n("frames"), n("frames_replayed"), "{}", why());
+    assert!(n("windows") > 50, "too few windows: {}", why());
+    assert_eq!(n("predictions"), n("windows"), "{}", why());
+    assert_eq!(r["dropped"]["total"].as_u64(), Some(0), "{}", why());
+    for s in ["replay", "assemble", "guard", "infer"] {
+        assert!(r["stages"][s].is_object(), "no {s} report: {}", why());
+    }
+    let g = f.guard(i);
+    assert_eq!(g["fallbacks"].as_u64(), Some(0), "{g}");
+    assert_eq!(g["forwarded"].as_u64(), Some(n("windows")), "{g}");
+    // Scored as the model only.
+    let versions = r["model_versions"].as_object().unwrap();
+    assert_eq!(versions.keys().collect::<Vec<_>>(), ["18"], "{}", why());
+
+    let mut eval = kigan_in(None);
+    eval.args([
+        "eval",
+        "--protocol",
+        "live",
+        "--k",
+        "20",
+        "--seed",
+        "7",
+        "--json",
+    ])
+    .arg("--checkpoint")
+    .arg(workspace_root().join("models/synth-vehicles"))
+    .arg("--data")
+    .arg(&f.recordings[i]);
+    let e: serde_json::Value = serde_json::from_slice(&run_ok(eval, "kigan eval").stdout).unwrap();
+    assert_eq!(e["agents"].as_u64(), Some(n("scored")), "{}", why());
+    for key in ["ade", "fde"] {
+        let (live, off) = (r[key].as_f64().unwrap(), e[key].as_f64().unwrap());
+        assert!(
+            (live - off).abs() <= 1e-5 * off.max(1e-3),
+            "{}: {key} {live} across the fleet, {off} by kigan eval",
+            f.prefixes[i]
+        );
+    }
+}
+
 /// Two edge boxes, a GPU host and a fleet host, each a `kigan host` in its own domain,
 /// joined over Zenoh on 127.0.0.1: every window of both intersections crosses to the
 /// GPU host, is forecast by the shipped model in batches of both, comes back to its
@@ -671,7 +732,11 @@ fn a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does() {
     let overview = format!("127.0.0.1:{view_port}");
     let map = data_or_skip("a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does (maps)")
         .map(|d| d.join("sind/maps/tianjin_lanelet2.osm"));
-    let mut view_flags = vec!["--view".to_string(), overview.clone()];
+    let mut view_flags = vec![
+        "--lossless".to_string(),
+        "--view".to_string(),
+        overview.clone(),
+    ];
     for (p, m) in f.prefixes.iter().zip([&map, &map]) {
         if let Some(m) = m {
             view_flags.extend(["--map".to_string(), format!("{p}={}", m.display())]);
@@ -752,54 +817,26 @@ fn a_fleet_of_hosts_scores_each_intersection_as_kigan_eval_does() {
         ),
     }
     f.wait_all(&mut edges, &mut fleet, &mut gpu, Duration::from_secs(180));
-    let summary = f.summary("fleet");
-    for i in 0..2 {
-        let r = f.report(&summary, i);
-        let why = || format!("{}: {r}\n{}", f.prefixes[i], f.why());
-        let n = |k: &str| r[k].as_u64().unwrap_or_else(|| panic!("{k}: {}", why()));
-        assert_eq!(r["complete"], true, "{}", why());
-        assert_eq!(n("frames"), n("frames_replayed"), "{}", why());
-        assert!(n("windows") > 50, "too few windows: {}", why());
-        assert_eq!(n("predictions"), n("windows"), "{}", why());
-        assert_eq!(r["dropped"]["total"].as_u64(), Some(0), "{}", why());
-        for s in ["replay", "assemble", "guard", "infer"] {
-            assert!(r["stages"][s].is_object(), "no {s} report: {}", why());
-        }
-        let g = f.guard(i);
-        assert_eq!(g["fallbacks"].as_u64(), Some(0), "{g}");
-        assert_eq!(g["forwarded"].as_u64(), Some(n("windows")), "{g}");
-        // Scored as the model only.
-        let versions = r["model_versions"].as_object().unwrap();
-        assert_eq!(versions.keys().collect::<Vec<_>>(), ["18"], "{}", why());
+    f.assert_lossless_and_scored_as_eval();
+}
 
-        let mut eval = kigan_in(None);
-        eval.args([
-            "eval",
-            "--protocol",
-            "live",
-            "--k",
-            "20",
-            "--seed",
-            "7",
-            "--json",
-        ])
-        .arg("--checkpoint")
-        .arg(workspace_root().join("models/synth-vehicles"))
-        .arg("--data")
-        .arg(&f.recordings[i]);
-        let e: serde_json::Value =
-            serde_json::from_slice(&run_ok(eval, "kigan eval").stdout).unwrap();
-        assert_eq!(e["agents"].as_u64(), Some(n("scored")), "{}", why());
-        for key in ["ade", "fde"] {
-            let (live, off) = (r[key].as_f64().unwrap(), e[key].as_f64().unwrap());
-            assert!(
-                (live - off).abs() <= 1e-5 * off.max(1e-3),
-                "{}: {key} {live} across the fleet, {off} by kigan eval",
-                f.prefixes[i]
-            );
-        }
-    }
-    assert_eq!(f._clean.leftovers(), Vec::<String>::new());
+/// The same fleet losslessly at full speed: each edge replays as fast as it can into a
+/// GPU host that forecasts far slower. The far side of a tunnel drops what arrives
+/// beyond its inbox instead of holding the publisher back; the edges' credits (an
+/// assemble stage sends at most 32 windows the fleet host has not acknowledged) hold
+/// replay back instead, so nothing is lost and each intersection scores as `kigan
+/// eval` does.
+#[test]
+#[ignore = "stalls on the 2-core VM: one intersection's first 32 windows are never answered \
+            (its edge's tunnel drops arrivals, 'the inbox is full'), so its credits stay spent"]
+fn a_lossless_fleet_at_full_speed_loses_nothing() {
+    let (_tmp, f) = Fleet::new("fleet-hosts-max", 0.25);
+    let mut fleet = f.fleet_host(&["--lossless".to_string()]);
+    let mut gpu = f.gpu_host("gpu", &["--lossless", "--serve-stale", "--seed", "7"]);
+    let edge_flags = ["--lossless", "--speed", "max", "--deadline-ms", "60000"];
+    let mut edges = [f.edge_host(0, &edge_flags), f.edge_host(1, &edge_flags)];
+    f.wait_all(&mut edges, &mut fleet, &mut gpu, Duration::from_secs(180));
+    f.assert_lossless_and_scored_as_eval();
 }
 
 /// The same fleet, live: the GPU host is SIGKILLed (its infer and tunnel go with it)

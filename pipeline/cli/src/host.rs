@@ -99,6 +99,10 @@ struct EdgeArgs {
     /// Seconds they are waited for; then replay starts without them.
     #[arg(long, default_value_t = 60.0)]
     wait_s: f64,
+    /// With --lossless: windows each intersection may have out that the fleet host
+    /// (kigan host fleet --lossless) has not acknowledged.
+    #[arg(long, default_value_t = kigan_pipeline::host::DEFAULT_CREDITS, requires = "lossless")]
+    credits: usize,
     #[command(flatten)]
     host: HostFlags,
 }
@@ -161,6 +165,10 @@ struct FleetArgs {
     /// An intersection's lanelet2 map, drawn under its view (repeatable).
     #[arg(long, value_name = "PREFIX=FILE", value_parser = parse_map, requires = "view")]
     map: Vec<(String, PathBuf)>,
+    /// The edges deliver losslessly (kigan host edge --lossless): acknowledge every
+    /// window scored, which is what lets their assemble stages send more.
+    #[arg(long)]
+    lossless: bool,
     #[command(flatten)]
     host: HostFlags,
 }
@@ -228,6 +236,8 @@ pub fn host(a: HostArgs) -> anyhow::Result<ExitCode> {
             r.misses = e.misses;
             r.wait_for = e.wait_for;
             r.wait = seconds("wait-s", e.wait_s)?;
+            anyhow::ensure!(e.credits >= 1, "host: --credits must be at least 1");
+            r.credits = e.credits;
             config(RoleConfig::Edge(r), e.host)?
         }
         HostCmd::Gpu(g) => {
@@ -252,6 +262,7 @@ pub fn host(a: HostArgs) -> anyhow::Result<ExitCode> {
                     dt_s: f.dt_s,
                     view: f.view,
                     maps: f.map,
+                    acks: f.lossless,
                 }),
                 f.host,
             )?;

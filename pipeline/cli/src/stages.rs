@@ -101,6 +101,12 @@ pub struct AssembleFlags {
     /// again to an infer process that announces itself later.
     #[arg(long)]
     resend: bool,
+    /// At most N windows out that metrics has not acknowledged (needs --lossless;
+    /// metrics takes --resend or --acks): flow control, so that a lossless run stays
+    /// lossless where a queue drops instead of blocking (a tunnel's far side). With
+    /// --resend, the bound of the windows kept (default 128).
+    #[arg(long, value_name = "N")]
+    credits: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -239,6 +245,10 @@ pub struct MetricsFlags {
     /// answered and score each window once.
     #[arg(long)]
     resend: bool,
+    /// Acknowledge the windows answered and score each window once, for an assemble
+    /// stage with --credits (the same as --resend on this side).
+    #[arg(long)]
+    acks: bool,
     /// Serve the live view (a web page of the agents, their predicted futures and the
     /// scores) on this address, e.g. 127.0.0.1:8080.
     #[arg(long, value_name = "ADDR")]
@@ -453,6 +463,7 @@ pub fn assemble(a: AssembleArgs) -> anyhow::Result<ExitCode> {
             prefix: a.common.prefix(),
             delivery: Delivery::from_flag(a.flags.lossless),
             resend: a.flags.resend,
+            credits: a.flags.credits,
         },
     };
     let s = Assemble::new(cfg)?.run()?;
@@ -522,7 +533,7 @@ pub fn metrics(a: MetricsArgs) -> anyhow::Result<ExitCode> {
             frame_buffer: a.flags.frame_buffer,
             rolling_s: a.flags.rolling_s,
             dt_s: a.flags.dt_s,
-            acks: a.flags.resend,
+            acks: a.flags.resend || a.flags.acks,
             view: a.flags.view,
             map: a.flags.map,
         },

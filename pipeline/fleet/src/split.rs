@@ -85,6 +85,10 @@ impl Placement {
         {
             out.push(Channel::Stats);
         }
+        // acks: metrics → assemble (credits, resending)
+        if at(Stage::Assemble) != at(Stage::Metrics) {
+            out.push(Channel::Acks);
+        }
         out
     }
 }
@@ -411,7 +415,12 @@ mod tests {
         );
         assert_eq!(
             Placement::INFER_AND_METRICS_FAR.crossing(),
-            [Channel::Frames, Channel::Windows, Channel::Stats]
+            [
+                Channel::Frames,
+                Channel::Windows,
+                Channel::Stats,
+                Channel::Acks
+            ]
         );
         let local = Placement {
             assemble: Side::Near,

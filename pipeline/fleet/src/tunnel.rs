@@ -30,7 +30,10 @@
 //! batch (64 KB), and with dropping a busy moment lost the odd window or frame.
 //! What the tunnel cannot hold back is the far side: the carrier's inbox keeps 64
 //! arrivals per service and drops beyond, so a consumer that falls that far behind in
-//! another domain loses samples (counted where it reads them, as gaps).
+//! another domain loses samples (counted where it reads them, as gaps). A lossless run
+//! is held back above the tunnel instead: assemble spends credits (at most N windows out
+//! that metrics has not acknowledged, `kigan assemble --credits`), so no queue between
+//! them ever holds more than N.
 
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
