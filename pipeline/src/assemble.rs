@@ -157,7 +157,8 @@ impl Acked {
         );
     }
 
-    /// Gives `w` the sequence number it is about to be sent with and keeps a copy.
+    /// Gives `w` the sequence number it is about to be sent with and keeps it (a copy
+    /// under resending, its sequence number alone under credits).
     fn keep(&self, windows: &Outlet<Window>, w: &mut Window) {
         w.header.seq = windows.next_seq();
         self.unanswered.borrow_mut().keep(w);
@@ -347,9 +348,12 @@ impl Assemble {
             Some(Acked {
                 acks: Inlet::<Ack>::open(&node, &names, &ACKS)?,
                 ready,
-                unanswered: RefCell::new(Unanswered::new(
-                    cfg.credits.unwrap_or(resend::DEFAULT_CAPACITY),
-                )),
+                // Copies only where they may be sent again.
+                unanswered: RefCell::new(if cfg.resend {
+                    Unanswered::new(cfg.credits.unwrap_or(resend::DEFAULT_CAPACITY))
+                } else {
+                    Unanswered::counting(cfg.credits.unwrap_or(resend::DEFAULT_CAPACITY))
+                }),
                 bad_acks: Cell::new(0),
                 stall_warned: Cell::new(false),
             })

@@ -8,7 +8,8 @@
 //! feeds it the acknowledgements it receives, and, when a new infer announces itself,
 //! sends [`Unanswered::iter`] again with [`crate::ipc::Outlet::resend`]. The bound
 //! ([`Unanswered::is_full`]) is backpressure: assemble waits for acknowledgements
-//! before it publishes more.
+//! before it publishes more. Under credits alone ([`Unanswered::counting`]) only that
+//! bound is kept, not the windows.
 //!
 //! Metrics' side is [`Answers`]: which windows it has had an answer for, each counted
 //! once in whatever order they come (a restarted infer may get a new window before the
@@ -25,10 +26,16 @@ use crate::ipc::Sequenced;
 /// throttles nothing in a healthy run. 128 windows are 10 MB.
 pub const DEFAULT_CAPACITY: usize = 128;
 
-/// Unacknowledged payloads in the order sent, oldest first.
+/// Unacknowledged payloads in the order sent, oldest first: copies of them
+/// ([`Unanswered::new`], to send again), or only their sequence numbers
+/// ([`Unanswered::counting`], the bound alone: credits).
 #[derive(Debug)]
 pub struct Unanswered<T: Sequenced> {
+    /// The sequence numbers of the unacknowledged payloads, oldest first.
+    seqs: VecDeque<u64>,
+    /// Their copies, in the same order, where kept.
     kept: VecDeque<Box<T>>,
+    copies: bool,
     /// Boxes of acknowledged payloads, reused (no allocation in a steady run).
     spare: Vec<Box<T>>,
     capacity: usize,
@@ -40,10 +47,21 @@ impl<T: Sequenced> Unanswered<T> {
     /// Keeps at most `capacity` payloads (at least 1).
     pub fn new(capacity: usize) -> Unanswered<T> {
         Unanswered {
+            seqs: VecDeque::new(),
             kept: VecDeque::new(),
+            copies: true,
             spare: Vec::new(),
             capacity: capacity.max(1),
             answered_below: 0,
+        }
+    }
+
+    /// Bounds at most `capacity` payloads out (at least 1) without copying them:
+    /// [`Unanswered::iter`] yields nothing.
+    pub fn counting(capacity: usize) -> Unanswered<T> {
+        Unanswered {
+            copies: false,
+            ..Unanswered::new(capacity)
         }
     }
 
@@ -51,9 +69,12 @@ impl<T: Sequenced> Unanswered<T> {
     /// The bound is the caller's to respect ([`Unanswered::is_full`]); past it, this
     /// keeps the payload anyway rather than lose it.
     pub fn keep(&mut self, value: &T) {
-        let mut b = self.spare.pop().unwrap_or_else(bytemuck::zeroed_box);
-        *b = *value;
-        self.kept.push_back(b);
+        self.seqs.push_back(value.seq());
+        if self.copies {
+            let mut b = self.spare.pop().unwrap_or_else(bytemuck::zeroed_box);
+            *b = *value;
+            self.kept.push_back(b);
+        }
     }
 
     /// Forgets every payload with a sequence number below `below`; an older
@@ -61,11 +82,13 @@ impl<T: Sequenced> Unanswered<T> {
     pub fn acknowledge(&mut self, below: u64) -> usize {
         self.answered_below = self.answered_below.max(below);
         let mut n = 0;
-        while let Some(front) = self.kept.front()
-            && front.seq() < self.answered_below
+        while let Some(&front) = self.seqs.front()
+            && front < self.answered_below
         {
-            let b = self.kept.pop_front().expect("front exists");
-            self.spare.push(b);
+            self.seqs.pop_front();
+            if let Some(b) = self.kept.pop_front() {
+                self.spare.push(b);
+            }
             n += 1;
         }
         n
@@ -73,15 +96,15 @@ impl<T: Sequenced> Unanswered<T> {
 
     /// Whether no more may be sent before an acknowledgement.
     pub fn is_full(&self) -> bool {
-        self.kept.len() >= self.capacity
+        self.seqs.len() >= self.capacity
     }
 
     pub fn is_empty(&self) -> bool {
-        self.kept.is_empty()
+        self.seqs.is_empty()
     }
 
     pub fn len(&self) -> usize {
-        self.kept.len()
+        self.seqs.len()
     }
 
     /// The highest acknowledgement seen.
@@ -89,7 +112,7 @@ impl<T: Sequenced> Unanswered<T> {
         self.answered_below
     }
 
-    /// The unacknowledged payloads, oldest first.
+    /// The unacknowledged payloads, oldest first (none when [`Unanswered::counting`]).
     pub fn iter(&self) -> impl Iterator<Item = &T> {
         self.kept.iter().map(|b| b.as_ref())
     }
@@ -171,6 +194,20 @@ mod tests {
         assert_eq!(u.spare.len(), 0, "the acknowledged box was reused");
         assert_eq!(seqs(&u), [1, 2]);
         assert_eq!(u.len(), 2);
+    }
+
+    #[test]
+    fn counting_bounds_the_same_without_copies() {
+        let mut u = Unanswered::counting(2);
+        u.keep(&window(0));
+        u.keep(&window(1));
+        assert!(u.is_full());
+        assert_eq!(u.iter().count(), 0, "nothing copied");
+        assert_eq!(u.acknowledge(1), 1);
+        assert!(!u.is_full());
+        assert_eq!(u.len(), 1);
+        assert_eq!(u.acknowledge(5), 1);
+        assert!(u.is_empty() && u.spare.is_empty());
     }
 
     /// A window passed over by infer (rejected, never answered) goes with the next
